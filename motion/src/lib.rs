@@ -1,0 +1,30 @@
+//! The motion core of TouchWalker: everything both the server and the client need to know about
+//! bodies in motion, with no I/O beyond reading and writing motion files.
+//!
+//! # Layout
+//! - [`rotation`]: quaternion <-> matrix <-> 6D conversions.
+//! - [`skeleton`]: joint hierarchy, rest offsets, forward kinematics.
+//! - [`bvh`]: BVH reader and writer (`.bvh` and `.bvh.gz`).
+//! - [`profile`]: per-dataset skeleton profiles (which joints are pelvis, hips, feet; units).
+//! - [`clip`]: a motion clip prepared for learning: world positions, avatar frames, contacts.
+//! - [`avatar`]: the avatar frame {t} (the one definition of it).
+//! - [`contact`]: foot-contact labels.
+//! - [`mirror`]: left/right mirroring of a motion.
+//! - [`features`]: the MotionNet input/output layout x_t, y_t and the code that fills it.
+
+pub mod avatar;
+pub mod bvh;
+pub mod clip;
+pub mod contact;
+pub mod features;
+pub mod mirror;
+pub mod profile;
+pub mod rotation;
+pub mod skeleton;
+
+pub use avatar::AvatarFrame;
+pub use bvh::{BvhError, read_bvh_file, read_bvh_str, write_bvh};
+pub use clip::Clip;
+pub use features::{FeatureLayout, FrameState};
+pub use profile::SkeletonProfile;
+pub use skeleton::{Motion, Pose, Skeleton};
