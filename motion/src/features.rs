@@ -36,7 +36,7 @@ pub const FOOT_VALUES: usize = 5;
 pub const LAYOUT_VERSION: u32 = 1;
 
 /// One frame of motion in world space: what the history holds.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FrameState {
     /// `world_from_avatar` of this frame.
     pub avatar: AvatarFrame,
@@ -46,6 +46,36 @@ pub struct FrameState {
     pub joint_rotations: Vec<Quat>,
     /// Stance position of each foot `[left, right]` on the ground (world x, z); `None` in swing.
     pub feet: [Option<Vec2>; 2],
+}
+
+impl FrameState {
+    /// This frame with world space replaced by `frame`'s local space (so `frame` becomes the
+    /// world origin facing +Z).
+    pub fn relative_to(&self, frame: &AvatarFrame) -> FrameState {
+        let (origin_m, heading) = frame.relative(&self.avatar);
+        let turn = frame.rotation().inverse();
+        let mut joint_rotations = self.joint_rotations.clone();
+        joint_rotations[0] = turn * joint_rotations[0];
+        FrameState {
+            avatar: AvatarFrame { origin_m, heading_rad: heading },
+            joint_positions_m: self.joint_positions_m.iter().map(|p| frame.local_from_world_point(*p)).collect(),
+            joint_rotations,
+            feet: self.feet.map(|f| f.map(|p| frame.local_from_world_ground(p))),
+        }
+    }
+
+    /// This frame (given in `frame`'s local space) in world space: the inverse of [`Self::relative_to`].
+    pub fn placed_in(&self, frame: &AvatarFrame) -> FrameState {
+        let (origin_m, heading_rad) = (frame.world_from_local_ground(self.avatar.origin_m), frame.heading_rad + self.avatar.heading_rad);
+        let mut joint_rotations = self.joint_rotations.clone();
+        joint_rotations[0] = frame.rotation() * joint_rotations[0];
+        FrameState {
+            avatar: AvatarFrame { origin_m, heading_rad: crate::rotation::wrap_angle(heading_rad) },
+            joint_positions_m: self.joint_positions_m.iter().map(|p| frame.world_from_local_point(*p)).collect(),
+            joint_rotations,
+            feet: self.feet.map(|f| f.map(|p| frame.world_from_local_ground(p))),
+        }
+    }
 }
 
 /// A named run of values in a feature vector.
@@ -307,6 +337,19 @@ mod tests {
         let motion = profile.motion_from_bvh(&crate::bvh::read_bvh_file(&path).unwrap()).unwrap();
         let roles = profile.roles(&motion.skeleton).unwrap();
         (Clip::from_motion("walk", &motion, &motion.skeleton, roles, Default::default()), motion.skeleton, roles)
+    }
+
+    #[test]
+    fn relative_to_and_placed_in_are_inverse() {
+        let (clip, _, _) = clip();
+        let (a, frame) = (&clip.frames[40], clip.frames[37].avatar);
+        let back = a.relative_to(&frame).placed_in(&frame);
+        for (p, q) in a.joint_positions_m.iter().zip(&back.joint_positions_m) {
+            assert!((*p - *q).length() < 1e-4);
+        }
+        assert!(a.joint_rotations[0].dot(back.joint_rotations[0]).abs() > 1.0 - 1e-6);
+        let local = a.relative_to(&a.avatar);
+        assert!(local.avatar.origin_m.length() < 1e-4 && local.avatar.heading_rad.abs() < 1e-5);
     }
 
     #[test]

@@ -185,6 +185,13 @@ pub fn mirrored_content(content: &str) -> String {
     content.replace("left", "\u{0}").replace("right", "left").replace('\u{0}', "right")
 }
 
+/// The first k+1 frames of a clip in the avatar frame of frame k: how a new session starts.
+fn seed_history(clip: &Clip) -> serde_json::Value {
+    let frame = clip.frames[K].avatar;
+    let frames: Vec<_> = clip.frames[..=K].iter().map(|f| f.relative_to(&frame)).collect();
+    json!({ "clip": clip.name, "frames": frames })
+}
+
 fn skeleton_json(skeleton: &Skeleton, roles: JointRoles) -> serde_json::Value {
     json!({
         "names": skeleton.names,
@@ -220,6 +227,7 @@ pub fn build(options: &BuildOptions) -> Result<BuildSummary> {
     let mut clips = Vec::new();
     let (mut x, mut y, mut clip_index, mut frame_index, mut turns) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut contact_frames = [0usize; 2];
+    let (mut seed, mut seed_is_walk) = (None, false);
     let mut total_frames = 0usize;
     let thresholds = ContactThresholds::default();
     let building = if options.progress { ProgressBar::new(files.len() as u64) } else { ProgressBar::hidden() };
@@ -260,6 +268,11 @@ pub fn build(options: &BuildOptions) -> Result<BuildSummary> {
             let clip = Clip::from_motion(&name, &motion, skeleton, *roles, thresholds);
             let first_sample = clip_index.len();
             let samples = append_samples(&clip, &mut x, &mut y, &mut turns);
+            let is_walk = content_of(&name) == "walk" && !mirrored;
+            if seed.is_none() || (is_walk && !seed_is_walk) {
+                seed = Some(seed_history(&clip));
+                seed_is_walk = is_walk;
+            }
             let id = clips.len() as i32;
             clip_index.extend(std::iter::repeat_n(id, samples));
             frame_index.extend((K..clip.frames.len() - 1).map(|t| t as i32));
@@ -286,6 +299,7 @@ pub fn build(options: &BuildOptions) -> Result<BuildSummary> {
     };
     let layout = FeatureLayout::new(&skeleton.names);
     let samples = clip_index.len();
+    let seed = seed.ok_or_else(|| anyhow::anyhow!("no clip long enough to seed a session"))?;
     turns.sort_by(f32::total_cmp);
 
     std::fs::create_dir_all(&options.out_dir).with_context(|| format!("cannot create {}", options.out_dir.display()))?;
@@ -323,6 +337,7 @@ pub fn build(options: &BuildOptions) -> Result<BuildSummary> {
         "profile": profile,
         "skeleton": skeleton_json(&skeleton, roles),
         "mirror": { "enabled": options.mirror, "map": map },
+        "seed": seed,
         "contact": { "thresholds": thresholds, "foot_point": "midpoint of the ankle and toe joints" },
         "turn_rad_per_frame": { "p99": percentile(&turns, 0.99), "p999": percentile(&turns, 0.999), "max": percentile(&turns, 1.0) },
         "tensors": {

@@ -1,8 +1,16 @@
 //! The TouchWalker motion server and its tools.
 //!
 //! # Layout
+//! - [`eval`]: autoregressive evaluation with the paper's metrics, tables, JSON and plots.
+//! - [`bench`]: the step benchmark (µs per session-frame).
+//! - [`plot`]: small SVG plots.
 //! - [`dataset`]: `dataset build` — BVH clips to MotionNet training tensors plus a manifest.
 //! - [`safetensors`]: a minimal writer for the safetensors tensor format.
+//! - [`runtime`]: MotionNet over ort and the batched autoregressive step.
 
+pub mod bench;
 pub mod dataset;
+pub mod eval;
+pub mod plot;
 pub mod safetensors;
+pub mod runtime;

@@ -4,7 +4,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-use touchwalker_server::dataset;
+use touchwalker_server::runtime::{Engine, EngineOptions, Model};
+use touchwalker_server::{bench, dataset, eval};
+
+/// The model `serve`, `eval` and `bench` use unless told otherwise.
+const DEFAULT_MODEL: &str = "models/motionnet.onnx";
 
 #[derive(Parser)]
 #[command(name = "touchwalker-server", version, about = "TouchWalker motion server and tools")]
@@ -15,6 +19,54 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run a model autoregressively on clips and report FCPE, FCTE, MPJPE and FS.
+    Eval {
+        /// The ONNX model (its sidecar <name>.json beside it).
+        #[arg(long, default_value = DEFAULT_MODEL)]
+        model: PathBuf,
+        /// BVH files or directories.
+        #[arg(long, required = true, num_args = 1..)]
+        bvh: Vec<PathBuf>,
+        /// Skeleton profile.
+        #[arg(long, default_value = "bandai")]
+        profile: String,
+        /// `validation`: only the files the model's sidecar lists as held out; `all`: every file.
+        #[arg(long, default_value = "validation")]
+        split: String,
+        /// Write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Write per-clip SVG plots (top-down feet, contact timelines) into this directory.
+        #[arg(long)]
+        plots: Option<PathBuf>,
+        /// Smoothing weight of the new prediction (1 disables smoothing).
+        #[arg(long, default_value_t = 0.7)]
+        beta: f32,
+        /// The ONNX Runtime library (default: ORT_DYLIB_PATH, then .ort/lib/).
+        #[arg(long)]
+        ort_lib: Option<PathBuf>,
+    },
+    /// Benchmark the batched step: µs per session-frame for several session counts.
+    Bench {
+        /// The ONNX model.
+        #[arg(long, default_value = DEFAULT_MODEL)]
+        model: PathBuf,
+        /// Session counts.
+        #[arg(long, num_args = 1.., default_values_t = [1usize, 8, 64, 256, 1024])]
+        sessions: Vec<usize>,
+        /// Ticks per session count.
+        #[arg(long, default_value_t = 200)]
+        frames: usize,
+        /// Threads for ONNX Runtime.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Write the rows as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// The ONNX Runtime library.
+        #[arg(long)]
+        ort_lib: Option<PathBuf>,
+    },
     /// Training data from motion capture.
     Dataset {
         #[command(subcommand)]
@@ -58,6 +110,39 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let summary = dataset::build(&options)?;
             print!("{}", summary.describe());
             println!("wrote {} in {:.1} s", out.display(), started.elapsed().as_secs_f32());
+        }
+        Command::Eval { model, bvh, profile, split, json, plots, beta, ort_lib } => {
+            let model = Model::load(&model, ort_lib.as_deref(), 2)?;
+            let only = match split.as_str() {
+                "validation" => Some(model.validation_files.clone()),
+                "all" => None,
+                other => anyhow::bail!("--split must be `validation` or `all`, not `{other}`"),
+            };
+            let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta });
+            let report = eval::evaluate(&mut engine, &bvh, &profile, only.as_deref(), plots.as_deref())?;
+            print!("{}", report.table());
+            if let Some(path) = json {
+                std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")?;
+                println!("wrote {}", path.display());
+            }
+            if let Some(dir) = plots {
+                println!("plots in {}", dir.display());
+            }
+        }
+        Command::Bench { model, sessions, frames, threads, json, ort_lib } => {
+            let mut engine = Engine::new(Model::load(&model, ort_lib.as_deref(), threads)?, EngineOptions::default());
+            let mut rows = Vec::new();
+            for n in sessions {
+                let row = bench::bench(&mut engine, n, frames, n <= 256);
+                eprintln!("{n} sessions: {:.1} µs per session-frame (median)", row.total_us_median);
+                rows.push(row);
+            }
+            let machine = bench::machine_description();
+            print!("{}", bench::table(&rows, &machine));
+            if let Some(path) = json {
+                let doc = serde_json::json!({ "machine": machine, "threads": threads, "rows": rows });
+                std::fs::write(&path, serde_json::to_string_pretty(&doc)? + "\n")?;
+            }
         }
         Command::Dataset { command: DatasetCommand::Layout { bvh, profile } } => {
             let profile = touchwalker_motion::SkeletonProfile::resolve(&profile)?;

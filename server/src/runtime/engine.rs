@@ -1,0 +1,274 @@
+//! The autoregressive step, batched over sessions: input -> x_t (shared feature code) -> one
+//! MotionNet call for every session -> decode -> new frame {t+1} from the predicted hips ->
+//! exponential smoothing -> history and pose. A session whose input or prediction is bad keeps its
+//! last good state; the others step on.
+
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+use glam::{Quat, Vec2, Vec3};
+use touchwalker_motion::contact::foot_point;
+use touchwalker_motion::features::{self, FrameState, HISTORY, K, Prediction};
+use touchwalker_motion::rotation::nlerp;
+use touchwalker_motion::AvatarFrame;
+
+use super::model::{Model, ModelError};
+
+/// Largest accepted distance of a stance foot from the avatar (m).
+pub const MAX_FOOT_DISTANCE_M: f32 = 3.0;
+
+/// One frame of user input, in the avatar's current frame {t}.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepInput {
+    /// Each touched (stance) foot's avatar-local ground position (x = left, z = forward), `None`
+    /// for a foot in swing.
+    pub feet: [Option<Vec2>; 2],
+    /// Desired heading change (radians, positive turns left toward +x); clamped per frame.
+    pub turn_rad: Option<f32>,
+}
+
+impl StepInput {
+    /// Checks the input; the error names the bad field.
+    pub fn validate(&self) -> Result<(), StepError> {
+        for (side, foot) in ["left", "right"].iter().zip(self.feet) {
+            if let Some(p) = foot {
+                if !p.is_finite() {
+                    return Err(StepError::BadInput(format!("{side} foot position is not finite")));
+                }
+                if p.length() > MAX_FOOT_DISTANCE_M {
+                    return Err(StepError::BadInput(format!(
+                        "{side} foot is {:.2} m from the avatar (at most {MAX_FOOT_DISTANCE_M} m)",
+                        p.length()
+                    )));
+                }
+            }
+        }
+        if let Some(turn) = self.turn_rad {
+            if !turn.is_finite() {
+                return Err(StepError::BadInput("facing turn is not finite".into()));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Why a session did not advance this step. Its state is unchanged.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StepError {
+    /// The input was refused.
+    #[error("bad input: {0}")]
+    BadInput(String),
+    /// The network's output was non-finite or implausible.
+    #[error("model output refused: {0}")]
+    BadOutput(String),
+    /// Inference failed for the whole batch.
+    #[error("{0}")]
+    Inference(String),
+}
+
+/// A pose for clients and recording.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PoseFrame {
+    /// Frames stepped so far.
+    pub frame: u64,
+    /// Root world position (m).
+    pub root_position_m: Vec3,
+    /// Root world rotation.
+    pub root_rotation: Quat,
+    /// Joint local rotations (the root's is `root_rotation`).
+    pub local_rotations: Vec<Quat>,
+    /// Joint world positions (m).
+    pub joint_positions_m: Vec<Vec3>,
+    /// The avatar frame {t}.
+    pub avatar: AvatarFrame,
+    /// Predicted contact per foot `[left, right]` (foot point low and slow).
+    pub contacts: [bool; 2],
+    /// Foot point heights above the ground (m).
+    pub foot_heights_m: [f32; 2],
+}
+
+/// One session's motion: the k+1-frame history and the last input.
+#[derive(Clone, Debug)]
+pub struct MotionState {
+    history: VecDeque<FrameState>,
+    /// The last input applied.
+    pub last_input: StepInput,
+    /// Frames stepped.
+    pub frame: u64,
+    foot_points_m: [Vec3; 2],
+    contacts: [bool; 2],
+}
+
+impl MotionState {
+    /// Frame t, the newest in the history.
+    pub fn current(&self) -> &FrameState {
+        &self.history[K]
+    }
+
+    /// The history, oldest first.
+    pub fn history(&self) -> &VecDeque<FrameState> {
+        &self.history
+    }
+}
+
+/// Runtime settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EngineOptions {
+    /// Weight of the new prediction in exponential smoothing (1 = none); the paper's 0.7.
+    pub smoothing_beta: f32,
+}
+
+impl Default for EngineOptions {
+    fn default() -> Self {
+        Self { smoothing_beta: 0.7 }
+    }
+}
+
+/// Time spent in each part of a batched step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepTimings {
+    /// Building x_t.
+    pub features: Duration,
+    /// The ort call.
+    pub inference: Duration,
+    /// Decoding, FK, smoothing, history.
+    pub decode: Duration,
+}
+
+/// The model plus reusable buffers; steps any number of sessions per call.
+pub struct Engine {
+    /// The loaded model.
+    pub model: Model,
+    /// Settings.
+    pub options: EngineOptions,
+    x: Vec<f32>,
+    y: Vec<f32>,
+}
+
+impl Engine {
+    /// An engine over `model`.
+    pub fn new(model: Model, options: EngineOptions) -> Self {
+        Self { model, options, x: Vec::new(), y: Vec::new() }
+    }
+
+    /// A new session standing at `start` (world origin facing +Z by default).
+    pub fn new_state(&self, start: AvatarFrame) -> MotionState {
+        let frames: Vec<FrameState> = self.model.seed.iter().map(|f| f.placed_in(&start)).collect();
+        self.state_from_history(&frames)
+    }
+
+    /// A session seeded from k+1 world-space frames (oldest first).
+    pub fn state_from_history(&self, frames: &[FrameState]) -> MotionState {
+        assert_eq!(frames.len(), HISTORY, "a history holds k + 1 frames");
+        let r = self.model.roles;
+        let points = |f: &FrameState| {
+            [0, 1].map(|s| foot_point(f.joint_positions_m[r.feet[s]], f.joint_positions_m[r.toes[s]]))
+        };
+        let last = &frames[K];
+        let foot_points_m = points(last);
+        MotionState {
+            history: frames.iter().cloned().collect(),
+            last_input: StepInput::default(),
+            frame: 0,
+            foot_points_m,
+            contacts: foot_points_m.map(|p| p.y < self.model.contact.height_m),
+        }
+    }
+
+    /// The pose a state shows now.
+    pub fn pose(&self, state: &MotionState) -> PoseFrame {
+        let current = state.current();
+        PoseFrame {
+            frame: state.frame,
+            root_position_m: current.joint_positions_m[0],
+            root_rotation: current.joint_rotations[0],
+            local_rotations: current.joint_rotations.clone(),
+            joint_positions_m: current.joint_positions_m.clone(),
+            avatar: current.avatar,
+            contacts: state.contacts,
+            foot_heights_m: state.foot_points_m.map(|p| p.y),
+        }
+    }
+
+    /// Steps every state with its input in one inference call. Results are per state, in order.
+    pub fn step(&mut self, states: &mut [&mut MotionState], inputs: &[StepInput]) -> (Vec<Result<PoseFrame, StepError>>, StepTimings) {
+        assert_eq!(states.len(), inputs.len());
+        let mut timings = StepTimings::default();
+        let started = Instant::now();
+        let mut results: Vec<Option<Result<PoseFrame, StepError>>> = vec![None; states.len()];
+        let mut batch: Vec<usize> = Vec::with_capacity(states.len());
+        let mut next_feet: Vec<[Option<Vec2>; 2]> = Vec::with_capacity(states.len());
+        self.x.clear();
+        for (i, (state, input)) in states.iter().zip(inputs).enumerate() {
+            if let Err(e) = input.validate() {
+                results[i] = Some(Err(e));
+                continue;
+            }
+            let current = state.current().avatar;
+            let feet = input.feet.map(|f| f.map(|p| current.world_from_local_ground(p)));
+            let turn = input.turn_rad.unwrap_or(0.0).clamp(-self.model.max_turn_rad, self.model.max_turn_rad);
+            let history: Vec<FrameState> = state.history.iter().cloned().collect();
+            features::build_input(&history, feet, turn, self.model.fps, &mut self.x);
+            batch.push(i);
+            next_feet.push(feet);
+        }
+        timings.features = started.elapsed();
+        if !batch.is_empty() {
+            let inference_started = Instant::now();
+            let inferred = self.model.infer(&self.x, batch.len(), &mut self.y);
+            timings.inference = inference_started.elapsed();
+            let decode_started = Instant::now();
+            match inferred {
+                Err(ModelError::Inference(message)) | Err(ModelError::Files { message, .. }) => {
+                    for &i in &batch {
+                        results[i] = Some(Err(StepError::Inference(message.clone())));
+                    }
+                }
+                Err(e) => {
+                    for &i in &batch {
+                        results[i] = Some(Err(StepError::Inference(e.to_string())));
+                    }
+                }
+                Ok(()) => {
+                    let out_size = self.model.layout.output_size();
+                    for (row, &i) in batch.iter().enumerate() {
+                        let y = &self.y[row * out_size..(row + 1) * out_size];
+                        let outcome = features::decode_output(&self.model.layout, y)
+                            .map_err(StepError::BadOutput)
+                            .map(|p| self.advance(states[i], &p, next_feet[row], inputs[i]));
+                        results[i] = Some(outcome);
+                    }
+                }
+            }
+            timings.decode = decode_started.elapsed();
+        }
+        let results = results.into_iter().map(|r| r.unwrap_or_else(|| Err(StepError::Inference("not stepped".into())))).collect();
+        (results, timings)
+    }
+
+    /// Applies a decoded prediction: smoothing, the new frame, contacts, history.
+    fn advance(&self, state: &mut MotionState, prediction: &Prediction, feet: [Option<Vec2>; 2], input: StepInput) -> PoseFrame {
+        let m = &self.model;
+        let current = state.current();
+        let beta = self.options.smoothing_beta;
+        let mut smoothed = prediction.clone();
+        let previous_root = current.avatar.rotation().inverse() * current.joint_rotations[0];
+        for (j, q) in smoothed.rotations.iter_mut().enumerate() {
+            let before = if j == 0 { previous_root } else { current.joint_rotations[j] };
+            *q = nlerp(before, *q, beta);
+        }
+        smoothed.root_height_m = current.joint_positions_m[0].y + beta * (prediction.root_height_m - current.joint_positions_m[0].y);
+        let next = features::frame_from_prediction(&current.avatar, &smoothed, &m.skeleton, m.roles, feet);
+        let points = [0, 1].map(|s| foot_point(next.joint_positions_m[m.roles.feet[s]], next.joint_positions_m[m.roles.toes[s]]));
+        let contacts = [0, 1].map(|s| {
+            points[s].y < m.contact.height_m && (points[s] - state.foot_points_m[s]).length() * m.fps < m.contact.speed_m_per_s
+        });
+        state.history.pop_front();
+        state.history.push_back(next);
+        state.foot_points_m = points;
+        state.contacts = contacts;
+        state.last_input = input;
+        state.frame += 1;
+        self.pose(state)
+    }
+}

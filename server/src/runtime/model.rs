@@ -1,0 +1,261 @@
+//! Loading MotionNet: ONNX Runtime found and loaded dynamically (never a panic when it is missing
+//! or wrong), the ONNX graph, and its JSON sidecar checked against this build's feature layout.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use ort::session::Session;
+use ort::value::TensorRef;
+use serde::Deserialize;
+use touchwalker_motion::contact::ContactThresholds;
+use touchwalker_motion::features::{FeatureLayout, FrameState};
+use touchwalker_motion::profile::JointRoles;
+use touchwalker_motion::Skeleton;
+
+/// The ONNX Runtime version the project's set-up extracts (`scripts/setup.sh`).
+pub const ORT_LIBRARY_NAME: &str = "libonnxruntime.so.1.31.1";
+
+/// Why a model could not be loaded or run.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// No ONNX Runtime library where we looked.
+    #[error("ONNX Runtime library not found (looked in: {looked}); run scripts/setup.sh, or pass --ort-lib or set ORT_DYLIB_PATH")]
+    LibraryMissing {
+        /// Paths tried.
+        looked: String,
+    },
+    /// The library exists but could not be loaded.
+    #[error("cannot load ONNX Runtime from {path}: {message}")]
+    LibraryBroken {
+        /// The library path.
+        path: String,
+        /// The loader's words.
+        message: String,
+    },
+    /// The model files are missing or unreadable.
+    #[error("model {path}: {message}")]
+    Files {
+        /// File.
+        path: String,
+        /// Why.
+        message: String,
+    },
+    /// The model was trained with a different feature layout.
+    #[error("model {path} does not match this server's feature code: {message}")]
+    LayoutMismatch {
+        /// Model path.
+        path: String,
+        /// Which side differs.
+        message: String,
+    },
+    /// ONNX Runtime failed.
+    #[error("inference failed: {0}")]
+    Inference(String),
+}
+
+/// The candidate library paths in order: `--ort-lib`, `ORT_DYLIB_PATH`, then `.ort/lib/` in the
+/// working directory or above the executable (where the set-up puts it).
+pub fn ort_library_candidates(explicit: Option<&Path>) -> Vec<PathBuf> {
+    if let Some(path) = explicit {
+        return vec![path.to_path_buf()];
+    }
+    if let Some(path) = std::env::var_os("ORT_DYLIB_PATH") {
+        return vec![PathBuf::from(path)];
+    }
+    let mut roots: Vec<PathBuf> = std::env::current_dir().into_iter().collect();
+    if let Ok(exe) = std::env::current_exe() {
+        roots.extend(exe.ancestors().skip(1).map(Path::to_path_buf));
+    }
+    let mut candidates: Vec<PathBuf> = Vec::new();
+    for root in roots {
+        let candidate = root.join(".ort/lib").join(ORT_LIBRARY_NAME);
+        if !candidates.contains(&candidate) {
+            candidates.push(candidate);
+        }
+    }
+    candidates
+}
+
+/// The ONNX Runtime library to load, or a clear error naming where we looked.
+pub fn resolve_ort_library(explicit: Option<&Path>) -> Result<PathBuf, ModelError> {
+    let candidates = ort_library_candidates(explicit);
+    candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| ModelError::LibraryMissing {
+        looked: candidates.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "),
+    })
+}
+
+static ENVIRONMENT: OnceLock<Result<(PathBuf, ort::environment::Environment), String>> = OnceLock::new();
+
+/// Loads ONNX Runtime once per process (later calls reuse the first library).
+fn environment(explicit: Option<&Path>) -> Result<&'static ort::environment::Environment, ModelError> {
+    let path = resolve_ort_library(explicit)?;
+    let loaded = ENVIRONMENT.get_or_init(|| {
+        let builder = ort::init_from(&path).map_err(|e| e.to_string())?;
+        builder.with_name("touchwalker").build().map(|env| (path.clone(), env)).map_err(|e| e.to_string())
+    });
+    match loaded {
+        Ok((_, env)) => Ok(env),
+        Err(message) => Err(ModelError::LibraryBroken { path: path.display().to_string(), message: message.clone() }),
+    }
+}
+
+#[derive(Deserialize)]
+struct SidecarSkeleton {
+    names: Vec<String>,
+    parents: Vec<i64>,
+    offsets_m: Vec<[f32; 3]>,
+    roles: JointRoles,
+}
+
+#[derive(Deserialize)]
+struct SidecarSeed {
+    frames: Vec<FrameState>,
+}
+
+#[derive(Deserialize)]
+struct TurnRange {
+    p99: f32,
+}
+
+#[derive(Deserialize)]
+struct SidecarContact {
+    thresholds: ContactThresholds,
+}
+
+#[derive(Deserialize)]
+struct SidecarManifest {
+    layout: FeatureLayout,
+    layout_hash: String,
+    fps: f32,
+    skeleton: SidecarSkeleton,
+    turn_rad_per_frame: TurnRange,
+    contact: SidecarContact,
+    seed: Option<SidecarSeed>,
+}
+
+#[derive(Deserialize)]
+struct Sidecar {
+    manifest_sha256: String,
+    manifest: SidecarManifest,
+    data: SidecarData,
+}
+
+#[derive(Deserialize)]
+struct SidecarData {
+    #[serde(default)]
+    validation_files: Vec<String>,
+}
+
+/// A loaded MotionNet: the ort session plus what its sidecar says about it.
+pub struct Model {
+    session: Session,
+    /// The feature layout (checked equal to this build's).
+    pub layout: FeatureLayout,
+    /// The skeleton the model poses.
+    pub skeleton: Skeleton,
+    /// Pelvis, hips, feet and toes.
+    pub roles: JointRoles,
+    /// Frames per second.
+    pub fps: f32,
+    /// Per-frame turning limit (the training data's 99th percentile), radians.
+    pub max_turn_rad: f32,
+    /// Contact thresholds the data was labelled with.
+    pub contact: ContactThresholds,
+    /// The k+1 frames a new session starts from, in its own avatar frame.
+    pub seed: Vec<FrameState>,
+    /// Model file name.
+    pub name: String,
+    /// The dataset manifest hash the sidecar records.
+    pub manifest_sha256: String,
+    /// Source files held out from training.
+    pub validation_files: Vec<String>,
+}
+
+impl Model {
+    /// Loads `onnx_path` and `<same name>.json`, with ONNX Runtime from `ort_lib` or the defaults.
+    pub fn load(onnx_path: &Path, ort_lib: Option<&Path>, threads: usize) -> Result<Self, ModelError> {
+        let shown = onnx_path.display().to_string();
+        let files = |message: String| ModelError::Files { path: shown.clone(), message };
+        if !onnx_path.is_file() {
+            return Err(files("no such file".into()));
+        }
+        let sidecar_path = onnx_path.with_extension("json");
+        let text = std::fs::read_to_string(&sidecar_path)
+            .map_err(|e| files(format!("cannot read its sidecar {}: {e}", sidecar_path.display())))?;
+        let sidecar: Sidecar = serde_json::from_str(&text)
+            .map_err(|e| files(format!("sidecar {} is not valid: {e}", sidecar_path.display())))?;
+        let m = sidecar.manifest;
+        let ours = FeatureLayout::new(&m.layout.joints);
+        let mismatch = |message: String| ModelError::LayoutMismatch { path: shown.clone(), message };
+        if m.layout_hash != m.layout.hash() {
+            return Err(mismatch(format!(
+                "its sidecar's layout hash {} does not fit the layout it lists (hash {}): the sidecar was edited or is corrupt",
+                m.layout_hash,
+                m.layout.hash()
+            )));
+        }
+        if ours.hash() != m.layout_hash {
+            let differs: Vec<String> = ours
+                .input
+                .iter()
+                .chain(&ours.output)
+                .filter(|s| !m.layout.input.iter().chain(&m.layout.output).any(|t| t == *s))
+                .map(|s| format!("`{}` (here offset {} size {})", s.name, s.offset, s.size))
+                .collect();
+            return Err(mismatch(format!(
+                "the model was trained on layout v{} hash {}, this server builds v{} hash {}; segments that differ here: {}",
+                m.layout.version,
+                m.layout_hash,
+                ours.version,
+                ours.hash(),
+                if differs.is_empty() { "none (descriptions or joints differ)".into() } else { differs.join(", ") }
+            )));
+        }
+        let s = m.skeleton;
+        let skeleton = Skeleton {
+            parents: s.parents.iter().map(|&p| usize::try_from(p).ok()).collect(),
+            offsets_m: s.offsets_m.iter().map(|o| glam::Vec3::from_array(*o)).collect(),
+            end_sites_m: vec![None; s.names.len()],
+            names: s.names,
+        };
+        let seed = m.seed.map(|s| s.frames).unwrap_or_default();
+        if seed.len() != touchwalker_motion::features::HISTORY {
+            return Err(files(format!("sidecar has {} seed frames, {} needed", seed.len(), touchwalker_motion::features::HISTORY)));
+        }
+        let env = environment(ort_lib)?;
+        let session = Session::builder(env)
+            .map_err(|e| ModelError::Inference(e.to_string()))?
+            .with_intra_threads(threads.max(1))
+            .map_err(|e| ModelError::Inference(e.to_string()))?
+            .commit_from_file(onnx_path)
+            .map_err(|e| files(format!("ONNX Runtime cannot open it: {e}")))?;
+        Ok(Self {
+            session,
+            layout: m.layout,
+            skeleton,
+            roles: s.roles,
+            fps: m.fps,
+            max_turn_rad: m.turn_rad_per_frame.p99,
+            contact: m.contact.thresholds,
+            seed,
+            name: onnx_path.file_name().and_then(|n| n.to_str()).unwrap_or("model").to_owned(),
+            manifest_sha256: sidecar.manifest_sha256,
+            validation_files: sidecar.data.validation_files,
+        })
+    }
+
+    /// Runs y = MotionNet(x) for `batch` rows of x (row-major) into `y`.
+    pub fn infer(&mut self, x: &[f32], batch: usize, y: &mut Vec<f32>) -> Result<(), ModelError> {
+        let input_size = self.layout.input_size();
+        debug_assert_eq!(x.len(), batch * input_size);
+        let tensor = TensorRef::from_array_view(([batch, input_size], x)).map_err(|e| ModelError::Inference(e.to_string()))?;
+        let outputs = self.session.run(ort::inputs!["x" => tensor]).map_err(|e| ModelError::Inference(e.to_string()))?;
+        let (_, values) = outputs["y"].try_extract_tensor::<f32>().map_err(|e| ModelError::Inference(e.to_string()))?;
+        if values.len() != batch * self.layout.output_size() {
+            return Err(ModelError::Inference(format!("model returned {} values for {batch} rows", values.len())));
+        }
+        y.clear();
+        y.extend_from_slice(values);
+        Ok(())
+    }
+}

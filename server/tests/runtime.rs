@@ -1,0 +1,149 @@
+//! The runtime against the shipped model and the real ONNX Runtime: walking, safety, batching,
+//! loading errors.
+
+use std::path::{Path, PathBuf};
+
+use glam::Vec2;
+use touchwalker_motion::AvatarFrame;
+use touchwalker_server::runtime::synthetic::SyntheticWalk;
+use touchwalker_server::runtime::{Engine, EngineOptions, Model, ModelError, MotionState, StepError, StepInput};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn shipped_model() -> PathBuf {
+    repo().join("models/motionnet.onnx")
+}
+
+fn engine() -> Engine {
+    let model = Model::load(&shipped_model(), None, 1).expect("the shipped model loads (run scripts/setup.sh first)");
+    Engine::new(model, EngineOptions::default())
+}
+
+#[test]
+fn a_synthetic_two_finger_walk_moves_the_avatar_forward_with_alternating_contacts() {
+    let mut engine = engine();
+    let mut state = engine.new_state(AvatarFrame::IDENTITY);
+    let start = state.current().avatar;
+    let walk = SyntheticWalk { fps: engine.model.fps, ..SyntheticWalk::default() };
+    let mut contacts = Vec::new();
+    for frame in 0..300 {
+        let (results, _) = engine.step(&mut [&mut state], &[walk.input(frame)]);
+        let pose = results.into_iter().next().unwrap().expect("every step succeeds");
+        contacts.push(pose.contacts);
+    }
+    let end = state.current().avatar;
+    let forward = (end.origin_m - start.origin_m).dot(start.facing());
+    assert!(forward >= 1.5, "moved {forward:.2} m forward in 300 frames");
+    // Contacts alternate: each foot lands and lifts repeatedly, and not always together.
+    for side in 0..2 {
+        let changes = contacts.windows(2).filter(|w| w[0][side] != w[1][side]).count();
+        assert!(changes >= 10, "foot {side} changed contact state only {changes} times");
+    }
+    let one_foot = contacts.iter().filter(|c| c[0] != c[1]).count();
+    assert!(one_foot > 60, "single-foot support in only {one_foot} frames");
+}
+
+#[test]
+fn a_nan_input_never_reaches_the_history() {
+    let mut engine = engine();
+    let mut state = engine.new_state(AvatarFrame::IDENTITY);
+    let before: Vec<_> = state.history().iter().cloned().collect();
+    let bad = StepInput { feet: [Some(Vec2::new(f32::NAN, 0.0)), None], turn_rad: None };
+    let (results, _) = engine.step(&mut [&mut state], &[bad]);
+    assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("left foot")), "{:?}", results[0]);
+    assert_eq!(state.history().iter().cloned().collect::<Vec<_>>(), before);
+    let far = StepInput { feet: [None, Some(Vec2::new(0.0, 50.0))], turn_rad: Some(f32::INFINITY) };
+    let (results, _) = engine.step(&mut [&mut state], &[far]);
+    assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("right foot")));
+    // The session still works afterwards.
+    let (results, _) = engine.step(&mut [&mut state], &[StepInput::default()]);
+    assert!(results[0].is_ok());
+}
+
+#[test]
+fn one_bad_session_does_not_disturb_the_batch_and_batching_equals_stepping_alone() {
+    let mut engine = engine();
+    let walk = SyntheticWalk { fps: engine.model.fps, ..SyntheticWalk::default() };
+    let starts: Vec<AvatarFrame> =
+        (0..8).map(|i| AvatarFrame { origin_m: Vec2::new(i as f32, -(i as f32)), heading_rad: 0.4 * i as f32 }).collect();
+    let mut batched: Vec<MotionState> = starts.iter().map(|s| engine.new_state(*s)).collect();
+    let mut alone: Vec<MotionState> = starts.iter().map(|s| engine.new_state(*s)).collect();
+    for frame in 0..20u64 {
+        let mut inputs: Vec<StepInput> = (0..8).map(|i| walk.input(frame + 3 * i)).collect();
+        if frame == 10 {
+            inputs[3].feet[0] = Some(Vec2::new(f32::NAN, 1.0));
+        }
+        let mut refs: Vec<&mut MotionState> = batched.iter_mut().collect();
+        let (batch_results, _) = engine.step(&mut refs, &inputs);
+        for (i, state) in alone.iter_mut().enumerate() {
+            let (single, _) = engine.step(&mut [state], &[inputs[i]]);
+            assert_eq!(single[0].is_ok(), batch_results[i].is_ok());
+        }
+        assert_eq!(batch_results.iter().filter(|r| r.is_err()).count(), usize::from(frame == 10));
+    }
+    let mut worst = 0.0f32;
+    for (a, b) in batched.iter().zip(&alone) {
+        for (p, q) in a.current().joint_positions_m.iter().zip(&b.current().joint_positions_m) {
+            worst = worst.max((*p - *q).abs().max_element());
+        }
+    }
+    assert!(worst < 1e-5, "batched and single steps differ by {worst} m");
+}
+
+#[test]
+fn a_missing_library_or_model_is_a_clear_error() {
+    let missing = Model::load(&shipped_model(), Some(Path::new("/nonexistent/libonnxruntime.so")), 1).err().expect("refused");
+    assert!(matches!(missing, ModelError::LibraryMissing { .. }));
+    assert!(missing.to_string().contains("/nonexistent/libonnxruntime.so"), "{missing}");
+    let no_model = Model::load(Path::new("/nonexistent/model.onnx"), None, 1).err().expect("refused");
+    assert!(no_model.to_string().contains("/nonexistent/model.onnx"));
+}
+
+#[test]
+fn a_broken_library_is_a_clear_error_not_a_panic() {
+    let dir = tempdir("broken-lib");
+    let fake = dir.join("libonnxruntime.so");
+    std::fs::write(&fake, b"not a shared library").unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_touchwalker-server"))
+        .args(["bench", "--sessions", "1", "--frames", "1", "--ort-lib"])
+        .arg(&fake)
+        .arg("--model")
+        .arg(shipped_model())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("cannot load ONNX Runtime from"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
+fn tempdir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("touchwalker-test-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn a_model_trained_on_another_layout_is_refused_saying_which_side_differs() {
+    let dir = tempdir("layout");
+    let onnx = dir.join("motionnet.onnx");
+    std::fs::copy(shipped_model(), &onnx).unwrap();
+    let mut sidecar: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(shipped_model().with_extension("json")).unwrap()).unwrap();
+    // As if trained by a future feature code with a longer `f` segment.
+    let layout = &mut sidecar["manifest"]["layout"];
+    layout["input"][0]["size"] = serde_json::json!(72);
+    let edited: touchwalker_motion::FeatureLayout = serde_json::from_value(layout.clone()).unwrap();
+    sidecar["manifest"]["layout_hash"] = serde_json::json!(edited.hash());
+    std::fs::write(dir.join("motionnet.json"), serde_json::to_string(&sidecar).unwrap()).unwrap();
+    let err = Model::load(&onnx, None, 1).err().expect("refused");
+    let text = err.to_string();
+    assert!(matches!(err, ModelError::LayoutMismatch { .. }), "{text}");
+    assert!(text.contains("trained on layout") && text.contains("`f`"), "{text}");
+    // A sidecar whose hash does not fit its own layout is called corrupt.
+    sidecar["manifest"]["layout_hash"] = serde_json::json!("0000000000000000");
+    std::fs::write(dir.join("motionnet.json"), serde_json::to_string(&sidecar).unwrap()).unwrap();
+    assert!(Model::load(&onnx, None, 1).err().unwrap().to_string().contains("edited or is corrupt"));
+}
