@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# The whole test suite: setup, Rust formatting, lints and tests, then the Python trainer's tests.
+# Stops at (and exits non-zero on) the first failure.
+#
+#   bash scripts/test.sh
+set -euo pipefail
+
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+ROOT=$(pwd)
+PYTHON=${PYTHON:-python3}
+
+step() { printf '\n==> %s\n' "$*"; }
+trap 'status=$?; [ $status -eq 0 ] || printf "\ntest.sh: FAILED (exit %s) in: %s\n" "$status" "${CURRENT:-setup}" >&2' EXIT
+
+CURRENT="scripts/setup.sh"
+step "$CURRENT"
+bash scripts/setup.sh
+
+# The ONNX Runtime library setup.sh put in place (the server also looks there by default).
+export ORT_DYLIB_PATH="${ORT_DYLIB_PATH:-$ROOT/.ort/lib/libonnxruntime.so}"
+
+CURRENT="cargo fmt --all --check"
+step "$CURRENT"
+cargo fmt --all --check
+
+CURRENT="cargo clippy --workspace --all-targets -- -D warnings"
+step "$CURRENT"
+cargo clippy --workspace --all-targets -- -D warnings
+
+CURRENT="cargo test --workspace --release"
+step "$CURRENT"
+cargo test --workspace --release
+
+export TOUCHWALKER_SERVER="${TOUCHWALKER_SERVER:-$ROOT/target/release/touchwalker-server}"
+CURRENT="$PYTHON -m pytest -q models/training/tests (TOUCHWALKER_SERVER=$TOUCHWALKER_SERVER)"
+step "$CURRENT"
+"$PYTHON" -m pytest -q models/training/tests
+
+CURRENT=""
+step "all tests passed"
