@@ -1,6 +1,17 @@
 //! TouchWalker's wire protocol between tablets and the motion server: versioned messages and
-//! their encodings, no I/O. The message set lands with the server (see the open protocol issue);
-//! so far this crate fixes the version number every message will carry.
+//! their two encodings, no I/O. `docs/protocol.md` is the prose description of the same thing.
+//!
+//! # Layout
+//! - [`messages`]: every message a client or the server sends, plus the stable event and close
+//!   codes.
+//! - [`codec`]: the encodings (JSON text frames, MessagePack binary frames), chosen by WebSocket
+//!   subprotocol, and turning messages into frames and back.
+
+pub mod codec;
+pub mod messages;
+
+pub use codec::{CodecError, Encoding, WireFrame, decode, encode};
+pub use messages::*;
 
 /// The protocol version a client states in its hello; the server refuses any other.
 pub const PROTOCOL_VERSION: u32 = 1;

@@ -1,0 +1,224 @@
+//! The two encodings and the one place messages become frames and back. A client picks the
+//! encoding by the WebSocket subprotocol it offers: [`Encoding::Json`] sends every message as one
+//! UTF-8 JSON text frame, [`Encoding::MessagePack`] as one binary frame holding a MessagePack map
+//! with the same field names (structs as maps, never arrays).
+
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+/// A message encoding.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Encoding {
+    /// JSON in text frames: readable, for third-party clients and debugging.
+    Json,
+    /// MessagePack in binary frames: smaller and faster.
+    MessagePack,
+}
+
+impl Encoding {
+    /// Both encodings, in the server's order of preference when a client offers both.
+    pub const ALL: [Encoding; 2] = [Encoding::MessagePack, Encoding::Json];
+
+    /// The WebSocket subprotocol naming this encoding.
+    pub fn subprotocol(self) -> &'static str {
+        match self {
+            Self::Json => "touchwalker.json",
+            Self::MessagePack => "touchwalker.msgpack",
+        }
+    }
+
+    /// The encoding a subprotocol names, if any.
+    pub fn from_subprotocol(name: &str) -> Option<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|e| e.subprotocol() == name.trim())
+    }
+}
+
+/// One WebSocket data frame's payload.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum WireFrame {
+    /// A text frame.
+    Text(String),
+    /// A binary frame.
+    Binary(Vec<u8>),
+}
+
+impl WireFrame {
+    /// Payload size in bytes.
+    pub fn len(&self) -> usize {
+        match self {
+            Self::Text(s) => s.len(),
+            Self::Binary(b) => b.len(),
+        }
+    }
+
+    /// Whether the payload is empty.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Why a frame is not a message (or a message not a frame).
+#[derive(Debug, thiserror::Error)]
+pub enum CodecError {
+    /// A binary frame in a JSON session or a text frame in a MessagePack one.
+    #[error("{encoding} sessions send {expected} frames, this was a {got} frame")]
+    WrongFrameType {
+        /// The session's encoding.
+        encoding: &'static str,
+        /// The frame type it uses.
+        expected: &'static str,
+        /// The frame type received.
+        got: &'static str,
+    },
+    /// The JSON did not parse into a message.
+    #[error("not a valid message (JSON): {0}")]
+    Json(#[from] serde_json::Error),
+    /// The MessagePack did not decode into a message.
+    #[error("not a valid message (MessagePack): {0}")]
+    MessagePackDecode(#[from] rmp_serde::decode::Error),
+    /// A message could not be encoded.
+    #[error("cannot encode as MessagePack: {0}")]
+    MessagePackEncode(#[from] rmp_serde::encode::Error),
+}
+
+/// Encodes a message as the frame `encoding` uses.
+pub fn encode<T: Serialize>(message: &T, encoding: Encoding) -> Result<WireFrame, CodecError> {
+    Ok(match encoding {
+        Encoding::Json => WireFrame::Text(serde_json::to_string(message)?),
+        Encoding::MessagePack => WireFrame::Binary(rmp_serde::to_vec_named(message)?),
+    })
+}
+
+/// Decodes a frame of a session using `encoding`.
+pub fn decode<T: DeserializeOwned>(frame: &WireFrame, encoding: Encoding) -> Result<T, CodecError> {
+    match (encoding, frame) {
+        (Encoding::Json, WireFrame::Text(text)) => Ok(serde_json::from_str(text)?),
+        (Encoding::MessagePack, WireFrame::Binary(bytes)) => Ok(rmp_serde::from_slice(bytes)?),
+        (Encoding::Json, WireFrame::Binary(_)) => Err(CodecError::WrongFrameType {
+            encoding: "JSON",
+            expected: "text",
+            got: "binary",
+        }),
+        (Encoding::MessagePack, WireFrame::Text(_)) => Err(CodecError::WrongFrameType {
+            encoding: "MessagePack",
+            expected: "binary",
+            got: "text",
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::messages::*;
+
+    fn pose() -> Pose {
+        Pose {
+            tick: 7,
+            input_seq: Some(12),
+            client_time_ms: Some(1234.5),
+            server_time_ms: 1_700_000_000_000,
+            root_position_m: [0.1, 0.93, 0.25],
+            root_rotation: [0.0, 0.0, 0.0, 1.0],
+            local_rotations: vec![[0.0, 0.0, 0.0, 1.0], [0.1, -0.2, 0.3, 0.927_361_8]],
+            avatar: AvatarInfo {
+                origin_m: [0.1, 0.25],
+                heading_rad: 0.0,
+            },
+            contacts: [true, false],
+            foot_heights_m: [0.02, 0.11],
+            dropped_poses: 0,
+        }
+    }
+
+    fn input() -> ClientMessage {
+        ClientMessage::Input(Input {
+            seq: 3,
+            client_time_ms: 16.7,
+            left: Some([0.1, 0.3]),
+            right: None,
+            facing_rad: Some(-0.25),
+        })
+    }
+
+    #[test]
+    fn every_message_round_trips_in_both_encodings() {
+        let client = [
+            ClientMessage::Hello(ClientHello {
+                protocol: crate::PROTOCOL_VERSION,
+                token: Some(Secret::new("t")),
+                client: "test".into(),
+                participant: Some("P01".into()),
+                session_label: None,
+                mode: Mode::Realtime,
+                resume_token: None,
+            }),
+            input(),
+            ClientMessage::Bye(Bye {
+                reason: "done".into(),
+            }),
+        ];
+        let server = [
+            ServerMessage::Pose(pose()),
+            ServerMessage::Event(Event {
+                code: EventCode::OutOfOrder,
+                message: "input 3 is not after 5".into(),
+                seq: Some(3),
+            }),
+            ServerMessage::Bye(Bye {
+                reason: "shutting down".into(),
+            }),
+        ];
+        for encoding in Encoding::ALL {
+            for m in &client {
+                let frame = encode(m, encoding).unwrap();
+                assert_eq!(&decode::<ClientMessage>(&frame, encoding).unwrap(), m);
+            }
+            for m in &server {
+                let frame = encode(m, encoding).unwrap();
+                assert_eq!(&decode::<ServerMessage>(&frame, encoding).unwrap(), m);
+            }
+        }
+    }
+
+    #[test]
+    fn json_is_tagged_objects_with_the_documented_field_names() {
+        let WireFrame::Text(text) = encode(&input(), Encoding::Json).unwrap() else {
+            panic!("JSON is text")
+        };
+        assert_eq!(
+            text,
+            r#"{"type":"input","seq":3,"client_time_ms":16.7,"left":[0.1,0.3],"right":null,"facing_rad":-0.25}"#
+        );
+        // MessagePack carries the same names (a map), so other languages can decode it generically.
+        let WireFrame::Binary(bytes) = encode(&input(), Encoding::MessagePack).unwrap() else {
+            panic!("MessagePack is binary")
+        };
+        let generic: serde_json::Value = rmp_serde::from_slice(&bytes).unwrap();
+        assert_eq!(generic["type"], "input");
+        assert_eq!(generic["left"][1].as_f64().map(|v| v as f32), Some(0.3));
+    }
+
+    #[test]
+    fn wrong_frame_types_and_missing_fields_are_named() {
+        let err =
+            decode::<ClientMessage>(&WireFrame::Binary(vec![1, 2]), Encoding::Json).unwrap_err();
+        assert!(err.to_string().contains("text frames"), "{err}");
+        let err = decode::<ClientMessage>(
+            &WireFrame::Text(
+                r#"{"type":"input","client_time_ms":0,"left":null,"right":null,"facing_rad":null}"#
+                    .into(),
+            ),
+            Encoding::Json,
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("seq"), "{err}");
+        assert_eq!(
+            Encoding::from_subprotocol("touchwalker.msgpack"),
+            Some(Encoding::MessagePack)
+        );
+        assert_eq!(Encoding::from_subprotocol("chat"), None);
+    }
+}

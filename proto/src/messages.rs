@@ -1,0 +1,374 @@
+//! The messages: what a client sends ([`ClientMessage`]), what the server sends
+//! ([`ServerMessage`]), and the stable codes of events ([`EventCode`]) and of closes ([`close`]).
+//!
+//! Every message is an object with a `type` field naming it. Positions are metres, angles
+//! radians, Y up; avatar-local ground positions are `[x, z]` with x = the avatar's left and
+//! z = its facing direction. Quaternions are `[x, y, z, w]`.
+
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
+
+/// Anything a client sends.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum ClientMessage {
+    /// The first message of every connection.
+    Hello(ClientHello),
+    /// One frame of finger input.
+    Input(Input),
+    /// The client ends its session for good (no resume).
+    Bye(Bye),
+}
+
+/// Anything the server sends.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum ServerMessage {
+    /// The answer to an accepted client hello.
+    Hello(ServerHello),
+    /// The avatar's pose after one step.
+    Pose(Pose),
+    /// An error or notice; the session goes on unless a close follows.
+    Event(Event),
+    /// The server ends the session (shutdown); a close follows.
+    Bye(Bye),
+}
+
+/// How a session is stepped.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// Stepped by the server's fixed-rate clock with the latest input; one pose per tick.
+    Realtime,
+    /// Stepped once per input, as fast as the client sends; one pose per input.
+    Lockstep,
+}
+
+/// A secret string (study token, resume token). Its `Debug` never shows the value, so it cannot
+/// leak into logs by accident.
+#[derive(Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct Secret(String);
+
+impl Secret {
+    /// Wraps a value.
+    pub fn new(value: impl Into<String>) -> Self {
+        Self(value.into())
+    }
+
+    /// The value, for comparing or sending.
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+
+    /// Compares with `other` in time independent of where they differ.
+    pub fn matches(&self, other: &Secret) -> bool {
+        let (a, b) = (self.0.as_bytes(), other.0.as_bytes());
+        a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+    }
+}
+
+impl fmt::Debug for Secret {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("Secret(***)")
+    }
+}
+
+/// The client's first message.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ClientHello {
+    /// Must equal [`crate::PROTOCOL_VERSION`].
+    pub protocol: u32,
+    /// The study token, when the server requires one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub token: Option<Secret>,
+    /// What the client is, for logs (e.g. `"touchwalker-web 0.1"`).
+    pub client: String,
+    /// The participant label of the study, recorded with the session.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub participant: Option<String>,
+    /// A free label for the session (condition, trial), recorded with it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub session_label: Option<String>,
+    /// How the session is stepped.
+    pub mode: Mode,
+    /// A resume token from an earlier server hello: continue that session instead of starting one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resume_token: Option<Secret>,
+}
+
+/// The server's answer to an accepted hello.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ServerHello {
+    /// The server's protocol version.
+    pub protocol: u32,
+    /// The session's id (the same after a resume).
+    pub session_id: String,
+    /// Send this in a later hello's `resume_token` to continue the session after a disconnect.
+    /// A new one is issued with every hello; the old one stops working.
+    pub resume_token: Secret,
+    /// Whether this continues an earlier connection's session.
+    pub resumed: bool,
+    /// The session's mode (after a resume: the original session's).
+    pub mode: Mode,
+    /// Steps per second of realtime sessions (the model's frame rate).
+    pub tick_hz: f32,
+    /// The motion source.
+    pub model: ModelInfo,
+    /// The skeleton every pose refers to.
+    pub skeleton: SkeletonInfo,
+    /// The limits this server enforces.
+    pub limits: Limits,
+    /// The last input sequence number the session accepted (`null` for a new session); later
+    /// inputs must have larger ones.
+    pub last_input_seq: Option<u64>,
+    /// The pose the session shows now.
+    pub pose: Pose,
+}
+
+/// What moves the avatar.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelInfo {
+    /// Model name (file name).
+    pub name: String,
+    /// The hash of the data manifest the model was trained from.
+    pub hash: String,
+}
+
+/// The skeleton: joint `i` has parent `parents[i]` (`-1` for the root) and sits at `offsets_m[i]`
+/// from it at rest, in the parent's frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SkeletonInfo {
+    /// Joint names.
+    pub names: Vec<String>,
+    /// Parent index per joint, `-1` for the root.
+    pub parents: Vec<i32>,
+    /// Rest offsets from the parent (m).
+    pub offsets_m: Vec<[f32; 3]>,
+    /// Hip joints `[left, right]`.
+    pub hips: [u32; 2],
+    /// Ankle joints `[left, right]`.
+    pub feet: [u32; 2],
+    /// Toe joints `[left, right]`.
+    pub toes: [u32; 2],
+}
+
+/// Limits the server enforces, stated in its hello.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Limits {
+    /// Largest accepted message (bytes of one WebSocket message).
+    pub max_message_bytes: u32,
+    /// Largest accepted distance of a foot from the avatar (m).
+    pub max_foot_distance_m: f32,
+    /// The most the heading turns per step (rad); larger facing targets are clamped.
+    pub max_turn_rad_per_tick: f32,
+    /// Seconds between the server's WebSocket pings.
+    pub heartbeat_secs: f32,
+    /// A connection silent this long (no message, no pong) is closed.
+    pub idle_timeout_secs: f32,
+    /// How long a dropped session can be resumed.
+    pub resume_grace_secs: f32,
+}
+
+/// One frame of finger input, in the avatar's current frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Input {
+    /// Sequence number; strictly increasing within a session (gaps are fine).
+    pub seq: u64,
+    /// The client's clock when the input was sampled (ms, any origin); echoed in poses.
+    pub client_time_ms: f64,
+    /// The left foot's avatar-local ground position `[x, z]` (m), `null` while it swings.
+    pub left: Option<[f32; 2]>,
+    /// The right foot's, likewise.
+    pub right: Option<[f32; 2]>,
+    /// Facing target: the wanted heading relative to the current one (rad, positive = left),
+    /// `null` to keep the heading.
+    pub facing_rad: Option<f32>,
+}
+
+/// The avatar's pose after a step.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    /// Steps taken by the session so far.
+    pub tick: u64,
+    /// Sequence number of the input this step applied (`null` before any).
+    pub input_seq: Option<u64>,
+    /// That input's `client_time_ms`.
+    pub client_time_ms: Option<f64>,
+    /// The server's clock when the pose was made (ms since the Unix epoch).
+    pub server_time_ms: u64,
+    /// Root (pelvis) world position (m).
+    pub root_position_m: [f32; 3],
+    /// Root world rotation `[x, y, z, w]`.
+    pub root_rotation: [f32; 4],
+    /// Every joint's rotation relative to its parent `[x, y, z, w]`; the root's is its world
+    /// rotation.
+    pub local_rotations: Vec<[f32; 4]>,
+    /// The avatar frame the next input is expressed in.
+    pub avatar: AvatarInfo,
+    /// Predicted ground contact `[left, right]`.
+    pub contacts: [bool; 2],
+    /// Foot heights above the ground `[left, right]` (m).
+    pub foot_heights_m: [f32; 2],
+    /// Poses of this session not sent because the client read too slowly (cumulative).
+    pub dropped_poses: u64,
+}
+
+/// The avatar frame: origin on the ground and heading (0 faces world +Z, positive turns left).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AvatarInfo {
+    /// World `[x, z]` of the origin (m).
+    pub origin_m: [f32; 2],
+    /// Heading (rad).
+    pub heading_rad: f32,
+}
+
+/// An error or notice with a stable code.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Event {
+    /// What happened.
+    pub code: EventCode,
+    /// Human-readable detail naming what was wrong.
+    pub message: String,
+    /// The input it concerns, if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seq: Option<u64>,
+}
+
+/// Stable event codes. The first group leaves the session running; the refusals are followed by
+/// a close with the matching [`close`] code.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EventCode {
+    /// A message could not be decoded (syntax, missing field, wrong frame type).
+    BadMessage,
+    /// An input had a non-finite value or a foot too far away; it was not applied.
+    BadInput,
+    /// An input's sequence number was not larger than the previous one; it was not applied.
+    OutOfOrder,
+    /// A message was larger than `max_message_bytes`; it was not read.
+    MessageTooLarge,
+    /// A message that makes no sense now (e.g. a second hello).
+    UnexpectedMessage,
+    /// The motion source refused this step (its state is unchanged).
+    StepFailed,
+    /// The server could not take the input now (its queue was full); send the next one.
+    Busy,
+    /// Refusal: the first message was not a valid hello, or none came in time.
+    BadHello,
+    /// Refusal: the hello's protocol version is not this server's.
+    UnsupportedVersion,
+    /// Refusal: the study token is missing or wrong.
+    BadToken,
+    /// Refusal: the server has as many sessions as it allows.
+    ServerFull,
+    /// Refusal: the resume token is unknown, expired or in use.
+    UnknownResumeToken,
+    /// The connection was silent longer than the idle timeout.
+    IdleTimeout,
+    /// A code this version does not know.
+    #[serde(other)]
+    Unknown,
+}
+
+impl EventCode {
+    /// The code as on the wire (`"bad_input"`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::BadMessage => "bad_message",
+            Self::BadInput => "bad_input",
+            Self::OutOfOrder => "out_of_order",
+            Self::MessageTooLarge => "message_too_large",
+            Self::UnexpectedMessage => "unexpected_message",
+            Self::StepFailed => "step_failed",
+            Self::Busy => "busy",
+            Self::BadHello => "bad_hello",
+            Self::UnsupportedVersion => "unsupported_version",
+            Self::BadToken => "bad_token",
+            Self::ServerFull => "server_full",
+            Self::UnknownResumeToken => "unknown_resume_token",
+            Self::IdleTimeout => "idle_timeout",
+            Self::Unknown => "unknown",
+        }
+    }
+
+    /// The WebSocket close code that follows this event, for refusals.
+    pub fn close_code(self) -> Option<u16> {
+        match self {
+            Self::BadHello => Some(close::BAD_HELLO),
+            Self::UnsupportedVersion => Some(close::UNSUPPORTED_VERSION),
+            Self::BadToken => Some(close::BAD_TOKEN),
+            Self::ServerFull => Some(close::SERVER_FULL),
+            Self::UnknownResumeToken => Some(close::UNKNOWN_RESUME_TOKEN),
+            Self::IdleTimeout => Some(close::IDLE_TIMEOUT),
+            _ => None,
+        }
+    }
+}
+
+/// Why a session ended.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Bye {
+    /// Human-readable reason.
+    pub reason: String,
+}
+
+/// WebSocket close codes the server uses. The close reason carries the event's message.
+pub mod close {
+    /// After a client's bye.
+    pub const NORMAL: u16 = 1000;
+    /// The server shuts down (after its bye).
+    pub const GOING_AWAY: u16 = 1001;
+    /// A message exceeded the transport limit (far beyond `max_message_bytes`).
+    pub const TOO_BIG: u16 = 1009;
+    /// The first message was not a hello, or none came in time.
+    pub const BAD_HELLO: u16 = 4000;
+    /// Wrong protocol version.
+    pub const UNSUPPORTED_VERSION: u16 = 4001;
+    /// Missing or wrong study token.
+    pub const BAD_TOKEN: u16 = 4003;
+    /// Unknown, expired or busy resume token.
+    pub const UNKNOWN_RESUME_TOKEN: u16 = 4004;
+    /// Silent longer than the idle timeout.
+    pub const IDLE_TIMEOUT: u16 = 4008;
+    /// Too many sessions.
+    pub const SERVER_FULL: u16 = 4029;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn secrets_never_show_in_debug_output() {
+        let hello = ClientHello {
+            protocol: 1,
+            token: Some(Secret::new("hunter2")),
+            client: "test".into(),
+            participant: None,
+            session_label: None,
+            mode: Mode::Lockstep,
+            resume_token: Some(Secret::new("resume-me")),
+        };
+        let shown = format!("{hello:?}");
+        assert!(
+            !shown.contains("hunter2") && !shown.contains("resume-me"),
+            "{shown}"
+        );
+        assert!(Secret::new("abc").matches(&Secret::new("abc")));
+        assert!(!Secret::new("abc").matches(&Secret::new("abd")));
+        assert!(!Secret::new("abc").matches(&Secret::new("abcd")));
+    }
+
+    #[test]
+    fn refusals_have_close_codes_and_notices_do_not() {
+        assert_eq!(EventCode::BadToken.close_code(), Some(close::BAD_TOKEN));
+        assert_eq!(EventCode::BadInput.close_code(), None);
+        let json = serde_json::to_string(&EventCode::MessageTooLarge).unwrap_or_default();
+        assert_eq!(json, format!("\"{}\"", EventCode::MessageTooLarge.as_str()));
+        let unknown: EventCode =
+            serde_json::from_str("\"a_future_code\"").unwrap_or(EventCode::BadInput);
+        assert_eq!(unknown, EventCode::Unknown);
+    }
+}
