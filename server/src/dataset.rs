@@ -93,7 +93,12 @@ impl BuildSummary {
         );
         out += &format!("skipped {} files\n", self.skipped.len());
         for (file, reason) in &self.skipped {
-            out += &format!("  skipped {file}: {reason}\n");
+            // BVH errors already start with the file name.
+            if reason.starts_with(file.as_str()) {
+                out += &format!("  skipped {reason}\n");
+            } else {
+                out += &format!("  skipped {file}: {reason}\n");
+            }
         }
         out
     }
