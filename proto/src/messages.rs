@@ -25,8 +25,8 @@ pub enum ClientMessage {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum ServerMessage {
-    /// The answer to an accepted client hello.
-    Hello(ServerHello),
+    /// The answer to an accepted client hello (boxed: it is much larger than the others).
+    Hello(Box<ServerHello>),
     /// The avatar's pose after one step.
     Pose(Pose),
     /// An error or notice; the session goes on unless a close follows.
@@ -253,8 +253,6 @@ pub enum EventCode {
     UnexpectedMessage,
     /// The motion source refused this step (its state is unchanged).
     StepFailed,
-    /// The server could not take the input now (its queue was full); send the next one.
-    Busy,
     /// Refusal: the first message was not a valid hello, or none came in time.
     BadHello,
     /// Refusal: the hello's protocol version is not this server's.
@@ -282,7 +280,6 @@ impl EventCode {
             Self::MessageTooLarge => "message_too_large",
             Self::UnexpectedMessage => "unexpected_message",
             Self::StepFailed => "step_failed",
-            Self::Busy => "busy",
             Self::BadHello => "bad_hello",
             Self::UnsupportedVersion => "unsupported_version",
             Self::BadToken => "bad_token",
@@ -332,6 +329,8 @@ pub mod close {
     pub const UNKNOWN_RESUME_TOKEN: u16 = 4004;
     /// Silent longer than the idle timeout.
     pub const IDLE_TIMEOUT: u16 = 4008;
+    /// Another connection resumed this session (with its resume token).
+    pub const TAKEN_OVER: u16 = 4010;
     /// Too many sessions.
     pub const SERVER_FULL: u16 = 4029;
 }

@@ -7,6 +7,8 @@
 //! - [`dataset`]: `dataset build` — BVH clips to MotionNet training tensors plus a manifest.
 //! - [`safetensors`]: a minimal writer for the safetensors tensor format.
 //! - [`runtime`]: MotionNet over ort and the batched autoregressive step.
+//! - [`serve`]: `serve` — the motion server: WebSocket sessions, the batched 30 Hz stepper,
+//!   limits, resume, health and metrics.
 
 pub mod bench;
 pub mod dataset;
@@ -14,3 +16,4 @@ pub mod eval;
 pub mod plot;
 pub mod safetensors;
 pub mod runtime;
+pub mod serve;

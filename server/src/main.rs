@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use touchwalker_server::runtime::{Engine, EngineOptions, Model};
-use touchwalker_server::{bench, dataset, eval};
+use touchwalker_server::{bench, dataset, eval, serve};
 
 /// The model `serve`, `eval` and `bench` use unless told otherwise.
 const DEFAULT_MODEL: &str = "models/motionnet.onnx";
@@ -67,6 +67,36 @@ enum Command {
         #[arg(long)]
         ort_lib: Option<PathBuf>,
     },
+    /// Run the motion server: WebSocket sessions on /ws, /healthz, /metrics (see docs/protocol.md).
+    ///
+    /// Settings come from defaults, then --config, then TOUCHWALKER_* environment variables
+    /// (e.g. TOUCHWALKER_STUDY_TOKEN, TOUCHWALKER_MAX_SESSIONS), then these flags.
+    Serve {
+        /// A TOML file of settings (flat keys: listen, model, study_token, max_sessions, ...).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Address to listen on [default: 127.0.0.1:8620].
+        #[arg(long)]
+        listen: Option<String>,
+        /// The ONNX model [default: models/motionnet.onnx].
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// The ONNX Runtime library.
+        #[arg(long)]
+        ort_lib: Option<PathBuf>,
+        /// Threads for ONNX Runtime [default: 2].
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Most sessions at once [default: 64].
+        #[arg(long)]
+        max_sessions: Option<usize>,
+        /// A browser origin allowed to connect (repeatable; `*` for any).
+        #[arg(long)]
+        allow_origin: Vec<String>,
+        /// error, warn, info, debug or trace [default: info].
+        #[arg(long)]
+        log_level: Option<String>,
+    },
     /// Training data from motion capture.
     Dataset {
         #[command(subcommand)]
@@ -102,8 +132,37 @@ enum DatasetCommand {
     },
 }
 
+/// `serve`: merge the settings, start logging and the runtime, serve until a signal.
+fn serve(file: Option<PathBuf>, flags: Vec<(&str, toml::Value)>) -> anyhow::Result<()> {
+    let config = serve::Config::load(file.as_deref(), std::env::vars(), flags)?;
+    let level = serve::config::tracing_level(&config.log_level).unwrap_or(tracing::Level::INFO);
+    tracing_subscriber::fmt()
+        .with_max_level(level)
+        .with_target(false)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(serve::serve(config))
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Serve { config, listen, model, ort_lib, threads, max_sessions, allow_origin, log_level } => {
+            let text = |v: String| toml::Value::String(v);
+            let path = |p: PathBuf| toml::Value::String(p.display().to_string());
+            let count = |n: usize| toml::Value::Integer(i64::try_from(n).unwrap_or(i64::MAX));
+            let mut flags: Vec<(&str, toml::Value)> = Vec::new();
+            flags.extend(listen.map(|v| ("listen", text(v))));
+            flags.extend(model.map(|v| ("model", path(v))));
+            flags.extend(ort_lib.map(|v| ("ort_lib", path(v))));
+            flags.extend(threads.map(|v| ("threads", count(v))));
+            flags.extend(max_sessions.map(|v| ("max_sessions", count(v))));
+            flags.extend(log_level.map(|v| ("log_level", text(v))));
+            if !allow_origin.is_empty() {
+                flags.push(("allowed_origins", toml::Value::Array(allow_origin.into_iter().map(text).collect())));
+            }
+            serve(config, flags)?;
+        }
         Command::Dataset { command: DatasetCommand::Build { bvh, profile, out, mirror } } => {
             let started = std::time::Instant::now();
             let options = dataset::BuildOptions { inputs: bvh, profile, out_dir: out.clone(), mirror, progress: true };

@@ -1,0 +1,395 @@
+//! `serve`'s configuration: defaults, overlaid by a TOML file, then `TOUCHWALKER_*` environment
+//! variables, then command-line flags. Every key is flat (`max_sessions = 64`); an unknown key or
+//! a bad value is an error naming the key and where it came from.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::Deserialize;
+use touchwalker_proto::Secret;
+
+use crate::runtime::engine::MAX_FOOT_DISTANCE_M;
+
+/// The server's settings. `Debug` never shows the study token.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Address to listen on.
+    pub listen: SocketAddr,
+    /// The ONNX model (its `<name>.json` sidecar beside it).
+    pub model: PathBuf,
+    /// The ONNX Runtime library (default: `ORT_DYLIB_PATH`, then `.ort/lib/`).
+    pub ort_lib: Option<PathBuf>,
+    /// Threads for ONNX Runtime.
+    pub threads: usize,
+    /// Weight of the new prediction in pose smoothing (1 = none).
+    pub smoothing_beta: f32,
+    /// The study token every hello must carry; `None` admits any client (loopback only).
+    pub study_token: Option<Secret>,
+    /// Browser origins allowed to connect (exact, e.g. `"http://lab-pc:8080"`; `"*"` for any).
+    /// Requests without an `Origin` header (non-browser clients) and same-origin requests are
+    /// always allowed.
+    pub allowed_origins: Vec<String>,
+    /// Most sessions held at once (connected or awaiting resume).
+    pub max_sessions: usize,
+    /// Largest accepted client message (bytes).
+    pub max_message_bytes: usize,
+    /// Largest accepted distance of a foot from the avatar (m), at most the runtime's limit.
+    pub max_foot_distance_m: f32,
+    /// Seconds between server pings.
+    pub heartbeat_secs: f32,
+    /// A connection silent this long is closed (seconds).
+    pub idle_timeout_secs: f32,
+    /// How long a dropped session waits to be resumed (seconds).
+    pub resume_grace_secs: f32,
+    /// How long a new connection has to send its hello (seconds).
+    pub hello_timeout_secs: f32,
+    /// Messages queued per connection (events, lockstep poses) before the session waits.
+    pub outgoing_queue: usize,
+    /// How long shutdown waits for connections to say bye (seconds).
+    pub shutdown_grace_secs: f32,
+    /// `error`, `warn`, `info`, `debug` or `trace`.
+    pub log_level: String,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            listen: SocketAddr::from(([127, 0, 0, 1], 8620)),
+            model: PathBuf::from("models/motionnet.onnx"),
+            ort_lib: None,
+            threads: 2,
+            smoothing_beta: 0.7,
+            study_token: None,
+            allowed_origins: Vec::new(),
+            max_sessions: 64,
+            max_message_bytes: 16 * 1024,
+            max_foot_distance_m: 1.5,
+            heartbeat_secs: 5.0,
+            idle_timeout_secs: 30.0,
+            resume_grace_secs: 60.0,
+            hello_timeout_secs: 10.0,
+            outgoing_queue: 64,
+            shutdown_grace_secs: 5.0,
+            log_level: "info".into(),
+        }
+    }
+}
+
+/// A configuration problem, naming the key and its source.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("config file {path}: {message}")]
+    File {
+        /// The file.
+        path: String,
+        /// Why.
+        message: String,
+    },
+    /// An environment variable's value does not fit its key.
+    #[error("environment variable {name}: {message}")]
+    Env {
+        /// The variable.
+        name: String,
+        /// Why.
+        message: String,
+    },
+    /// The merged settings do not make sense.
+    #[error("configuration: {0}")]
+    Invalid(String),
+}
+
+/// How an environment value is read.
+#[derive(Clone, Copy)]
+enum Kind {
+    Text,
+    Integer,
+    Float,
+    /// Comma-separated strings.
+    List,
+}
+
+/// Every key, its type for environment values.
+const KEYS: &[(&str, Kind)] = &[
+    ("listen", Kind::Text),
+    ("model", Kind::Text),
+    ("ort_lib", Kind::Text),
+    ("threads", Kind::Integer),
+    ("smoothing_beta", Kind::Float),
+    ("study_token", Kind::Text),
+    ("allowed_origins", Kind::List),
+    ("max_sessions", Kind::Integer),
+    ("max_message_bytes", Kind::Integer),
+    ("max_foot_distance_m", Kind::Float),
+    ("heartbeat_secs", Kind::Float),
+    ("idle_timeout_secs", Kind::Float),
+    ("resume_grace_secs", Kind::Float),
+    ("hello_timeout_secs", Kind::Float),
+    ("outgoing_queue", Kind::Integer),
+    ("shutdown_grace_secs", Kind::Float),
+    ("log_level", Kind::Text),
+];
+
+/// The environment variable for a key: `TOUCHWALKER_` and the key in capitals.
+pub fn env_name(key: &str) -> String {
+    format!("TOUCHWALKER_{}", key.to_uppercase())
+}
+
+fn env_value(name: &str, raw: &str, kind: Kind) -> Result<toml::Value, ConfigError> {
+    let bad = |what: &str| ConfigError::Env {
+        name: name.into(),
+        message: format!("`{raw}` is not {what}"),
+    };
+    Ok(match kind {
+        Kind::Text => toml::Value::String(raw.into()),
+        Kind::Integer => toml::Value::Integer(raw.trim().parse().map_err(|_| bad("an integer"))?),
+        Kind::Float => toml::Value::Float(raw.trim().parse().map_err(|_| bad("a number"))?),
+        Kind::List => toml::Value::Array(
+            raw.split(',')
+                .map(str::trim)
+                .filter(|s| !s.is_empty())
+                .map(|s| toml::Value::String(s.into()))
+                .collect(),
+        ),
+    })
+}
+
+impl Config {
+    /// Merges defaults, the file (if any), the environment and `flags` (key, value pairs, in
+    /// order), then checks the result.
+    pub fn load(
+        file: Option<&Path>,
+        env: impl IntoIterator<Item = (String, String)>,
+        flags: Vec<(&str, toml::Value)>,
+    ) -> Result<Self, ConfigError> {
+        let mut table = toml::Table::new();
+        if let Some(path) = file {
+            let shown = path.display().to_string();
+            let text = std::fs::read_to_string(path).map_err(|e| ConfigError::File {
+                path: shown.clone(),
+                message: e.to_string(),
+            })?;
+            table = toml::from_str(&text).map_err(|e| ConfigError::File {
+                path: shown.clone(),
+                message: e.to_string(),
+            })?;
+            // Check the file on its own so that its mistakes are reported as its own.
+            Self::deserialize(toml::Value::Table(table.clone())).map_err(|e| {
+                ConfigError::File {
+                    path: shown,
+                    message: e.to_string(),
+                }
+            })?;
+        }
+        let env: Vec<(String, String)> = env.into_iter().collect();
+        for (key, kind) in KEYS {
+            let name = env_name(key);
+            if let Some((_, raw)) = env.iter().find(|(n, _)| *n == name) {
+                let value = env_value(&name, raw, *kind)?;
+                let mut one = toml::Table::new();
+                one.insert((*key).into(), value.clone());
+                Self::deserialize(toml::Value::Table(one)).map_err(|e| ConfigError::Env {
+                    name: name.clone(),
+                    message: e.to_string(),
+                })?;
+                table.insert((*key).into(), value);
+            }
+        }
+        for (key, value) in flags {
+            table.insert(key.into(), value);
+        }
+        let config = Self::deserialize(toml::Value::Table(table))
+            .map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Checks values against each other and the runtime's limits.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let invalid = |m: String| Err(ConfigError::Invalid(m));
+        if self.max_sessions == 0 {
+            return invalid("max_sessions must be at least 1".into());
+        }
+        if self.threads == 0 {
+            return invalid("threads must be at least 1".into());
+        }
+        if self.outgoing_queue == 0 {
+            return invalid("outgoing_queue must be at least 1".into());
+        }
+        if self.max_message_bytes < 512 {
+            return invalid(format!(
+                "max_message_bytes is {}, too small for a hello (at least 512)",
+                self.max_message_bytes
+            ));
+        }
+        if !(self.max_foot_distance_m > 0.0 && self.max_foot_distance_m <= MAX_FOOT_DISTANCE_M) {
+            return invalid(format!(
+                "max_foot_distance_m is {}, it must be in (0, {MAX_FOOT_DISTANCE_M}] m",
+                self.max_foot_distance_m
+            ));
+        }
+        if !(self.smoothing_beta > 0.0 && self.smoothing_beta <= 1.0) {
+            return invalid(format!(
+                "smoothing_beta is {}, it must be in (0, 1]",
+                self.smoothing_beta
+            ));
+        }
+        for (key, secs) in [
+            ("heartbeat_secs", self.heartbeat_secs),
+            ("idle_timeout_secs", self.idle_timeout_secs),
+            ("resume_grace_secs", self.resume_grace_secs),
+            ("hello_timeout_secs", self.hello_timeout_secs),
+            ("shutdown_grace_secs", self.shutdown_grace_secs),
+        ] {
+            if !(secs.is_finite() && secs > 0.0 && secs < 86_400.0) {
+                return invalid(format!(
+                    "{key} is {secs}, it must be a positive number of seconds"
+                ));
+            }
+        }
+        if self.idle_timeout_secs <= self.heartbeat_secs {
+            return invalid(format!(
+                "idle_timeout_secs ({}) must exceed heartbeat_secs ({}), or every connection times out",
+                self.idle_timeout_secs, self.heartbeat_secs
+            ));
+        }
+        if tracing_level(&self.log_level).is_none() {
+            return invalid(format!(
+                "log_level `{}` is not one of error, warn, info, debug, trace",
+                self.log_level
+            ));
+        }
+        if self.study_token.is_none() && !self.listen.ip().is_loopback() {
+            return invalid(format!(
+                "refusing to listen on {} without a study token: set study_token (or {}), or listen on 127.0.0.1",
+                self.listen,
+                env_name("study_token")
+            ));
+        }
+        if self
+            .study_token
+            .as_ref()
+            .is_some_and(|t| t.expose().is_empty())
+        {
+            return invalid("study_token is empty".into());
+        }
+        Ok(())
+    }
+
+    /// Most WebSocket connections at once: every session plus as many again (at least 16) still
+    /// saying hello, being refused or closing.
+    pub fn max_connections(&self) -> usize {
+        self.max_sessions.saturating_add(self.max_sessions.max(16))
+    }
+
+    /// The transport's hard message limit: larger messages drop the connection. Messages between
+    /// `max_message_bytes` and this are read, refused with an event, and the session goes on.
+    pub fn transport_message_limit(&self) -> usize {
+        self.max_message_bytes.saturating_mul(16).max(64 * 1024)
+    }
+
+    /// A seconds setting as a duration.
+    pub fn secs(value: f32) -> Duration {
+        Duration::from_secs_f32(value)
+    }
+}
+
+/// The tracing level a `log_level` names.
+pub fn tracing_level(name: &str) -> Option<tracing::Level> {
+    name.parse().ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn env(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
+        pairs
+            .iter()
+            .map(|(k, v)| ((*k).into(), (*v).into()))
+            .collect()
+    }
+
+    #[test]
+    fn no_arguments_means_the_shipped_model_on_localhost() {
+        let config = Config::load(None, Vec::new(), Vec::new()).unwrap();
+        assert_eq!(config.model, PathBuf::from("models/motionnet.onnx"));
+        assert!(config.listen.ip().is_loopback());
+        assert!(config.study_token.is_none());
+    }
+
+    #[test]
+    fn file_then_environment_then_flags() {
+        let dir = std::env::temp_dir().join(format!("touchwalker-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("serve.toml");
+        std::fs::write(
+            &file,
+            "max_sessions = 8\nstudy_token = \"from-file\"\nallowed_origins = [\"http://a\"]\nthreads = 1\n",
+        )
+        .unwrap();
+        let config = Config::load(
+            Some(&file),
+            env(&[
+                ("TOUCHWALKER_MAX_SESSIONS", "9"),
+                ("TOUCHWALKER_ALLOWED_ORIGINS", "http://b, http://c"),
+                ("TOUCHWALKER_STUDY_TOKEN", "12345"),
+                ("UNRELATED", "x"),
+            ]),
+            vec![("max_sessions", toml::Value::Integer(10))],
+        )
+        .unwrap();
+        assert_eq!(config.max_sessions, 10);
+        assert_eq!(config.threads, 1);
+        assert_eq!(
+            config.allowed_origins,
+            vec!["http://b".to_string(), "http://c".to_string()]
+        );
+        assert_eq!(config.study_token, Some(Secret::new("12345")));
+        assert!(
+            !format!("{config:?}").contains("12345"),
+            "the token never shows in Debug"
+        );
+    }
+
+    #[test]
+    fn mistakes_name_the_key_and_its_source() {
+        let err = Config::load(
+            None,
+            env(&[("TOUCHWALKER_MAX_SESSIONS", "many")]),
+            Vec::new(),
+        )
+        .unwrap_err();
+        assert!(
+            err.to_string().contains("TOUCHWALKER_MAX_SESSIONS")
+                && err.to_string().contains("many"),
+            "{err}"
+        );
+        let dir =
+            std::env::temp_dir().join(format!("touchwalker-config-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("serve.toml");
+        std::fs::write(&file, "max_sesions = 8\n").unwrap();
+        let err = Config::load(Some(&file), Vec::new(), Vec::new()).unwrap_err();
+        assert!(
+            err.to_string().contains("serve.toml") && err.to_string().contains("max_sesions"),
+            "{err}"
+        );
+        let err = Config::load(
+            None,
+            Vec::new(),
+            vec![("listen", toml::Value::String("0.0.0.0:8620".into()))],
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("without a study token"), "{err}");
+        let err = Config::load(
+            None,
+            Vec::new(),
+            vec![("max_foot_distance_m", toml::Value::Float(9.0))],
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("max_foot_distance_m"), "{err}");
+    }
+}

@@ -1,0 +1,380 @@
+//! `touchwalker-server serve`: the motion server. `GET /ws` upgrades to a session speaking the
+//! [`touchwalker_proto`] protocol (`docs/protocol.md`); `GET /healthz` and `GET /metrics`
+//! (Prometheus text) are for operations.
+//!
+//! # Layout
+//! - [`config`]: settings from defaults, a TOML file, the environment and flags.
+//! - [`connection`]: the one type owning a socket and its codec.
+//! - [`session`]: one connection's session logic (hello, inputs, events, end, resume).
+//! - [`registry`]: which sessions exist, their resume tokens and grace periods.
+//! - [`stepper`]: the thread owning the motion source; the 30 Hz batched realtime tick and
+//!   lockstep steps.
+//! - [`source`]: the [`MotionSource`] trait (MotionNet now, a clip-playing baseline later).
+//! - [`tap`]: the frame-path tap a recorder consumes.
+//! - [`metrics`]: counters, histograms and their Prometheus rendering.
+//!
+//! [`run`] takes an already-bound listener and a shutdown future, so tests bind `127.0.0.1:0`
+//! and talk to the real server.
+
+pub mod config;
+mod connection;
+pub mod metrics;
+mod registry;
+mod session;
+pub mod source;
+mod stepper;
+pub mod tap;
+
+use std::future::Future;
+use std::sync::{Arc, Mutex};
+
+use axum::Router;
+use axum::extract::State;
+use axum::extract::ws::WebSocketUpgrade;
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use tokio::net::TcpListener;
+use tokio::sync::{Semaphore, mpsc, watch};
+use touchwalker_proto::{Encoding, Limits};
+use tracing::{info, warn};
+
+pub use config::Config;
+pub use source::{MotionSource, SourceInfo};
+pub use tap::{Tap, TapEvent};
+
+use connection::Connection;
+use metrics::Metrics;
+use registry::Registry;
+use stepper::{StepperHandle, lock};
+
+use crate::runtime::{Engine, EngineOptions, Model};
+
+/// Optional attachments to a running server.
+#[derive(Clone, Default)]
+pub struct Hooks {
+    /// Where every session's frames go (the recorder).
+    pub tap: Option<Tap>,
+}
+
+/// Everything a connection shares.
+pub(crate) struct App {
+    config: Config,
+    limits: Limits,
+    metrics: Arc<Metrics>,
+    stepper: StepperHandle,
+    registry: Mutex<Registry>,
+    shutdown: watch::Receiver<bool>,
+    connections: Arc<Semaphore>,
+    /// Each connection holds a clone; shutdown waits until all are dropped. `None` once
+    /// shutting down.
+    done: Mutex<Option<mpsc::Sender<()>>>,
+}
+
+/// The whole HTTP surface.
+fn router(app: Arc<App>) -> Router {
+    Router::new()
+        .route("/ws", get(upgrade))
+        .route("/healthz", get(healthz))
+        .route("/metrics", get(metrics_text))
+        .with_state(app)
+}
+
+async fn healthz(State(app): State<Arc<App>>) -> Response {
+    let counts = lock(&app.registry).counts();
+    let running = app.stepper.is_running();
+    let body = serde_json::json!({
+        "status": if running { "ok" } else { "stepper stopped" },
+        "model": app.stepper.info.model.name,
+        "sessions": counts.connected + counts.detached,
+    });
+    let status = if running {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (
+        status,
+        [(header::CONTENT_TYPE, "application/json")],
+        body.to_string() + "\n",
+    )
+        .into_response()
+}
+
+async fn metrics_text(State(app): State<Arc<App>>) -> Response {
+    let counts = lock(&app.registry).counts();
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        app.metrics.render(counts),
+    )
+        .into_response()
+}
+
+/// Whether a browser `Origin` may connect: no header (not a browser), same origin as `Host`,
+/// `*` or an exact entry in the allow-list.
+fn check_origin(headers: &HeaderMap, allowed: &[String]) -> Result<(), String> {
+    let Some(origin) = headers.get(header::ORIGIN) else {
+        return Ok(());
+    };
+    let origin = origin.to_str().unwrap_or_default();
+    if allowed.iter().any(|a| a == "*" || a == origin) {
+        return Ok(());
+    }
+    let host = headers.get(header::HOST).and_then(|h| h.to_str().ok());
+    let origin_host = origin.split_once("://").map(|(_, rest)| rest);
+    if host.is_some() && origin_host == host {
+        return Ok(());
+    }
+    Err(format!(
+        "origin `{origin}` is not allowed to connect; add it to allowed_origins"
+    ))
+}
+
+/// The encoding from the offered subprotocols (the client's order); JSON when none is offered.
+fn choose_encoding(headers: &HeaderMap) -> Result<(Encoding, bool), String> {
+    let offered: Vec<&str> = headers
+        .get_all(header::SEC_WEBSOCKET_PROTOCOL)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .collect();
+    if offered.is_empty() {
+        return Ok((Encoding::Json, false));
+    }
+    offered
+        .iter()
+        .find_map(|p| Encoding::from_subprotocol(p))
+        .map(|e| (e, true))
+        .ok_or_else(|| {
+            format!(
+                "none of the offered subprotocols ({}) is a TouchWalker encoding; offer {} or {}",
+                offered.join(", "),
+                Encoding::Json.subprotocol(),
+                Encoding::MessagePack.subprotocol()
+            )
+        })
+}
+
+async fn upgrade(
+    State(app): State<Arc<App>>,
+    headers: HeaderMap,
+    ws: WebSocketUpgrade,
+) -> Response {
+    let refuse = |status: StatusCode, message: String| {
+        app.metrics
+            .upgrades_refused
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        info!("upgrade refused: {message}");
+        (status, message + "\n").into_response()
+    };
+    if let Err(message) = check_origin(&headers, &app.config.allowed_origins) {
+        return refuse(StatusCode::FORBIDDEN, message);
+    }
+    let (encoding, echo) = match choose_encoding(&headers) {
+        Ok(chosen) => chosen,
+        Err(message) => return refuse(StatusCode::BAD_REQUEST, message),
+    };
+    let Ok(permit) = Arc::clone(&app.connections).try_acquire_owned() else {
+        let message = format!(
+            "the server has its maximum of {} connections; try again later",
+            app.config.max_connections()
+        );
+        return refuse(StatusCode::SERVICE_UNAVAILABLE, message);
+    };
+    let Some(done) = lock(&app.done).clone() else {
+        return refuse(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "the server is shutting down".into(),
+        );
+    };
+    let limit = app.config.transport_message_limit();
+    let mut ws = ws.max_message_size(limit).max_frame_size(limit);
+    if echo {
+        ws = ws.protocols([encoding.subprotocol()]);
+    }
+    let max_message_bytes = app.config.max_message_bytes;
+    ws.on_upgrade(move |socket| async move {
+        let _held = (permit, done);
+        session::run(Connection::new(socket, encoding, max_message_bytes), app).await;
+    })
+}
+
+/// Loads the configured model and serves on `listener` until `shutdown` completes; then every
+/// client gets a bye and the function returns once they are closed (or the shutdown grace
+/// passed).
+pub async fn run(
+    listener: TcpListener,
+    config: Config,
+    hooks: Hooks,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    config.validate()?;
+    let (path, ort_lib, threads, beta) = (
+        config.model.clone(),
+        config.ort_lib.clone(),
+        config.threads,
+        config.smoothing_beta,
+    );
+    let engine = tokio::task::spawn_blocking(move || {
+        Model::load(&path, ort_lib.as_deref(), threads).map(|model| {
+            Engine::new(
+                model,
+                EngineOptions {
+                    smoothing_beta: beta,
+                },
+            )
+        })
+    })
+    .await??;
+    run_with_source(listener, config, engine, hooks, shutdown).await
+}
+
+/// [`run`] with any motion source.
+pub async fn run_with_source<S: MotionSource>(
+    listener: TcpListener,
+    config: Config,
+    source: S,
+    hooks: Hooks,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    config.validate()?;
+    let metrics = Arc::new(Metrics::default());
+    let stepper = StepperHandle::spawn(source, Arc::clone(&metrics), hooks.tap)?;
+    let info = stepper.info.clone();
+    let (stopping, shutdown_rx) = watch::channel(false);
+    let (done, mut all_done) = mpsc::channel::<()>(1);
+    let app = Arc::new(App {
+        limits: Limits {
+            max_message_bytes: u32::try_from(config.max_message_bytes).unwrap_or(u32::MAX),
+            max_foot_distance_m: config.max_foot_distance_m,
+            max_turn_rad_per_tick: info.max_turn_rad,
+            heartbeat_secs: config.heartbeat_secs,
+            idle_timeout_secs: config.idle_timeout_secs,
+            resume_grace_secs: config.resume_grace_secs,
+        },
+        connections: Arc::new(Semaphore::new(config.max_connections())),
+        config,
+        metrics,
+        stepper,
+        registry: Mutex::new(Registry::default()),
+        shutdown: shutdown_rx,
+        done: Mutex::new(Some(done)),
+    });
+    let address = listener.local_addr()?;
+    info!(
+        %address,
+        model = info.model.name.as_str(),
+        hash = info.model.hash.as_str(),
+        tick_hz = info.fps,
+        study_token = if app.config.study_token.is_some() { "required" } else { "none" },
+        "listening"
+    );
+    if app.config.study_token.is_none() {
+        warn!("no study token configured: any local client may connect");
+    }
+    let signal = async move {
+        shutdown.await;
+        info!("shutting down: saying bye to every client");
+        let _ = stopping.send(true);
+    };
+    let served = axum::serve(listener, router(Arc::clone(&app)))
+        .with_graceful_shutdown(signal)
+        .await;
+    // Upgraded connections outlive axum's own tracking: wait for ours to finish their bye.
+    lock(&app.done).take();
+    let grace = Config::secs(app.config.shutdown_grace_secs);
+    if tokio::time::timeout(grace, all_done.recv()).await.is_err() {
+        warn!("some connections did not close within {grace:?}");
+    }
+    let stopper = Arc::clone(&app);
+    tokio::task::spawn_blocking(move || stopper.stepper.stop()).await?;
+    info!("stopped");
+    Ok(served?)
+}
+
+/// Binds the configured address and serves until SIGINT or SIGTERM.
+pub async fn serve(config: Config) -> anyhow::Result<()> {
+    let listener = TcpListener::bind(config.listen)
+        .await
+        .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.listen))?;
+    run(listener, config, Hooks::default(), shutdown_signal()).await
+}
+
+/// Completes on SIGINT (Ctrl-C) or SIGTERM.
+pub async fn shutdown_signal() {
+    let interrupt = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        () = interrupt => {},
+        () = terminate => {},
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::http::HeaderValue;
+
+    fn headers(pairs: &[(header::HeaderName, &'static str)]) -> HeaderMap {
+        let mut h = HeaderMap::new();
+        for (k, v) in pairs {
+            h.append(k.clone(), HeaderValue::from_static(v));
+        }
+        h
+    }
+
+    #[test]
+    fn origins_are_checked_against_the_allow_list_and_the_host() {
+        let allowed = vec!["http://lab:8080".to_string()];
+        assert!(
+            check_origin(&headers(&[]), &allowed).is_ok(),
+            "no Origin: not a browser"
+        );
+        assert!(check_origin(&headers(&[(header::ORIGIN, "http://lab:8080")]), &allowed).is_ok());
+        let same = headers(&[
+            (header::ORIGIN, "http://127.0.0.1:8620"),
+            (header::HOST, "127.0.0.1:8620"),
+        ]);
+        assert!(check_origin(&same, &allowed).is_ok(), "same origin");
+        let err = check_origin(
+            &headers(&[(header::ORIGIN, "http://evil.example")]),
+            &allowed,
+        )
+        .unwrap_err();
+        assert!(err.contains("http://evil.example"), "{err}");
+        assert!(check_origin(&headers(&[(header::ORIGIN, "http://x")]), &["*".into()]).is_ok());
+    }
+
+    #[test]
+    fn the_subprotocol_chooses_the_encoding() {
+        assert_eq!(choose_encoding(&headers(&[])), Ok((Encoding::Json, false)));
+        let both = headers(&[(
+            header::SEC_WEBSOCKET_PROTOCOL,
+            "chat, touchwalker.msgpack, touchwalker.json",
+        )]);
+        assert_eq!(choose_encoding(&both), Ok((Encoding::MessagePack, true)));
+        let err =
+            choose_encoding(&headers(&[(header::SEC_WEBSOCKET_PROTOCOL, "chat")])).unwrap_err();
+        assert!(
+            err.contains("chat") && err.contains("touchwalker.json"),
+            "{err}"
+        );
+    }
+}

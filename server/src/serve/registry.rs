@@ -1,0 +1,220 @@
+//! Which sessions exist: ids, resume tokens, whether a connection holds each, and the grace
+//! period of a dropped one. A session's motion state lives in the stepper; this is the book of
+//! who may reach it.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+
+use tokio::sync::Notify;
+use touchwalker_proto::{Mode, Secret};
+
+use super::metrics::SessionCounts;
+use super::stepper::SessionLink;
+
+/// `bytes` random bytes from the operating system, as lowercase hex.
+fn random_hex(bytes: usize) -> String {
+    let mut buf = vec![0u8; bytes];
+    // The OS random source failing is not recoverable in any meaningful way for a server that
+    // hands out bearer tokens; refuse to continue rather than issue guessable ones.
+    if let Err(e) = getrandom::fill(&mut buf) {
+        panic!("the operating system's random source failed: {e}");
+    }
+    buf.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+struct Record {
+    mode: Mode,
+    link: Arc<SessionLink>,
+    resume_token: Secret,
+    attached: bool,
+    /// Increments at every attach, so a grace timer or an old connection knows whether it is
+    /// still current.
+    epoch: u64,
+    /// Tells the attached connection that another one resumed the session.
+    taken_over: Arc<Notify>,
+}
+
+/// A session a connection now holds.
+#[derive(Clone, Debug)]
+pub(crate) struct Claimed {
+    pub id: String,
+    pub resume_token: Secret,
+    pub mode: Mode,
+    pub link: Arc<SessionLink>,
+    pub resumed: bool,
+    /// The attach this claim is.
+    pub epoch: u64,
+    /// Signalled when a later connection resumes the session (this one must end).
+    pub taken_over: Arc<Notify>,
+}
+
+/// Why a claim was refused.
+#[derive(Debug, PartialEq, Eq)]
+pub(crate) enum ClaimError {
+    /// As many sessions as allowed.
+    Full(usize),
+    /// No session has this token.
+    UnknownToken,
+}
+
+/// All sessions.
+#[derive(Default)]
+pub(crate) struct Registry {
+    sessions: HashMap<String, Record>,
+}
+
+impl Registry {
+    /// A new session, if there is room.
+    pub fn open(&mut self, mode: Mode, max_sessions: usize) -> Result<Claimed, ClaimError> {
+        if self.sessions.len() >= max_sessions {
+            return Err(ClaimError::Full(max_sessions));
+        }
+        let mut id = random_hex(8);
+        while self.sessions.contains_key(&id) {
+            id = random_hex(8);
+        }
+        let resume_token = Secret::new(random_hex(16));
+        let link = Arc::new(SessionLink::new());
+        link.attached.store(true, Ordering::Relaxed);
+        let taken_over = Arc::new(Notify::new());
+        self.sessions.insert(
+            id.clone(),
+            Record {
+                mode,
+                link: Arc::clone(&link),
+                resume_token: resume_token.clone(),
+                attached: true,
+                epoch: 0,
+                taken_over: Arc::clone(&taken_over),
+            },
+        );
+        Ok(Claimed {
+            id,
+            resume_token,
+            mode,
+            link,
+            resumed: false,
+            epoch: 0,
+            taken_over,
+        })
+    }
+
+    /// The session `token` names, attached to a new connection with a fresh token. A session
+    /// whose old connection still looks alive (a client often notices a dead network before the
+    /// server does) is taken over: the old connection is told to end.
+    pub fn resume(&mut self, token: &Secret) -> Result<Claimed, ClaimError> {
+        // Compare against every record (constant time per comparison, no early exit).
+        let mut found = None;
+        for (id, record) in &self.sessions {
+            if record.resume_token.matches(token) {
+                found = Some(id.clone());
+            }
+        }
+        let id = found.ok_or(ClaimError::UnknownToken)?;
+        let record = self.sessions.get_mut(&id).ok_or(ClaimError::UnknownToken)?;
+        if record.attached {
+            record.taken_over.notify_one();
+        }
+        record.attached = true;
+        record.epoch += 1;
+        record.taken_over = Arc::new(Notify::new());
+        record.resume_token = Secret::new(random_hex(16));
+        record.link.clear_latest();
+        record.link.attached.store(true, Ordering::Relaxed);
+        Ok(Claimed {
+            id,
+            resume_token: record.resume_token.clone(),
+            mode: record.mode,
+            link: Arc::clone(&record.link),
+            resumed: true,
+            epoch: record.epoch,
+            taken_over: Arc::clone(&record.taken_over),
+        })
+    }
+
+    /// Marks a session's connection (attach `epoch`) gone; whether it was still the current one
+    /// (then a grace timer for `epoch` must follow).
+    pub fn detach(&mut self, id: &str, epoch: u64) -> bool {
+        let Some(record) = self.sessions.get_mut(id).filter(|r| r.epoch == epoch) else {
+            return false;
+        };
+        record.attached = false;
+        record.link.attached.store(false, Ordering::Relaxed);
+        record.link.clear_latest();
+        true
+    }
+
+    /// Forgets a session if it is still detached since `epoch`; whether it did.
+    pub fn expire(&mut self, id: &str, epoch: u64) -> bool {
+        let stale = self
+            .sessions
+            .get(id)
+            .is_some_and(|r| !r.attached && r.epoch == epoch);
+        if stale {
+            self.sessions.remove(id);
+        }
+        stale
+    }
+
+    /// Forgets a session if attach `epoch` is still the current one; whether it did.
+    pub fn remove(&mut self, id: &str, epoch: u64) -> bool {
+        let current = self.sessions.get(id).is_some_and(|r| r.epoch == epoch);
+        if current {
+            self.sessions.remove(id);
+        }
+        current
+    }
+
+    /// Connected and detached sessions.
+    pub fn counts(&self) -> SessionCounts {
+        let connected = self.sessions.values().filter(|r| r.attached).count();
+        SessionCounts {
+            connected,
+            detached: self.sessions.len() - connected,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_session_resumes_once_with_a_fresh_token_and_expires_only_if_still_detached() {
+        let mut registry = Registry::default();
+        let first = registry.open(Mode::Lockstep, 2).unwrap();
+        assert_eq!(first.resume_token.expose().len(), 32);
+        assert!(registry.detach(&first.id, first.epoch));
+        let again = registry.resume(&first.resume_token).unwrap();
+        assert_eq!(again.id, first.id);
+        assert_ne!(again.resume_token, first.resume_token);
+        assert!(
+            !registry.expire(&first.id, first.epoch),
+            "a resumed session is not expired by the old timer"
+        );
+        // Resuming a session that still looks connected takes it over from the old connection,
+        // whose late detach then changes nothing.
+        let third = registry.resume(&again.resume_token).unwrap();
+        assert!(!registry.detach(&first.id, again.epoch));
+        assert_eq!(registry.counts().connected, 1);
+        assert!(registry.detach(&first.id, third.epoch));
+        assert_eq!(
+            registry.resume(&first.resume_token).unwrap_err(),
+            ClaimError::UnknownToken
+        );
+        assert!(registry.expire(&first.id, third.epoch));
+        assert_eq!(registry.counts(), SessionCounts::default());
+    }
+
+    #[test]
+    fn the_session_limit_counts_detached_sessions() {
+        let mut registry = Registry::default();
+        let a = registry.open(Mode::Realtime, 1).unwrap();
+        registry.detach(&a.id, a.epoch);
+        assert_eq!(
+            registry.open(Mode::Realtime, 1).unwrap_err(),
+            ClaimError::Full(1)
+        );
+    }
+}

@@ -1,0 +1,91 @@
+//! What moves a session's avatar: the [`MotionSource`] trait the stepper drives, and its
+//! MotionNet implementation over the runtime's [`Engine`]. A clip-playing virtual-joystick
+//! baseline (the paper's comparison condition) plugs in here by implementing the same trait.
+
+use touchwalker_motion::AvatarFrame;
+use touchwalker_proto::{ModelInfo, SkeletonInfo};
+
+use crate::runtime::{Engine, PoseFrame, StepError, StepInput, StepTimings};
+
+/// What a source tells clients about itself (in the server hello).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SourceInfo {
+    /// Name and hash.
+    pub model: ModelInfo,
+    /// The skeleton its poses use.
+    pub skeleton: SkeletonInfo,
+    /// Frames per second it is made for: the realtime tick rate.
+    pub fps: f32,
+    /// The most it turns per step (rad).
+    pub max_turn_rad: f32,
+}
+
+/// A motion source: makes per-session states and steps many of them at once. The stepper owns
+/// it on its own thread, so it may block and need not be `Sync`.
+pub trait MotionSource: Send + 'static {
+    /// One session's motion state.
+    type State: Send;
+
+    /// Name, skeleton and rates.
+    fn info(&self) -> SourceInfo;
+
+    /// A new session standing at `start`.
+    fn new_state(&self, start: AvatarFrame) -> Self::State;
+
+    /// The pose a state shows now.
+    fn pose(&self, state: &Self::State) -> PoseFrame;
+
+    /// Steps every state with its input, in one batch where the source can; results in order.
+    /// A state whose result is an error is unchanged.
+    fn step(
+        &mut self,
+        states: &mut [&mut Self::State],
+        inputs: &[StepInput],
+    ) -> (Vec<Result<PoseFrame, StepError>>, StepTimings);
+}
+
+impl MotionSource for Engine {
+    type State = crate::runtime::MotionState;
+
+    fn info(&self) -> SourceInfo {
+        let m = &self.model;
+        let index = |i: usize| u32::try_from(i).unwrap_or(u32::MAX);
+        SourceInfo {
+            model: ModelInfo {
+                name: m.name.clone(),
+                hash: m.manifest_sha256.clone(),
+            },
+            skeleton: SkeletonInfo {
+                names: m.skeleton.names.clone(),
+                parents: m
+                    .skeleton
+                    .parents
+                    .iter()
+                    .map(|p| p.and_then(|p| i32::try_from(p).ok()).unwrap_or(-1))
+                    .collect(),
+                offsets_m: m.skeleton.offsets_m.iter().map(|o| o.to_array()).collect(),
+                hips: m.roles.hips.map(index),
+                feet: m.roles.feet.map(index),
+                toes: m.roles.toes.map(index),
+            },
+            fps: m.fps,
+            max_turn_rad: m.max_turn_rad,
+        }
+    }
+
+    fn new_state(&self, start: AvatarFrame) -> Self::State {
+        Engine::new_state(self, start)
+    }
+
+    fn pose(&self, state: &Self::State) -> PoseFrame {
+        Engine::pose(self, state)
+    }
+
+    fn step(
+        &mut self,
+        states: &mut [&mut Self::State],
+        inputs: &[StepInput],
+    ) -> (Vec<Result<PoseFrame, StepError>>, StepTimings) {
+        Engine::step(self, states, inputs)
+    }
+}
