@@ -1178,3 +1178,134 @@ async fn a_client_written_from_the_document_alone_walks() {
     );
     server.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_connection_without_a_hello_is_closed_after_the_hello_timeout() {
+    let server = TestServer::start(
+        Config {
+            hello_timeout_secs: 0.3,
+            ..config()
+        },
+        Hooks::default(),
+    )
+    .await;
+    let mut client = server.connect(Encoding::MessagePack).await;
+    let closed = client.until_close().await;
+    assert_eq!(closed.code, Some(close::BAD_HELLO));
+    assert!(
+        closed.reason.contains("no hello within 0.3 s"),
+        "{closed:?}"
+    );
+    server.shutdown().await.unwrap();
+}
+
+/// `touchwalker-server serve` as a user runs it: from the repository root with no model
+/// argument (the shipped one), stopped by SIGTERM after a bye to its client.
+#[test]
+fn the_serve_command_uses_the_shipped_model_and_stops_cleanly_on_sigterm() {
+    use std::io::{BufRead, BufReader};
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_touchwalker-server"))
+        .args(["serve", "--listen", "127.0.0.1:0", "--threads", "1"])
+        .current_dir(repo())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let address: SocketAddr = loop {
+        let line = lines.next().expect("the server logs its address").unwrap();
+        if let Some(rest) = line.split("address=").nth(1) {
+            break rest.split_whitespace().next().unwrap().parse().unwrap();
+        }
+    };
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    runtime.block_on(async {
+        let mut client = Client::connect(address, Some(Encoding::Json), None)
+            .await
+            .unwrap();
+        let hello = client.hello(Mode::Lockstep).await;
+        assert_eq!(hello.model.name, "motionnet.onnx");
+        let status = std::process::Command::new("kill")
+            .args(["-TERM", &child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let closed = client.until_close().await;
+        assert_eq!(closed.code, Some(close::GOING_AWAY));
+        assert!(matches!(
+            closed.messages.last(),
+            Some(ServerMessage::Bye(_))
+        ));
+    });
+    let rest: Vec<String> = lines.map_while(Result::ok).collect();
+    assert!(child.wait().unwrap().success(), "{rest:?}");
+    assert!(rest.iter().any(|l| l.contains("stopped")), "{rest:?}");
+}
+
+#[test]
+fn the_serve_command_refuses_bad_settings_naming_them() {
+    let run = |args: &[&str], env: &[(&str, &str)]| {
+        let output = std::process::Command::new(env!("CARGO_BIN_EXE_touchwalker-server"))
+            .arg("serve")
+            .args(args)
+            .envs(env.iter().copied())
+            .current_dir(repo())
+            .output()
+            .unwrap();
+        assert_eq!(output.status.code(), Some(1));
+        String::from_utf8_lossy(&output.stderr).into_owned()
+    };
+    let stderr = run(
+        &["--model", "/nonexistent/x.onnx", "--listen", "127.0.0.1:0"],
+        &[],
+    );
+    assert!(stderr.contains("/nonexistent/x.onnx"), "{stderr}");
+    let stderr = run(
+        &["--listen", "127.0.0.1:0"],
+        &[("TOUCHWALKER_MAX_SESSIONS", "lots")],
+    );
+    assert!(
+        stderr.contains("TOUCHWALKER_MAX_SESSIONS") && stderr.contains("lots"),
+        "{stderr}"
+    );
+    let stderr = run(&["--listen", "0.0.0.0:0"], &[]);
+    assert!(stderr.contains("without a study token"), "{stderr}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dropped_session_ends_when_its_resume_grace_expires() {
+    let (tap, events) = Tap::channel(1024);
+    let config = Config {
+        resume_grace_secs: 0.3,
+        ..config()
+    };
+    let server = TestServer::start(config, Hooks { tap: Some(tap) }).await;
+    let mut client = server.connect(Encoding::Json).await;
+    let hello = client.hello(Mode::Lockstep).await;
+    walk_session(&mut client, Mode::Lockstep, &hello.pose, 2, 0).await;
+    drop(client);
+    // Longer than the grace period, then the token is worthless and the state is gone.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let mut late = server.connect(Encoding::Json).await;
+    let refused = late
+        .hello_with(ClientHello {
+            resume_token: Some(hello.resume_token),
+            ..hello_msg()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code, Some(close::UNKNOWN_RESUME_TOKEN));
+    let (_, metrics) = server.get("/metrics").await;
+    assert!(
+        metrics.contains("touchwalker_sessions{state=\"detached\"} 0\n"),
+        "{metrics}"
+    );
+    server.shutdown().await.unwrap();
+    let ended: Vec<TapEvent> = events
+        .try_iter()
+        .filter(|e| matches!(e, TapEvent::SessionEnded { .. }))
+        .collect();
+    assert!(
+        matches!(&ended[..], [TapEvent::SessionEnded { reason, .. }] if reason == "resume grace expired"),
+        "{ended:?}"
+    );
+}

@@ -128,7 +128,6 @@ pub(crate) async fn run(connection: Connection, app: Arc<App>) {
         let Some(claimed) = admit(&app, &mut reader, &mut writer).await else {
             return;
         };
-        tracing::Span::current().record("id", claimed.id.as_str());
         serve_session(&app, claimed, reader, writer).await;
     }
     .instrument(span)
@@ -151,8 +150,21 @@ async fn refuse(app: &App, reader: &mut Reader, writer: &mut Writer, refusal: Ev
 /// The hello: checks it and claims a new or resumed session; `None` when refused.
 async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer) -> Option<Claimed> {
     let hello_timeout = Config::secs(app.config.hello_timeout_secs);
+    let deadline = Instant::now() + hello_timeout;
+    let mut shutdown = app.shutdown.clone();
     let first = loop {
-        match timeout(hello_timeout, reader.next()).await {
+        let received = tokio::select! {
+            received = tokio::time::timeout_at(deadline, reader.next()) => received,
+            () = stopping(&mut shutdown) => {
+                let reason = "the server is shutting down";
+                let bye = ServerMessage::Bye(Bye { reason: reason.into() });
+                if writer.send(&bye).await.is_ok() && writer.close(close::GOING_AWAY, reason).await.is_ok() {
+                    reader.finish(FLUSH_TIMEOUT).await;
+                }
+                return None;
+            }
+        };
+        match received {
             Err(_) => {
                 let message = format!("no hello within {} s", app.config.hello_timeout_secs);
                 refuse(
@@ -239,6 +251,7 @@ async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer) -> Opti
             return None;
         }
     };
+    tracing::Span::current().record("id", claimed.id.as_str());
     let pose = if claimed.resumed {
         let id = claimed.id.clone();
         app.stepper
@@ -294,7 +307,6 @@ async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer) -> Opti
         return None;
     }
     info!(
-        session_id = claimed.id.as_str(),
         mode = ?claimed.mode,
         client = hello.client.as_str(),
         participant = hello.participant.as_deref().unwrap_or("-"),

@@ -481,3 +481,46 @@ impl<S: MotionSource> Stepper<S> {
             .observe_duration(started.elapsed());
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pose(tick: u64) -> Pose {
+        Pose {
+            tick,
+            input_seq: None,
+            client_time_ms: None,
+            server_time_ms: 0,
+            root_position_m: [0.0; 3],
+            root_rotation: [0.0, 0.0, 0.0, 1.0],
+            local_rotations: Vec::new(),
+            avatar: AvatarInfo {
+                origin_m: [0.0; 2],
+                heading_rad: 0.0,
+            },
+            contacts: [false; 2],
+            foot_heights_m: [0.0; 2],
+            dropped_poses: 0,
+        }
+    }
+
+    #[test]
+    fn a_slow_reader_gets_only_the_newest_pose_and_replacements_are_reported() {
+        let link = SessionLink::new();
+        assert!(!link.put_pose(pose(1)));
+        assert!(link.put_pose(pose(2)), "pose 1 was never sent: replaced");
+        for i in 0..20 {
+            link.put_event(step_error_event(&StepError::BadOutput("x".into()), Some(i)));
+        }
+        let outbox = link.take_outbox();
+        assert_eq!(outbox.pose.map(|p| p.tick), Some(2));
+        assert_eq!(outbox.events.len(), OUTBOX_EVENTS, "events are bounded");
+        assert_eq!(
+            outbox.events.back().and_then(|e| e.seq),
+            Some(19),
+            "the newest are kept"
+        );
+        assert!(!link.put_pose(pose(3)), "after a send nothing is replaced");
+    }
+}
