@@ -379,6 +379,7 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
     let idle = Config::secs(app.config.idle_timeout_secs);
     let mut deadline = Instant::now() + idle;
     let mut shutdown = app.shutdown.clone();
+    let mut sender_finished = false;
     let end = loop {
         tokio::select! {
             received = reader.next() => {
@@ -417,7 +418,10 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
             _ = sleep_until(deadline) => break End::Idle,
             () = claimed.taken_over.notified() => break End::TakenOver,
             () = stopping(&mut shutdown) => break End::Shutdown,
-            _ = &mut sender => break End::Dropped("send task ended".into()),
+            _ = &mut sender => {
+                sender_finished = true;
+                break End::Dropped("send task ended".into());
+            }
         }
     };
     let closing = match end {
@@ -489,6 +493,9 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
         let _ = out.send(item).await;
     }
     drop(out);
+    if sender_finished {
+        return;
+    }
     if timeout(FLUSH_TIMEOUT, &mut sender).await.is_err() {
         sender.abort();
     } else if handshake {
