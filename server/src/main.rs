@@ -72,7 +72,7 @@ enum Command {
     /// Settings come from defaults, then --config, then TOUCHWALKER_* environment variables
     /// (e.g. TOUCHWALKER_STUDY_TOKEN, TOUCHWALKER_MAX_SESSIONS), then these flags.
     Serve {
-        /// A TOML file of settings (flat keys: listen, model, study_token, max_sessions, ...).
+        /// A TOML file of settings (flat keys; docs/serve.toml lists them all).
         #[arg(long)]
         config: Option<PathBuf>,
         /// Address to listen on [default: 127.0.0.1:8620].

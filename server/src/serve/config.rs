@@ -321,6 +321,17 @@ mod tests {
     }
 
     #[test]
+    fn the_documented_example_file_lists_every_key_at_its_default() {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/serve.toml");
+        let config = Config::load(Some(&file), Vec::new(), Vec::new()).unwrap();
+        assert_eq!(config, Config::default());
+        let text = std::fs::read_to_string(&file).unwrap();
+        for (key, _) in KEYS {
+            assert!(text.contains(&format!("{key} =")), "docs/serve.toml lacks `{key}`");
+        }
+    }
+
+    #[test]
     fn file_then_environment_then_flags() {
         let dir = std::env::temp_dir().join(format!("touchwalker-config-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
