@@ -327,7 +327,10 @@ mod tests {
         assert_eq!(config, Config::default());
         let text = std::fs::read_to_string(&file).unwrap();
         for (key, _) in KEYS {
-            assert!(text.contains(&format!("{key} =")), "docs/serve.toml lacks `{key}`");
+            assert!(
+                text.contains(&format!("{key} =")),
+                "docs/serve.toml lacks `{key}`"
+            );
         }
     }
 
