@@ -69,7 +69,10 @@ impl AvatarFrame {
 
     /// `other` expressed in this frame: its origin as local (x, z) and its heading relative to ours.
     pub fn relative(&self, other: &AvatarFrame) -> (Vec2, f32) {
-        (self.local_from_world_ground(other.origin_m), crate::rotation::wrap_angle(other.heading_rad - self.heading_rad))
+        (
+            self.local_from_world_ground(other.origin_m),
+            crate::rotation::wrap_angle(other.heading_rad - self.heading_rad),
+        )
     }
 
     /// The frame reached by moving to local (x, z) `origin_local_m` and turning by `turn_rad`.

@@ -91,11 +91,7 @@ struct Tokens<'a> {
 
 impl<'a> Tokens<'a> {
     fn error(&self, line: usize, message: impl Into<String>) -> BvhError {
-        BvhError {
-            source_name: self.source_name.to_owned(),
-            line: Some(line),
-            message: message.into(),
-        }
+        BvhError { source_name: self.source_name.to_owned(), line: Some(line), message: message.into() }
     }
 
     fn peek(&self) -> Option<(usize, &'a str)> {
@@ -134,13 +130,16 @@ fn parse_number(token: &str) -> Option<f32> {
 /// Reads a `.bvh` or gzip-compressed `.bvh.gz` file.
 pub fn read_bvh_file(path: &Path) -> Result<Bvh, BvhError> {
     let source_name = path.display().to_string();
-    let io_error = |e: std::io::Error| BvhError { source_name: source_name.clone(), line: None, message: e.to_string() };
+    let io_error =
+        |e: std::io::Error| BvhError { source_name: source_name.clone(), line: None, message: e.to_string() };
     let bytes = std::fs::read(path).map_err(io_error)?;
     let text = if bytes.starts_with(&[0x1f, 0x8b]) {
         let mut text = String::new();
-        flate2::read::GzDecoder::new(bytes.as_slice())
-            .read_to_string(&mut text)
-            .map_err(|e| BvhError { source_name: source_name.clone(), line: None, message: format!("cannot decompress: {e}") })?;
+        flate2::read::GzDecoder::new(bytes.as_slice()).read_to_string(&mut text).map_err(|e| BvhError {
+            source_name: source_name.clone(),
+            line: None,
+            message: format!("cannot decompress: {e}"),
+        })?;
         text
     } else {
         String::from_utf8(bytes).map_err(|_| BvhError {
@@ -185,7 +184,8 @@ pub fn read_bvh_str(text: &str, source_name: &str) -> Result<Bvh, BvhError> {
     let err = |line: usize, message: String| BvhError { source_name: source_name.into(), line: Some(line), message };
 
     let mut rest = lines.iter().enumerate().skip(motion_line + 1).filter(|(_, l)| !l.trim().is_empty());
-    let (frames_line, frames_text) = rest.next().ok_or_else(|| err(motion_line + 1, "missing `Frames:` line".into()))?;
+    let (frames_line, frames_text) =
+        rest.next().ok_or_else(|| err(motion_line + 1, "missing `Frames:` line".into()))?;
     let frame_count = frames_text
         .trim()
         .strip_prefix("Frames:")
@@ -196,7 +196,8 @@ pub fn read_bvh_str(text: &str, source_name: &str) -> Result<Bvh, BvhError> {
     if frame_count == 0 {
         return Err(err(frames_line + 1, "the file has zero frames".into()));
     }
-    let (time_line, time_text) = rest.next().ok_or_else(|| err(frames_line + 1, "missing `Frame Time:` line".into()))?;
+    let (time_line, time_text) =
+        rest.next().ok_or_else(|| err(frames_line + 1, "missing `Frame Time:` line".into()))?;
     let frame_time_secs = time_text
         .trim()
         .strip_prefix("Frame Time:")
@@ -211,8 +212,8 @@ pub fn read_bvh_str(text: &str, source_name: &str) -> Result<Bvh, BvhError> {
         }
         let mut values = Vec::with_capacity(channel_count);
         for token in text.split_whitespace() {
-            let value = parse_number(token)
-                .ok_or_else(|| err(index + 1, format!("expected a number, found `{token}`")))?;
+            let value =
+                parse_number(token).ok_or_else(|| err(index + 1, format!("expected a number, found `{token}`")))?;
             values.push(value);
         }
         if values.len() != channel_count {
@@ -338,7 +339,10 @@ pub fn write_bvh(motion: &Motion, unit_m: f32) -> String {
     let has_position: Vec<bool> = (0..skeleton.len())
         .map(|j| {
             skeleton.parents[j].is_none()
-                || motion.frames.iter().any(|f| (f.translations_m[j] - skeleton.offsets_m[j]).abs().max_element() > 1e-6)
+                || motion
+                    .frames
+                    .iter()
+                    .any(|f| (f.translations_m[j] - skeleton.offsets_m[j]).abs().max_element() > 1e-6)
         })
         .collect();
     let mut out = String::from("HIERARCHY\n");

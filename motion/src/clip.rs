@@ -32,16 +32,11 @@ impl Clip {
         thresholds: ContactThresholds,
     ) -> Self {
         let fps = 1.0 / motion.frame_time_secs;
-        let globals: Vec<_> = motion
-            .frames
-            .iter()
-            .map(|f| fk_rigid(skeleton, f.translations_m[roles.pelvis], &f.rotations))
-            .collect();
+        let globals: Vec<_> =
+            motion.frames.iter().map(|f| fk_rigid(skeleton, f.translations_m[roles.pelvis], &f.rotations)).collect();
         let foot_points_m: Vec<[Vec3; 2]> = globals
             .iter()
-            .map(|g| {
-                [0, 1].map(|side| foot_point(g.positions_m[roles.feet[side]], g.positions_m[roles.toes[side]]))
-            })
+            .map(|g| [0, 1].map(|side| foot_point(g.positions_m[roles.feet[side]], g.positions_m[roles.toes[side]])))
             .collect();
         let labels = [0, 1].map(|side| {
             let points: Vec<Vec3> = foot_points_m.iter().map(|p| p[side]).collect();

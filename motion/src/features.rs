@@ -66,7 +66,8 @@ impl FrameState {
 
     /// This frame (given in `frame`'s local space) in world space: the inverse of [`Self::relative_to`].
     pub fn placed_in(&self, frame: &AvatarFrame) -> FrameState {
-        let (origin_m, heading_rad) = (frame.world_from_local_ground(self.avatar.origin_m), frame.heading_rad + self.avatar.heading_rad);
+        let (origin_m, heading_rad) =
+            (frame.world_from_local_ground(self.avatar.origin_m), frame.heading_rad + self.avatar.heading_rad);
         let mut joint_rotations = self.joint_rotations.clone();
         joint_rotations[0] = frame.rotation() * joint_rotations[0];
         FrameState {
@@ -164,7 +165,8 @@ impl FeatureLayout {
         for s in self.input.iter().chain(&self.output) {
             text += &format!("{}@{}+{}:{};", s.name, s.offset, s.size, s.description);
         }
-        text += "avatar: x=right hip->left hip, z=x cross y=facing; 6d=matrix columns 0,1; root rotation relative to {t}";
+        text +=
+            "avatar: x=right hip->left hip, z=x cross y=facing; 6d=matrix columns 0,1; root rotation relative to {t}";
         let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
         for byte in text.bytes() {
             hash ^= u64::from(byte);
@@ -175,8 +177,15 @@ impl FeatureLayout {
 
     /// A human-readable table of the layout.
     pub fn describe(&self) -> String {
-        let mut out = format!("MotionNet feature layout v{} (k = {}, {} joints, hash {})\n", self.version, self.k, self.joint_count(), self.hash());
-        for (title, list, size) in [("x_t", &self.input, self.input_size()), ("y_t", &self.output, self.output_size())] {
+        let mut out = format!(
+            "MotionNet feature layout v{} (k = {}, {} joints, hash {})\n",
+            self.version,
+            self.k,
+            self.joint_count(),
+            self.hash()
+        );
+        for (title, list, size) in [("x_t", &self.input, self.input_size()), ("y_t", &self.output, self.output_size())]
+        {
             out += &format!("{title}: {size} values\n");
             for s in list {
                 out += &format!("  {:<2} offset {:>5} size {:>5}  {}\n", s.name, s.offset, s.size, s.description);
@@ -287,7 +296,10 @@ pub fn decode_output(layout: &FeatureLayout, y: &[f32]) -> Result<Prediction, St
     }
     let o = &y[4..4 + 6 * j];
     let rotations = (0..j)
-        .map(|i| quat_from_6d(&o[6 * i..6 * i + 6]).ok_or_else(|| format!("rotation of joint `{}` is degenerate", layout.joints[i])))
+        .map(|i| {
+            quat_from_6d(&o[6 * i..6 * i + 6])
+                .ok_or_else(|| format!("rotation of joint `{}` is degenerate", layout.joints[i]))
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let root_height_m = y[4 + 6 * j];
     if !(-MAX_ROOT_HEIGHT_M..=MAX_ROOT_HEIGHT_M).contains(&root_height_m) {
@@ -312,7 +324,11 @@ pub fn frame_from_prediction(
 ) -> FrameState {
     let mut rotations = prediction.rotations.clone();
     rotations[0] = current.rotation() * rotations[0];
-    let root = current.world_from_local_point(Vec3::new(prediction.origin_m.x, prediction.root_height_m, prediction.origin_m.y));
+    let root = current.world_from_local_point(Vec3::new(
+        prediction.origin_m.x,
+        prediction.root_height_m,
+        prediction.origin_m.y,
+    ));
     let global = fk_rigid(skeleton, root, &rotations);
     let p = &global.positions_m;
     FrameState {

@@ -34,7 +34,8 @@ impl MirrorMap {
         let mut local_signs = vec![[1.0f32; 3]; s.len()];
         for j in 0..s.len() {
             let fits_offsets = |signs: [f32; 3]| {
-                s.children(j).all(|c| (diag(signs) * s.offsets_m[c] - s.offsets_m[partners[c]]).length() < OFFSET_TOLERANCE_M)
+                s.children(j)
+                    .all(|c| (diag(signs) * s.offsets_m[c] - s.offsets_m[partners[c]]).length() < OFFSET_TOLERANCE_M)
             };
             let parent_reflection = s.parents[j].map(|p| diag(local_signs[p])).unwrap_or(diag(WORLD_SIGNS));
             let score = |signs: [f32; 3]| -> f32 {
@@ -52,7 +53,9 @@ impl MirrorMap {
                 .filter(|c| fits_offsets(*c))
                 .map(|c| (c, score(c)))
                 .max_by(|a, b| a.1.total_cmp(&b.1))
-                .ok_or_else(|| format!("joint `{}`: no reflection maps its children onto their mirror joints", s.names[j]))?;
+                .ok_or_else(|| {
+                    format!("joint `{}`: no reflection maps its children onto their mirror joints", s.names[j])
+                })?;
             local_signs[j] = best.0;
         }
         Ok(Self { partners, local_signs })
@@ -116,11 +119,18 @@ mod tests {
         }
         assert!(left_contacts > 10);
         // A left turn becomes a right turn.
-        let turn = |c: &Clip| crate::rotation::wrap_angle(c.frames.last().unwrap().avatar.heading_rad - c.frames[0].avatar.heading_rad);
+        let turn = |c: &Clip| {
+            crate::rotation::wrap_angle(c.frames.last().unwrap().avatar.heading_rad - c.frames[0].avatar.heading_rad)
+        };
         assert!(turn(&clip) * turn(&mirror) < 0.0, "{} vs {}", turn(&clip), turn(&mirror));
         // Mirrored local rotations stay close to the partner's own (no flipped twists).
         let head = motion.skeleton.index_of("Head").unwrap();
-        let same = clip.frames.iter().zip(&mirror.frames).filter(|(a, b)| a.joint_rotations[head].dot(b.joint_rotations[head]).abs() > 0.8).count();
+        let same = clip
+            .frames
+            .iter()
+            .zip(&mirror.frames)
+            .filter(|(a, b)| a.joint_rotations[head].dot(b.joint_rotations[head]).abs() > 0.8)
+            .count();
         assert!(same * 10 > clip.frames.len() * 9);
     }
 }

@@ -105,7 +105,10 @@ impl SkeletonProfile {
             return Err(ProfileError::Invalid { path: origin.into(), message: "unit_m must be positive".into() });
         }
         if !matches!(profile.up_axis.as_str(), "y" | "z") {
-            return Err(ProfileError::Invalid { path: origin.into(), message: "up_axis must be \"y\" or \"z\"".into() });
+            return Err(ProfileError::Invalid {
+                path: origin.into(),
+                message: "up_axis must be \"y\" or \"z\"".into(),
+            });
         }
         Ok(profile)
     }
@@ -142,12 +145,18 @@ impl SkeletonProfile {
     /// Finds the joints by role in `skeleton`.
     pub fn roles(&self, skeleton: &Skeleton) -> Result<JointRoles, ProfileError> {
         let find = |name: &str| {
-            skeleton
-                .index_of(name)
-                .ok_or_else(|| self.mismatch(format!("no joint named `{name}` (joints: {})", skeleton.names.join(", "))))
+            skeleton.index_of(name).ok_or_else(|| {
+                self.mismatch(format!("no joint named `{name}` (joints: {})", skeleton.names.join(", ")))
+            })
         };
-        let pair = |names: &[String; 2]| -> Result<[usize; 2], ProfileError> { Ok([find(&names[0])?, find(&names[1])?]) };
-        Ok(JointRoles { pelvis: find(&self.pelvis)?, hips: pair(&self.hips)?, feet: pair(&self.feet)?, toes: pair(&self.toes)? })
+        let pair =
+            |names: &[String; 2]| -> Result<[usize; 2], ProfileError> { Ok([find(&names[0])?, find(&names[1])?]) };
+        Ok(JointRoles {
+            pelvis: find(&self.pelvis)?,
+            hips: pair(&self.hips)?,
+            feet: pair(&self.feet)?,
+            toes: pair(&self.toes)?,
+        })
     }
 
     /// For each joint, the index of its mirror partner (itself for centre joints).
@@ -164,7 +173,9 @@ impl SkeletonProfile {
                 } else {
                     name.clone()
                 };
-                skeleton.index_of(&partner).ok_or_else(|| self.mismatch(format!("`{name}` has no mirror joint `{partner}`")))
+                skeleton
+                    .index_of(&partner)
+                    .ok_or_else(|| self.mismatch(format!("`{name}` has no mirror joint `{partner}`")))
             })
             .collect()
     }
@@ -247,10 +258,14 @@ mod tests {
         let arm = |side: &str, x: f32| {
             format!(
                 "        JOINT {side}Shoulder\n        {{\n          OFFSET {x} 10 0\n          CHANNELS 3 Zrotation Yrotation Xrotation\n          JOINT {side}Arm\n          {{\n            OFFSET {} 0 0\n            CHANNELS 3 Zrotation Yrotation Xrotation\n            JOINT {side}ForeArm\n            {{\n              OFFSET {} 0 0\n              CHANNELS 3 Zrotation Yrotation Xrotation\n              JOINT {side}Hand\n              {{\n                OFFSET {} 0 0\n                CHANNELS 3 Zrotation Yrotation Xrotation\n              }}\n            }}\n          }}\n        }}\n",
-                x * 3.0, x * 6.0, x * 5.0
+                x * 3.0,
+                x * 6.0,
+                x * 5.0
             )
         };
-        let mut text = String::from("HIERARCHY\nROOT Hips\n{\n  OFFSET 0 95 0\n  CHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation\n");
+        let mut text = String::from(
+            "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 95 0\n  CHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation\n",
+        );
         text += &legs("Left", 10.0);
         text += &legs("Right", -10.0);
         text += "  JOINT Spine\n  {\n    OFFSET 0 10 0\n    CHANNELS 3 Zrotation Yrotation Xrotation\n    JOINT Spine1\n    {\n      OFFSET 0 12 0\n      CHANNELS 3 Zrotation Yrotation Xrotation\n      JOINT Spine2\n      {\n        OFFSET 0 12 0\n        CHANNELS 3 Zrotation Yrotation Xrotation\n        JOINT Neck\n        {\n          OFFSET 0 15 0\n          CHANNELS 3 Zrotation Yrotation Xrotation\n          JOINT Head\n          {\n            OFFSET 0 10 0\n            CHANNELS 3 Zrotation Yrotation Xrotation\n          }\n        }\n";
@@ -282,7 +297,11 @@ mod tests {
         // Root turned 90 degrees about Z: the left hip (+x offset) ends up above the pelvis.
         let g = fk_rigid(&motion.skeleton, motion.frames[1].translations_m[0], &motion.frames[1].rotations);
         assert!((g.positions_m[0] - Vec3::new(0.03, 0.95, 0.0)).length() < 1e-5);
-        assert!((g.positions_m[roles.hips[0]] - Vec3::new(0.08, 1.05, 0.0)).length() < 1e-5, "{:?}", g.positions_m[roles.hips[0]]);
+        assert!(
+            (g.positions_m[roles.hips[0]] - Vec3::new(0.08, 1.05, 0.0)).length() < 1e-5,
+            "{:?}",
+            g.positions_m[roles.hips[0]]
+        );
     }
 
     #[test]

@@ -118,8 +118,7 @@ mod tests {
     fn fk_on_a_hand_made_chain() {
         let s = chain();
         // Root at (0,1,0) turned 90 degrees about Y; the middle joint bends 90 degrees about Z.
-        let rotations =
-            [Quat::from_rotation_y(FRAC_PI_2), Quat::from_rotation_z(FRAC_PI_2), Quat::IDENTITY];
+        let rotations = [Quat::from_rotation_y(FRAC_PI_2), Quat::from_rotation_z(FRAC_PI_2), Quat::IDENTITY];
         let g = fk_rigid(&s, Vec3::new(0.0, 1.0, 0.0), &rotations);
         // b = root + Ry(90) (1,0,0) = (0,1,-1); c = b + Ry(90) Rz(90) (0,2,0) = b + Ry(90)(-2,0,0) = (0,1,1)
         assert!((g.positions_m[1] - Vec3::new(0.0, 1.0, -1.0)).length() < 1e-6);

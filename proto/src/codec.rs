@@ -29,9 +29,7 @@ impl Encoding {
 
     /// The encoding a subprotocol names, if any.
     pub fn from_subprotocol(name: &str) -> Option<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|e| e.subprotocol() == name.trim())
+        Self::ALL.into_iter().find(|e| e.subprotocol() == name.trim())
     }
 }
 
@@ -96,16 +94,12 @@ pub fn decode<T: DeserializeOwned>(frame: &WireFrame, encoding: Encoding) -> Res
     match (encoding, frame) {
         (Encoding::Json, WireFrame::Text(text)) => Ok(serde_json::from_str(text)?),
         (Encoding::MessagePack, WireFrame::Binary(bytes)) => Ok(rmp_serde::from_slice(bytes)?),
-        (Encoding::Json, WireFrame::Binary(_)) => Err(CodecError::WrongFrameType {
-            encoding: "JSON",
-            expected: "text",
-            got: "binary",
-        }),
-        (Encoding::MessagePack, WireFrame::Text(_)) => Err(CodecError::WrongFrameType {
-            encoding: "MessagePack",
-            expected: "binary",
-            got: "text",
-        }),
+        (Encoding::Json, WireFrame::Binary(_)) => {
+            Err(CodecError::WrongFrameType { encoding: "JSON", expected: "text", got: "binary" })
+        }
+        (Encoding::MessagePack, WireFrame::Text(_)) => {
+            Err(CodecError::WrongFrameType { encoding: "MessagePack", expected: "binary", got: "text" })
+        }
     }
 }
 
@@ -123,10 +117,7 @@ mod tests {
             root_position_m: [0.1, 0.93, 0.25],
             root_rotation: [0.0, 0.0, 0.0, 1.0],
             local_rotations: vec![[0.0, 0.0, 0.0, 1.0], [0.1, -0.2, 0.3, 0.927_361_8]],
-            avatar: AvatarInfo {
-                origin_m: [0.1, 0.25],
-                heading_rad: 0.0,
-            },
+            avatar: AvatarInfo { origin_m: [0.1, 0.25], heading_rad: 0.0 },
             contacts: [true, false],
             foot_heights_m: [0.02, 0.11],
             dropped_poses: 0,
@@ -156,9 +147,7 @@ mod tests {
                 resume_token: None,
             }),
             input(),
-            ClientMessage::Bye(Bye {
-                reason: "done".into(),
-            }),
+            ClientMessage::Bye(Bye { reason: "done".into() }),
         ];
         let server = [
             ServerMessage::Pose(pose()),
@@ -167,9 +156,7 @@ mod tests {
                 message: "input 3 is not after 5".into(),
                 seq: Some(3),
             }),
-            ServerMessage::Bye(Bye {
-                reason: "shutting down".into(),
-            }),
+            ServerMessage::Bye(Bye { reason: "shutting down".into() }),
         ];
         for encoding in Encoding::ALL {
             for m in &client {
@@ -185,9 +172,7 @@ mod tests {
 
     #[test]
     fn json_is_tagged_objects_with_the_documented_field_names() {
-        let WireFrame::Text(text) = encode(&input(), Encoding::Json).unwrap() else {
-            panic!("JSON is text")
-        };
+        let WireFrame::Text(text) = encode(&input(), Encoding::Json).unwrap() else { panic!("JSON is text") };
         assert_eq!(
             text,
             r#"{"type":"input","seq":3,"client_time_ms":16.7,"left":[0.1,0.3],"right":null,"facing_rad":-0.25}"#
@@ -203,22 +188,17 @@ mod tests {
 
     #[test]
     fn wrong_frame_types_and_missing_fields_are_named() {
-        let err =
-            decode::<ClientMessage>(&WireFrame::Binary(vec![1, 2]), Encoding::Json).unwrap_err();
+        let err = decode::<ClientMessage>(&WireFrame::Binary(vec![1, 2]), Encoding::Json).unwrap_err();
         assert!(err.to_string().contains("text frames"), "{err}");
         let err = decode::<ClientMessage>(
             &WireFrame::Text(
-                r#"{"type":"input","client_time_ms":0,"left":null,"right":null,"facing_rad":null}"#
-                    .into(),
+                r#"{"type":"input","client_time_ms":0,"left":null,"right":null,"facing_rad":null}"#.into(),
             ),
             Encoding::Json,
         )
         .unwrap_err();
         assert!(err.to_string().contains("seq"), "{err}");
-        assert_eq!(
-            Encoding::from_subprotocol("touchwalker.msgpack"),
-            Some(Encoding::MessagePack)
-        );
+        assert_eq!(Encoding::from_subprotocol("touchwalker.msgpack"), Some(Encoding::MessagePack));
         assert_eq!(Encoding::from_subprotocol("chat"), None);
     }
 }

@@ -351,10 +351,7 @@ mod tests {
             resume_token: Some(Secret::new("resume-me")),
         };
         let shown = format!("{hello:?}");
-        assert!(
-            !shown.contains("hunter2") && !shown.contains("resume-me"),
-            "{shown}"
-        );
+        assert!(!shown.contains("hunter2") && !shown.contains("resume-me"), "{shown}");
         assert!(Secret::new("abc").matches(&Secret::new("abc")));
         assert!(!Secret::new("abc").matches(&Secret::new("abd")));
         assert!(!Secret::new("abc").matches(&Secret::new("abcd")));
@@ -366,8 +363,7 @@ mod tests {
         assert_eq!(EventCode::BadInput.close_code(), None);
         let json = serde_json::to_string(&EventCode::MessageTooLarge).unwrap_or_default();
         assert_eq!(json, format!("\"{}\"", EventCode::MessageTooLarge.as_str()));
-        let unknown: EventCode =
-            serde_json::from_str("\"a_future_code\"").unwrap_or(EventCode::BadInput);
+        let unknown: EventCode = serde_json::from_str("\"a_future_code\"").unwrap_or(EventCode::BadInput);
         assert_eq!(unknown, EventCode::Unknown);
     }
 }

@@ -65,7 +65,7 @@ pub fn bench(engine: &mut Engine, sessions: usize, frames: usize, batch1: bool) 
         percentile(&mut v, 0.5)
     };
     let batch1_us_median = batch1.then(|| {
-        let ticks = frames.min(20).max(1);
+        let ticks = frames.clamp(1, 20);
         let mut per_tick = Vec::with_capacity(ticks);
         for tick in 0..ticks {
             let started = Instant::now();
@@ -117,7 +117,9 @@ pub fn table(rows: &[BenchRow], machine: &str) -> String {
 pub fn machine_description() -> String {
     let cpu = std::fs::read_to_string("/proc/cpuinfo")
         .ok()
-        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_owned()))
+        .and_then(|t| {
+            t.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_owned())
+        })
         .unwrap_or_else(|| std::env::consts::ARCH.to_owned());
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     format!("{cpu}, {cores} cores")

@@ -4,6 +4,8 @@
 //! Each clip seeds the history with its first k+1 frames; every later frame is generated from the
 //! model's own output, driven only by the clip's stance-foot positions (avatar-local in the clip's
 //! frame {t}, as TouchWalker-UI would send them) and its heading changes.
+//! With `teacher_forced`, every step starts from the clip's own history instead: the one-step
+//! error, which shows how much of the autoregressive error is drift.
 //! - FCPE: cm between a generated foot point and the input stance position, per foot per contact frame.
 //! - FCTE: % of foot-frames whose generated contact state differs from the clip's.
 //! - MPJPE: cm per joint, each pose in its own root (avatar) frame.
@@ -100,6 +102,8 @@ pub struct EvalReport {
     pub model: String,
     /// Smoothing weight used.
     pub smoothing_beta: f32,
+    /// True if every step started from the clip's own history (one-step error, not autoregressive).
+    pub teacher_forced: bool,
     /// Frame-weighted over all clips.
     pub overall: Metrics,
     /// Per content group.
@@ -133,7 +137,14 @@ struct ClipRun {
 }
 
 /// Evaluates `engine` on the BVH files (filtered to `only`, if given).
-pub fn evaluate(engine: &mut Engine, inputs: &[PathBuf], profile: &str, only: Option<&[String]>, plots: Option<&Path>) -> Result<EvalReport> {
+pub fn evaluate(
+    engine: &mut Engine,
+    inputs: &[PathBuf],
+    profile: &str,
+    only: Option<&[String]>,
+    plots: Option<&Path>,
+    teacher_forced: bool,
+) -> Result<EvalReport> {
     let profile = SkeletonProfile::resolve(profile)?;
     let mut files = collect_bvh_files(inputs)?;
     if let Some(only) = only {
@@ -150,13 +161,26 @@ pub fn evaluate(engine: &mut Engine, inputs: &[PathBuf], profile: &str, only: Op
         if motion.skeleton.names != engine.model.skeleton.names {
             bail!("{}: its joints differ from the model's skeleton", path.display());
         }
-        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("clip").trim_end_matches(".gz").trim_end_matches(".bvh").to_owned();
+        let name = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("clip")
+            .trim_end_matches(".gz")
+            .trim_end_matches(".bvh")
+            .to_owned();
         let clip = Clip::from_motion(&name, &motion, &engine.model.skeleton, roles, engine.model.contact);
         if clip.frames.len() < K + 2 {
             continue;
         }
         let state = engine.state_from_history(&clip.frames[..=K]);
-        runs.push(ClipRun { clip, state, sums: Sums::default(), refused: 0, generated: Vec::new(), generated_contacts: Vec::new() });
+        runs.push(ClipRun {
+            clip,
+            state,
+            sums: Sums::default(),
+            refused: 0,
+            generated: Vec::new(),
+            generated_contacts: Vec::new(),
+        });
     }
     let longest = runs.iter().map(|r| r.clip.frames.len()).max().unwrap_or(0);
     let progress = indicatif::ProgressBar::new(longest as u64);
@@ -174,6 +198,11 @@ pub fn evaluate(engine: &mut Engine, inputs: &[PathBuf], profile: &str, only: Op
                 }
             })
             .collect();
+        if teacher_forced {
+            for &i in &active {
+                runs[i].state = engine.state_from_history(&runs[i].clip.frames[t - K..=t]);
+            }
+        }
         let before: Vec<FrameState> = active.iter().map(|&i| runs[i].state.current().clone()).collect();
         let mut states: Vec<&mut MotionState> =
             runs.iter_mut().filter(|r| t + 1 < r.clip.frames.len()).map(|r| &mut r.state).collect();
@@ -191,7 +220,9 @@ pub fn evaluate(engine: &mut Engine, inputs: &[PathBuf], profile: &str, only: Op
             let generated = run.state.current().clone();
             let truth = &run.clip.frames[t + 1];
             let truth_now = &run.clip.frames[t];
-            let points = |f: &FrameState| [0, 1].map(|s| foot_point(f.joint_positions_m[roles.feet[s]], f.joint_positions_m[roles.toes[s]]));
+            let points = |f: &FrameState| {
+                [0, 1].map(|s| foot_point(f.joint_positions_m[roles.feet[s]], f.joint_positions_m[roles.toes[s]]))
+            };
             let (gen_feet, gen_prev_feet) = (points(&generated), points(previous));
             for s in 0..2 {
                 if let Some(target) = input.feet[s] {
@@ -211,7 +242,9 @@ pub fn evaluate(engine: &mut Engine, inputs: &[PathBuf], profile: &str, only: Op
                 .joint_positions_m
                 .iter()
                 .zip(&truth.joint_positions_m)
-                .map(|(g, r)| (generated.avatar.local_from_world_point(*g) - truth.avatar.local_from_world_point(*r)).length())
+                .map(|(g, r)| {
+                    (generated.avatar.local_from_world_point(*g) - truth.avatar.local_from_world_point(*r)).length()
+                })
                 .sum::<f32>()
                 / generated.joint_positions_m.len() as f32;
             run.sums.joint_error_cm += f64::from(error * 100.0);
@@ -243,6 +276,7 @@ pub fn evaluate(engine: &mut Engine, inputs: &[PathBuf], profile: &str, only: Op
     Ok(EvalReport {
         model: engine.model.name.clone(),
         smoothing_beta: engine.options.smoothing_beta,
+        teacher_forced,
         overall: overall.metrics(),
         per_content: per_content_sums.into_iter().map(|(k, v)| (k, v.metrics())).collect(),
         clips,
@@ -280,7 +314,10 @@ fn write_plots(dir: &Path, run: &ClipRun, roles: touchwalker_motion::profile::Jo
         series.push(Series { label: side.1, colour: input_colour, points: asked, dots: true });
     }
     let name = &run.clip.name;
-    std::fs::write(dir.join(format!("{name}.feet.svg")), xy_plot(&format!("{name}: generated feet vs input contacts (top-down)"), "world x (m)", "world z (m)", &series))?;
+    std::fs::write(
+        dir.join(format!("{name}.feet.svg")),
+        xy_plot(&format!("{name}: generated feet vs input contacts (top-down)"), "world x (m)", "world z (m)", &series),
+    )?;
     let truth = |s: usize| frames[K + 1..].iter().map(|f| f.feet[s].is_some()).collect::<Vec<_>>();
     let generated = |s: usize| run.generated_contacts.iter().map(|c| c[s]).collect::<Vec<_>>();
     let rows = [
@@ -296,9 +333,15 @@ fn write_plots(dir: &Path, run: &ClipRun, roles: touchwalker_motion::profile::Jo
 impl EvalReport {
     /// The table people read.
     pub fn table(&self) -> String {
-        let mut out = format!("{:<14} {:>6} {:>7} {:>9} {:>8} {:>9} {:>10}\n", "content", "clips", "frames", "FCPE cm", "FCTE %", "MPJPE cm", "FS cm/fr");
+        let mut out = format!(
+            "{:<14} {:>6} {:>7} {:>9} {:>8} {:>9} {:>10}\n",
+            "content", "clips", "frames", "FCPE cm", "FCTE %", "MPJPE cm", "FS cm/fr"
+        );
         let row = |label: &str, clips: usize, frames: usize, m: &Metrics| {
-            format!("{label:<14} {clips:>6} {frames:>7} {:>9.2} {:>8.2} {:>9.2} {:>10.2}\n", m.fcpe_cm, m.fcte_pct, m.mpjpe_cm, m.fs_cm)
+            format!(
+                "{label:<14} {clips:>6} {frames:>7} {:>9.2} {:>8.2} {:>9.2} {:>10.2}\n",
+                m.fcpe_cm, m.fcte_pct, m.mpjpe_cm, m.fs_cm
+            )
         };
         for (content, m) in &self.per_content {
             let members: Vec<&ClipResult> = self.clips.iter().filter(|c| &c.content == content).collect();

@@ -4,6 +4,7 @@
 //! - [`eval`]: autoregressive evaluation with the paper's metrics, tables, JSON and plots.
 //! - [`bench`]: the step benchmark (µs per session-frame).
 //! - [`plot`]: small SVG plots.
+//! - [`rollout`]: samples from a model's own rollout, for training against drift.
 //! - [`dataset`]: `dataset build` — BVH clips to MotionNet training tensors plus a manifest.
 //! - [`safetensors`]: a minimal writer for the safetensors tensor format.
 //! - [`runtime`]: MotionNet over ort and the batched autoregressive step.
@@ -14,6 +15,7 @@ pub mod bench;
 pub mod dataset;
 pub mod eval;
 pub mod plot;
-pub mod safetensors;
+pub mod rollout;
 pub mod runtime;
+pub mod safetensors;
 pub mod serve;

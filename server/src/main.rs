@@ -42,6 +42,9 @@ enum Command {
         /// Smoothing weight of the new prediction (1 disables smoothing).
         #[arg(long, default_value_t = 0.7)]
         beta: f32,
+        /// Start every step from the clip's own history (one-step error) instead of the model's.
+        #[arg(long)]
+        teacher_forced: bool,
         /// The ONNX Runtime library (default: ORT_DYLIB_PATH, then .ort/lib/).
         #[arg(long)]
         ort_lib: Option<PathBuf>,
@@ -120,6 +123,10 @@ enum DatasetCommand {
         /// Also add a left/right mirrored copy of every clip.
         #[arg(long)]
         mirror: bool,
+        /// Also add samples from this model's autoregressive rollout of every clip (training
+        /// against drift).
+        #[arg(long)]
+        rollout_model: Option<PathBuf>,
     },
     /// Print the feature layout for the skeleton of a BVH file.
     Layout {
@@ -163,14 +170,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             serve(config, flags)?;
         }
-        Command::Dataset { command: DatasetCommand::Build { bvh, profile, out, mirror } } => {
+        Command::Dataset { command: DatasetCommand::Build { bvh, profile, out, mirror, rollout_model } } => {
             let started = std::time::Instant::now();
-            let options = dataset::BuildOptions { inputs: bvh, profile, out_dir: out.clone(), mirror, progress: true };
+            let options = dataset::BuildOptions {
+                inputs: bvh,
+                profile,
+                out_dir: out.clone(),
+                mirror,
+                progress: true,
+                rollout_model,
+            };
             let summary = dataset::build(&options)?;
             print!("{}", summary.describe());
             println!("wrote {} in {:.1} s", out.display(), started.elapsed().as_secs_f32());
         }
-        Command::Eval { model, bvh, profile, split, json, plots, beta, ort_lib } => {
+        Command::Eval { model, bvh, profile, split, json, plots, beta, teacher_forced, ort_lib } => {
             let model = Model::load(&model, ort_lib.as_deref(), 2)?;
             let only = match split.as_str() {
                 "validation" => Some(model.validation_files.clone()),
@@ -178,7 +192,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 other => anyhow::bail!("--split must be `validation` or `all`, not `{other}`"),
             };
             let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta });
-            let report = eval::evaluate(&mut engine, &bvh, &profile, only.as_deref(), plots.as_deref())?;
+            let report =
+                eval::evaluate(&mut engine, &bvh, &profile, only.as_deref(), plots.as_deref(), teacher_forced)?;
             print!("{}", report.table());
             if let Some(path) = json {
                 std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")?;

@@ -16,7 +16,8 @@ pub struct Series<'a> {
 
 /// An x-y plot with equal axis scales (for top-down views), as SVG text.
 pub fn xy_plot(title: &str, x_label: &str, y_label: &str, series: &[Series]) -> String {
-    let all: Vec<(f32, f32)> = series.iter().flat_map(|s| s.points.iter().copied()).filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+    let all: Vec<(f32, f32)> =
+        series.iter().flat_map(|s| s.points.iter().copied()).filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
     let (mut x0, mut x1, mut y0, mut y1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
     for (x, y) in &all {
         x0 = x0.min(*x);
@@ -30,7 +31,9 @@ pub fn xy_plot(title: &str, x_label: &str, y_label: &str, series: &[Series]) -> 
     let span = (x1 - x0).max(y1 - y0).max(0.5) * 1.1;
     let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
     let (size, margin) = (520.0, 50.0);
-    let map = |x: f32, y: f32| (margin + (x - cx + span / 2.0) / span * size, margin + size - (y - cy + span / 2.0) / span * size);
+    let map = |x: f32, y: f32| {
+        (margin + (x - cx + span / 2.0) / span * size, margin + size - (y - cy + span / 2.0) / span * size)
+    };
     let mut svg = format!(
         "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"{margin}\" y=\"20\" font-size=\"14\">{title}</text>\n<rect x=\"{margin}\" y=\"{margin}\" width=\"{size}\" height=\"{size}\" fill=\"none\" stroke=\"#999\"/>\n<text x=\"{xl}\" y=\"{yl}\" text-anchor=\"middle\">{x_label} (span {span:.2} m)</text>\n<text x=\"14\" y=\"{ym}\" transform=\"rotate(-90 14 {ym})\" text-anchor=\"middle\">{y_label}</text>\n",
         w = size + 2.0 * margin + 160.0,
@@ -43,18 +46,39 @@ pub fn xy_plot(title: &str, x_label: &str, y_label: &str, series: &[Series]) -> 
         if s.dots {
             for (x, y) in &s.points {
                 let (px, py) = map(*x, *y);
-                let _ = writeln!(svg, "<circle cx=\"{px:.1}\" cy=\"{py:.1}\" r=\"2.5\" fill=\"{}\" fill-opacity=\"0.6\"/>", s.colour);
+                let _ = writeln!(
+                    svg,
+                    "<circle cx=\"{px:.1}\" cy=\"{py:.1}\" r=\"2.5\" fill=\"{}\" fill-opacity=\"0.6\"/>",
+                    s.colour
+                );
             }
         } else {
-            let path: Vec<String> = s.points.iter().map(|(x, y)| {
-                let (px, py) = map(*x, *y);
-                format!("{px:.1},{py:.1}")
-            }).collect();
-            let _ = writeln!(svg, "<polyline points=\"{}\" fill=\"none\" stroke=\"{}\" stroke-width=\"1.5\"/>", path.join(" "), s.colour);
+            let path: Vec<String> = s
+                .points
+                .iter()
+                .map(|(x, y)| {
+                    let (px, py) = map(*x, *y);
+                    format!("{px:.1},{py:.1}")
+                })
+                .collect();
+            let _ = writeln!(
+                svg,
+                "<polyline points=\"{}\" fill=\"none\" stroke=\"{}\" stroke-width=\"1.5\"/>",
+                path.join(" "),
+                s.colour
+            );
         }
         let ly = margin + 20.0 * i as f32 + 10.0;
         let lx = margin + size + 15.0;
-        let _ = writeln!(svg, "<rect x=\"{lx}\" y=\"{}\" width=\"12\" height=\"12\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{}</text>", ly - 10.0, s.colour, lx + 18.0, ly, s.label);
+        let _ = writeln!(
+            svg,
+            "<rect x=\"{lx}\" y=\"{}\" width=\"12\" height=\"12\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{}</text>",
+            ly - 10.0,
+            s.colour,
+            lx + 18.0,
+            ly,
+            s.label
+        );
     }
     svg.push_str("</svg>\n");
     svg
@@ -78,14 +102,24 @@ pub fn timeline(title: &str, rows: &[(&str, &str, Vec<bool>)]) -> String {
             match (on, start) {
                 (true, None) => start = Some(t),
                 (false, Some(s)) => {
-                    let _ = writeln!(svg, "<rect x=\"{:.1}\" y=\"{y}\" width=\"{:.1}\" height=\"{}\" fill=\"{colour}\"/>", left + s as f32 * scale, (t - s) as f32 * scale, row_h - 6.0);
+                    let _ = writeln!(
+                        svg,
+                        "<rect x=\"{:.1}\" y=\"{y}\" width=\"{:.1}\" height=\"{}\" fill=\"{colour}\"/>",
+                        left + s as f32 * scale,
+                        (t - s) as f32 * scale,
+                        row_h - 6.0
+                    );
                     start = None;
                 }
                 _ => {}
             }
         }
     }
-    let _ = writeln!(svg, "<text x=\"{left}\" y=\"{}\">frame 0 .. {frames} (filled = contact)</text>", 40.0 + row_h * rows.len() as f32 + 10.0);
+    let _ = writeln!(
+        svg,
+        "<text x=\"{left}\" y=\"{}\">frame 0 .. {frames} (filled = contact)</text>",
+        40.0 + row_h * rows.len() as f32 + 10.0
+    );
     svg.push_str("</svg>\n");
     svg
 }

@@ -98,7 +98,10 @@ mod tests {
         let n = u64::from_le_bytes(out[..8].try_into().unwrap()) as usize;
         assert_eq!(n % 8, 0);
         let header = std::str::from_utf8(&out[8..8 + n]).unwrap().trim_end();
-        assert_eq!(header, r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},"b":{"dtype":"I32","shape":[1,1],"data_offsets":[8,12]}}"#);
+        assert_eq!(
+            header,
+            r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},"b":{"dtype":"I32","shape":[1,1],"data_offsets":[8,12]}}"#
+        );
         assert_eq!(&out[8 + n + 8..], &7i32.to_le_bytes());
     }
 }

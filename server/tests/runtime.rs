@@ -66,8 +66,9 @@ fn a_nan_input_never_reaches_the_history() {
 fn one_bad_session_does_not_disturb_the_batch_and_batching_equals_stepping_alone() {
     let mut engine = engine();
     let walk = SyntheticWalk { fps: engine.model.fps, ..SyntheticWalk::default() };
-    let starts: Vec<AvatarFrame> =
-        (0..8).map(|i| AvatarFrame { origin_m: Vec2::new(i as f32, -(i as f32)), heading_rad: 0.4 * i as f32 }).collect();
+    let starts: Vec<AvatarFrame> = (0..8)
+        .map(|i| AvatarFrame { origin_m: Vec2::new(i as f32, -(i as f32)), heading_rad: 0.4 * i as f32 })
+        .collect();
     let mut batched: Vec<MotionState> = starts.iter().map(|s| engine.new_state(*s)).collect();
     let mut alone: Vec<MotionState> = starts.iter().map(|s| engine.new_state(*s)).collect();
     for frame in 0..20u64 {
@@ -94,7 +95,8 @@ fn one_bad_session_does_not_disturb_the_batch_and_batching_equals_stepping_alone
 
 #[test]
 fn a_missing_library_or_model_is_a_clear_error() {
-    let missing = Model::load(&shipped_model(), Some(Path::new("/nonexistent/libonnxruntime.so")), 1).err().expect("refused");
+    let missing =
+        Model::load(&shipped_model(), Some(Path::new("/nonexistent/libonnxruntime.so")), 1).err().expect("refused");
     assert!(matches!(missing, ModelError::LibraryMissing { .. }));
     assert!(missing.to_string().contains("/nonexistent/libonnxruntime.so"), "{missing}");
     let no_model = Model::load(Path::new("/nonexistent/model.onnx"), None, 1).err().expect("refused");
@@ -121,7 +123,7 @@ fn a_broken_library_is_a_clear_error_not_a_panic() {
 
 fn tempdir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("touchwalker-test-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::create_dir_all(&dir).expect("temporary directory");
     dir
 }
 

@@ -20,8 +20,8 @@ use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::{self, Message};
 use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
 use touchwalker_proto::{
-    Bye, ClientHello, ClientMessage, Encoding, Event, EventCode, Input, Mode, PROTOCOL_VERSION,
-    Pose, Secret, ServerHello, ServerMessage, WireFrame, close,
+    Bye, ClientHello, ClientMessage, Encoding, Event, EventCode, Input, Mode, PROTOCOL_VERSION, Pose, Secret,
+    ServerHello, ServerMessage, WireFrame, close,
 };
 use touchwalker_server::runtime::synthetic::SyntheticWalk;
 use touchwalker_server::serve::{self, Config, Hooks, Tap, TapEvent};
@@ -56,11 +56,7 @@ impl TestServer {
         let handle = tokio::spawn(serve::run(listener, config, hooks, async {
             let _ = stopped.await;
         }));
-        Self {
-            address,
-            stop: Some(stop),
-            handle,
-        }
+        Self { address, stop: Some(stop), handle }
     }
 
     /// Triggers shutdown and waits for `run` to return.
@@ -68,36 +64,22 @@ impl TestServer {
         if let Some(stop) = self.stop.take() {
             let _ = stop.send(());
         }
-        tokio::time::timeout(HANG_GUARD, &mut self.handle)
-            .await
-            .expect("the server stops")
-            .unwrap()
+        tokio::time::timeout(HANG_GUARD, &mut self.handle).await.expect("the server stops").unwrap()
     }
 
     async fn connect(&self, encoding: Encoding) -> Client {
-        Client::connect(self.address, Some(encoding), None)
-            .await
-            .expect("connects")
+        Client::connect(self.address, Some(encoding), None).await.expect("connects")
     }
 
     /// A raw HTTP GET: status line and body.
     async fn get(&self, path: &str) -> (String, String) {
         let mut stream = TcpStream::connect(self.address).await.unwrap();
-        let request = format!(
-            "GET {path} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n\r\n",
-            self.address
-        );
+        let request = format!("GET {path} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n\r\n", self.address);
         stream.write_all(request.as_bytes()).await.unwrap();
         let mut response = String::new();
-        tokio::time::timeout(HANG_GUARD, stream.read_to_string(&mut response))
-            .await
-            .unwrap()
-            .unwrap();
+        tokio::time::timeout(HANG_GUARD, stream.read_to_string(&mut response)).await.unwrap().unwrap();
         let (head, body) = response.split_once("\r\n\r\n").unwrap_or((&response, ""));
-        (
-            head.lines().next().unwrap_or_default().to_owned(),
-            body.to_owned(),
-        )
+        (head.lines().next().unwrap_or_default().to_owned(), body.to_owned())
     }
 }
 
@@ -123,21 +105,13 @@ impl Client {
     ) -> Result<Client, tungstenite::Error> {
         let mut request = format!("ws://{address}/ws").into_client_request().unwrap();
         if let Some(e) = encoding {
-            request
-                .headers_mut()
-                .insert("Sec-WebSocket-Protocol", e.subprotocol().parse().unwrap());
+            request.headers_mut().insert("Sec-WebSocket-Protocol", e.subprotocol().parse().unwrap());
         }
         if let Some(origin) = origin {
-            request
-                .headers_mut()
-                .insert("Origin", origin.parse().unwrap());
+            request.headers_mut().insert("Origin", origin.parse().unwrap());
         }
         let (ws, _) = tokio_tungstenite::connect_async(request).await?;
-        Ok(Client {
-            ws,
-            encoding: encoding.unwrap_or(Encoding::Json),
-            pings: 0,
-        })
+        Ok(Client { ws, encoding: encoding.unwrap_or(Encoding::Json), pings: 0 })
     }
 
     async fn send(&mut self, message: &ClientMessage) {
@@ -156,9 +130,7 @@ impl Client {
     /// The next message, or how the connection closed.
     async fn next(&mut self) -> Result<ServerMessage, Closed> {
         loop {
-            let item = tokio::time::timeout(HANG_GUARD, self.ws.next())
-                .await
-                .expect("the server answers");
+            let item = tokio::time::timeout(HANG_GUARD, self.ws.next()).await.expect("the server answers");
             let frame = match item {
                 Some(Ok(Message::Text(t))) => WireFrame::Text(t.as_str().to_owned()),
                 Some(Ok(Message::Binary(b))) => WireFrame::Binary(b.to_vec()),
@@ -171,28 +143,17 @@ impl Client {
                     return Err(Closed {
                         messages: Vec::new(),
                         code: frame.as_ref().map(|f| u16::from(f.code)),
-                        reason: frame
-                            .map(|f| f.reason.as_str().to_owned())
-                            .unwrap_or_default(),
+                        reason: frame.map(|f| f.reason.as_str().to_owned()).unwrap_or_default(),
                     });
                 }
                 Some(Err(e)) => {
-                    return Err(Closed {
-                        messages: Vec::new(),
-                        code: None,
-                        reason: e.to_string(),
-                    });
+                    return Err(Closed { messages: Vec::new(), code: None, reason: e.to_string() });
                 }
                 None => {
-                    return Err(Closed {
-                        messages: Vec::new(),
-                        code: None,
-                        reason: "ended".into(),
-                    });
+                    return Err(Closed { messages: Vec::new(), code: None, reason: "ended".into() });
                 }
             };
-            return Ok(touchwalker_proto::decode(&frame, self.encoding)
-                .expect("the server sends valid messages"));
+            return Ok(touchwalker_proto::decode(&frame, self.encoding).expect("the server sends valid messages"));
         }
     }
 
@@ -249,9 +210,7 @@ impl Client {
     }
 
     async fn hello(&mut self, mode: Mode) -> ServerHello {
-        self.hello_with(hello(mode))
-            .await
-            .expect("the hello is accepted")
+        self.hello_with(hello(mode)).await.expect("the hello is accepted")
     }
 }
 
@@ -285,31 +244,17 @@ fn walk_input(walk: &SyntheticWalk, tick: u64, seq: u64) -> ClientMessage {
 }
 
 fn input(seq: u64, left: Option<[f32; 2]>, right: Option<[f32; 2]>) -> ClientMessage {
-    ClientMessage::Input(Input {
-        seq,
-        client_time_ms: 0.0,
-        left,
-        right,
-        facing_rad: None,
-    })
+    ClientMessage::Input(Input { seq, client_time_ms: 0.0, left, right, facing_rad: None })
 }
 
 /// Walks `ticks` steps from `start`, with sequence numbers from `first_seq`; returns the poses.
-async fn walk_session(
-    client: &mut Client,
-    mode: Mode,
-    start: &Pose,
-    ticks: u64,
-    first_seq: u64,
-) -> Vec<Pose> {
+async fn walk_session(client: &mut Client, mode: Mode, start: &Pose, ticks: u64, first_seq: u64) -> Vec<Pose> {
     let walk = walk();
     let mut poses = Vec::new();
     match mode {
         Mode::Lockstep => {
             for i in 0..ticks {
-                client
-                    .send(&walk_input(&walk, start.tick + i, first_seq + i))
-                    .await;
+                client.send(&walk_input(&walk, start.tick + i, first_seq + i)).await;
                 let pose = client.recv_pose().await;
                 assert_eq!(pose.tick, start.tick + i + 1, "one step per input");
                 assert_eq!(pose.input_seq, Some(first_seq + i));
@@ -345,30 +290,13 @@ fn forward_m(start: &Pose, end: &Pose) -> f32 {
 fn assert_walks(start: &Pose, poses: &[Pose]) {
     let end = poses.last().expect("poses");
     let forward = forward_m(start, end);
-    assert!(
-        forward >= 1.5,
-        "moved {forward:.2} m forward in {} ticks",
-        end.tick - start.tick
-    );
+    assert!(forward >= 1.5, "moved {forward:.2} m forward in {} ticks", end.tick - start.tick);
     for side in 0..2 {
-        let changes = poses
-            .windows(2)
-            .filter(|w| w[0].contacts[side] != w[1].contacts[side])
-            .count();
-        assert!(
-            changes >= 10,
-            "foot {side} changed contact state only {changes} times"
-        );
+        let changes = poses.windows(2).filter(|w| w[0].contacts[side] != w[1].contacts[side]).count();
+        assert!(changes >= 10, "foot {side} changed contact state only {changes} times");
     }
-    let one_foot = poses
-        .iter()
-        .filter(|p| p.contacts[0] != p.contacts[1])
-        .count();
-    assert!(
-        one_foot > 60,
-        "single-foot support in only {one_foot} of {} poses",
-        poses.len()
-    );
+    let one_foot = poses.iter().filter(|p| p.contacts[0] != p.contacts[1]).count();
+    assert!(one_foot > 60, "single-foot support in only {one_foot} of {} poses", poses.len());
 }
 
 async fn walk_300(encoding: Encoding, mode: Mode) {
@@ -379,21 +307,10 @@ async fn walk_300(encoding: Encoding, mode: Mode) {
     assert_eq!(hello.pose.tick, 0);
     assert_eq!(hello.skeleton.names.len(), hello.pose.local_rotations.len());
     let poses = walk_session(&mut client, mode, &hello.pose, 300, 0).await;
-    assert!(
-        poses.windows(2).all(|w| w[1].tick > w[0].tick),
-        "ticks increase"
-    );
-    assert!(
-        poses
-            .iter()
-            .all(|p| p.root_position_m.iter().all(|v| v.is_finite()))
-    );
+    assert!(poses.windows(2).all(|w| w[1].tick > w[0].tick), "ticks increase");
+    assert!(poses.iter().all(|p| p.root_position_m.iter().all(|v| v.is_finite())));
     assert_walks(&hello.pose, &poses);
-    client
-        .send(&ClientMessage::Bye(Bye {
-            reason: "done".into(),
-        }))
-        .await;
+    client.send(&ClientMessage::Bye(Bye { reason: "done".into() })).await;
     assert_eq!(client.until_close().await.code, Some(close::NORMAL));
     server.shutdown().await.unwrap();
 }
@@ -420,14 +337,7 @@ async fn a_lockstep_msgpack_walk_moves_the_avatar_forward_with_alternating_conta
 
 /// Poses without the server's clock, for comparing runs.
 fn timeless(poses: &[Pose]) -> Vec<Pose> {
-    poses
-        .iter()
-        .cloned()
-        .map(|p| Pose {
-            server_time_ms: 0,
-            ..p
-        })
-        .collect()
+    poses.iter().cloned().map(|p| Pose { server_time_ms: 0, ..p }).collect()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -438,30 +348,18 @@ async fn lockstep_gives_the_same_poses_bit_for_bit_for_the_same_inputs() {
         for _ in 0..2 {
             let mut client = server.connect(encoding).await;
             let hello = client.hello(Mode::Lockstep).await;
-            runs.push(timeless(
-                &walk_session(&mut client, Mode::Lockstep, &hello.pose, 90, 0).await,
-            ));
+            runs.push(timeless(&walk_session(&mut client, Mode::Lockstep, &hello.pose, 90, 0).await));
         }
         assert_eq!(runs[0], runs[1], "{encoding:?}: two lockstep runs differ");
         let moved = forward_m(&runs[0][0], &runs[0][89]);
-        assert!(
-            moved.abs() > 1e-4,
-            "the avatar moved ({moved} m), so equality is not trivial"
-        );
+        assert!(moved.abs() > 1e-4, "the avatar moved ({moved} m), so equality is not trivial");
     }
     server.shutdown().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn each_bad_input_gets_its_error_and_the_session_keeps_working() {
-    let server = TestServer::start(
-        Config {
-            max_message_bytes: 1024,
-            ..config()
-        },
-        Hooks::default(),
-    )
-    .await;
+    let server = TestServer::start(Config { max_message_bytes: 1024, ..config() }, Hooks::default()).await;
     for encoding in Encoding::ALL {
         let mut client = server.connect(encoding).await;
         let hello = client.hello(Mode::Lockstep).await;
@@ -469,16 +367,10 @@ async fn each_bad_input_gets_its_error_and_the_session_keeps_working() {
         let mut seq = 10;
         let mut tick = 0;
         let step_ok = async |client: &mut Client, seq: u64, tick: &mut u64| {
-            client
-                .send(&input(seq, Some([0.1, 0.2]), Some([-0.1, -0.1])))
-                .await;
+            client.send(&input(seq, Some([0.1, 0.2]), Some([-0.1, -0.1]))).await;
             let pose = client.recv_pose().await;
             *tick += 1;
-            assert_eq!(
-                (pose.tick, pose.input_seq),
-                (*tick, Some(seq)),
-                "the session keeps stepping"
-            );
+            assert_eq!((pose.tick, pose.input_seq), (*tick, Some(seq)), "the session keeps stepping");
         };
         step_ok(&mut client, seq, &mut tick).await;
 
@@ -490,54 +382,26 @@ async fn each_bad_input_gets_its_error_and_the_session_keeps_working() {
                 EventCode::BadInput,
                 "left foot is 2.50 m from the avatar, the limit is 1.5 m",
             ),
-            (
-                |s, e| frame(&input(s, None, Some([0.3, -1.9])), e),
-                EventCode::BadInput,
-                "right foot",
-            ),
-            (
-                |s, e| frame(&input(s - 1, None, None), e),
-                EventCode::OutOfOrder,
-                "is not after the last accepted seq",
-            ),
-            (
-                |_, e| frame(&input(3, None, None), e),
-                EventCode::OutOfOrder,
-                "input seq 3 is not after",
-            ),
-            (
-                |_, e| frame(&ClientMessage::Hello(hello_msg()), e),
-                EventCode::UnexpectedMessage,
-                "already started",
-            ),
-            (
-                |_, e| oversized(e),
-                EventCode::MessageTooLarge,
-                "exceeds the limit of 1024 bytes",
-            ),
+            (|s, e| frame(&input(s, None, Some([0.3, -1.9])), e), EventCode::BadInput, "right foot"),
+            (|s, e| frame(&input(s - 1, None, None), e), EventCode::OutOfOrder, "is not after the last accepted seq"),
+            (|_, e| frame(&input(3, None, None), e), EventCode::OutOfOrder, "input seq 3 is not after"),
+            (|_, e| frame(&ClientMessage::Hello(hello_msg()), e), EventCode::UnexpectedMessage, "already started"),
+            (|_, e| oversized(e), EventCode::MessageTooLarge, "exceeds the limit of 1024 bytes"),
         ];
         match encoding {
             Encoding::Json => {
+                cases.push((|_, _| WireFrame::Text("{\"type\":\"input\",".into()), EventCode::BadMessage, "JSON"));
                 cases.push((
-                    |_, _| WireFrame::Text("{\"type\":\"input\",".into()),
-                    EventCode::BadMessage,
-                    "JSON",
-                ));
-                cases.push((
-                    |_, _| WireFrame::Text(r#"{"type":"input","client_time_ms":0,"left":null,"right":null,"facing_rad":null}"#.into()),
+                    |_, _| {
+                        WireFrame::Text(
+                            r#"{"type":"input","client_time_ms":0,"left":null,"right":null,"facing_rad":null}"#.into(),
+                        )
+                    },
                     EventCode::BadMessage,
                     "missing field `seq`",
                 ));
-                cases.push((
-                    |_, _| WireFrame::Text(r#"{"type":"dance"}"#.into()),
-                    EventCode::BadMessage,
-                    "dance",
-                ));
-                cases.push((
-                    |_, _| WireFrame::Binary(vec![0x80]),
-                    EventCode::BadMessage,
-                    "text frames",
-                ));
+                cases.push((|_, _| WireFrame::Text(r#"{"type":"dance"}"#.into()), EventCode::BadMessage, "dance"));
+                cases.push((|_, _| WireFrame::Binary(vec![0x80]), EventCode::BadMessage, "text frames"));
             }
             Encoding::MessagePack => {
                 // Non-finite values only MessagePack can carry.
@@ -578,40 +442,22 @@ async fn each_bad_input_gets_its_error_and_the_session_keeps_working() {
                     EventCode::BadInput,
                     "client_time_ms",
                 ));
-                cases.push((
-                    |_, _| WireFrame::Binary(vec![0xc1, 0x00, 0xff]),
-                    EventCode::BadMessage,
-                    "MessagePack",
-                ));
-                cases.push((
-                    |_, _| WireFrame::Text("{}".into()),
-                    EventCode::BadMessage,
-                    "binary frames",
-                ));
+                cases.push((|_, _| WireFrame::Binary(vec![0xc1, 0x00, 0xff]), EventCode::BadMessage, "MessagePack"));
+                cases.push((|_, _| WireFrame::Text("{}".into()), EventCode::BadMessage, "binary frames"));
             }
         }
         for (bad, code, needle) in cases {
             client.send_frame(bad(seq + 1, encoding)).await;
             let event = client.recv_event().await;
             assert_eq!(event.code, code, "{event:?}");
-            assert!(
-                event.message.contains(needle),
-                "{code:?}: `{}` lacks `{needle}`",
-                event.message
-            );
+            assert!(event.message.contains(needle), "{code:?}: `{}` lacks `{needle}`", event.message);
             seq += 2;
             step_ok(&mut client, seq, &mut tick).await;
         }
     }
     let (_, metrics) = server.get("/metrics").await;
-    assert!(
-        metrics.contains("touchwalker_errors_total{code=\"bad_input\"} 7\n"),
-        "{metrics}"
-    );
-    assert!(
-        metrics.contains("touchwalker_errors_total{code=\"message_too_large\"} 2\n"),
-        "{metrics}"
-    );
+    assert!(metrics.contains("touchwalker_errors_total{code=\"bad_input\"} 7\n"), "{metrics}");
+    assert!(metrics.contains("touchwalker_errors_total{code=\"message_too_large\"} 2\n"), "{metrics}");
     server.shutdown().await.unwrap();
 }
 
@@ -625,13 +471,7 @@ fn frame(message: &ClientMessage, encoding: Encoding) -> WireFrame {
 
 /// A hello whose client name makes it larger than 1024 bytes.
 fn oversized(encoding: Encoding) -> WireFrame {
-    frame(
-        &ClientMessage::Hello(ClientHello {
-            client: "x".repeat(2000),
-            ..hello_msg()
-        }),
-        encoding,
-    )
+    frame(&ClientMessage::Hello(ClientHello { client: "x".repeat(2000), ..hello_msg() }), encoding)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -656,20 +496,9 @@ async fn one_sessions_bad_input_does_not_disturb_another() {
         good_poses.push(good.recv_pose().await);
         noisy_poses.push(noisy.recv_pose().await);
     }
-    assert_eq!(
-        timeless(&good_poses),
-        alone,
-        "the good session is undisturbed"
-    );
+    assert_eq!(timeless(&good_poses), alone, "the good session is undisturbed");
     let unlabelled = |poses: &[Pose]| -> Vec<Pose> {
-        timeless(poses)
-            .into_iter()
-            .map(|p| Pose {
-                input_seq: None,
-                client_time_ms: None,
-                ..p
-            })
-            .collect()
+        timeless(poses).into_iter().map(|p| Pose { input_seq: None, client_time_ms: None, ..p }).collect()
     };
     assert_eq!(
         unlabelled(&noisy_poses),
@@ -710,53 +539,30 @@ async fn a_resumed_session_continues_from_its_state() {
 
     let mut second = server.connect(Encoding::Json).await;
     let resumed = second
-        .hello_with(ClientHello {
-            resume_token: Some(hello.resume_token.clone()),
-            ..hello_msg()
-        })
+        .hello_with(ClientHello { resume_token: Some(hello.resume_token.clone()), ..hello_msg() })
         .await
         .expect("resumed");
     assert!(resumed.resumed);
     assert_eq!(resumed.session_id, hello.session_id);
     assert_eq!(resumed.last_input_seq, Some(59));
-    assert_ne!(
-        resumed.resume_token, hello.resume_token,
-        "a fresh token each hello"
-    );
+    assert_ne!(resumed.resume_token, hello.resume_token, "a fresh token each hello");
     let last = before.last().unwrap();
-    assert_eq!(
-        timeless(std::slice::from_ref(&resumed.pose)),
-        timeless(std::slice::from_ref(last))
-    );
+    assert_eq!(timeless(std::slice::from_ref(&resumed.pose)), timeless(std::slice::from_ref(last)));
     let after = walk_session(&mut second, Mode::Lockstep, &resumed.pose, 60, 60).await;
-    let interrupted: Vec<Pose> = timeless(&before)
-        .into_iter()
-        .chain(timeless(&after))
-        .collect();
-    assert_eq!(
-        interrupted, straight,
-        "the resumed walk equals the uninterrupted one"
-    );
+    let interrupted: Vec<Pose> = timeless(&before).into_iter().chain(timeless(&after)).collect();
+    assert_eq!(interrupted, straight, "the resumed walk equals the uninterrupted one");
 
     // The old token no longer works; resuming with the new one takes the session over.
     let mut stale = server.connect(Encoding::Json).await;
     let refused = stale
-        .hello_with(ClientHello {
-            resume_token: Some(hello.resume_token.clone()),
-            ..hello_msg()
-        })
+        .hello_with(ClientHello { resume_token: Some(hello.resume_token.clone()), ..hello_msg() })
         .await
         .unwrap_err();
     assert_eq!(refused.code, Some(close::UNKNOWN_RESUME_TOKEN));
-    assert!(
-        matches!(&refused.messages[..], [ServerMessage::Event(e)] if e.code == EventCode::UnknownResumeToken)
-    );
+    assert!(matches!(&refused.messages[..], [ServerMessage::Event(e)] if e.code == EventCode::UnknownResumeToken));
     let mut third = server.connect(Encoding::Json).await;
     let again = third
-        .hello_with(ClientHello {
-            resume_token: Some(resumed.resume_token.clone()),
-            ..hello_msg()
-        })
+        .hello_with(ClientHello { resume_token: Some(resumed.resume_token.clone()), ..hello_msg() })
         .await
         .expect("taken over");
     assert_eq!(again.pose.tick, 120);
@@ -778,27 +584,14 @@ async fn shutdown_sends_bye_to_every_client() {
     for client in [&mut realtime, &mut lockstep] {
         let closed = client.until_close().await;
         assert_eq!(closed.code, Some(close::GOING_AWAY));
-        let byes: Vec<_> = closed
-            .messages
-            .iter()
-            .filter(|m| matches!(m, ServerMessage::Bye(_)))
-            .collect();
+        let byes: Vec<_> = closed.messages.iter().filter(|m| matches!(m, ServerMessage::Bye(_))).collect();
         assert_eq!(byes.len(), 1, "{:?}", closed.messages);
-        assert!(
-            matches!(closed.messages.last(), Some(ServerMessage::Bye(b)) if b.reason.contains("shutting down"))
-        );
+        assert!(matches!(closed.messages.last(), Some(ServerMessage::Bye(b)) if b.reason.contains("shutting down")));
     }
     stop.await.unwrap().expect("run returns cleanly");
-    let ended: Vec<TapEvent> = frames
-        .try_iter()
-        .filter(|e| matches!(e, TapEvent::SessionEnded { .. }))
-        .collect();
+    let ended: Vec<TapEvent> = frames.try_iter().filter(|e| matches!(e, TapEvent::SessionEnded { .. })).collect();
     assert_eq!(ended.len(), 2, "{ended:?}");
-    assert!(
-        ended
-            .iter()
-            .all(|e| matches!(e, TapEvent::SessionEnded { reason, .. } if reason == "shutdown"))
-    );
+    assert!(ended.iter().all(|e| matches!(e, TapEvent::SessionEnded { reason, .. } if reason == "shutdown")));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -808,28 +601,15 @@ async fn the_tap_sees_every_session_start_frame_and_end() {
     let mut client = server.connect(Encoding::MessagePack).await;
     let hello = client.hello(Mode::Lockstep).await;
     let poses = walk_session(&mut client, Mode::Lockstep, &hello.pose, 10, 0).await;
-    client
-        .send(&ClientMessage::Bye(Bye {
-            reason: "done".into(),
-        }))
-        .await;
+    client.send(&ClientMessage::Bye(Bye { reason: "done".into() })).await;
     client.until_close().await;
     server.shutdown().await.unwrap();
     let events: Vec<TapEvent> = events.try_iter().collect();
     assert_eq!(events.len(), 12, "{events:#?}");
-    assert!(
-        matches!(&events[0], TapEvent::SessionStarted { session_id, participant, mode: Mode::Lockstep, .. }
-        if *session_id == hello.session_id && participant.as_deref() == Some("P01"))
-    );
+    assert!(matches!(&events[0], TapEvent::SessionStarted { session_id, participant, mode: Mode::Lockstep, .. }
+        if *session_id == hello.session_id && participant.as_deref() == Some("P01")));
     for (event, pose) in events[1..11].iter().zip(&poses) {
-        let TapEvent::Frame {
-            input: Some(input),
-            pose: tapped,
-            ..
-        } = event
-        else {
-            panic!("{event:?}")
-        };
+        let TapEvent::Frame { input: Some(input), pose: tapped, .. } = event else { panic!("{event:?}") };
         assert_eq!(tapped, pose, "the tap has exactly what the client got");
         assert_eq!(Some(input.seq), pose.input_seq);
     }
@@ -872,10 +652,7 @@ async fn refusals_have_clear_close_reasons_and_tokens_are_never_logged() {
         ..config()
     };
     let server = TestServer::start(config, Hooks::default()).await;
-    let with_token = |t: Option<&str>| ClientHello {
-        token: t.map(Secret::new),
-        ..hello_msg()
-    };
+    let with_token = |t: Option<&str>| ClientHello { token: t.map(Secret::new), ..hello_msg() };
 
     let refusal = async |hello: ClientHello| {
         let mut client = server.connect(Encoding::Json).await;
@@ -883,31 +660,15 @@ async fn refusals_have_clear_close_reasons_and_tokens_are_never_logged() {
     };
     let closed = refusal(with_token(None)).await;
     assert_eq!(closed.code, Some(close::BAD_TOKEN));
-    assert!(
-        closed.reason.contains("requires a study token"),
-        "{closed:?}"
-    );
+    assert!(closed.reason.contains("requires a study token"), "{closed:?}");
     let closed = refusal(with_token(Some("wrong-token-123"))).await;
     assert_eq!(closed.code, Some(close::BAD_TOKEN));
     assert!(closed.reason.contains("wrong"), "{closed:?}");
-    let closed = refusal(ClientHello {
-        protocol: 2,
-        ..with_token(Some(token))
-    })
-    .await;
+    let closed = refusal(ClientHello { protocol: 2, ..with_token(Some(token)) }).await;
     assert_eq!(closed.code, Some(close::UNSUPPORTED_VERSION));
-    assert!(
-        closed.reason.contains("version 1") && closed.reason.contains("asked for 2"),
-        "{closed:?}"
-    );
-    assert!(
-        matches!(&closed.messages[..], [ServerMessage::Event(e)] if e.code == EventCode::UnsupportedVersion)
-    );
-    let closed = refusal(ClientHello {
-        resume_token: Some(Secret::new("nope")),
-        ..with_token(Some(token))
-    })
-    .await;
+    assert!(closed.reason.contains("version 1") && closed.reason.contains("asked for 2"), "{closed:?}");
+    assert!(matches!(&closed.messages[..], [ServerMessage::Event(e)] if e.code == EventCode::UnsupportedVersion));
+    let closed = refusal(ClientHello { resume_token: Some(Secret::new("nope")), ..with_token(Some(token)) }).await;
     assert_eq!(closed.code, Some(close::UNKNOWN_RESUME_TOKEN));
 
     // The first message must be a hello.
@@ -919,59 +680,24 @@ async fn refusals_have_clear_close_reasons_and_tokens_are_never_logged() {
 
     // The right token gets in; a second session is beyond max_sessions = 1.
     let mut admitted = server.connect(Encoding::Json).await;
-    let accepted = admitted
-        .hello_with(with_token(Some(token)))
-        .await
-        .expect("admitted");
+    let accepted = admitted.hello_with(with_token(Some(token))).await.expect("admitted");
     let closed = refusal(with_token(Some(token))).await;
     assert_eq!(closed.code, Some(close::SERVER_FULL));
-    assert!(
-        closed.reason.contains("maximum of 1 sessions"),
-        "{closed:?}"
-    );
+    assert!(closed.reason.contains("maximum of 1 sessions"), "{closed:?}");
 
     // Origin and subprotocol are checked before the upgrade.
-    let err = Client::connect(
-        server.address,
-        Some(Encoding::Json),
-        Some("http://evil.example"),
-    )
-    .await
-    .err()
-    .expect("refused");
-    assert!(
-        matches!(&err, tungstenite::Error::Http(r) if r.status() == 403),
-        "{err}"
-    );
-    assert!(
-        Client::connect(
-            server.address,
-            Some(Encoding::Json),
-            Some("http://tablet.lab:8080")
-        )
+    let err = Client::connect(server.address, Some(Encoding::Json), Some("http://evil.example"))
         .await
-        .is_ok()
-    );
-    let mut request = format!("ws://{}/ws", server.address)
-        .into_client_request()
-        .unwrap();
-    request
-        .headers_mut()
-        .insert("Sec-WebSocket-Protocol", "graphql-ws".parse().unwrap());
-    let err = tokio_tungstenite::connect_async(request)
-        .await
-        .map(|_| ())
-        .expect_err("refused");
-    assert!(
-        matches!(&err, tungstenite::Error::Http(r) if r.status() == 400),
-        "{err}"
-    );
+        .err()
+        .expect("refused");
+    assert!(matches!(&err, tungstenite::Error::Http(r) if r.status() == 403), "{err}");
+    assert!(Client::connect(server.address, Some(Encoding::Json), Some("http://tablet.lab:8080")).await.is_ok());
+    let mut request = format!("ws://{}/ws", server.address).into_client_request().unwrap();
+    request.headers_mut().insert("Sec-WebSocket-Protocol", "graphql-ws".parse().unwrap());
+    let err = tokio_tungstenite::connect_async(request).await.map(|_| ()).expect_err("refused");
+    assert!(matches!(&err, tungstenite::Error::Http(r) if r.status() == 400), "{err}");
 
-    admitted
-        .send(&ClientMessage::Bye(Bye {
-            reason: "done".into(),
-        }))
-        .await;
+    admitted.send(&ClientMessage::Bye(Bye { reason: "done".into() })).await;
     admitted.until_close().await;
     server.shutdown().await.unwrap();
     let text = String::from_utf8_lossy(&logs.lock().unwrap()).into_owned();
@@ -983,11 +709,7 @@ async fn refusals_have_clear_close_reasons_and_tokens_are_never_logged() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_silent_client_gets_pings_then_an_idle_timeout_and_can_resume() {
-    let config = Config {
-        heartbeat_secs: 0.2,
-        idle_timeout_secs: 0.8,
-        ..config()
-    };
+    let config = Config { heartbeat_secs: 0.2, idle_timeout_secs: 0.8, ..config() };
     let server = TestServer::start(config, Hooks::default()).await;
     let mut client = server.connect(Encoding::Json).await;
     let hello = client.hello(Mode::Lockstep).await;
@@ -997,15 +719,10 @@ async fn a_silent_client_gets_pings_then_an_idle_timeout_and_can_resume() {
     let closed = client.until_close().await;
     assert!(client.pings >= 1, "the server sent heartbeat pings");
     assert_eq!(closed.code, Some(close::IDLE_TIMEOUT), "{closed:?}");
-    assert!(
-        matches!(closed.messages.last(), Some(ServerMessage::Event(e)) if e.code == EventCode::IdleTimeout)
-    );
+    assert!(matches!(closed.messages.last(), Some(ServerMessage::Event(e)) if e.code == EventCode::IdleTimeout));
     let mut again = server.connect(Encoding::Json).await;
     let resumed = again
-        .hello_with(ClientHello {
-            resume_token: Some(hello.resume_token),
-            ..hello_msg()
-        })
+        .hello_with(ClientHello { resume_token: Some(hello.resume_token), ..hello_msg() })
         .await
         .expect("resumable after an idle timeout");
     assert_eq!((resumed.pose.tick, resumed.last_input_seq), (3, Some(2)));
@@ -1032,18 +749,9 @@ async fn health_and_metrics_report_sessions_steps_and_batches() {
 
     let (status, text) = server.get("/metrics").await;
     assert!(status.contains("200"), "{status}");
-    assert!(
-        text.contains("touchwalker_sessions{state=\"connected\"} 2\n"),
-        "{text}"
-    );
-    assert!(
-        text.contains("touchwalker_steps_total{mode=\"lockstep\"} 7\n"),
-        "{text}"
-    );
-    assert!(
-        text.contains("touchwalker_errors_total{code=\"bad_input\"} 1\n"),
-        "{text}"
-    );
+    assert!(text.contains("touchwalker_sessions{state=\"connected\"} 2\n"), "{text}");
+    assert!(text.contains("touchwalker_steps_total{mode=\"lockstep\"} 7\n"), "{text}");
+    assert!(text.contains("touchwalker_errors_total{code=\"bad_input\"} 1\n"), "{text}");
     let value = |name: &str| -> f64 {
         text.lines()
             .find_map(|l| l.strip_prefix(name).and_then(|v| v.trim().parse().ok()))
@@ -1067,10 +775,7 @@ async fn the_documented_example_exchange_works_verbatim() {
         .nth(1)
         .and_then(|rest| rest.split("```").next())
         .expect("docs/protocol.md has an ```exchange block");
-    let config = Config {
-        study_token: Some(Secret::new("lab-token-123")),
-        ..config()
-    };
+    let config = Config { study_token: Some(Secret::new("lab-token-123")), ..config() };
     let server = TestServer::start(config, Hooks::default()).await;
     let mut client = server.connect(Encoding::Json).await;
     let mut checked = 0;
@@ -1078,8 +783,7 @@ async fn the_documented_example_exchange_works_verbatim() {
         if let Some(sent) = line.strip_prefix("C: ") {
             client.send_frame(WireFrame::Text(sent.to_owned())).await;
         } else if let Some(expected) = line.strip_prefix("S: ") {
-            let expected: serde_json::Value =
-                serde_json::from_str(expected).expect("the example is JSON");
+            let expected: serde_json::Value = serde_json::from_str(expected).expect("the example is JSON");
             let got = match client.next().await {
                 Ok(m) => serde_json::to_value(&m).unwrap(),
                 Err(closed) => serde_json::json!({ "close": closed.code, "reason": closed.reason }),
@@ -1088,16 +792,10 @@ async fn the_documented_example_exchange_works_verbatim() {
             checked += 1;
         } else if let Some(code) = line.strip_prefix("close: ") {
             let closed = client.until_close().await;
-            assert_eq!(
-                closed.code.map(|c| c.to_string()).as_deref(),
-                Some(code.split_whitespace().next().unwrap())
-            );
+            assert_eq!(closed.code.map(|c| c.to_string()).as_deref(), Some(code.split_whitespace().next().unwrap()));
         }
     }
-    assert!(
-        checked >= 5,
-        "the exchange shows at least five server messages"
-    );
+    assert!(checked >= 5, "the exchange shows at least five server messages");
     server.shutdown().await.unwrap();
 }
 
@@ -1111,17 +809,7 @@ fn assert_same_shape(expected: &serde_json::Value, got: &serde_json::Value, at: 
             assert_eq!(ek, gk, "keys at {at}");
             for (k, v) in e {
                 let path = format!("{at}.{k}");
-                if [
-                    "type",
-                    "code",
-                    "mode",
-                    "resumed",
-                    "protocol",
-                    "tick",
-                    "input_seq",
-                ]
-                .contains(&k.as_str())
-                {
+                if ["type", "code", "mode", "resumed", "protocol", "tick", "input_seq"].contains(&k.as_str()) {
                     assert_eq!(v, &g[k], "{path}");
                 }
                 // The skeleton and rotation lists are abbreviated in the document.
@@ -1136,9 +824,7 @@ fn assert_same_shape(expected: &serde_json::Value, got: &serde_json::Value, at: 
                 assert_same_shape(a, b, &format!("{at}[{i}]"));
             }
         }
-        (Value::Null, Value::Null)
-        | (Value::Bool(_), Value::Bool(_))
-        | (Value::String(_), Value::String(_)) => {}
+        (Value::Null, Value::Null) | (Value::Bool(_), Value::Bool(_)) | (Value::String(_), Value::String(_)) => {}
         (Value::Number(_), Value::Number(_)) => {}
         (e, g) => panic!("at {at}: the document shows {e}, the server sent {g}"),
     }
@@ -1152,50 +838,29 @@ async fn a_client_written_from_the_document_alone_walks() {
     let url = format!("ws://{}/ws", server.address);
     let script = repo().join("docs/examples/walk_client.py");
     let output = tokio::task::spawn_blocking(move || {
-        std::process::Command::new("python3")
-            .arg(&script)
-            .args([url.as_str(), "--steps", "300"])
-            .output()
+        std::process::Command::new("python3").arg(&script).args([url.as_str(), "--steps", "300"]).output()
     })
     .await
     .unwrap()
     .expect("python3 runs (it is a project requirement)");
     let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    let summary: serde_json::Value =
-        serde_json::from_str(stdout.lines().last().unwrap_or_default()).unwrap();
+    assert!(output.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&output.stderr));
+    let summary: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap_or_default()).unwrap();
     assert_eq!(summary["steps"], 300);
     assert_eq!(summary["last_tick"], 300);
     assert_eq!(summary["close"], close::NORMAL);
     let forward = summary["forward_m"].as_f64().unwrap();
-    assert!(
-        forward >= 1.5,
-        "the Python client's avatar moved {forward:.2} m"
-    );
+    assert!(forward >= 1.5, "the Python client's avatar moved {forward:.2} m");
     server.shutdown().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_connection_without_a_hello_is_closed_after_the_hello_timeout() {
-    let server = TestServer::start(
-        Config {
-            hello_timeout_secs: 0.3,
-            ..config()
-        },
-        Hooks::default(),
-    )
-    .await;
+    let server = TestServer::start(Config { hello_timeout_secs: 0.3, ..config() }, Hooks::default()).await;
     let mut client = server.connect(Encoding::MessagePack).await;
     let closed = client.until_close().await;
     assert_eq!(closed.code, Some(close::BAD_HELLO));
-    assert!(
-        closed.reason.contains("no hello within 0.3 s"),
-        "{closed:?}"
-    );
+    assert!(closed.reason.contains("no hello within 0.3 s"), "{closed:?}");
     server.shutdown().await.unwrap();
 }
 
@@ -1219,22 +884,14 @@ fn the_serve_command_uses_the_shipped_model_and_stops_cleanly_on_sigterm() {
     };
     let runtime = tokio::runtime::Runtime::new().unwrap();
     runtime.block_on(async {
-        let mut client = Client::connect(address, Some(Encoding::Json), None)
-            .await
-            .unwrap();
+        let mut client = Client::connect(address, Some(Encoding::Json), None).await.unwrap();
         let hello = client.hello(Mode::Lockstep).await;
         assert_eq!(hello.model.name, "motionnet.onnx");
-        let status = std::process::Command::new("kill")
-            .args(["-TERM", &child.id().to_string()])
-            .status()
-            .unwrap();
+        let status = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
         assert!(status.success());
         let closed = client.until_close().await;
         assert_eq!(closed.code, Some(close::GOING_AWAY));
-        assert!(matches!(
-            closed.messages.last(),
-            Some(ServerMessage::Bye(_))
-        ));
+        assert!(matches!(closed.messages.last(), Some(ServerMessage::Bye(_))));
     });
     let rest: Vec<String> = lines.map_while(Result::ok).collect();
     assert!(child.wait().unwrap().success(), "{rest:?}");
@@ -1254,19 +911,10 @@ fn the_serve_command_refuses_bad_settings_naming_them() {
         assert_eq!(output.status.code(), Some(1));
         String::from_utf8_lossy(&output.stderr).into_owned()
     };
-    let stderr = run(
-        &["--model", "/nonexistent/x.onnx", "--listen", "127.0.0.1:0"],
-        &[],
-    );
+    let stderr = run(&["--model", "/nonexistent/x.onnx", "--listen", "127.0.0.1:0"], &[]);
     assert!(stderr.contains("/nonexistent/x.onnx"), "{stderr}");
-    let stderr = run(
-        &["--listen", "127.0.0.1:0"],
-        &[("TOUCHWALKER_MAX_SESSIONS", "lots")],
-    );
-    assert!(
-        stderr.contains("TOUCHWALKER_MAX_SESSIONS") && stderr.contains("lots"),
-        "{stderr}"
-    );
+    let stderr = run(&["--listen", "127.0.0.1:0"], &[("TOUCHWALKER_MAX_SESSIONS", "lots")]);
+    assert!(stderr.contains("TOUCHWALKER_MAX_SESSIONS") && stderr.contains("lots"), "{stderr}");
     let stderr = run(&["--listen", "0.0.0.0:0"], &[]);
     assert!(stderr.contains("without a study token"), "{stderr}");
 }
@@ -1274,10 +922,7 @@ fn the_serve_command_refuses_bad_settings_naming_them() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_dropped_session_ends_when_its_resume_grace_expires() {
     let (tap, events) = Tap::channel(1024);
-    let config = Config {
-        resume_grace_secs: 0.3,
-        ..config()
-    };
+    let config = Config { resume_grace_secs: 0.3, ..config() };
     let server = TestServer::start(config, Hooks { tap: Some(tap) }).await;
     let mut client = server.connect(Encoding::Json).await;
     let hello = client.hello(Mode::Lockstep).await;
@@ -1286,24 +931,13 @@ async fn a_dropped_session_ends_when_its_resume_grace_expires() {
     // Longer than the grace period, then the token is worthless and the state is gone.
     tokio::time::sleep(Duration::from_millis(1500)).await;
     let mut late = server.connect(Encoding::Json).await;
-    let refused = late
-        .hello_with(ClientHello {
-            resume_token: Some(hello.resume_token),
-            ..hello_msg()
-        })
-        .await
-        .unwrap_err();
+    let refused =
+        late.hello_with(ClientHello { resume_token: Some(hello.resume_token), ..hello_msg() }).await.unwrap_err();
     assert_eq!(refused.code, Some(close::UNKNOWN_RESUME_TOKEN));
     let (_, metrics) = server.get("/metrics").await;
-    assert!(
-        metrics.contains("touchwalker_sessions{state=\"detached\"} 0\n"),
-        "{metrics}"
-    );
+    assert!(metrics.contains("touchwalker_sessions{state=\"detached\"} 0\n"), "{metrics}");
     server.shutdown().await.unwrap();
-    let ended: Vec<TapEvent> = events
-        .try_iter()
-        .filter(|e| matches!(e, TapEvent::SessionEnded { .. }))
-        .collect();
+    let ended: Vec<TapEvent> = events.try_iter().filter(|e| matches!(e, TapEvent::SessionEnded { .. })).collect();
     assert!(
         matches!(&ended[..], [TapEvent::SessionEnded { reason, .. }] if reason == "resume grace expired"),
         "{ended:?}"

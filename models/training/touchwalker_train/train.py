@@ -37,6 +37,7 @@ def parse_args(argv=None):
     p.add_argument("--input-noise", type=float, default=0.05, help="std of Gaussian noise on normalised r and c")
     p.add_argument("--checkpoint-every", type=int, default=2000)
     p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
+    p.add_argument("--init", help="start from this checkpoint's weights and normalisation (fine-tuning; new schedule)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--export", help="write the ONNX model here (and <name>.json beside it)")
     p.add_argument("--no-transnet", action="store_true", help="ablation: PoseNet predicts the root too")
@@ -87,6 +88,9 @@ def main(argv=None) -> None:
     weights = {k: getattr(args, f"w_{k}") for k in DEFAULT_WEIGHTS}
     step, elapsed = 0, 0.0
     checkpoint = run / "checkpoint.pt"
+    if args.init and not (args.resume and checkpoint.exists()):
+        model.load_state_dict(torch.load(args.init, weights_only=False)["model"])
+        print(f"initialised from {args.init}")
     if args.resume and checkpoint.exists():
         state = torch.load(checkpoint, weights_only=False)
         model.load_state_dict(state["model"])
@@ -149,6 +153,8 @@ def main(argv=None) -> None:
             "loss_weights": weights,
             "input_noise": args.input_noise,
             "seed": args.seed,
+            "initialised_from": args.init,
+            "rollout": ds.manifest.get("rollout"),
             "train_samples": int(len(train_rows)),
             "validation_samples": int(len(val_rows)),
             "duration_secs": round(elapsed, 1),

@@ -7,10 +7,10 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use glam::{Quat, Vec2, Vec3};
+use touchwalker_motion::AvatarFrame;
 use touchwalker_motion::contact::foot_point;
 use touchwalker_motion::features::{self, FrameState, HISTORY, K, Prediction};
 use touchwalker_motion::rotation::nlerp;
-use touchwalker_motion::AvatarFrame;
 
 use super::model::{Model, ModelError};
 
@@ -43,10 +43,8 @@ impl StepInput {
                 }
             }
         }
-        if let Some(turn) = self.turn_rad {
-            if !turn.is_finite() {
-                return Err(StepError::BadInput("facing turn is not finite".into()));
-            }
+        if self.turn_rad.is_some_and(|turn| !turn.is_finite()) {
+            return Err(StepError::BadInput("facing turn is not finite".into()));
         }
         Ok(())
     }
@@ -151,6 +149,11 @@ impl Engine {
         Self { model, options, x: Vec::new(), y: Vec::new() }
     }
 
+    /// x_t of the last [`Self::step`], one row per session whose input was accepted, in order.
+    pub fn last_features(&self) -> &[f32] {
+        &self.x
+    }
+
     /// A new session standing at `start` (world origin facing +Z by default).
     pub fn new_state(&self, start: AvatarFrame) -> MotionState {
         let frames: Vec<FrameState> = self.model.seed.iter().map(|f| f.placed_in(&start)).collect();
@@ -161,9 +164,8 @@ impl Engine {
     pub fn state_from_history(&self, frames: &[FrameState]) -> MotionState {
         assert_eq!(frames.len(), HISTORY, "a history holds k + 1 frames");
         let r = self.model.roles;
-        let points = |f: &FrameState| {
-            [0, 1].map(|s| foot_point(f.joint_positions_m[r.feet[s]], f.joint_positions_m[r.toes[s]]))
-        };
+        let points =
+            |f: &FrameState| [0, 1].map(|s| foot_point(f.joint_positions_m[r.feet[s]], f.joint_positions_m[r.toes[s]]));
         let last = &frames[K];
         let foot_points_m = points(last);
         MotionState {
@@ -191,7 +193,11 @@ impl Engine {
     }
 
     /// Steps every state with its input in one inference call. Results are per state, in order.
-    pub fn step(&mut self, states: &mut [&mut MotionState], inputs: &[StepInput]) -> (Vec<Result<PoseFrame, StepError>>, StepTimings) {
+    pub fn step(
+        &mut self,
+        states: &mut [&mut MotionState],
+        inputs: &[StepInput],
+    ) -> (Vec<Result<PoseFrame, StepError>>, StepTimings) {
         assert_eq!(states.len(), inputs.len());
         let mut timings = StepTimings::default();
         let started = Instant::now();
@@ -242,12 +248,19 @@ impl Engine {
             }
             timings.decode = decode_started.elapsed();
         }
-        let results = results.into_iter().map(|r| r.unwrap_or_else(|| Err(StepError::Inference("not stepped".into())))).collect();
+        let results =
+            results.into_iter().map(|r| r.unwrap_or_else(|| Err(StepError::Inference("not stepped".into())))).collect();
         (results, timings)
     }
 
     /// Applies a decoded prediction: smoothing, the new frame, contacts, history.
-    fn advance(&self, state: &mut MotionState, prediction: &Prediction, feet: [Option<Vec2>; 2], input: StepInput) -> PoseFrame {
+    fn advance(
+        &self,
+        state: &mut MotionState,
+        prediction: &Prediction,
+        feet: [Option<Vec2>; 2],
+        input: StepInput,
+    ) -> PoseFrame {
         let m = &self.model;
         let current = state.current();
         let beta = self.options.smoothing_beta;
@@ -257,11 +270,14 @@ impl Engine {
             let before = if j == 0 { previous_root } else { current.joint_rotations[j] };
             *q = nlerp(before, *q, beta);
         }
-        smoothed.root_height_m = current.joint_positions_m[0].y + beta * (prediction.root_height_m - current.joint_positions_m[0].y);
+        smoothed.root_height_m =
+            current.joint_positions_m[0].y + beta * (prediction.root_height_m - current.joint_positions_m[0].y);
         let next = features::frame_from_prediction(&current.avatar, &smoothed, &m.skeleton, m.roles, feet);
-        let points = [0, 1].map(|s| foot_point(next.joint_positions_m[m.roles.feet[s]], next.joint_positions_m[m.roles.toes[s]]));
+        let points = [0, 1]
+            .map(|s| foot_point(next.joint_positions_m[m.roles.feet[s]], next.joint_positions_m[m.roles.toes[s]]));
         let contacts = [0, 1].map(|s| {
-            points[s].y < m.contact.height_m && (points[s] - state.foot_points_m[s]).length() * m.fps < m.contact.speed_m_per_s
+            points[s].y < m.contact.height_m
+                && (points[s] - state.foot_points_m[s]).length() * m.fps < m.contact.speed_m_per_s
         });
         state.history.pop_front();
         state.history.push_back(next);

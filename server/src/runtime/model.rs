@@ -7,10 +7,10 @@ use std::sync::OnceLock;
 use ort::session::Session;
 use ort::value::TensorRef;
 use serde::Deserialize;
+use touchwalker_motion::Skeleton;
 use touchwalker_motion::contact::ContactThresholds;
 use touchwalker_motion::features::{FeatureLayout, FrameState};
 use touchwalker_motion::profile::JointRoles;
-use touchwalker_motion::Skeleton;
 
 /// The ONNX Runtime version the project's set-up extracts (`scripts/setup.sh`).
 pub const ORT_LIBRARY_NAME: &str = "libonnxruntime.so.1.31.1";
@@ -19,7 +19,9 @@ pub const ORT_LIBRARY_NAME: &str = "libonnxruntime.so.1.31.1";
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
     /// No ONNX Runtime library where we looked.
-    #[error("ONNX Runtime library not found (looked in: {looked}); run scripts/setup.sh, or pass --ort-lib or set ORT_DYLIB_PATH")]
+    #[error(
+        "ONNX Runtime library not found (looked in: {looked}); run scripts/setup.sh, or pass --ort-lib or set ORT_DYLIB_PATH"
+    )]
     LibraryMissing {
         /// Paths tried.
         looked: String,
@@ -220,7 +222,11 @@ impl Model {
         };
         let seed = m.seed.map(|s| s.frames).unwrap_or_default();
         if seed.len() != touchwalker_motion::features::HISTORY {
-            return Err(files(format!("sidecar has {} seed frames, {} needed", seed.len(), touchwalker_motion::features::HISTORY)));
+            return Err(files(format!(
+                "sidecar has {} seed frames, {} needed",
+                seed.len(),
+                touchwalker_motion::features::HISTORY
+            )));
         }
         let env = environment(ort_lib)?;
         let session = Session::builder(env)
@@ -248,8 +254,10 @@ impl Model {
     pub fn infer(&mut self, x: &[f32], batch: usize, y: &mut Vec<f32>) -> Result<(), ModelError> {
         let input_size = self.layout.input_size();
         debug_assert_eq!(x.len(), batch * input_size);
-        let tensor = TensorRef::from_array_view(([batch, input_size], x)).map_err(|e| ModelError::Inference(e.to_string()))?;
-        let outputs = self.session.run(ort::inputs!["x" => tensor]).map_err(|e| ModelError::Inference(e.to_string()))?;
+        let tensor =
+            TensorRef::from_array_view(([batch, input_size], x)).map_err(|e| ModelError::Inference(e.to_string()))?;
+        let outputs =
+            self.session.run(ort::inputs!["x" => tensor]).map_err(|e| ModelError::Inference(e.to_string()))?;
         let (_, values) = outputs["y"].try_extract_tensor::<f32>().map_err(|e| ModelError::Inference(e.to_string()))?;
         if values.len() != batch * self.layout.output_size() {
             return Err(ModelError::Inference(format!("model returned {} values for {batch} rows", values.len())));

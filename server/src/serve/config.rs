@@ -138,20 +138,13 @@ pub fn env_name(key: &str) -> String {
 }
 
 fn env_value(name: &str, raw: &str, kind: Kind) -> Result<toml::Value, ConfigError> {
-    let bad = |what: &str| ConfigError::Env {
-        name: name.into(),
-        message: format!("`{raw}` is not {what}"),
-    };
+    let bad = |what: &str| ConfigError::Env { name: name.into(), message: format!("`{raw}` is not {what}") };
     Ok(match kind {
         Kind::Text => toml::Value::String(raw.into()),
         Kind::Integer => toml::Value::Integer(raw.trim().parse().map_err(|_| bad("an integer"))?),
         Kind::Float => toml::Value::Float(raw.trim().parse().map_err(|_| bad("a number"))?),
         Kind::List => toml::Value::Array(
-            raw.split(',')
-                .map(str::trim)
-                .filter(|s| !s.is_empty())
-                .map(|s| toml::Value::String(s.into()))
-                .collect(),
+            raw.split(',').map(str::trim).filter(|s| !s.is_empty()).map(|s| toml::Value::String(s.into())).collect(),
         ),
     })
 }
@@ -167,21 +160,13 @@ impl Config {
         let mut table = toml::Table::new();
         if let Some(path) = file {
             let shown = path.display().to_string();
-            let text = std::fs::read_to_string(path).map_err(|e| ConfigError::File {
-                path: shown.clone(),
-                message: e.to_string(),
-            })?;
-            table = toml::from_str(&text).map_err(|e| ConfigError::File {
-                path: shown.clone(),
-                message: e.to_string(),
-            })?;
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| ConfigError::File { path: shown.clone(), message: e.to_string() })?;
+            table =
+                toml::from_str(&text).map_err(|e| ConfigError::File { path: shown.clone(), message: e.to_string() })?;
             // Check the file on its own so that its mistakes are reported as its own.
-            Self::deserialize(toml::Value::Table(table.clone())).map_err(|e| {
-                ConfigError::File {
-                    path: shown,
-                    message: e.to_string(),
-                }
-            })?;
+            Self::deserialize(toml::Value::Table(table.clone()))
+                .map_err(|e| ConfigError::File { path: shown, message: e.to_string() })?;
         }
         let env: Vec<(String, String)> = env.into_iter().collect();
         for (key, kind) in KEYS {
@@ -190,18 +175,15 @@ impl Config {
                 let value = env_value(&name, raw, *kind)?;
                 let mut one = toml::Table::new();
                 one.insert((*key).into(), value.clone());
-                Self::deserialize(toml::Value::Table(one)).map_err(|e| ConfigError::Env {
-                    name: name.clone(),
-                    message: e.to_string(),
-                })?;
+                Self::deserialize(toml::Value::Table(one))
+                    .map_err(|e| ConfigError::Env { name: name.clone(), message: e.to_string() })?;
                 table.insert((*key).into(), value);
             }
         }
         for (key, value) in flags {
             table.insert(key.into(), value);
         }
-        let config = Self::deserialize(toml::Value::Table(table))
-            .map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        let config = Self::deserialize(toml::Value::Table(table)).map_err(|e| ConfigError::Invalid(e.to_string()))?;
         config.validate()?;
         Ok(config)
     }
@@ -231,10 +213,7 @@ impl Config {
             ));
         }
         if !(self.smoothing_beta > 0.0 && self.smoothing_beta <= 1.0) {
-            return invalid(format!(
-                "smoothing_beta is {}, it must be in (0, 1]",
-                self.smoothing_beta
-            ));
+            return invalid(format!("smoothing_beta is {}, it must be in (0, 1]", self.smoothing_beta));
         }
         for (key, secs) in [
             ("heartbeat_secs", self.heartbeat_secs),
@@ -244,9 +223,7 @@ impl Config {
             ("shutdown_grace_secs", self.shutdown_grace_secs),
         ] {
             if !(secs.is_finite() && secs > 0.0 && secs < 86_400.0) {
-                return invalid(format!(
-                    "{key} is {secs}, it must be a positive number of seconds"
-                ));
+                return invalid(format!("{key} is {secs}, it must be a positive number of seconds"));
             }
         }
         if self.idle_timeout_secs <= self.heartbeat_secs {
@@ -256,10 +233,7 @@ impl Config {
             ));
         }
         if tracing_level(&self.log_level).is_none() {
-            return invalid(format!(
-                "log_level `{}` is not one of error, warn, info, debug, trace",
-                self.log_level
-            ));
+            return invalid(format!("log_level `{}` is not one of error, warn, info, debug, trace", self.log_level));
         }
         if self.study_token.is_none() && !self.listen.ip().is_loopback() {
             return invalid(format!(
@@ -268,11 +242,7 @@ impl Config {
                 env_name("study_token")
             ));
         }
-        if self
-            .study_token
-            .as_ref()
-            .is_some_and(|t| t.expose().is_empty())
-        {
+        if self.study_token.as_ref().is_some_and(|t| t.expose().is_empty()) {
             return invalid("study_token is empty".into());
         }
         Ok(())
@@ -306,10 +276,7 @@ mod tests {
     use super::*;
 
     fn env(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
-        pairs
-            .iter()
-            .map(|(k, v)| ((*k).into(), (*v).into()))
-            .collect()
+        pairs.iter().map(|(k, v)| ((*k).into(), (*v).into())).collect()
     }
 
     #[test]
@@ -327,10 +294,7 @@ mod tests {
         assert_eq!(config, Config::default());
         let text = std::fs::read_to_string(&file).unwrap();
         for (key, _) in KEYS {
-            assert!(
-                text.contains(&format!("{key} =")),
-                "docs/serve.toml lacks `{key}`"
-            );
+            assert!(text.contains(&format!("{key} =")), "docs/serve.toml lacks `{key}`");
         }
     }
 
@@ -357,53 +321,25 @@ mod tests {
         .unwrap();
         assert_eq!(config.max_sessions, 10);
         assert_eq!(config.threads, 1);
-        assert_eq!(
-            config.allowed_origins,
-            vec!["http://b".to_string(), "http://c".to_string()]
-        );
+        assert_eq!(config.allowed_origins, vec!["http://b".to_string(), "http://c".to_string()]);
         assert_eq!(config.study_token, Some(Secret::new("12345")));
-        assert!(
-            !format!("{config:?}").contains("12345"),
-            "the token never shows in Debug"
-        );
+        assert!(!format!("{config:?}").contains("12345"), "the token never shows in Debug");
     }
 
     #[test]
     fn mistakes_name_the_key_and_its_source() {
-        let err = Config::load(
-            None,
-            env(&[("TOUCHWALKER_MAX_SESSIONS", "many")]),
-            Vec::new(),
-        )
-        .unwrap_err();
-        assert!(
-            err.to_string().contains("TOUCHWALKER_MAX_SESSIONS")
-                && err.to_string().contains("many"),
-            "{err}"
-        );
-        let dir =
-            std::env::temp_dir().join(format!("touchwalker-config-bad-{}", std::process::id()));
+        let err = Config::load(None, env(&[("TOUCHWALKER_MAX_SESSIONS", "many")]), Vec::new()).unwrap_err();
+        assert!(err.to_string().contains("TOUCHWALKER_MAX_SESSIONS") && err.to_string().contains("many"), "{err}");
+        let dir = std::env::temp_dir().join(format!("touchwalker-config-bad-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let file = dir.join("serve.toml");
         std::fs::write(&file, "max_sesions = 8\n").unwrap();
         let err = Config::load(Some(&file), Vec::new(), Vec::new()).unwrap_err();
-        assert!(
-            err.to_string().contains("serve.toml") && err.to_string().contains("max_sesions"),
-            "{err}"
-        );
-        let err = Config::load(
-            None,
-            Vec::new(),
-            vec![("listen", toml::Value::String("0.0.0.0:8620".into()))],
-        )
-        .unwrap_err();
+        assert!(err.to_string().contains("serve.toml") && err.to_string().contains("max_sesions"), "{err}");
+        let err =
+            Config::load(None, Vec::new(), vec![("listen", toml::Value::String("0.0.0.0:8620".into()))]).unwrap_err();
         assert!(err.to_string().contains("without a study token"), "{err}");
-        let err = Config::load(
-            None,
-            Vec::new(),
-            vec![("max_foot_distance_m", toml::Value::Float(9.0))],
-        )
-        .unwrap_err();
+        let err = Config::load(None, Vec::new(), vec![("max_foot_distance_m", toml::Value::Float(9.0))]).unwrap_err();
         assert!(err.to_string().contains("max_foot_distance_m"), "{err}");
     }
 }

@@ -31,26 +31,15 @@ pub(crate) struct Connection {
 impl Connection {
     /// Wraps an upgraded socket.
     pub fn new(socket: WebSocket, encoding: Encoding, max_message_bytes: usize) -> Self {
-        Self {
-            socket,
-            encoding,
-            max_message_bytes,
-        }
+        Self { socket, encoding, max_message_bytes }
     }
 
     /// Separate reading and writing halves (for a receive loop and a send task).
     pub fn split(self) -> (Reader, Writer) {
         let (sink, stream) = self.socket.split();
         (
-            Reader {
-                stream,
-                encoding: self.encoding,
-                max_message_bytes: self.max_message_bytes,
-            },
-            Writer {
-                sink,
-                encoding: self.encoding,
-            },
+            Reader { stream, encoding: self.encoding, max_message_bytes: self.max_message_bytes },
+            Writer { sink, encoding: self.encoding },
         )
     }
 }
@@ -91,11 +80,7 @@ impl Reader {
         }
         match touchwalker_proto::decode::<ClientMessage>(&frame, self.encoding) {
             Ok(message) => Received::Message(message),
-            Err(e) => Received::Refused(Event {
-                code: EventCode::BadMessage,
-                message: e.to_string(),
-                seq: None,
-            }),
+            Err(e) => Received::Refused(Event { code: EventCode::BadMessage, message: e.to_string(), seq: None }),
         }
     }
 }
@@ -104,10 +89,7 @@ impl Reader {
     /// After our close frame: reads until the peer's close (the closing handshake) or until
     /// `limit`, so the peer gets to read everything we sent before the socket goes.
     pub async fn finish(&mut self, limit: std::time::Duration) {
-        let _ = tokio::time::timeout(limit, async {
-            while !matches!(self.next().await, Received::Closed(_)) {}
-        })
-        .await;
+        let _ = tokio::time::timeout(limit, async { while !matches!(self.next().await, Received::Closed(_)) {} }).await;
     }
 }
 
@@ -140,30 +122,18 @@ impl Writer {
             WireFrame::Text(text) => Message::Text(text.into()),
             WireFrame::Binary(bytes) => Message::Binary(bytes.into()),
         };
-        self.sink
-            .send(message)
-            .await
-            .map_err(|e| WriteError(e.to_string()))
+        self.sink.send(message).await.map_err(|e| WriteError(e.to_string()))
     }
 
     /// Sends a heartbeat ping.
     pub async fn ping(&mut self) -> Result<(), WriteError> {
-        self.sink
-            .send(Message::Ping(Vec::new().into()))
-            .await
-            .map_err(|e| WriteError(e.to_string()))
+        self.sink.send(Message::Ping(Vec::new().into())).await.map_err(|e| WriteError(e.to_string()))
     }
 
     /// Sends a close frame with `code` and `reason` (cut to fit).
     pub async fn close(&mut self, code: u16, reason: &str) -> Result<(), WriteError> {
-        let frame = CloseFrame {
-            code,
-            reason: close_reason(reason).into(),
-        };
-        self.sink
-            .send(Message::Close(Some(frame)))
-            .await
-            .map_err(|e| WriteError(e.to_string()))
+        let frame = CloseFrame { code, reason: close_reason(reason).into() };
+        self.sink.send(Message::Close(Some(frame))).await.map_err(|e| WriteError(e.to_string()))
     }
 }
 

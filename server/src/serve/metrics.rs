@@ -19,13 +19,10 @@ pub struct Histogram {
 }
 
 /// Buckets for durations (seconds): 50 µs .. 1 s.
-const SECONDS_BUCKETS: &[f64] = &[
-    0.000_05, 0.000_1, 0.000_25, 0.000_5, 0.001, 0.002_5, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0,
-];
+const SECONDS_BUCKETS: &[f64] =
+    &[0.000_05, 0.000_1, 0.000_25, 0.000_5, 0.001, 0.002_5, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0];
 /// Buckets for batch sizes.
-const BATCH_BUCKETS: &[f64] = &[
-    1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0,
-];
+const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0];
 
 impl Histogram {
     fn new(bounds: &'static [f64]) -> Self {
@@ -43,8 +40,7 @@ impl Histogram {
         if let Some(i) = self.bounds.iter().position(|&b| value <= b) {
             self.counts[i].fetch_add(1, Ordering::Relaxed);
         }
-        self.sum_nanos
-            .fetch_add((value * 1e9) as u64, Ordering::Relaxed);
+        self.sum_nanos.fetch_add((value * 1e9) as u64, Ordering::Relaxed);
         self.count.fetch_add(1, Ordering::Relaxed);
     }
 
@@ -140,14 +136,13 @@ impl Metrics {
     /// Prometheus text exposition format (version 0.0.4).
     pub fn render(&self, sessions: SessionCounts) -> String {
         let mut out = String::new();
-        let gauge =
-            |out: &mut String, name: &str, help: &str, kind: &str, rows: &[(String, u64)]| {
-                let _ = writeln!(out, "# HELP {name} {help}");
-                let _ = writeln!(out, "# TYPE {name} {kind}");
-                for (labels, value) in rows {
-                    let _ = writeln!(out, "{name}{labels} {value}");
-                }
-            };
+        let gauge = |out: &mut String, name: &str, help: &str, kind: &str, rows: &[(String, u64)]| {
+            let _ = writeln!(out, "# HELP {name} {help}");
+            let _ = writeln!(out, "# TYPE {name} {kind}");
+            for (labels, value) in rows {
+                let _ = writeln!(out, "{name}{labels} {value}");
+            }
+        };
         let load = |a: &AtomicU64| a.load(Ordering::Relaxed);
         gauge(
             &mut out,
@@ -169,50 +164,24 @@ impl Metrics {
                 ("{mode=\"lockstep\"}".into(), load(&self.lockstep_steps)),
             ],
         );
-        self.tick_seconds.render(
-            &mut out,
-            "touchwalker_tick_duration_seconds",
-            "Duration of a realtime tick.",
-        );
-        self.batch_size.render(
-            &mut out,
-            "touchwalker_batch_size",
-            "Sessions per inference call.",
-        );
+        self.tick_seconds.render(&mut out, "touchwalker_tick_duration_seconds", "Duration of a realtime tick.");
+        self.batch_size.render(&mut out, "touchwalker_batch_size", "Sessions per inference call.");
         self.inference_seconds.render(
             &mut out,
             "touchwalker_inference_duration_seconds",
             "Time in the model per inference call.",
         );
         for (name, help, value) in [
-            (
-                "touchwalker_ticks_skipped_total",
-                "Realtime ticks skipped because a tick ran late.",
-                &self.ticks_skipped,
-            ),
-            (
-                "touchwalker_dropped_poses_total",
-                "Poses replaced before a slow client read them.",
-                &self.dropped_poses,
-            ),
-            (
-                "touchwalker_tap_dropped_total",
-                "Frames the recorder tap could not take.",
-                &self.tap_dropped,
-            ),
+            ("touchwalker_ticks_skipped_total", "Realtime ticks skipped because a tick ran late.", &self.ticks_skipped),
+            ("touchwalker_dropped_poses_total", "Poses replaced before a slow client read them.", &self.dropped_poses),
+            ("touchwalker_tap_dropped_total", "Frames the recorder tap could not take.", &self.tap_dropped),
             (
                 "touchwalker_upgrades_refused_total",
                 "WebSocket upgrades refused (origin, subprotocol, capacity).",
                 &self.upgrades_refused,
             ),
         ] {
-            gauge(
-                &mut out,
-                name,
-                help,
-                "counter",
-                &[(String::new(), load(value))],
-            );
+            gauge(&mut out, name, help, "counter", &[(String::new(), load(value))]);
         }
         let errors: Vec<(String, u64)> = self
             .errors
@@ -243,27 +212,12 @@ mod tests {
         m.tick_seconds.observe_duration(Duration::from_secs(5));
         m.count_event(EventCode::BadInput);
         m.count_event(EventCode::BadInput);
-        let text = m.render(SessionCounts {
-            connected: 2,
-            detached: 1,
-        });
-        assert!(
-            text.contains("touchwalker_tick_duration_seconds_bucket{le=\"0.0005\"} 1\n"),
-            "{text}"
-        );
-        assert!(
-            text.contains("touchwalker_tick_duration_seconds_bucket{le=\"1\"} 1\n"),
-            "{text}"
-        );
-        assert!(
-            text.contains("touchwalker_tick_duration_seconds_bucket{le=\"+Inf\"} 2\n"),
-            "{text}"
-        );
+        let text = m.render(SessionCounts { connected: 2, detached: 1 });
+        assert!(text.contains("touchwalker_tick_duration_seconds_bucket{le=\"0.0005\"} 1\n"), "{text}");
+        assert!(text.contains("touchwalker_tick_duration_seconds_bucket{le=\"1\"} 1\n"), "{text}");
+        assert!(text.contains("touchwalker_tick_duration_seconds_bucket{le=\"+Inf\"} 2\n"), "{text}");
         assert!(text.contains("touchwalker_tick_duration_seconds_count 2\n"));
-        assert!(
-            text.contains("touchwalker_errors_total{code=\"bad_input\"} 2\n"),
-            "{text}"
-        );
+        assert!(text.contains("touchwalker_errors_total{code=\"bad_input\"} 2\n"), "{text}");
         assert!(text.contains("touchwalker_sessions{state=\"detached\"} 1\n"));
     }
 }

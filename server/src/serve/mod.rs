@@ -88,29 +88,13 @@ async fn healthz(State(app): State<Arc<App>>) -> Response {
         "model": app.stepper.info.model.name,
         "sessions": counts.connected + counts.detached,
     });
-    let status = if running {
-        StatusCode::OK
-    } else {
-        StatusCode::SERVICE_UNAVAILABLE
-    };
-    (
-        status,
-        [(header::CONTENT_TYPE, "application/json")],
-        body.to_string() + "\n",
-    )
-        .into_response()
+    let status = if running { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    (status, [(header::CONTENT_TYPE, "application/json")], body.to_string() + "\n").into_response()
 }
 
 async fn metrics_text(State(app): State<Arc<App>>) -> Response {
     let counts = lock(&app.registry).counts();
-    (
-        [(
-            header::CONTENT_TYPE,
-            "text/plain; version=0.0.4; charset=utf-8",
-        )],
-        app.metrics.render(counts),
-    )
-        .into_response()
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], app.metrics.render(counts)).into_response()
 }
 
 /// Whether a browser `Origin` may connect: no header (not a browser), same origin as `Host`,
@@ -128,9 +112,7 @@ fn check_origin(headers: &HeaderMap, allowed: &[String]) -> Result<(), String> {
     if host.is_some() && origin_host == host {
         return Ok(());
     }
-    Err(format!(
-        "origin `{origin}` is not allowed to connect; add it to allowed_origins"
-    ))
+    Err(format!("origin `{origin}` is not allowed to connect; add it to allowed_origins"))
 }
 
 /// The encoding from the offered subprotocols (the client's order); JSON when none is offered.
@@ -146,29 +128,19 @@ fn choose_encoding(headers: &HeaderMap) -> Result<(Encoding, bool), String> {
     if offered.is_empty() {
         return Ok((Encoding::Json, false));
     }
-    offered
-        .iter()
-        .find_map(|p| Encoding::from_subprotocol(p))
-        .map(|e| (e, true))
-        .ok_or_else(|| {
-            format!(
-                "none of the offered subprotocols ({}) is a TouchWalker encoding; offer {} or {}",
-                offered.join(", "),
-                Encoding::Json.subprotocol(),
-                Encoding::MessagePack.subprotocol()
-            )
-        })
+    offered.iter().find_map(|p| Encoding::from_subprotocol(p)).map(|e| (e, true)).ok_or_else(|| {
+        format!(
+            "none of the offered subprotocols ({}) is a TouchWalker encoding; offer {} or {}",
+            offered.join(", "),
+            Encoding::Json.subprotocol(),
+            Encoding::MessagePack.subprotocol()
+        )
+    })
 }
 
-async fn upgrade(
-    State(app): State<Arc<App>>,
-    headers: HeaderMap,
-    ws: WebSocketUpgrade,
-) -> Response {
+async fn upgrade(State(app): State<Arc<App>>, headers: HeaderMap, ws: WebSocketUpgrade) -> Response {
     let refuse = |status: StatusCode, message: String| {
-        app.metrics
-            .upgrades_refused
-            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        app.metrics.upgrades_refused.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         info!("upgrade refused: {message}");
         (status, message + "\n").into_response()
     };
@@ -180,17 +152,12 @@ async fn upgrade(
         Err(message) => return refuse(StatusCode::BAD_REQUEST, message),
     };
     let Ok(permit) = Arc::clone(&app.connections).try_acquire_owned() else {
-        let message = format!(
-            "the server has its maximum of {} connections; try again later",
-            app.config.max_connections()
-        );
+        let message =
+            format!("the server has its maximum of {} connections; try again later", app.config.max_connections());
         return refuse(StatusCode::SERVICE_UNAVAILABLE, message);
     };
     let Some(done) = lock(&app.done).clone() else {
-        return refuse(
-            StatusCode::SERVICE_UNAVAILABLE,
-            "the server is shutting down".into(),
-        );
+        return refuse(StatusCode::SERVICE_UNAVAILABLE, "the server is shutting down".into());
     };
     let limit = app.config.transport_message_limit();
     let mut ws = ws.max_message_size(limit).max_frame_size(limit);
@@ -214,21 +181,11 @@ pub async fn run(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     config.validate()?;
-    let (path, ort_lib, threads, beta) = (
-        config.model.clone(),
-        config.ort_lib.clone(),
-        config.threads,
-        config.smoothing_beta,
-    );
+    let (path, ort_lib, threads, beta) =
+        (config.model.clone(), config.ort_lib.clone(), config.threads, config.smoothing_beta);
     let engine = tokio::task::spawn_blocking(move || {
-        Model::load(&path, ort_lib.as_deref(), threads).map(|model| {
-            Engine::new(
-                model,
-                EngineOptions {
-                    smoothing_beta: beta,
-                },
-            )
-        })
+        Model::load(&path, ort_lib.as_deref(), threads)
+            .map(|model| Engine::new(model, EngineOptions { smoothing_beta: beta }))
     })
     .await??;
     run_with_source(listener, config, engine, hooks, shutdown).await
@@ -282,9 +239,7 @@ pub async fn run_with_source<S: MotionSource>(
         info!("shutting down: saying bye to every client");
         let _ = stopping.send(true);
     };
-    let served = axum::serve(listener, router(Arc::clone(&app)))
-        .with_graceful_shutdown(signal)
-        .await;
+    let served = axum::serve(listener, router(Arc::clone(&app))).with_graceful_shutdown(signal).await;
     // Upgraded connections outlive axum's own tracking: wait for ours to finish their bye.
     lock(&app.done).take();
     let grace = Config::secs(app.config.shutdown_grace_secs);
@@ -343,21 +298,11 @@ mod tests {
     #[test]
     fn origins_are_checked_against_the_allow_list_and_the_host() {
         let allowed = vec!["http://lab:8080".to_string()];
-        assert!(
-            check_origin(&headers(&[]), &allowed).is_ok(),
-            "no Origin: not a browser"
-        );
+        assert!(check_origin(&headers(&[]), &allowed).is_ok(), "no Origin: not a browser");
         assert!(check_origin(&headers(&[(header::ORIGIN, "http://lab:8080")]), &allowed).is_ok());
-        let same = headers(&[
-            (header::ORIGIN, "http://127.0.0.1:8620"),
-            (header::HOST, "127.0.0.1:8620"),
-        ]);
+        let same = headers(&[(header::ORIGIN, "http://127.0.0.1:8620"), (header::HOST, "127.0.0.1:8620")]);
         assert!(check_origin(&same, &allowed).is_ok(), "same origin");
-        let err = check_origin(
-            &headers(&[(header::ORIGIN, "http://evil.example")]),
-            &allowed,
-        )
-        .unwrap_err();
+        let err = check_origin(&headers(&[(header::ORIGIN, "http://evil.example")]), &allowed).unwrap_err();
         assert!(err.contains("http://evil.example"), "{err}");
         assert!(check_origin(&headers(&[(header::ORIGIN, "http://x")]), &["*".into()]).is_ok());
     }
@@ -365,16 +310,9 @@ mod tests {
     #[test]
     fn the_subprotocol_chooses_the_encoding() {
         assert_eq!(choose_encoding(&headers(&[])), Ok((Encoding::Json, false)));
-        let both = headers(&[(
-            header::SEC_WEBSOCKET_PROTOCOL,
-            "chat, touchwalker.msgpack, touchwalker.json",
-        )]);
+        let both = headers(&[(header::SEC_WEBSOCKET_PROTOCOL, "chat, touchwalker.msgpack, touchwalker.json")]);
         assert_eq!(choose_encoding(&both), Ok((Encoding::MessagePack, true)));
-        let err =
-            choose_encoding(&headers(&[(header::SEC_WEBSOCKET_PROTOCOL, "chat")])).unwrap_err();
-        assert!(
-            err.contains("chat") && err.contains("touchwalker.json"),
-            "{err}"
-        );
+        let err = choose_encoding(&headers(&[(header::SEC_WEBSOCKET_PROTOCOL, "chat")])).unwrap_err();
+        assert!(err.contains("chat") && err.contains("touchwalker.json"), "{err}");
     }
 }

@@ -89,15 +89,7 @@ impl Registry {
                 taken_over: Arc::clone(&taken_over),
             },
         );
-        Ok(Claimed {
-            id,
-            resume_token,
-            mode,
-            link,
-            resumed: false,
-            epoch: 0,
-            taken_over,
-        })
+        Ok(Claimed { id, resume_token, mode, link, resumed: false, epoch: 0, taken_over })
     }
 
     /// The session `token` names, attached to a new connection with a fresh token. A session
@@ -147,10 +139,7 @@ impl Registry {
 
     /// Forgets a session if it is still detached since `epoch`; whether it did.
     pub fn expire(&mut self, id: &str, epoch: u64) -> bool {
-        let stale = self
-            .sessions
-            .get(id)
-            .is_some_and(|r| !r.attached && r.epoch == epoch);
+        let stale = self.sessions.get(id).is_some_and(|r| !r.attached && r.epoch == epoch);
         if stale {
             self.sessions.remove(id);
         }
@@ -169,10 +158,7 @@ impl Registry {
     /// Connected and detached sessions.
     pub fn counts(&self) -> SessionCounts {
         let connected = self.sessions.values().filter(|r| r.attached).count();
-        SessionCounts {
-            connected,
-            detached: self.sessions.len() - connected,
-        }
+        SessionCounts { connected, detached: self.sessions.len() - connected }
     }
 }
 
@@ -189,20 +175,14 @@ mod tests {
         let again = registry.resume(&first.resume_token).unwrap();
         assert_eq!(again.id, first.id);
         assert_ne!(again.resume_token, first.resume_token);
-        assert!(
-            !registry.expire(&first.id, first.epoch),
-            "a resumed session is not expired by the old timer"
-        );
+        assert!(!registry.expire(&first.id, first.epoch), "a resumed session is not expired by the old timer");
         // Resuming a session that still looks connected takes it over from the old connection,
         // whose late detach then changes nothing.
         let third = registry.resume(&again.resume_token).unwrap();
         assert!(!registry.detach(&first.id, again.epoch));
         assert_eq!(registry.counts().connected, 1);
         assert!(registry.detach(&first.id, third.epoch));
-        assert_eq!(
-            registry.resume(&first.resume_token).unwrap_err(),
-            ClaimError::UnknownToken
-        );
+        assert_eq!(registry.resume(&first.resume_token).unwrap_err(), ClaimError::UnknownToken);
         assert!(registry.expire(&first.id, third.epoch));
         assert_eq!(registry.counts(), SessionCounts::default());
     }
@@ -212,9 +192,6 @@ mod tests {
         let mut registry = Registry::default();
         let a = registry.open(Mode::Realtime, 1).unwrap();
         registry.detach(&a.id, a.epoch);
-        assert_eq!(
-            registry.open(Mode::Realtime, 1).unwrap_err(),
-            ClaimError::Full(1)
-        );
+        assert_eq!(registry.open(Mode::Realtime, 1).unwrap_err(), ClaimError::Full(1));
     }
 }

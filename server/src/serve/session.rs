@@ -12,8 +12,7 @@ use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio::time::{Instant, sleep_until, timeout};
 use touchwalker_proto::{
-    Bye, ClientHello, ClientMessage, Event, EventCode, Input, Mode, PROTOCOL_VERSION, ServerHello,
-    ServerMessage, close,
+    Bye, ClientHello, ClientMessage, Event, EventCode, Input, Mode, PROTOCOL_VERSION, ServerHello, ServerMessage, close,
 };
 use tracing::{Instrument, debug, info, warn};
 
@@ -50,11 +49,7 @@ enum End {
 
 /// An event for `code` with `message`.
 fn event(code: EventCode, message: impl Into<String>, seq: Option<u64>) -> Event {
-    Event {
-        code,
-        message: message.into(),
-        seq,
-    }
+    Event { code, message: message.into(), seq }
 }
 
 /// Checks an input against the session's last sequence number and the position limit, and turns
@@ -70,31 +65,18 @@ pub(crate) fn validate_input(
     {
         return Err(event(
             EventCode::OutOfOrder,
-            format!(
-                "input seq {} is not after the last accepted seq {last}; it was not applied",
-                input.seq
-            ),
+            format!("input seq {} is not after the last accepted seq {last}; it was not applied", input.seq),
             seq,
         ));
     }
     let bad = |message: String| {
-        Err(event(
-            EventCode::BadInput,
-            format!("input {}: {message}; it was not applied", input.seq),
-            seq,
-        ))
+        Err(event(EventCode::BadInput, format!("input {}: {message}; it was not applied", input.seq), seq))
     };
     if !input.client_time_ms.is_finite() {
-        return bad(format!(
-            "client_time_ms is {}, not a finite number",
-            input.client_time_ms
-        ));
+        return bad(format!("client_time_ms is {}, not a finite number", input.client_time_ms));
     }
     let mut feet = [None; 2];
-    for (i, (side, foot)) in [("left", input.left), ("right", input.right)]
-        .into_iter()
-        .enumerate()
-    {
+    for (i, (side, foot)) in [("left", input.left), ("right", input.right)].into_iter().enumerate() {
         if let Some([x, z]) = foot {
             if !(x.is_finite() && z.is_finite()) {
                 return bad(format!("{side} foot [{x}, {z}] is not finite"));
@@ -114,10 +96,7 @@ pub(crate) fn validate_input(
     {
         return bad(format!("facing_rad is {facing}, not a finite number"));
     }
-    Ok(StepInput {
-        feet,
-        turn_rad: input.facing_rad,
-    })
+    Ok(StepInput { feet, turn_rad: input.facing_rad })
 }
 
 /// Serves one upgraded connection until it ends.
@@ -140,9 +119,7 @@ async fn refuse(app: &App, reader: &mut Reader, writer: &mut Writer, refusal: Ev
     app.metrics.count_event(refusal.code);
     let code = refusal.code.close_code().unwrap_or(close::BAD_HELLO);
     let reason = refusal.message.clone();
-    if writer.send(&ServerMessage::Event(refusal)).await.is_ok()
-        && writer.close(code, &reason).await.is_ok()
-    {
+    if writer.send(&ServerMessage::Event(refusal)).await.is_ok() && writer.close(code, &reason).await.is_ok() {
         reader.finish(FLUSH_TIMEOUT).await;
     }
 }
@@ -167,13 +144,7 @@ async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer) -> Opti
         match received {
             Err(_) => {
                 let message = format!("no hello within {} s", app.config.hello_timeout_secs);
-                refuse(
-                    app,
-                    reader,
-                    writer,
-                    event(EventCode::BadHello, message, None),
-                )
-                .await;
+                refuse(app, reader, writer, event(EventCode::BadHello, message, None)).await;
                 return None;
             }
             Ok(Received::Heartbeat) => continue,
@@ -192,24 +163,12 @@ async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer) -> Opti
                 _ => "bye",
             };
             let message = format!("the first message must be a hello, not {kind}");
-            refuse(
-                app,
-                reader,
-                writer,
-                event(EventCode::BadHello, message, None),
-            )
-            .await;
+            refuse(app, reader, writer, event(EventCode::BadHello, message, None)).await;
             return None;
         }
         Received::Refused(e) => {
             let message = format!("the first message must be a valid hello: {}", e.message);
-            refuse(
-                app,
-                reader,
-                writer,
-                event(EventCode::BadHello, message, None),
-            )
-            .await;
+            refuse(app, reader, writer, event(EventCode::BadHello, message, None)).await;
             return None;
         }
         Received::Heartbeat | Received::Closed(_) => return None,
@@ -229,36 +188,19 @@ async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer) -> Opti
         Ok(claimed) => claimed,
         Err(ClaimError::Full(n)) => {
             let message = format!("the server holds its maximum of {n} sessions; try again later");
-            refuse(
-                app,
-                reader,
-                writer,
-                event(EventCode::ServerFull, message, None),
-            )
-            .await;
+            refuse(app, reader, writer, event(EventCode::ServerFull, message, None)).await;
             return None;
         }
         Err(ClaimError::UnknownToken) => {
-            let message =
-                "no session has this resume token (unknown, expired, or replaced by a newer one)";
-            refuse(
-                app,
-                reader,
-                writer,
-                event(EventCode::UnknownResumeToken, message, None),
-            )
-            .await;
+            let message = "no session has this resume token (unknown, expired, or replaced by a newer one)";
+            refuse(app, reader, writer, event(EventCode::UnknownResumeToken, message, None)).await;
             return None;
         }
     };
     tracing::Span::current().record("id", claimed.id.as_str());
     let pose = if claimed.resumed {
         let id = claimed.id.clone();
-        app.stepper
-            .request(|reply| Command::Current { id, reply })
-            .await
-            .ok()
-            .flatten()
+        app.stepper.request(|reply| Command::Current { id, reply }).await.ok().flatten()
     } else {
         let labels = SessionLabels {
             client: hello.client.clone(),
@@ -266,23 +208,12 @@ async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer) -> Opti
             session_label: hello.session_label.clone(),
         };
         let (id, link, mode) = (claimed.id.clone(), Arc::clone(&claimed.link), claimed.mode);
-        app.stepper
-            .request(|reply| Command::Open {
-                id,
-                mode,
-                labels,
-                link,
-                reply,
-            })
-            .await
-            .ok()
+        app.stepper.request(|reply| Command::Open { id, mode, labels, link, reply }).await.ok()
     };
     let Some(pose) = pose else {
         lock(&app.registry).remove(&claimed.id, claimed.epoch);
         warn!("the stepper is gone; refusing the session");
-        let _ = writer
-            .close(1011, "the server cannot step sessions now")
-            .await;
+        let _ = writer.close(1011, "the server cannot step sessions now").await;
         return None;
     };
     let reply = ServerHello {
@@ -298,11 +229,7 @@ async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer) -> Opti
         last_input_seq: claimed.link.last_seq(),
         pose,
     };
-    if writer
-        .send(&ServerMessage::Hello(Box::new(reply)))
-        .await
-        .is_err()
-    {
+    if writer.send(&ServerMessage::Hello(Box::new(reply))).await.is_err() {
         detach(app, &claimed);
         return None;
     }
@@ -322,10 +249,7 @@ fn check_hello(app: &App, hello: &ClientHello) -> Result<(), Event> {
     if hello.protocol != PROTOCOL_VERSION {
         return Err(event(
             EventCode::UnsupportedVersion,
-            format!(
-                "this server speaks protocol version {PROTOCOL_VERSION}, the hello asked for {}",
-                hello.protocol
-            ),
+            format!("this server speaks protocol version {PROTOCOL_VERSION}, the hello asked for {}", hello.protocol),
             None,
         ));
     }
@@ -358,14 +282,8 @@ fn detach(app: &Arc<App>, claimed: &Claimed) {
     tokio::spawn(async move {
         tokio::time::sleep(grace).await;
         if lock(&app.registry).expire(&id, epoch) {
-            info!(
-                session_id = id.as_str(),
-                "resume grace expired; session ended"
-            );
-            let _ = app.stepper.send(Command::Close {
-                id,
-                reason: "resume grace expired".into(),
-            });
+            info!(session_id = id.as_str(), "resume grace expired; session ended");
+            let _ = app.stepper.send(Command::Close { id, reason: "resume grace expired".into() });
         }
     });
 }
@@ -373,9 +291,7 @@ fn detach(app: &Arc<App>, claimed: &Claimed) {
 async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, writer: Writer) {
     let (out, queue) = mpsc::channel(app.config.outgoing_queue);
     let heartbeat = Config::secs(app.config.heartbeat_secs);
-    let mut sender = tokio::spawn(
-        send_loop(writer, queue, Arc::clone(&claimed.link), heartbeat).in_current_span(),
-    );
+    let mut sender = tokio::spawn(send_loop(writer, queue, Arc::clone(&claimed.link), heartbeat).in_current_span());
     let idle = Config::secs(app.config.idle_timeout_secs);
     let mut deadline = Instant::now() + idle;
     let mut shutdown = app.shutdown.clone();
@@ -427,63 +343,33 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
     let closing = match end {
         End::ClientBye => {
             if lock(&app.registry).remove(&claimed.id, claimed.epoch) {
-                let _ = app.stepper.send(Command::Close {
-                    id: claimed.id.clone(),
-                    reason: "bye".into(),
-                });
+                let _ = app.stepper.send(Command::Close { id: claimed.id.clone(), reason: "bye".into() });
             }
             info!("session ended: client bye");
-            Some(Outgoing::Close {
-                last: Vec::new(),
-                code: close::NORMAL,
-                reason: "bye".into(),
-            })
+            Some(Outgoing::Close { last: Vec::new(), code: close::NORMAL, reason: "bye".into() })
         }
         End::TakenOver => {
             info!("another connection resumed the session; closing this one");
             let reason = "another connection resumed this session".to_owned();
-            Some(Outgoing::Close {
-                last: Vec::new(),
-                code: close::TAKEN_OVER,
-                reason,
-            })
+            Some(Outgoing::Close { last: Vec::new(), code: close::TAKEN_OVER, reason })
         }
         End::Shutdown => {
             info!("session ended: server shutting down");
             let reason = "the server is shutting down".to_owned();
-            let last = vec![ServerMessage::Bye(Bye {
-                reason: reason.clone(),
-            })];
-            Some(Outgoing::Close {
-                last,
-                code: close::GOING_AWAY,
-                reason,
-            })
+            let last = vec![ServerMessage::Bye(Bye { reason: reason.clone() })];
+            Some(Outgoing::Close { last, code: close::GOING_AWAY, reason })
         }
         End::Idle => {
-            let message = format!(
-                "no message or pong for {} s; the session can be resumed",
-                app.config.idle_timeout_secs
-            );
+            let message =
+                format!("no message or pong for {} s; the session can be resumed", app.config.idle_timeout_secs);
             info!("{message}");
             app.metrics.count_event(EventCode::IdleTimeout);
             detach(app, &claimed);
-            let last = vec![ServerMessage::Event(event(
-                EventCode::IdleTimeout,
-                message.clone(),
-                None,
-            ))];
-            Some(Outgoing::Close {
-                last,
-                code: close::IDLE_TIMEOUT,
-                reason: message,
-            })
+            let last = vec![ServerMessage::Event(event(EventCode::IdleTimeout, message.clone(), None))];
+            Some(Outgoing::Close { last, code: close::IDLE_TIMEOUT, reason: message })
         }
         End::Dropped(why) => {
-            info!(
-                "connection dropped ({why}); resumable for {} s",
-                app.config.resume_grace_secs
-            );
+            info!("connection dropped ({why}); resumable for {} s", app.config.resume_grace_secs);
             detach(app, &claimed);
             None
         }
@@ -509,12 +395,7 @@ async fn stopping(shutdown: &mut tokio::sync::watch::Receiver<bool>) {
 }
 
 /// Validates an input and applies it; `Err` only when the connection must end.
-async fn apply_input(
-    app: &App,
-    claimed: &Claimed,
-    input: Input,
-    out: &mpsc::Sender<Outgoing>,
-) -> Result<(), String> {
+async fn apply_input(app: &App, claimed: &Claimed, input: Input, out: &mpsc::Sender<Outgoing>) -> Result<(), String> {
     let link: &SessionLink = &claimed.link;
     let reply = match validate_input(&input, link.last_seq(), app.config.max_foot_distance_m) {
         Err(e) => {
@@ -532,12 +413,7 @@ async fn apply_input(
                     let (id, seq) = (claimed.id.clone(), input.seq);
                     let result = app
                         .stepper
-                        .request(|reply| Command::Lockstep {
-                            id,
-                            step,
-                            wire: input,
-                            reply,
-                        })
+                        .request(|reply| Command::Lockstep { id, step, wire: input, reply })
                         .await
                         .map_err(|e| e.to_string())?;
                     Some(match result {
@@ -552,9 +428,7 @@ async fn apply_input(
         if let ServerMessage::Event(e) = &message {
             app.metrics.count_event(e.code);
         }
-        out.send(Outgoing::Message(message))
-            .await
-            .map_err(|_| "send task ended".to_owned())?;
+        out.send(Outgoing::Message(message)).await.map_err(|_| "send task ended".to_owned())?;
     }
     Ok(())
 }
@@ -609,37 +483,20 @@ mod tests {
     use super::*;
 
     fn input(seq: u64, left: Option<[f32; 2]>) -> Input {
-        Input {
-            seq,
-            client_time_ms: 0.0,
-            left,
-            right: None,
-            facing_rad: None,
-        }
+        Input { seq, client_time_ms: 0.0, left, right: None, facing_rad: None }
     }
 
     #[test]
     fn inputs_are_refused_naming_the_field() {
         let e = validate_input(&input(3, Some([f32::NAN, 0.0])), Some(2), 1.5).unwrap_err();
         assert_eq!(e.code, EventCode::BadInput);
-        assert!(
-            e.message.contains("left foot") && e.message.contains("not finite"),
-            "{}",
-            e.message
-        );
+        assert!(e.message.contains("left foot") && e.message.contains("not finite"), "{}", e.message);
         let e = validate_input(&input(3, Some([0.0, 2.0])), Some(2), 1.5).unwrap_err();
-        assert!(
-            e.message.contains("2.00 m") && e.message.contains("1.5 m"),
-            "{}",
-            e.message
-        );
+        assert!(e.message.contains("2.00 m") && e.message.contains("1.5 m"), "{}", e.message);
         let e = validate_input(&input(2, None), Some(2), 1.5).unwrap_err();
         assert_eq!((e.code, e.seq), (EventCode::OutOfOrder, Some(2)));
         let ok = validate_input(&input(3, Some([0.1, 0.2])), Some(2), 1.5).unwrap();
         assert_eq!(ok.feet, [Some(Vec2::new(0.1, 0.2)), None]);
-        assert!(
-            validate_input(&input(0, None), None, 1.5).is_ok(),
-            "any first seq is fine"
-        );
+        assert!(validate_input(&input(0, None), None, 1.5).is_ok(), "any first seq is fine");
     }
 }

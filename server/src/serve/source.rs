@@ -51,10 +51,7 @@ impl MotionSource for Engine {
         let m = &self.model;
         let index = |i: usize| u32::try_from(i).unwrap_or(u32::MAX);
         SourceInfo {
-            model: ModelInfo {
-                name: m.name.clone(),
-                hash: m.manifest_sha256.clone(),
-            },
+            model: ModelInfo { name: m.name.clone(), hash: m.manifest_sha256.clone() },
             skeleton: SkeletonInfo {
                 names: m.skeleton.names.clone(),
                 parents: m

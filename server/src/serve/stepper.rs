@@ -72,18 +72,12 @@ pub(crate) struct SessionLink {
 
 impl SessionLink {
     pub fn new() -> Self {
-        Self {
-            last_seq: AtomicU64::new(u64::MAX),
-            ..Self::default()
-        }
+        Self { last_seq: AtomicU64::new(u64::MAX), ..Self::default() }
     }
 
     /// Sets the input the next realtime tick applies.
     pub fn set_latest(&self, step: StepInput, wire: Input) {
-        *lock(&self.latest) = LatestInput {
-            input: Some((step, wire)),
-            fresh: true,
-        };
+        *lock(&self.latest) = LatestInput { input: Some((step, wire)), fresh: true };
     }
 
     /// Forgets the pending input (on disconnect: a resumed avatar waits for new input).
@@ -135,25 +129,11 @@ pub(crate) struct SessionLabels {
 /// A request to the stepper thread.
 pub(crate) enum Command {
     /// Create a session standing at the origin; replies with its first pose.
-    Open {
-        id: String,
-        mode: Mode,
-        labels: SessionLabels,
-        link: Arc<SessionLink>,
-        reply: oneshot::Sender<Pose>,
-    },
+    Open { id: String, mode: Mode, labels: SessionLabels, link: Arc<SessionLink>, reply: oneshot::Sender<Pose> },
     /// The pose a session shows now (`None` if it is gone).
-    Current {
-        id: String,
-        reply: oneshot::Sender<Option<Pose>>,
-    },
+    Current { id: String, reply: oneshot::Sender<Option<Pose>> },
     /// Step a lockstep session once.
-    Lockstep {
-        id: String,
-        step: StepInput,
-        wire: Input,
-        reply: oneshot::Sender<Result<Pose, StepError>>,
-    },
+    Lockstep { id: String, step: StepInput, wire: Input, reply: oneshot::Sender<Result<Pose, StepError>> },
     /// Forget a session.
     Close { id: String, reason: String },
     /// End the thread (every session ends with reason `shutdown`).
@@ -175,32 +155,15 @@ pub(crate) struct StepperGone;
 
 impl StepperHandle {
     /// Starts the stepper thread with `source`.
-    pub fn spawn<S: MotionSource>(
-        source: S,
-        metrics: Arc<Metrics>,
-        tap: Option<Tap>,
-    ) -> std::io::Result<Self> {
+    pub fn spawn<S: MotionSource>(source: S, metrics: Arc<Metrics>, tap: Option<Tap>) -> std::io::Result<Self> {
         let info = source.info();
         let (commands, receiver) = channel();
         let period = Duration::from_secs_f64(1.0 / f64::from(info.fps.max(1.0)));
         let model = format!("{} {}", info.model.name, info.model.hash);
-        let thread = std::thread::Builder::new()
-            .name("touchwalker-stepper".into())
-            .spawn(move || {
-                Stepper {
-                    source,
-                    sessions: HashMap::new(),
-                    metrics,
-                    tap,
-                    model,
-                }
-                .run(&receiver, period);
-            })?;
-        Ok(Self {
-            commands,
-            thread: Mutex::new(Some(thread)),
-            info,
-        })
+        let thread = std::thread::Builder::new().name("touchwalker-stepper".into()).spawn(move || {
+            Stepper { source, sessions: HashMap::new(), metrics, tap, model }.run(&receiver, period);
+        })?;
+        Ok(Self { commands, thread: Mutex::new(Some(thread)), info })
     }
 
     /// Sends a command that needs no answer.
@@ -209,10 +172,7 @@ impl StepperHandle {
     }
 
     /// Sends a command and waits for its reply.
-    pub async fn request<T>(
-        &self,
-        make: impl FnOnce(oneshot::Sender<T>) -> Command,
-    ) -> Result<T, StepperGone> {
+    pub async fn request<T>(&self, make: impl FnOnce(oneshot::Sender<T>) -> Command) -> Result<T, StepperGone> {
         let (reply, answer) = oneshot::channel();
         self.send(make(reply))?;
         answer.await.map_err(|_| StepperGone)
@@ -220,9 +180,7 @@ impl StepperHandle {
 
     /// Whether the thread is still running.
     pub fn is_running(&self) -> bool {
-        lock(&self.thread)
-            .as_ref()
-            .is_some_and(|t| !t.is_finished())
+        lock(&self.thread).as_ref().is_some_and(|t| !t.is_finished())
     }
 
     /// Stops the thread and waits for it (blocking; call from a blocking context).
@@ -251,10 +209,7 @@ struct Stepper<S: MotionSource> {
 }
 
 fn now_ms() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX))
-        .unwrap_or(0)
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX)).unwrap_or(0)
 }
 
 /// The wire form of a pose.
@@ -267,10 +222,7 @@ fn wire_pose(frame: &PoseFrame, last_applied: Option<(u64, f64)>, dropped_poses:
         root_position_m: frame.root_position_m.to_array(),
         root_rotation: frame.root_rotation.to_array(),
         local_rotations: frame.local_rotations.iter().map(|q| q.to_array()).collect(),
-        avatar: AvatarInfo {
-            origin_m: frame.avatar.origin_m.to_array(),
-            heading_rad: frame.avatar.heading_rad,
-        },
+        avatar: AvatarInfo { origin_m: frame.avatar.origin_m.to_array(), heading_rad: frame.avatar.heading_rad },
         contacts: frame.contacts,
         foot_heights_m: frame.foot_heights_m,
         dropped_poses,
@@ -297,11 +249,8 @@ impl<S: MotionSource> Stepper<S> {
                 let after = Instant::now();
                 if next_tick <= after {
                     // A whole period late: skip the missed ticks rather than bunch them up.
-                    let behind =
-                        after.duration_since(next_tick).as_secs_f64() / period.as_secs_f64();
-                    self.metrics
-                        .ticks_skipped
-                        .fetch_add(behind as u64 + 1, Ordering::Relaxed);
+                    let behind = after.duration_since(next_tick).as_secs_f64() / period.as_secs_f64();
+                    self.metrics.ticks_skipped.fetch_add(behind as u64 + 1, Ordering::Relaxed);
                     next_tick = after + period;
                 }
                 continue;
@@ -313,10 +262,7 @@ impl<S: MotionSource> Stepper<S> {
             }
         }
         for id in self.sessions.keys() {
-            self.offer(TapEvent::SessionEnded {
-                session_id: id.clone(),
-                reason: "shutdown".into(),
-            });
+            self.offer(TapEvent::SessionEnded { session_id: id.clone(), reason: "shutdown".into() });
         }
     }
 
@@ -328,13 +274,7 @@ impl<S: MotionSource> Stepper<S> {
 
     fn handle(&mut self, command: Command) {
         match command {
-            Command::Open {
-                id,
-                mode,
-                labels,
-                link,
-                reply,
-            } => {
+            Command::Open { id, mode, labels, link, reply } => {
                 let state = self.source.new_state(AvatarFrame::IDENTITY);
                 let pose = wire_pose(&self.source.pose(&state), None, 0);
                 self.offer(TapEvent::SessionStarted {
@@ -345,53 +285,30 @@ impl<S: MotionSource> Stepper<S> {
                     session_label: labels.session_label,
                     model: self.model.clone(),
                 });
-                self.sessions.insert(
-                    id,
-                    Entry {
-                        state,
-                        mode,
-                        link,
-                        last_applied: None,
-                    },
-                );
+                self.sessions.insert(id, Entry { state, mode, link, last_applied: None });
                 let _ = reply.send(pose);
             }
             Command::Current { id, reply } => {
                 let pose = self.sessions.get(&id).map(|e| {
-                    wire_pose(
-                        &self.source.pose(&e.state),
-                        e.last_applied,
-                        e.link.dropped_poses.load(Ordering::Relaxed),
-                    )
+                    wire_pose(&self.source.pose(&e.state), e.last_applied, e.link.dropped_poses.load(Ordering::Relaxed))
                 });
                 let _ = reply.send(pose);
             }
-            Command::Lockstep {
-                id,
-                step,
-                wire,
-                reply,
-            } => {
+            Command::Lockstep { id, step, wire, reply } => {
                 let Some(entry) = self.sessions.get_mut(&id) else {
                     let _ = reply.send(Err(StepError::Inference(format!("session {id} is gone"))));
                     return;
                 };
                 let (mut results, timings) = self.source.step(&mut [&mut entry.state], &[step]);
                 self.metrics.observe_batch(1, timings.inference);
-                let result = results
-                    .pop()
-                    .unwrap_or_else(|| Err(StepError::Inference("no result".into())));
+                let result = results.pop().unwrap_or_else(|| Err(StepError::Inference("no result".into())));
                 let answer = result.map(|frame| {
                     self.metrics.lockstep_steps.fetch_add(1, Ordering::Relaxed);
                     entry.last_applied = Some((wire.seq, wire.client_time_ms));
                     let pose = wire_pose(&frame, entry.last_applied, 0);
                     if let Some(tap) = &self.tap {
                         tap.offer(
-                            TapEvent::Frame {
-                                session_id: id.clone(),
-                                input: Some(wire),
-                                pose: pose.clone(),
-                            },
+                            TapEvent::Frame { session_id: id.clone(), input: Some(wire), pose: pose.clone() },
                             &self.metrics,
                         );
                     }
@@ -401,10 +318,7 @@ impl<S: MotionSource> Stepper<S> {
             }
             Command::Close { id, reason } => {
                 if self.sessions.remove(&id).is_some() {
-                    self.offer(TapEvent::SessionEnded {
-                        session_id: id,
-                        reason,
-                    });
+                    self.offer(TapEvent::SessionEnded { session_id: id, reason });
                 }
             }
             Command::Stop => {}
@@ -454,11 +368,7 @@ impl<S: MotionSource> Stepper<S> {
                     let pose = wire_pose(&frame, *lasts[i], dropped);
                     if let Some(tap) = &self.tap {
                         tap.offer(
-                            TapEvent::Frame {
-                                session_id: ids[i].clone(),
-                                input: wires[i].clone(),
-                                pose: pose.clone(),
-                            },
+                            TapEvent::Frame { session_id: ids[i].clone(), input: wires[i].clone(), pose: pose.clone() },
                             &self.metrics,
                         );
                     }
@@ -476,9 +386,7 @@ impl<S: MotionSource> Stepper<S> {
                 }
             }
         }
-        self.metrics
-            .tick_seconds
-            .observe_duration(started.elapsed());
+        self.metrics.tick_seconds.observe_duration(started.elapsed());
     }
 }
 
@@ -495,10 +403,7 @@ mod tests {
             root_position_m: [0.0; 3],
             root_rotation: [0.0, 0.0, 0.0, 1.0],
             local_rotations: Vec::new(),
-            avatar: AvatarInfo {
-                origin_m: [0.0; 2],
-                heading_rad: 0.0,
-            },
+            avatar: AvatarInfo { origin_m: [0.0; 2], heading_rad: 0.0 },
             contacts: [false; 2],
             foot_heights_m: [0.0; 2],
             dropped_poses: 0,
@@ -516,11 +421,7 @@ mod tests {
         let outbox = link.take_outbox();
         assert_eq!(outbox.pose.map(|p| p.tick), Some(2));
         assert_eq!(outbox.events.len(), OUTBOX_EVENTS, "events are bounded");
-        assert_eq!(
-            outbox.events.back().and_then(|e| e.seq),
-            Some(19),
-            "the newest are kept"
-        );
+        assert_eq!(outbox.events.back().and_then(|e| e.seq), Some(19), "the newest are kept");
         assert!(!link.put_pose(pose(3)), "after a send nothing is replaced");
     }
 }
