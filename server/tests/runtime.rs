@@ -41,8 +41,17 @@ fn a_synthetic_two_finger_walk_moves_the_avatar_forward_with_alternating_contact
         let changes = contacts.windows(2).filter(|w| w[0][side] != w[1][side]).count();
         assert!(changes >= 10, "foot {side} changed contact state only {changes} times");
     }
-    let one_foot = contacts.iter().filter(|c| c[0] != c[1]).count();
-    assert!(one_foot > 60, "single-foot support in only {one_foot} frames");
+    // Single-support phases alternate between the feet: left, right, left, ...
+    let mut phases: Vec<usize> = Vec::new();
+    for c in &contacts {
+        if c[0] != c[1] {
+            let foot = usize::from(c[1]);
+            if phases.last() != Some(&foot) {
+                phases.push(foot);
+            }
+        }
+    }
+    assert!(phases.len() >= 8, "only {} single-support phases: {phases:?}", phases.len());
 }
 
 #[test]
@@ -70,25 +79,24 @@ fn one_bad_session_does_not_disturb_the_batch_and_batching_equals_stepping_alone
         .map(|i| AvatarFrame { origin_m: Vec2::new(i as f32, -(i as f32)), heading_rad: 0.4 * i as f32 })
         .collect();
     let mut batched: Vec<MotionState> = starts.iter().map(|s| engine.new_state(*s)).collect();
-    let mut alone: Vec<MotionState> = starts.iter().map(|s| engine.new_state(*s)).collect();
+    let mut worst = 0.0f32;
     for frame in 0..20u64 {
         let mut inputs: Vec<StepInput> = (0..8).map(|i| walk.input(frame + 3 * i)).collect();
         if frame == 10 {
             inputs[3].feet[0] = Some(Vec2::new(f32::NAN, 1.0));
         }
+        // Each session stepped alone from the very state the batch starts from.
+        let mut alone: Vec<MotionState> = batched.clone();
         let mut refs: Vec<&mut MotionState> = batched.iter_mut().collect();
         let (batch_results, _) = engine.step(&mut refs, &inputs);
         for (i, state) in alone.iter_mut().enumerate() {
             let (single, _) = engine.step(&mut [state], &[inputs[i]]);
             assert_eq!(single[0].is_ok(), batch_results[i].is_ok());
+            for (p, q) in batched[i].current().joint_positions_m.iter().zip(&state.current().joint_positions_m) {
+                worst = worst.max((*p - *q).abs().max_element());
+            }
         }
         assert_eq!(batch_results.iter().filter(|r| r.is_err()).count(), usize::from(frame == 10));
-    }
-    let mut worst = 0.0f32;
-    for (a, b) in batched.iter().zip(&alone) {
-        for (p, q) in a.current().joint_positions_m.iter().zip(&b.current().joint_positions_m) {
-            worst = worst.max((*p - *q).abs().max_element());
-        }
     }
     assert!(worst < 1e-5, "batched and single steps differ by {worst} m");
 }

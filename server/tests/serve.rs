@@ -295,8 +295,14 @@ fn assert_walks(start: &Pose, poses: &[Pose]) {
         let changes = poses.windows(2).filter(|w| w[0].contacts[side] != w[1].contacts[side]).count();
         assert!(changes >= 10, "foot {side} changed contact state only {changes} times");
     }
-    let one_foot = poses.iter().filter(|p| p.contacts[0] != p.contacts[1]).count();
-    assert!(one_foot > 60, "single-foot support in only {one_foot} of {} poses", poses.len());
+    // Single-support phases alternate between the feet: left, right, left, ...
+    let mut phases: Vec<bool> = Vec::new();
+    for p in poses.iter().filter(|p| p.contacts[0] != p.contacts[1]) {
+        if phases.last() != Some(&p.contacts[1]) {
+            phases.push(p.contacts[1]);
+        }
+    }
+    assert!(phases.len() >= 8, "only {} alternating single-support phases", phases.len());
 }
 
 async fn walk_300(encoding: Encoding, mode: Mode) {

@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# The main job: set up (idempotent), then run the motion server with the shipped model on
+# 127.0.0.1:8620 (WebSocket sessions on /ws, /healthz, /metrics). Extra arguments go to `serve`.
+#
+#   bash scripts/run.sh [serve options]
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+bash scripts/setup.sh
+exec target/release/touchwalker-server serve "$@"
