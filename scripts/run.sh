@@ -6,4 +6,4 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh
-exec target/release/touchwalker-server serve "$@"
+exec "${CARGO_TARGET_DIR:-target}/release/touchwalker-server" serve "$@"

@@ -31,7 +31,7 @@ CURRENT="cargo test --workspace --release"
 step "$CURRENT"
 cargo test --workspace --release
 
-export TOUCHWALKER_SERVER="${TOUCHWALKER_SERVER:-$ROOT/target/release/touchwalker-server}"
+export TOUCHWALKER_SERVER="${TOUCHWALKER_SERVER:-${CARGO_TARGET_DIR:-$ROOT/target}/release/touchwalker-server}"
 CURRENT="$PYTHON -m pytest -q models/training/tests (TOUCHWALKER_SERVER=$TOUCHWALKER_SERVER)"
 step "$CURRENT"
 "$PYTHON" -m pytest -q models/training/tests

@@ -222,17 +222,23 @@ fn percentile(sorted: &[f32], q: f32) -> f32 {
     sorted[((sorted.len() - 1) as f32 * q).round() as usize]
 }
 
+/// A progress bar counting `unit`s (hidden unless `shown`).
+fn progress_bar(shown: bool, len: usize, unit: &str, message: &'static str) -> ProgressBar {
+    let bar = if shown { ProgressBar::new(len as u64) } else { ProgressBar::hidden() };
+    bar.set_style(
+        ProgressStyle::with_template(&format!("{{msg}} [{{bar:40}}] {{pos}}/{{len}} {unit} ({{eta}})"))
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_message(message);
+    bar
+}
+
 /// Runs the whole build and writes the outputs.
 pub fn build(options: &BuildOptions) -> Result<BuildSummary> {
     let profile = SkeletonProfile::resolve(&options.profile)?;
     let files = collect_bvh_files(&options.inputs)?;
-    let progress = if options.progress { ProgressBar::new(files.len() as u64) } else { ProgressBar::hidden() };
-    progress.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} files ({eta})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    progress.set_message("reading clips");
+    let progress = progress_bar(options.progress, files.len(), "files", "reading clips");
     let motions = load_motions(&files, &profile, &progress);
     progress.finish_and_clear();
 
@@ -246,13 +252,7 @@ pub fn build(options: &BuildOptions) -> Result<BuildSummary> {
     let mut built: Vec<Clip> = Vec::new();
     let mut total_frames = 0usize;
     let thresholds = ContactThresholds::default();
-    let building = if options.progress { ProgressBar::new(files.len() as u64) } else { ProgressBar::hidden() };
-    building.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} clips ({eta})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    building.set_message("building features");
+    let building = progress_bar(options.progress, files.len(), "clips", "building features");
     for (path, motion) in files.iter().zip(motions) {
         building.inc(1);
         let file = path.file_name().and_then(|n| n.to_str()).unwrap_or("").to_owned();
@@ -318,8 +318,7 @@ pub fn build(options: &BuildOptions) -> Result<BuildSummary> {
         rollout_source =
             json!({ "model": model_path.display().to_string(), "trained_on_manifest": model.manifest_sha256 });
         let mut engine = crate::runtime::Engine::new(model, crate::runtime::EngineOptions::default());
-        let bar = if options.progress { ProgressBar::new(0) } else { ProgressBar::hidden() };
-        bar.set_message("rolling out");
+        let bar = progress_bar(options.progress, 0, "frames", "rolling out");
         let refs: Vec<&Clip> = built.iter().collect();
         let frames = crate::rollout::rollout_samples(&mut engine, &refs, &mut x, &mut y, &bar);
         bar.finish_and_clear();

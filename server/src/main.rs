@@ -45,6 +45,9 @@ enum Command {
         /// Start every step from the clip's own history (one-step error) instead of the model's.
         #[arg(long)]
         teacher_forced: bool,
+        /// Record the overall and per-content figures in the model's sidecar (`metrics.autoregressive`).
+        #[arg(long)]
+        record: bool,
         /// The ONNX Runtime library (default: ORT_DYLIB_PATH, then .ort/lib/).
         #[arg(long)]
         ort_lib: Option<PathBuf>,
@@ -184,8 +187,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", summary.describe());
             println!("wrote {} in {:.1} s", out.display(), started.elapsed().as_secs_f32());
         }
-        Command::Eval { model, bvh, profile, split, json, plots, beta, teacher_forced, ort_lib } => {
-            let model = Model::load(&model, ort_lib.as_deref(), 2)?;
+        Command::Eval { model: model_path, bvh, profile, split, json, plots, beta, teacher_forced, record, ort_lib } => {
+            let model = Model::load(&model_path, ort_lib.as_deref(), 2)?;
             let only = match split.as_str() {
                 "validation" => Some(model.validation_files.clone()),
                 "all" => None,
@@ -201,6 +204,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             if let Some(dir) = plots {
                 println!("plots in {}", dir.display());
+            }
+            if record {
+                let sidecar_path = model_path.with_extension("json");
+                let mut sidecar: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&sidecar_path)?)?;
+                let key = if teacher_forced { "teacher_forced_runtime" } else { "autoregressive" };
+                sidecar["metrics"][key] = serde_json::json!({
+                    "split": split,
+                    "clips": report.clips.len(),
+                    "smoothing_beta": report.smoothing_beta,
+                    "overall": report.overall,
+                    "per_content": report.per_content,
+                });
+                std::fs::write(&sidecar_path, serde_json::to_string_pretty(&sidecar)? + "\n")?;
+                println!("recorded in {}", sidecar_path.display());
             }
         }
         Command::Bench { model, sessions, frames, threads, json, ort_lib } => {
