@@ -28,7 +28,14 @@ use crate::plot::{Series, timeline, xy_plot};
 use crate::runtime::{Engine, MotionState, StepInput};
 
 /// The paper's full-model figures (FCPE cm, FCTE %, MPJPE cm, FS cm/frame).
-pub const PAPER_FULL_MODEL: Metrics = Metrics { fcpe_cm: 7.04, fcte_pct: 24.42, mpjpe_cm: 17.47, fs_cm: 1.68 };
+pub const PAPER_FULL_MODEL: Metrics = Metrics {
+    fcpe_cm: 7.04,
+    fcte_pct: 24.42,
+    mpjpe_cm: 17.47,
+    fs_cm: 1.68,
+    airborne_generated_pct: f32::NAN,
+    airborne_input_pct: f32::NAN,
+};
 
 /// The four metrics.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
@@ -41,6 +48,10 @@ pub struct Metrics {
     pub mpjpe_cm: f32,
     /// Foot skating (cm per frame).
     pub fs_cm: f32,
+    /// Frames with neither generated foot in contact (%): the airborne phases of running.
+    pub airborne_generated_pct: f32,
+    /// Frames with neither input foot in contact (%).
+    pub airborne_input_pct: f32,
 }
 
 /// Sums behind the metrics, so groups add up frame-weighted.
@@ -54,6 +65,8 @@ struct Sums {
     pose_frames: usize,
     skate_cm: f64,
     planted_frames: usize,
+    airborne_generated: usize,
+    airborne_input: usize,
 }
 
 impl Sums {
@@ -66,6 +79,8 @@ impl Sums {
         self.pose_frames += o.pose_frames;
         self.skate_cm += o.skate_cm;
         self.planted_frames += o.planted_frames;
+        self.airborne_generated += o.airborne_generated;
+        self.airborne_input += o.airborne_input;
     }
 
     fn metrics(&self) -> Metrics {
@@ -75,6 +90,8 @@ impl Sums {
             fcte_pct: 100.0 * ratio(self.timing_mismatches as f64, self.foot_frames),
             mpjpe_cm: ratio(self.joint_error_cm, self.pose_frames),
             fs_cm: ratio(self.skate_cm, self.planted_frames),
+            airborne_generated_pct: 100.0 * ratio(self.airborne_generated as f64, self.pose_frames),
+            airborne_input_pct: 100.0 * ratio(self.airborne_input as f64, self.pose_frames),
         }
     }
 }
@@ -247,6 +264,8 @@ pub fn evaluate(
                 })
                 .sum::<f32>()
                 / generated.joint_positions_m.len() as f32;
+            run.sums.airborne_generated += usize::from(!pose.contacts[0] && !pose.contacts[1]);
+            run.sums.airborne_input += usize::from(input.feet.iter().all(Option::is_none));
             run.sums.joint_error_cm += f64::from(error * 100.0);
             run.sums.pose_frames += 1;
             run.generated.push(generated);
@@ -297,7 +316,7 @@ fn write_plots(dir: &Path, run: &ClipRun, roles: touchwalker_motion::profile::Jo
             .iter()
             .map(|f| {
                 let p = foot_point(f.joint_positions_m[roles.feet[s]], f.joint_positions_m[roles.toes[s]]);
-                (p.x, p.z)
+                (p.x, -p.z)
             })
             .collect();
         // Where the input asked the generated avatar to put the foot, in world space.
@@ -307,7 +326,7 @@ fn write_plots(dir: &Path, run: &ClipRun, roles: touchwalker_motion::profile::Jo
                 let target = frames[t + 1].feet[s]?;
                 let local = frames[t].avatar.local_from_world_ground(target);
                 let w = gen_now.avatar.world_from_local_ground(local);
-                Some((w.x, w.y))
+                Some((w.x, -w.y))
             })
             .collect();
         series.push(Series { label: side.0, colour, points: path, dots: false });
@@ -316,7 +335,12 @@ fn write_plots(dir: &Path, run: &ClipRun, roles: touchwalker_motion::profile::Jo
     let name = &run.clip.name;
     std::fs::write(
         dir.join(format!("{name}.feet.svg")),
-        xy_plot(&format!("{name}: generated feet vs input contacts (top-down)"), "world x (m)", "world z (m)", &series),
+        xy_plot(
+            &format!("{name}: generated feet vs input contacts (top-down)"),
+            "world x (m)",
+            "world -z (m), seen from above",
+            &series,
+        ),
     )?;
     let truth = |s: usize| frames[K + 1..].iter().map(|f| f.feet[s].is_some()).collect::<Vec<_>>();
     let generated = |s: usize| run.generated_contacts.iter().map(|c| c[s]).collect::<Vec<_>>();
@@ -334,12 +358,17 @@ impl EvalReport {
     /// The table people read.
     pub fn table(&self) -> String {
         let mut out = format!(
-            "{:<14} {:>6} {:>7} {:>9} {:>8} {:>9} {:>10}\n",
-            "content", "clips", "frames", "FCPE cm", "FCTE %", "MPJPE cm", "FS cm/fr"
+            "{:<14} {:>6} {:>7} {:>9} {:>8} {:>9} {:>10} {:>13}\n",
+            "content", "clips", "frames", "FCPE cm", "FCTE %", "MPJPE cm", "FS cm/fr", "air % gen/in"
         );
         let row = |label: &str, clips: usize, frames: usize, m: &Metrics| {
+            let air = if m.airborne_input_pct.is_nan() {
+                "-".to_owned()
+            } else {
+                format!("{:.0}/{:.0}", m.airborne_generated_pct, m.airborne_input_pct)
+            };
             format!(
-                "{label:<14} {clips:>6} {frames:>7} {:>9.2} {:>8.2} {:>9.2} {:>10.2}\n",
+                "{label:<14} {clips:>6} {frames:>7} {:>9.2} {:>8.2} {:>9.2} {:>10.2} {air:>13}\n",
                 m.fcpe_cm, m.fcte_pct, m.mpjpe_cm, m.fs_cm
             )
         };

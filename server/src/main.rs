@@ -187,7 +187,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", summary.describe());
             println!("wrote {} in {:.1} s", out.display(), started.elapsed().as_secs_f32());
         }
-        Command::Eval { model: model_path, bvh, profile, split, json, plots, beta, teacher_forced, record, ort_lib } => {
+        Command::Eval {
+            model: model_path,
+            bvh,
+            profile,
+            split,
+            json,
+            plots,
+            beta,
+            teacher_forced,
+            record,
+            ort_lib,
+        } => {
             let model = Model::load(&model_path, ort_lib.as_deref(), 2)?;
             let only = match split.as_str() {
                 "validation" => Some(model.validation_files.clone()),
