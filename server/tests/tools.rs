@@ -1,0 +1,121 @@
+//! `eval`, `bench` and rollout samples through the real command line, the shipped model and ONNX
+//! Runtime.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn data(name: &str) -> PathBuf {
+    repo().join("../shared/data/bandai-namco-locomotion").join(name)
+}
+
+fn tempdir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("touchwalker-tools-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temporary directory");
+    dir
+}
+
+fn server() -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_touchwalker-server"));
+    command.current_dir(repo());
+    command
+}
+
+fn sidecar() -> serde_json::Value {
+    let bytes = std::fs::read(repo().join("models/motionnet.json")).expect("the shipped sidecar");
+    serde_json::from_slice(&bytes).expect("the sidecar is JSON")
+}
+
+#[test]
+fn eval_on_held_out_clips_prints_the_table_and_writes_json_and_plots() {
+    let held: Vec<String> = sidecar()["data"]["validation_files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_owned())
+        .filter(|n| n.contains("walk_") || n.contains("run_"))
+        .take(2)
+        .collect();
+    assert_eq!(held.len(), 2, "the sidecar lists validation files");
+    let input = tempdir("eval-input");
+    for name in &held {
+        std::fs::copy(data(name), input.join(name)).unwrap();
+    }
+    // A clip the model trained on is left out by `--split validation`.
+    std::fs::copy(data("dataset-1_walk_normal_001.bvh.gz"), input.join("dataset-1_walk_normal_001.bvh.gz")).unwrap();
+    let out_dir = tempdir("eval-out");
+    let out = server()
+        .args(["eval", "--split", "validation", "--bvh"])
+        .arg(&input)
+        .arg("--json")
+        .arg(out_dir.join("eval.json"))
+        .arg("--plots")
+        .arg(out_dir.join("plots"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    for header in ["FCPE cm", "FCTE %", "MPJPE cm", "FS cm/fr", "overall", "paper (full)"] {
+        assert!(stdout.contains(header), "table lacks `{header}`: {stdout}");
+    }
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(report["clips"].as_array().unwrap().len(), 2, "only the held-out clips are evaluated");
+    for key in ["fcpe_cm", "fcte_pct", "mpjpe_cm", "fs_cm"] {
+        let value = report["overall"][key].as_f64().unwrap();
+        assert!(value.is_finite() && value >= 0.0, "{key} = {value}");
+    }
+    // The shipped model keeps stance feet close to where the input puts them.
+    assert!(report["overall"]["fcpe_cm"].as_f64().unwrap() < 10.0, "{}", report["overall"]);
+    for name in &held {
+        let stem = name.trim_end_matches(".bvh.gz");
+        for kind in ["feet", "contacts"] {
+            let svg = std::fs::read_to_string(out_dir.join("plots").join(format!("{stem}.{kind}.svg"))).unwrap();
+            assert!(svg.starts_with("<svg") && (svg.contains("polyline") || svg.contains("<rect")), "{kind} plot");
+        }
+    }
+}
+
+#[test]
+fn bench_prints_a_table_per_session_count() {
+    let out = server().args(["bench", "--sessions", "1", "3", "--frames", "3"]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("MotionNet step benchmark on") && stdout.contains("median µs"), "{stdout}");
+    let rows: Vec<&str> = stdout.lines().filter(|l| l.trim_start().starts_with(['1', '3'])).collect();
+    assert_eq!(rows.len(), 2, "{stdout}");
+}
+
+#[test]
+fn rollout_samples_start_at_the_clip_and_come_from_the_models_own_history() {
+    let out_dir = tempdir("rollout");
+    let out = server()
+        .args(["dataset", "build", "--rollout-model", "models/motionnet.onnx", "--bvh"])
+        .arg(data("dataset-2_walk_normal_001.bvh.gz"))
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("manifest.json")).unwrap()).unwrap();
+    let clips = manifest["clips"].as_array().unwrap();
+    assert_eq!(clips.len(), 2);
+    assert_eq!((clips[0]["rollout"].as_bool(), clips[1]["rollout"].as_bool()), (Some(false), Some(true)));
+    let n = clips[0]["samples"].as_u64().unwrap() as usize;
+    assert_eq!(clips[1]["samples"].as_u64().unwrap() as usize, n);
+    // Read x back from the safetensors file: [2n, 1220] f32 after the header.
+    let bytes = std::fs::read(out_dir.join("dataset.safetensors")).unwrap();
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let width = 1220;
+    let row = |i: usize| -> Vec<f32> {
+        let start = 8 + header_len + i * width * 4;
+        bytes[start..start + width * 4].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()
+    };
+    let max_diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(max_diff(&row(0), &row(n)) < 1e-5, "the rollout starts from the clip's own history");
+    assert!(max_diff(&row(n / 2), &row(n + n / 2)) > 1e-3, "later rollout inputs are the model's own");
+}
