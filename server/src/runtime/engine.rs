@@ -205,7 +205,7 @@ impl Engine {
         let mut batch: Vec<usize> = Vec::with_capacity(states.len());
         let mut next_feet: Vec<[Option<Vec2>; 2]> = Vec::with_capacity(states.len());
         self.x.clear();
-        for (i, (state, input)) in states.iter().zip(inputs).enumerate() {
+        for (i, (state, input)) in states.iter_mut().zip(inputs).enumerate() {
             if let Err(e) = input.validate() {
                 results[i] = Some(Err(e));
                 continue;
@@ -213,8 +213,7 @@ impl Engine {
             let current = state.current().avatar;
             let feet = input.feet.map(|f| f.map(|p| current.world_from_local_ground(p)));
             let turn = input.turn_rad.unwrap_or(0.0).clamp(-self.model.max_turn_rad, self.model.max_turn_rad);
-            let history: Vec<FrameState> = state.history.iter().cloned().collect();
-            features::build_input(&history, feet, turn, self.model.fps, &mut self.x);
+            features::build_input(state.history.make_contiguous(), feet, turn, self.model.fps, &mut self.x);
             batch.push(i);
             next_feet.push(feet);
         }
@@ -225,14 +224,13 @@ impl Engine {
             timings.inference = inference_started.elapsed();
             let decode_started = Instant::now();
             match inferred {
-                Err(ModelError::Inference(message)) | Err(ModelError::Files { message, .. }) => {
+                Err(e) => {
+                    let message = match e {
+                        ModelError::Inference(message) => message,
+                        other => other.to_string(),
+                    };
                     for &i in &batch {
                         results[i] = Some(Err(StepError::Inference(message.clone())));
-                    }
-                }
-                Err(e) => {
-                    for &i in &batch {
-                        results[i] = Some(Err(StepError::Inference(e.to_string())));
                     }
                 }
                 Ok(()) => {
