@@ -86,19 +86,22 @@ pub fn resolve_ort_library(explicit: Option<&Path>) -> Result<PathBuf, ModelErro
     })
 }
 
-static ENVIRONMENT: OnceLock<Result<(PathBuf, ort::environment::Environment), String>> = OnceLock::new();
+/// The process's one ONNX Runtime: the library it was loaded from, and the environment or why not.
+static ENVIRONMENT: OnceLock<(PathBuf, Result<ort::environment::Environment, String>)> = OnceLock::new();
 
-/// Loads ONNX Runtime once per process (later calls reuse the first library).
+/// Loads ONNX Runtime once per process (later calls reuse the first library, or its error).
 fn environment(explicit: Option<&Path>) -> Result<&'static ort::environment::Environment, ModelError> {
     let path = resolve_ort_library(explicit)?;
-    let loaded = ENVIRONMENT.get_or_init(|| {
-        let builder = ort::init_from(&path).map_err(|e| e.to_string())?;
-        builder.with_name("touchwalker").build().map(|env| (path.clone(), env)).map_err(|e| e.to_string())
+    let (loaded_from, loaded) = ENVIRONMENT.get_or_init(|| {
+        let env = ort::init_from(&path)
+            .map_err(|e| e.to_string())
+            .and_then(|builder| builder.with_name("touchwalker").build().map_err(|e| e.to_string()));
+        (path.clone(), env)
     });
-    match loaded {
-        Ok((_, env)) => Ok(env),
-        Err(message) => Err(ModelError::LibraryBroken { path: path.display().to_string(), message: message.clone() }),
-    }
+    loaded.as_ref().map_err(|message| ModelError::LibraryBroken {
+        path: loaded_from.display().to_string(),
+        message: message.clone(),
+    })
 }
 
 #[derive(Deserialize)]
