@@ -90,8 +90,15 @@ for component in rustfmt clippy; do
   fi
 done
 
+# The wasm target: proto/, motion/ and client/ must compile for the browser.
+if rustup target list --installed 2>/dev/null | grep -qx wasm32-unknown-unknown; then
+  info "wasm32-unknown-unknown target present"
+else
+  info "rustup target add wasm32-unknown-unknown"
+  rustup target add wasm32-unknown-unknown || fail "cannot install the wasm32-unknown-unknown target"
+fi
+
 # --- later: browser client build ----------------------------------------------------------------
-# TODO(client issue): rustup target add wasm32-unknown-unknown
 # TODO(client issue): cargo install wasm-bindgen-cli --version <the wasm-bindgen crate's version>
 # TODO(client issue): npm ci in client/web (playwright-core for the browser tests)
 

@@ -27,6 +27,10 @@ CURRENT="cargo clippy --workspace --all-targets -- -D warnings"
 step "$CURRENT"
 cargo clippy --workspace --all-targets -- -D warnings
 
+CURRENT="cargo check (proto, motion, client) --target wasm32-unknown-unknown"
+step "$CURRENT"
+cargo check -p touchwalker-proto -p touchwalker-motion -p touchwalker-client --target wasm32-unknown-unknown
+
 CURRENT="cargo test --workspace --release"
 step "$CURRENT"
 cargo test --workspace --release
