@@ -87,7 +87,7 @@ impl BuildSummary {
         }
         let per_content: Vec<String> = counts.iter().map(|(k, v)| format!("{k} {v}")).collect();
         let mut out = format!(
-            "{} clips, {} frames ({minutes:.1} min at {} fps), {} samples\ncontent: {}\ncontact ratio: left {:.1}%, right {:.1}%\n",
+            "{} clips, {} frames ({minutes:.1} min at {:.2} fps), {} samples\ncontent: {}\ncontact ratio: left {:.1}%, right {:.1}%\n",
             self.clips.len(),
             self.frames,
             self.fps,
