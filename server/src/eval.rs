@@ -144,6 +144,16 @@ pub fn content_group(content: &str) -> &'static str {
     }
 }
 
+/// What TouchWalker-UI would send at frame t of a clip: the stance feet of t+1 in the clip's own
+/// avatar frame {t}, and its heading change from t to t+1.
+pub fn clip_input(clip: &Clip, t: usize) -> StepInput {
+    let (now, next) = (&clip.frames[t], &clip.frames[t + 1]);
+    StepInput {
+        feet: next.feet.map(|f| f.map(|p| now.avatar.local_from_world_ground(p))),
+        turn_rad: Some(wrap_angle(next.avatar.heading_rad - now.avatar.heading_rad)),
+    }
+}
+
 struct ClipRun {
     clip: Clip,
     state: MotionState,
@@ -205,16 +215,7 @@ pub fn evaluate(
     for t in K..longest.saturating_sub(1) {
         progress.set_position(t as u64);
         let active: Vec<usize> = (0..runs.len()).filter(|&i| t + 1 < runs[i].clip.frames.len()).collect();
-        let inputs: Vec<StepInput> = active
-            .iter()
-            .map(|&i| {
-                let (now, next) = (&runs[i].clip.frames[t], &runs[i].clip.frames[t + 1]);
-                StepInput {
-                    feet: next.feet.map(|f| f.map(|p| now.avatar.local_from_world_ground(p))),
-                    turn_rad: Some(wrap_angle(next.avatar.heading_rad - now.avatar.heading_rad)),
-                }
-            })
-            .collect();
+        let inputs: Vec<StepInput> = active.iter().map(|&i| clip_input(&runs[i].clip, t)).collect();
         if teacher_forced {
             for &i in &active {
                 runs[i].state = engine.state_from_history(&runs[i].clip.frames[t - K..=t]);

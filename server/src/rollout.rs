@@ -6,8 +6,8 @@
 
 use touchwalker_motion::clip::Clip;
 use touchwalker_motion::features::{self, FrameState, K};
-use touchwalker_motion::rotation::wrap_angle;
 
+use crate::eval::clip_input;
 use crate::runtime::{Engine, MotionState, StepInput};
 
 /// Runs `engine` over all `clips` at once and appends each clip's rollout samples to `x` and `y`;
@@ -33,16 +33,7 @@ pub fn rollout_samples(
     for t in K..longest.saturating_sub(1) {
         progress.set_position(t as u64);
         let active: Vec<usize> = (0..clips.len()).filter(|&i| t + 1 < clips[i].frames.len()).collect();
-        let inputs: Vec<StepInput> = active
-            .iter()
-            .map(|&i| {
-                let (now, next) = (&clips[i].frames[t], &clips[i].frames[t + 1]);
-                StepInput {
-                    feet: next.feet.map(|f| f.map(|p| now.avatar.local_from_world_ground(p))),
-                    turn_rad: Some(wrap_angle(next.avatar.heading_rad - now.avatar.heading_rad)),
-                }
-            })
-            .collect();
+        let inputs: Vec<StepInput> = active.iter().map(|&i| clip_input(clips[i], t)).collect();
         let before: Vec<FrameState> = active.iter().map(|&i| states[i].current().clone()).collect();
         let mut refs: Vec<&mut MotionState> =
             states.iter_mut().zip(clips).filter(|(_, c)| t + 1 < c.frames.len()).map(|(s, _)| s).collect();
