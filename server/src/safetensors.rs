@@ -59,23 +59,21 @@ pub fn write(out: &mut impl Write, tensors: &[TensorData]) -> std::io::Result<()
     out.write_all(&(header.len() as u64).to_le_bytes())?;
     out.write_all(header.as_bytes())?;
     for t in tensors {
-        let mut bytes = Vec::with_capacity(1 << 20);
         match &t.values {
-            TensorValues::F32(v) => {
-                for chunk in v.chunks(1 << 18) {
-                    bytes.clear();
-                    bytes.extend(chunk.iter().flat_map(|x| x.to_le_bytes()));
-                    out.write_all(&bytes)?;
-                }
-            }
-            TensorValues::I32(v) => {
-                for chunk in v.chunks(1 << 18) {
-                    bytes.clear();
-                    bytes.extend(chunk.iter().flat_map(|x| x.to_le_bytes()));
-                    out.write_all(&bytes)?;
-                }
-            }
+            TensorValues::F32(v) => write_le(out, v, |x| x.to_le_bytes())?,
+            TensorValues::I32(v) => write_le(out, v, |x| x.to_le_bytes())?,
         }
+    }
+    Ok(())
+}
+
+/// Writes 4-byte values little-endian, a chunk at a time.
+fn write_le<T: Copy>(out: &mut impl Write, values: &[T], to_bytes: impl Fn(T) -> [u8; 4]) -> std::io::Result<()> {
+    let mut bytes = Vec::with_capacity(1 << 20);
+    for chunk in values.chunks(1 << 18) {
+        bytes.clear();
+        bytes.extend(chunk.iter().flat_map(|x| to_bytes(*x)));
+        out.write_all(&bytes)?;
     }
     Ok(())
 }
