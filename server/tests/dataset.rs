@@ -1,18 +1,9 @@
 //! `dataset build` and BVH errors through the real command line.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use common::{data, tempdir};
 use std::process::Command;
-
-fn data(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/bandai-namco-locomotion").join(name)
-}
-
-fn tempdir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("touchwalker-dataset-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temporary directory");
-    dir
-}
 
 fn server() -> Command {
     Command::new(env!("CARGO_BIN_EXE_touchwalker-server"))

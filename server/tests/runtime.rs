@@ -1,16 +1,16 @@
 //! The runtime against the shipped model and the real ONNX Runtime: walking, safety, batching,
 //! loading errors.
 
+mod common;
+
 use std::path::{Path, PathBuf};
+
+use common::{repo, tempdir};
 
 use glam::Vec2;
 use touchwalker_motion::AvatarFrame;
 use touchwalker_server::runtime::synthetic::SyntheticWalk;
 use touchwalker_server::runtime::{Engine, EngineOptions, Model, ModelError, MotionState, StepError, StepInput};
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
 
 fn shipped_model() -> PathBuf {
     repo().join("models/motionnet.onnx")
@@ -127,12 +127,6 @@ fn a_broken_library_is_a_clear_error_not_a_panic() {
     assert_eq!(out.status.code(), Some(1), "{stderr}");
     assert!(stderr.contains("cannot load ONNX Runtime from"), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
-}
-
-fn tempdir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("touchwalker-test-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("temporary directory");
-    dir
 }
 
 #[test]

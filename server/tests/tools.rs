@@ -1,23 +1,10 @@
 //! `eval`, `bench` and rollout samples through the real command line, the shipped model and ONNX
 //! Runtime.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use common::{data, repo, tempdir};
 use std::process::Command;
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn data(name: &str) -> PathBuf {
-    repo().join("../shared/data/bandai-namco-locomotion").join(name)
-}
-
-fn tempdir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("touchwalker-tools-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temporary directory");
-    dir
-}
 
 fn server() -> Command {
     let mut command = Command::new(env!("CARGO_BIN_EXE_touchwalker-server"));
