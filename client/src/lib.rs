@@ -4,8 +4,17 @@
 //!
 //! # Layout
 //! - [`input`]: [`FeetInput`], one frame of finger input in the avatar's frame.
+//! - [`ui`]: TouchWalker-UI: touch region <-> ground mapping, foot assignment, facing joystick.
+//! - [`pose`]: the announced skeleton checked, wire poses decoded, FK and interpolation.
+//! - [`protocol`]: the protocol client without I/O (hello, inputs, resume, latency).
+//! - [`native`] (not on wasm): the WebSocket transport, the bot and its report.
 
 pub mod input;
+#[cfg(not(target_arch = "wasm32"))]
+pub mod native;
+pub mod pose;
+pub mod protocol;
+pub mod ui;
 
 pub use input::FeetInput;
 pub use touchwalker_motion as motion;

@@ -18,9 +18,12 @@ pub struct Histogram {
     count: AtomicU64,
 }
 
-/// Buckets for durations (seconds): 50 µs .. 1 s.
-const SECONDS_BUCKETS: &[f64] =
-    &[0.000_05, 0.000_1, 0.000_25, 0.000_5, 0.001, 0.002_5, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0];
+/// Buckets for durations (seconds): 50 µs .. 1 s, fine around the 33.3 ms realtime period so a
+/// load test can tell whether p99 ticks fit in it.
+const SECONDS_BUCKETS: &[f64] = &[
+    0.000_05, 0.000_1, 0.000_25, 0.000_5, 0.001, 0.002_5, 0.005, 0.007_5, 0.01, 0.015, 0.02, 0.025, 0.03, 0.033_3,
+    0.05, 0.1, 0.25, 1.0,
+];
 /// Buckets for batch sizes.
 const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0, 1024.0];
 
