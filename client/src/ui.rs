@@ -1,0 +1,492 @@
+//! TouchWalker-UI: the square touch region that maps fingertips to stance feet, the paper's
+//! foot-assignment rules, and the facing joystick. It owns the touch state of one screen and turns
+//! it into a [`FeetInput`] per frame.
+//!
+//! Touch positions are in normalised region coordinates: `(0, 0)` is the region's bottom-left
+//! corner, `(1, 1)` its top-right, y grows upwards and "up" on screen is the avatar's front. The
+//! browser converts pixels to these.
+
+use glam::Vec2;
+
+use crate::input::FeetInput;
+
+/// Feet are indexed `[left, right]` everywhere.
+const LEFT: usize = 0;
+const RIGHT: usize = 1;
+
+/// The square touch region and the square ground patch it stands for, centred on the avatar.
+///
+/// The region's centre is the avatar origin; screen right is the avatar's right (avatar-local
+/// **-x**) and screen up its front (+z).
+///
+/// # The default scale: 2 m of ground across the region
+/// A person walking at 1.2 m/s with 2 steps/s keeps each foot down for about 0.57 s, so a stance
+/// foot travels about 0.68 m relative to the body per step (it lands ~0.34 m ahead of the pelvis
+/// and lifts ~0.34 m behind; the server's synthetic walk uses exactly these numbers). A fingertip
+/// planted on the paper's 6 cm pad slides about 2 cm during its stance (1.5–2.5 cm observed), so
+/// 0.68 m / 2 cm = 0.34 m of ground per finger centimetre, i.e. 6 cm × 0.34 m/cm ≈ 2.0 m across
+/// the region. With 2 m the region reaches 1 m ahead, behind and to each side, which holds a long
+/// running stride, and its farthest point (a corner, 1.41 m away) stays inside the server's
+/// default `max_foot_distance_m` of 1.5 m, so no touch inside the region is refused.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TouchRegion {
+    /// Side of the square ground patch the region covers (m).
+    pub ground_side_m: f32,
+    /// Side of the region on the screen (cm); the browser sizes the region from it.
+    pub physical_side_cm: f32,
+}
+
+impl Default for TouchRegion {
+    fn default() -> Self {
+        Self { ground_side_m: Self::DEFAULT_GROUND_SIDE_M, physical_side_cm: Self::DEFAULT_PHYSICAL_SIDE_CM }
+    }
+}
+
+impl TouchRegion {
+    /// Ground covered by the region by default (m); see the type's documentation.
+    pub const DEFAULT_GROUND_SIDE_M: f32 = 2.0;
+    /// The paper's region size on screen (cm).
+    pub const DEFAULT_PHYSICAL_SIDE_CM: f32 = 6.0;
+    /// Smallest and largest scale a user may give the on-screen region (the paper's ×0.5..×1.5).
+    pub const SCALE_RANGE: (f32, f32) = (0.5, 1.5);
+
+    /// The default region with its on-screen size scaled by `scale` (clamped to
+    /// [`Self::SCALE_RANGE`]). The ground patch stays the same: a larger pad means larger finger
+    /// strokes for the same foot strides.
+    pub fn scaled(scale: f32) -> Self {
+        let (lo, hi) = Self::SCALE_RANGE;
+        let scale = if scale.is_finite() { scale.clamp(lo, hi) } else { 1.0 };
+        Self { physical_side_cm: Self::DEFAULT_PHYSICAL_SIDE_CM * scale, ..Self::default() }
+    }
+
+    /// Metres of ground per centimetre of finger travel.
+    pub fn ground_m_per_finger_cm(&self) -> f32 {
+        self.ground_side_m / self.physical_side_cm
+    }
+
+    /// True if a region position lies inside the region (edges included).
+    pub fn contains(&self, region_pos: Vec2) -> bool {
+        (0.0..=1.0).contains(&region_pos.x) && (0.0..=1.0).contains(&region_pos.y)
+    }
+
+    /// Avatar-local ground position (x = left, z = front, m) of a region position.
+    pub fn avatar_from_region(&self, region_pos: Vec2) -> Vec2 {
+        let centred = region_pos - Vec2::splat(0.5);
+        Vec2::new(-centred.x, centred.y) * self.ground_side_m
+    }
+
+    /// Region position of an avatar-local ground position (for drawing markers); may fall
+    /// outside `[0, 1]²`.
+    pub fn region_from_avatar(&self, avatar_m: Vec2) -> Vec2 {
+        let centred = avatar_m / self.ground_side_m;
+        Vec2::new(-centred.x, centred.y) + Vec2::splat(0.5)
+    }
+}
+
+/// One touch point assigned to a foot.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FootTouch {
+    /// The browser's touch identifier.
+    pub id: u32,
+    /// Where the finger is, in region coordinates (clamped into the region).
+    pub region_pos: Vec2,
+}
+
+/// The paper's foot-assignment rules, applied to touch events.
+///
+/// - The first touch in the left half of the region is the left foot, in the right half the right
+///   foot (a touch exactly on the midline counts as right).
+/// - A touch that lands while one foot is assigned is the other foot, whichever half it is in.
+/// - An assignment lasts until that finger lifts: a finger sliding across the midline keeps its
+///   foot. A foot finger that slides out of the region keeps its foot at the nearest edge point.
+/// - With one finger down the other foot swings; with none, both do.
+/// - A third simultaneous touch is ignored for its whole life (it does not take over a foot when
+///   one of the others lifts), and so is a touch that lands outside the region.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct FootAssigner {
+    feet: [Option<FootTouch>; 2],
+    ignored: Vec<u32>,
+}
+
+impl FootAssigner {
+    /// A finger lands at `region_pos`. A known id is treated as a move.
+    pub fn touch_down(&mut self, id: u32, region_pos: Vec2) {
+        if self.is_known(id) {
+            self.touch_move(id, region_pos);
+            return;
+        }
+        let in_region = (0.0..=1.0).contains(&region_pos.x) && (0.0..=1.0).contains(&region_pos.y);
+        let foot = match self.feet {
+            _ if !in_region => None,
+            [None, None] => Some(if region_pos.x < 0.5 { LEFT } else { RIGHT }),
+            [Some(_), None] => Some(RIGHT),
+            [None, Some(_)] => Some(LEFT),
+            [Some(_), Some(_)] => None,
+        };
+        match foot {
+            Some(foot) => self.feet[foot] = Some(FootTouch { id, region_pos }),
+            None => self.ignored.push(id),
+        }
+    }
+
+    /// A finger moves; unknown and ignored touches change nothing.
+    pub fn touch_move(&mut self, id: u32, region_pos: Vec2) {
+        if let Some(touch) = self.feet.iter_mut().flatten().find(|t| t.id == id) {
+            touch.region_pos = region_pos.clamp(Vec2::ZERO, Vec2::ONE);
+        }
+    }
+
+    /// A finger lifts: its foot (if any) swings from now on.
+    pub fn touch_up(&mut self, id: u32) {
+        for foot in &mut self.feet {
+            if foot.is_some_and(|t| t.id == id) {
+                *foot = None;
+            }
+        }
+        self.ignored.retain(|&i| i != id);
+    }
+
+    /// Forgets every touch (a browser `touchcancel`, lost focus): both feet swing.
+    pub fn cancel_all(&mut self) {
+        *self = Self::default();
+    }
+
+    /// The touch on each foot `[left, right]`, `None` while it swings.
+    pub fn feet(&self) -> [Option<FootTouch>; 2] {
+        self.feet
+    }
+
+    /// True if `id` is down, as a foot or ignored.
+    pub fn is_known(&self, id: u32) -> bool {
+        self.feet.iter().flatten().any(|t| t.id == id) || self.ignored.contains(&id)
+    }
+
+    /// Ids of the touches that are down but ignored (third fingers, touches that began outside).
+    pub fn ignored(&self) -> &[u32] {
+        &self.ignored
+    }
+}
+
+/// The facing joystick: a deflection in the unit disc (x right, y up on screen) gives a target
+/// heading change.
+///
+/// Mapping: the deflection's angle from "up" (positive when pushed left, so pushing left turns
+/// left; straight down counts as left), times its strength, capped at `max_turn_rad`. The strength
+/// rises from 0 at the dead zone's edge to 1 at the rim. Inside the dead zone there is no target
+/// and the heading is kept. The target is relative to the current heading and the server turns
+/// toward it by at most its `max_turn_rad_per_tick` per step, so holding the stick keeps turning;
+/// deflections just off "up" or just past the dead zone turn slowly.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FacingJoystick {
+    /// Deflections shorter than this (fraction of the radius) give no target.
+    pub dead_zone: f32,
+    /// Largest target heading change (rad).
+    pub max_turn_rad: f32,
+}
+
+impl Default for FacingJoystick {
+    fn default() -> Self {
+        Self { dead_zone: 0.2, max_turn_rad: std::f32::consts::FRAC_PI_2 }
+    }
+}
+
+impl FacingJoystick {
+    /// Target heading change for a deflection (rad, positive = left); `None` in the dead zone.
+    pub fn turn_rad(&self, deflection: Vec2) -> Option<f32> {
+        let magnitude = deflection.length();
+        if !magnitude.is_finite() || magnitude <= self.dead_zone {
+            return None;
+        }
+        let strength = ((magnitude - self.dead_zone) / (1.0 - self.dead_zone).max(f32::EPSILON)).min(1.0);
+        let mut angle_from_up_rad = (-deflection.x).atan2(deflection.y);
+        if angle_from_up_rad <= -std::f32::consts::PI + f32::EPSILON {
+            angle_from_up_rad = std::f32::consts::PI;
+        }
+        Some((angle_from_up_rad * strength).clamp(-self.max_turn_rad, self.max_turn_rad))
+    }
+}
+
+/// A snapshot of the screen's touches at one time: what a trace line or a synthesized gait holds.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TouchFrame {
+    /// When the snapshot was taken (s, any origin).
+    pub time_secs: f64,
+    /// Every touch down in or near the region: `(id, region position)`.
+    pub touches: Vec<(u32, Vec2)>,
+    /// Facing joystick deflection (unit disc, x right, y up); zero when untouched.
+    pub joystick: Vec2,
+}
+
+/// TouchWalker-UI for one screen: region, foot assignment and joystick together.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TouchWalkerUi {
+    /// The region's mapping to the ground.
+    pub region: TouchRegion,
+    /// The joystick's mapping to a turn.
+    pub joystick: FacingJoystick,
+    assigner: FootAssigner,
+    deflection: Vec2,
+}
+
+impl TouchWalkerUi {
+    /// A UI with the given region and the default joystick.
+    pub fn new(region: TouchRegion) -> Self {
+        Self { region, ..Self::default() }
+    }
+
+    /// A finger lands in (or near) the region.
+    pub fn touch_down(&mut self, id: u32, region_pos: Vec2) {
+        self.assigner.touch_down(id, region_pos);
+    }
+
+    /// A finger moves.
+    pub fn touch_move(&mut self, id: u32, region_pos: Vec2) {
+        self.assigner.touch_move(id, region_pos);
+    }
+
+    /// A finger lifts.
+    pub fn touch_up(&mut self, id: u32) {
+        self.assigner.touch_up(id);
+    }
+
+    /// Forgets all touches and centres the joystick.
+    pub fn cancel_all(&mut self) {
+        self.assigner.cancel_all();
+        self.deflection = Vec2::ZERO;
+    }
+
+    /// Sets the joystick deflection (unit disc; longer ones are shortened to the rim).
+    pub fn set_joystick(&mut self, deflection: Vec2) {
+        self.deflection = if deflection.is_finite() { deflection.clamp_length_max(1.0) } else { Vec2::ZERO };
+    }
+
+    /// Applies a full snapshot: touches gone since the last one lift (first, so a finger landing
+    /// in the same snapshot can take the freed foot), known ones move, new ones land in the
+    /// snapshot's order.
+    pub fn apply_frame(&mut self, frame: &TouchFrame) {
+        let down: Vec<u32> =
+            self.assigner.feet.iter().flatten().map(|t| t.id).chain(self.assigner.ignored.iter().copied()).collect();
+        for id in down {
+            if !frame.touches.iter().any(|&(i, _)| i == id) {
+                self.assigner.touch_up(id);
+            }
+        }
+        for &(id, pos) in &frame.touches {
+            self.assigner.touch_down(id, pos);
+        }
+        self.set_joystick(frame.joystick);
+    }
+
+    /// The touch on each foot `[left, right]` (for drawing markers), `None` while it swings.
+    pub fn foot_touches(&self) -> [Option<FootTouch>; 2] {
+        self.assigner.feet()
+    }
+
+    /// The foot assignment state.
+    pub fn assigner(&self) -> &FootAssigner {
+        &self.assigner
+    }
+
+    /// The current joystick deflection.
+    pub fn joystick_deflection(&self) -> Vec2 {
+        self.deflection
+    }
+
+    /// This frame's input: stance feet in the avatar's frame and the facing target.
+    pub fn input(&self) -> FeetInput {
+        FeetInput {
+            feet: self.assigner.feet().map(|t| t.map(|t| self.region.avatar_from_region(t.region_pos))),
+            facing_rad: self.joystick.turn_rad(self.deflection),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const LEFT_HALF: Vec2 = Vec2::new(0.3, 0.5);
+    const RIGHT_HALF: Vec2 = Vec2::new(0.7, 0.5);
+
+    fn ids(ui: &TouchWalkerUi) -> [Option<u32>; 2] {
+        ui.foot_touches().map(|t| t.map(|t| t.id))
+    }
+
+    #[test]
+    fn first_touch_on_the_left_half_is_the_left_foot() {
+        let mut ui = TouchWalkerUi::default();
+        ui.touch_down(7, LEFT_HALF);
+        assert_eq!(ids(&ui), [Some(7), None]);
+        let input = ui.input();
+        assert!(input.feet[0].is_some_and(|p| p.x > 0.0), "left half is the avatar's left (+x): {input:?}");
+        assert_eq!(input.feet[1], None, "the other foot swings");
+    }
+
+    #[test]
+    fn first_touch_on_the_right_half_is_the_right_foot() {
+        let mut ui = TouchWalkerUi::default();
+        ui.touch_down(3, RIGHT_HALF);
+        assert_eq!(ids(&ui), [None, Some(3)]);
+        assert!(ui.input().feet[1].is_some_and(|p| p.x < 0.0));
+    }
+
+    #[test]
+    fn second_touch_is_the_other_foot_even_in_the_same_half() {
+        let mut ui = TouchWalkerUi::default();
+        ui.touch_down(1, RIGHT_HALF);
+        ui.touch_down(2, RIGHT_HALF + Vec2::new(0.1, 0.2));
+        assert_eq!(ids(&ui), [Some(2), Some(1)]);
+        let mut ui = TouchWalkerUi::default();
+        ui.touch_down(1, LEFT_HALF);
+        ui.touch_down(2, LEFT_HALF - Vec2::new(0.1, 0.2));
+        assert_eq!(ids(&ui), [Some(1), Some(2)]);
+    }
+
+    #[test]
+    fn assignment_persists_across_the_midline() {
+        let mut ui = TouchWalkerUi::default();
+        ui.touch_down(1, LEFT_HALF);
+        ui.touch_move(1, Vec2::new(0.9, 0.4));
+        assert_eq!(ids(&ui), [Some(1), None]);
+        let left = ui.input().feet[0].unwrap();
+        assert!((left - Vec2::new(-0.8, -0.2)).length() < 1e-6, "the left foot follows the finger: {left}");
+    }
+
+    #[test]
+    fn lifting_one_foot_leaves_the_other_and_the_lifted_one_swings() {
+        let mut ui = TouchWalkerUi::default();
+        ui.touch_down(1, LEFT_HALF);
+        ui.touch_down(2, RIGHT_HALF);
+        ui.touch_up(1);
+        assert_eq!(ids(&ui), [None, Some(2)]);
+        let input = ui.input();
+        assert!(input.feet[0].is_none() && input.feet[1].is_some());
+    }
+
+    #[test]
+    fn a_new_touch_after_lifting_gets_the_free_foot() {
+        let mut ui = TouchWalkerUi::default();
+        ui.touch_down(1, LEFT_HALF);
+        ui.touch_down(2, RIGHT_HALF);
+        ui.touch_up(2);
+        // Lands on the left half, but the left foot is taken: it is the right foot.
+        ui.touch_down(3, LEFT_HALF + Vec2::new(0.05, 0.1));
+        assert_eq!(ids(&ui), [Some(1), Some(3)]);
+        // With no finger down the half decides again.
+        ui.touch_up(1);
+        ui.touch_up(3);
+        ui.touch_down(4, RIGHT_HALF);
+        assert_eq!(ids(&ui), [None, Some(4)]);
+    }
+
+    #[test]
+    fn a_third_touch_is_ignored_even_after_a_foot_lifts() {
+        let mut ui = TouchWalkerUi::default();
+        ui.touch_down(1, LEFT_HALF);
+        ui.touch_down(2, RIGHT_HALF);
+        ui.touch_down(3, Vec2::new(0.5, 0.9));
+        assert_eq!(ids(&ui), [Some(1), Some(2)]);
+        ui.touch_up(1);
+        ui.touch_move(3, LEFT_HALF);
+        assert_eq!(ids(&ui), [None, Some(2)], "the ignored finger does not take the freed foot");
+        ui.touch_up(3);
+        ui.touch_down(4, LEFT_HALF);
+        assert_eq!(ids(&ui), [Some(4), Some(2)]);
+    }
+
+    #[test]
+    fn a_touch_outside_the_region_is_not_a_foot() {
+        let mut ui = TouchWalkerUi::default();
+        ui.touch_down(1, Vec2::new(1.2, 0.5));
+        ui.touch_down(2, Vec2::new(0.5, -0.01));
+        assert_eq!(ids(&ui), [None, None]);
+        ui.touch_move(1, LEFT_HALF);
+        assert_eq!(ui.input().feet, [None, None], "sliding in does not make it a foot");
+        ui.touch_down(3, LEFT_HALF);
+        assert_eq!(ids(&ui), [Some(3), None], "ignored touches do not count as a first foot");
+    }
+
+    #[test]
+    fn cancel_all_lifts_every_foot_and_centres_the_stick() {
+        let mut ui = TouchWalkerUi::default();
+        ui.touch_down(1, LEFT_HALF);
+        ui.touch_down(2, RIGHT_HALF);
+        ui.set_joystick(Vec2::new(-1.0, 0.0));
+        ui.cancel_all();
+        assert_eq!(ui.input(), FeetInput::NONE);
+    }
+
+    #[test]
+    fn corners_and_centre_map_to_the_ground_patch() {
+        let region = TouchRegion::default();
+        let half = region.ground_side_m / 2.0;
+        let cases = [
+            (Vec2::new(0.5, 0.5), Vec2::ZERO),
+            (Vec2::new(0.0, 0.0), Vec2::new(half, -half)), // bottom-left: avatar's left, behind
+            (Vec2::new(1.0, 0.0), Vec2::new(-half, -half)), // bottom-right: right, behind
+            (Vec2::new(0.0, 1.0), Vec2::new(half, half)),  // top-left: left, ahead
+            (Vec2::new(1.0, 1.0), Vec2::new(-half, half)), // top-right: right, ahead
+        ];
+        for (region_pos, avatar_m) in cases {
+            let got = region.avatar_from_region(region_pos);
+            assert!((got - avatar_m).length() < 1e-6, "{region_pos} -> {got}, wanted {avatar_m}");
+            let back = region.region_from_avatar(got);
+            assert!((back - region_pos).length() < 1e-6, "{avatar_m} -> {back}, wanted {region_pos}");
+        }
+        let odd = Vec2::new(0.13, 0.77);
+        assert!((region.region_from_avatar(region.avatar_from_region(odd)) - odd).length() < 1e-6);
+    }
+
+    #[test]
+    fn a_natural_finger_stance_slide_is_a_natural_foot_stance() {
+        let region = TouchRegion::default();
+        // 2 cm of finger slide on the 6 cm pad.
+        let slide_m = region.ground_m_per_finger_cm() * 2.0;
+        assert!((0.6..=0.75).contains(&slide_m), "{slide_m} m");
+        let far_corner_m = region.avatar_from_region(Vec2::ONE).length();
+        assert!(far_corner_m < 1.5, "corners stay within the server's foot distance limit: {far_corner_m}");
+        assert_eq!(TouchRegion::scaled(3.0).physical_side_cm, 9.0);
+        assert_eq!(TouchRegion::scaled(0.5).ground_side_m, region.ground_side_m);
+    }
+
+    #[test]
+    fn joystick_dead_zone_gives_no_target() {
+        let stick = FacingJoystick::default();
+        assert_eq!(stick.turn_rad(Vec2::ZERO), None);
+        assert_eq!(stick.turn_rad(Vec2::new(-0.1, 0.1)), None);
+        assert!(stick.turn_rad(Vec2::new(-0.5, 0.0)).is_some());
+    }
+
+    #[test]
+    fn joystick_left_turns_left_and_right_turns_right() {
+        let stick = FacingJoystick::default();
+        let left = stick.turn_rad(Vec2::new(-1.0, 0.0)).unwrap();
+        let right = stick.turn_rad(Vec2::new(1.0, 0.0)).unwrap();
+        assert!((left - std::f32::consts::FRAC_PI_2).abs() < 1e-5, "{left}");
+        assert!((right + std::f32::consts::FRAC_PI_2).abs() < 1e-5, "{right}");
+        let half_left = stick.turn_rad(Vec2::new(-0.6, 0.0)).unwrap();
+        assert!(half_left > 0.0 && half_left < left, "a smaller push turns less: {half_left}");
+        let up = stick.turn_rad(Vec2::new(0.0, 1.0)).unwrap();
+        assert!(up.abs() < 1e-6, "straight up keeps the heading: {up}");
+        let down = stick.turn_rad(Vec2::new(0.0, -1.0)).unwrap();
+        assert!((down - stick.max_turn_rad).abs() < 1e-6, "straight down is capped: {down}");
+        let mut ui = TouchWalkerUi::default();
+        ui.set_joystick(Vec2::new(-0.8, 0.8));
+        assert!(ui.input().facing_rad.unwrap() > 0.0);
+    }
+
+    #[test]
+    fn snapshots_diff_into_downs_moves_and_ups() {
+        let mut ui = TouchWalkerUi::default();
+        let frame = |touches: Vec<(u32, Vec2)>| TouchFrame { time_secs: 0.0, touches, joystick: Vec2::ZERO };
+        ui.apply_frame(&frame(vec![(10, RIGHT_HALF)]));
+        assert_eq!(ids(&ui), [None, Some(10)]);
+        ui.apply_frame(&frame(vec![(10, LEFT_HALF), (11, LEFT_HALF)]));
+        assert_eq!(ids(&ui), [Some(11), Some(10)], "10 moved across the midline, 11 is the other foot");
+        // 11 lifts and 12 lands in one snapshot: 12 takes the freed foot.
+        ui.apply_frame(&frame(vec![(10, LEFT_HALF), (12, RIGHT_HALF)]));
+        assert_eq!(ids(&ui), [Some(12), Some(10)]);
+        ui.apply_frame(&frame(vec![]));
+        assert_eq!(ui.input(), FeetInput::NONE);
+    }
+}
