@@ -6,14 +6,10 @@
 //! - [`input`]: [`FeetInput`], one frame of finger input in the avatar's frame.
 //! - [`ui`]: TouchWalker-UI: touch region <-> ground mapping, foot assignment, facing joystick.
 //! - [`pose`]: the announced skeleton checked, wire poses decoded, FK and interpolation.
-//! - [`ui`]: TouchWalker-UI: touch region <-> ground mapping, foot assignment, facing joystick.
-//! - [`pose`]: the announced skeleton checked, wire poses decoded, FK and interpolation.
 //! - [`protocol`]: the protocol client without I/O (hello, inputs, resume, latency).
 //! - [`native`] (not on wasm): the WebSocket transport, the bot and its report.
 
 pub mod input;
-pub mod pose;
-pub mod ui;
 #[cfg(not(target_arch = "wasm32"))]
 pub mod native;
 pub mod pose;
