@@ -6,14 +6,18 @@
 //! - [`input`]: [`FeetInput`], one frame of finger input in the avatar's frame.
 //! - [`ui`]: TouchWalker-UI: touch region <-> ground mapping, foot assignment, facing joystick.
 //! - [`pose`]: the announced skeleton checked, wire poses decoded, FK and interpolation.
+//! - [`terrain`]: heightfield terrain (flat, slopes, steps, pits, a demo course).
+//! - [`legs`]: the pose fitted to the terrain: root offset from the contacting foot, two-joint leg IK.
 //! - [`protocol`]: the protocol client without I/O (hello, inputs, resume, latency).
 //! - [`native`] (not on wasm): the WebSocket transport, the bot and its report.
 
 pub mod input;
+pub mod legs;
 #[cfg(not(target_arch = "wasm32"))]
 pub mod native;
 pub mod pose;
 pub mod protocol;
+pub mod terrain;
 pub mod ui;
 
 pub use input::FeetInput;
