@@ -7,10 +7,12 @@
 //! - [`ui`]: TouchWalker-UI: touch region <-> ground mapping, foot assignment, facing joystick.
 //! - [`pose`]: the announced skeleton checked, wire poses decoded, FK and interpolation.
 //! - [`terrain`]: heightfield terrain (flat, slopes, steps, pits, a demo course).
+//! - [`gait`]: synthesized finger walking (walk, run, side, back, turn, mixed) as touch snapshots.
 //! - [`legs`]: the pose fitted to the terrain: root offset from the contacting foot, two-joint leg IK.
 //! - [`protocol`]: the protocol client without I/O (hello, inputs, resume, latency).
 //! - [`native`] (not on wasm): the WebSocket transport, the bot and its report.
 
+pub mod gait;
 pub mod input;
 pub mod legs;
 #[cfg(not(target_arch = "wasm32"))]

@@ -167,26 +167,31 @@ impl FootAssigner {
     }
 }
 
-/// The facing joystick: a deflection in the unit disc (x right, y up on screen) gives a target
-/// heading change.
+/// The facing joystick: a deflection in the unit disc (x right, y up on screen) gives the heading
+/// change to ask for this step.
 ///
-/// Mapping: the deflection's angle from "up" (positive when pushed left, so pushing left turns
-/// left; straight down counts as left), times its strength, capped at `max_turn_rad`. The strength
-/// rises from 0 at the dead zone's edge to 1 at the rim. Inside the dead zone there is no target
-/// and the heading is kept. The target is relative to the current heading and the server turns
-/// toward it by at most its `max_turn_rad_per_tick` per step, so holding the stick keeps turning;
-/// deflections just off "up" or just past the dead zone turn slowly.
+/// Mapping: `max_turn_rad × strength × angle / 90°`, capped at `±max_turn_rad`, where `angle` is
+/// the deflection's angle from "up" (positive when pushed left, so pushing left turns left;
+/// straight down counts as left) and `strength` rises from 0 at the dead zone's edge to 1 at the
+/// rim. So a full push sideways (or anywhere in the lower half) asks for `max_turn_rad`, a half
+/// push or a push halfway between up and sideways for about half of it, and straight up for none.
+/// Inside the dead zone there is no target and the heading is kept.
+///
+/// The server takes the target relative to the current heading and turns toward it by at most its
+/// `max_turn_rad_per_tick` each step, so the value is in effect a turn per step (held, it keeps
+/// turning). `max_turn_rad` defaults to 0.09 rad, about that limit for the shipped model
+/// (≈ 2.7 rad/s at 30 Hz); set it from the server's hello to use the whole range.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FacingJoystick {
     /// Deflections shorter than this (fraction of the radius) give no target.
     pub dead_zone: f32,
-    /// Largest target heading change (rad).
+    /// Heading change asked for at full deflection (rad per step).
     pub max_turn_rad: f32,
 }
 
 impl Default for FacingJoystick {
     fn default() -> Self {
-        Self { dead_zone: 0.2, max_turn_rad: std::f32::consts::FRAC_PI_2 }
+        Self { dead_zone: 0.2, max_turn_rad: 0.09 }
     }
 }
 
@@ -202,7 +207,8 @@ impl FacingJoystick {
         if angle_from_up_rad <= -std::f32::consts::PI + f32::EPSILON {
             angle_from_up_rad = std::f32::consts::PI;
         }
-        Some((angle_from_up_rad * strength).clamp(-self.max_turn_rad, self.max_turn_rad))
+        let share = (angle_from_up_rad / std::f32::consts::FRAC_PI_2 * strength).clamp(-1.0, 1.0);
+        Some(share * self.max_turn_rad)
     }
 }
 
@@ -462,8 +468,10 @@ mod tests {
         let stick = FacingJoystick::default();
         let left = stick.turn_rad(Vec2::new(-1.0, 0.0)).unwrap();
         let right = stick.turn_rad(Vec2::new(1.0, 0.0)).unwrap();
-        assert!((left - std::f32::consts::FRAC_PI_2).abs() < 1e-5, "{left}");
-        assert!((right + std::f32::consts::FRAC_PI_2).abs() < 1e-5, "{right}");
+        assert!((left - stick.max_turn_rad).abs() < 1e-6, "{left}");
+        assert!((right + stick.max_turn_rad).abs() < 1e-6, "{right}");
+        let diagonal = stick.turn_rad(Vec2::new(-1.0, 1.0).normalize()).unwrap();
+        assert!((diagonal - stick.max_turn_rad / 2.0).abs() < 1e-6, "up-left asks for half: {diagonal}");
         let half_left = stick.turn_rad(Vec2::new(-0.6, 0.0)).unwrap();
         assert!(half_left > 0.0 && half_left < left, "a smaller push turns less: {half_left}");
         let up = stick.turn_rad(Vec2::new(0.0, 1.0)).unwrap();
