@@ -9,6 +9,7 @@
 //! - [`terrain`]: heightfield terrain (flat, slopes, steps, pits, a demo course).
 //! - [`gait`]: synthesized finger walking (walk, run, side, back, turn, mixed) as touch snapshots.
 //! - [`legs`]: the pose fitted to the terrain: root offset from the contacting foot, two-joint leg IK.
+//! - [`trace`]: recorded touch traces (JSON Lines, `docs/touch-trace.md`): parse, sample, write.
 //! - [`protocol`]: the protocol client without I/O (hello, inputs, resume, latency).
 //! - [`native`] (not on wasm): the WebSocket transport, the bot and its report.
 
@@ -20,6 +21,7 @@ pub mod native;
 pub mod pose;
 pub mod protocol;
 pub mod terrain;
+pub mod trace;
 pub mod ui;
 
 pub use input::FeetInput;
