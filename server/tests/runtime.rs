@@ -36,6 +36,9 @@ fn a_synthetic_two_finger_walk_moves_the_avatar_forward_with_alternating_contact
     let end = state.current().avatar;
     let forward = (end.origin_m - start.origin_m).dot(start.facing());
     assert!(forward >= 1.5, "moved {forward:.2} m forward in 300 frames");
+    // No turn asked: the held facing target keeps the avatar on its line.
+    let (offset, turned) = start.relative(&end);
+    assert!(turned.abs() < 0.1 && offset.x.abs() < 0.5, "walked straight ahead, not {offset} m / {turned} rad");
     // Contacts alternate: each foot lands and lifts repeatedly, and not always together.
     for side in 0..2 {
         let changes = contacts.windows(2).filter(|w| w[0][side] != w[1][side]).count();

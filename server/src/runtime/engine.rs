@@ -10,12 +10,18 @@ use glam::{Quat, Vec2, Vec3};
 use touchwalker_motion::AvatarFrame;
 use touchwalker_motion::contact::foot_point;
 use touchwalker_motion::features::{self, FrameState, HISTORY, K, Prediction};
-use touchwalker_motion::rotation::nlerp;
+use touchwalker_motion::rotation::{nlerp, wrap_angle};
 
 use super::model::{Model, ModelError};
 
 /// Largest accepted distance of a stance foot from the avatar (m).
 pub const MAX_FOOT_DISTANCE_M: f32 = 3.0;
+
+/// How far the held facing target may lead the avatar's heading beyond this frame's asked turn
+/// (rad): enough to steer a drifting heading back, little enough that releasing the joystick
+/// stops the turn at once. Without it a straight finger walk curved by ~0.8 rad per 10 s; with it
+/// the validation figures move by under 4 % (docs/evaluation.md).
+pub const MAX_FACING_CORRECTION_RAD: f32 = 0.05;
 
 /// One frame of user input, in the avatar's current frame {t}.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -23,7 +29,9 @@ pub struct StepInput {
     /// Each touched (stance) foot's avatar-local ground position (x = left, z = forward), `None`
     /// for a foot in swing.
     pub feet: [Option<Vec2>; 2],
-    /// Desired heading change (radians, positive turns left toward +x); clamped per frame.
+    /// How far to turn the facing target this frame (radians, positive turns left toward +x;
+    /// clamped per frame); `None` or 0 holds it. The session keeps the target, so an avatar
+    /// whose heading drifts while walking straight is steered back to it.
     pub turn_rad: Option<f32>,
 }
 
@@ -95,6 +103,9 @@ pub struct MotionState {
     pub frame: u64,
     foot_points_m: [Vec3; 2],
     contacts: [bool; 2],
+    /// The heading the user asks for (world yaw, rad); near the avatar's (see
+    /// [`MAX_FACING_CORRECTION_RAD`]).
+    target_heading_rad: f32,
 }
 
 impl MotionState {
@@ -174,6 +185,7 @@ impl Engine {
             frame: 0,
             foot_points_m,
             contacts: foot_points_m.map(|p| p.y < self.model.contact.height_m),
+            target_heading_rad: last.avatar.heading_rad,
         }
     }
 
@@ -204,6 +216,7 @@ impl Engine {
         let mut results: Vec<Option<Result<PoseFrame, StepError>>> = vec![None; states.len()];
         let mut batch: Vec<usize> = Vec::with_capacity(states.len());
         let mut next_feet: Vec<[Option<Vec2>; 2]> = Vec::with_capacity(states.len());
+        let mut next_targets: Vec<f32> = Vec::with_capacity(states.len());
         self.x.clear();
         for (i, (state, input)) in states.iter_mut().zip(inputs).enumerate() {
             if let Err(e) = input.validate() {
@@ -212,10 +225,15 @@ impl Engine {
             }
             let current = state.current().avatar;
             let feet = input.feet.map(|f| f.map(|p| current.world_from_local_ground(p)));
-            let turn = input.turn_rad.unwrap_or(0.0).clamp(-self.model.max_turn_rad, self.model.max_turn_rad);
+            let max_turn = self.model.max_turn_rad;
+            let asked = input.turn_rad.unwrap_or(0.0).clamp(-max_turn, max_turn);
+            let lead = wrap_angle(state.target_heading_rad + asked - current.heading_rad)
+                .clamp(-(asked.abs() + MAX_FACING_CORRECTION_RAD), asked.abs() + MAX_FACING_CORRECTION_RAD);
+            let turn = lead.clamp(-max_turn, max_turn);
             features::build_input(state.history.make_contiguous(), feet, turn, self.model.fps, &mut self.x);
             batch.push(i);
             next_feet.push(feet);
+            next_targets.push(wrap_angle(current.heading_rad + lead));
         }
         timings.features = started.elapsed();
         if !batch.is_empty() {
@@ -237,9 +255,11 @@ impl Engine {
                     let out_size = self.model.layout.output_size();
                     for (row, &i) in batch.iter().enumerate() {
                         let y = &self.y[row * out_size..(row + 1) * out_size];
-                        let outcome = features::decode_output(&self.model.layout, y)
-                            .map_err(StepError::BadOutput)
-                            .map(|p| self.advance(states[i], &p, next_feet[row], inputs[i]));
+                        let outcome =
+                            features::decode_output(&self.model.layout, y).map_err(StepError::BadOutput).map(|p| {
+                                states[i].target_heading_rad = next_targets[row];
+                                self.advance(states[i], &p, next_feet[row], inputs[i])
+                            });
                         results[i] = Some(outcome);
                     }
                 }

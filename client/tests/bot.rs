@@ -1,0 +1,124 @@
+//! The bot and the native protocol client against a real server (the release binary, the
+//! shipped model): realtime tick delivery, every gait walking the model the way it should, both
+//! encodings, and resuming after a dropped connection.
+
+mod common;
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
+
+use common::Server;
+use glam::Vec2;
+use touchwalker_client::FeetInput;
+use touchwalker_client::native::Connection;
+use touchwalker_client::proto::Mode;
+use touchwalker_client::protocol::{ClientConfig, ProtocolClient, Received};
+
+/// Runs `touchwalker-client bot` with `args` and returns its JSON report.
+fn bot(server: &Server, name: &str, args: &[&str]) -> serde_json::Value {
+    let json = std::env::temp_dir().join(format!("touchwalker-bot-{name}-{}.json", std::process::id()));
+    let output = Command::new(env!("CARGO_BIN_EXE_touchwalker-client"))
+        .args(["bot", "--url", &server.ws_url(), "--json"])
+        .arg(&json)
+        .args(args)
+        .output()
+        .expect("the bot runs");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    eprintln!("{stdout}{}", String::from_utf8_lossy(&output.stderr));
+    assert!(output.status.success(), "the bot failed: {stdout}");
+    let report = std::fs::read_to_string(&json).expect("the bot wrote its JSON report");
+    let _ = std::fs::remove_file(PathBuf::from(&json));
+    serde_json::from_str(&report).expect("the report is JSON")
+}
+
+fn number(report: &serde_json::Value, path: &[&str]) -> f64 {
+    let value = path.iter().fold(report, |v, key| match key.parse::<usize>() {
+        Ok(i) => &v[i],
+        Err(_) => &v[key],
+    });
+    value.as_f64().unwrap_or_else(|| panic!("{path:?} is not a number in {report}"))
+}
+
+#[test]
+fn a_realtime_bot_receives_at_least_99_percent_of_the_ticks_over_10_seconds() {
+    let server = Server::start(&[]);
+    let report = bot(&server, "realtime", &["--gait", "walk", "--sessions", "2", "--seconds", "10"]);
+    assert!(number(&report, &["pose_ratio"]) >= 0.99, "{report}");
+    assert_eq!(number(&report, &["errors"]), 0.0, "{report}");
+    assert!(number(&report, &["latency_ms", "count"]) > 250.0, "latency measured for most inputs: {report}");
+    assert!(number(&report, &["latency_ms", "p50"]) < 100.0, "{report}");
+    assert!(number(&report, &["server", "ticks"]) >= 290.0, "the server's /metrics figures are read: {report}");
+    let forward = number(&report, &["per_session", "0", "displacement_m", "1"]);
+    assert!(forward > 5.0, "10 s of walking moves the avatar forward: {forward} m");
+}
+
+/// Lockstep runs of each gait, with what each must do to the avatar (in its starting frame:
+/// x = left, z = front).
+#[test]
+fn every_gait_moves_the_model_the_way_it_should() {
+    let server = Server::start(&["--max-sessions", "16"]);
+    let run = |gait: &str, encoding: &str| {
+        let report = bot(
+            &server,
+            gait,
+            &["--gait", gait, "--lockstep", "--seconds", "3", "--input-hz", "100", "--encoding", encoding],
+        );
+        assert_eq!(number(&report, &["errors"]), 0.0, "{gait}: {report}");
+        assert!(number(&report, &["pose_ratio"]) >= 0.99, "{gait}: every lockstep input gets its pose: {report}");
+        let session = &report["per_session"][0];
+        let moved = Vec2::new(
+            number(session, &["displacement_m", "0"]) as f32,
+            number(session, &["displacement_m", "1"]) as f32,
+        );
+        (moved, number(session, &["turned_rad"]) as f32)
+    };
+    let (walk, _) = run("walk", "msgpack");
+    assert!(walk.y > 2.0 && walk.x.abs() < 0.5 * walk.y, "walk goes forward: {walk}");
+    let (run_, _) = run("run", "json");
+    assert!(run_.y > walk.y, "run goes forward faster than walk: {run_} vs {walk}");
+    let (back, _) = run("back", "msgpack");
+    assert!(back.y < -1.0 && back.x.abs() < back.y.abs(), "back goes backwards: {back}");
+    let (side, _) = run("side", "msgpack");
+    assert!(side.x.abs() > 1.0 && side.y.abs() < side.x.abs(), "side steps go sideways: {side}");
+    let (_, turned) = run("turn", "msgpack");
+    assert!(turned.abs() > 1.0, "turning with the joystick turns the avatar: {turned} rad");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dropped_connection_resumes_the_session_where_it_was() {
+    let server = Server::start(&[]);
+    let origin = Instant::now();
+    let now_ms = move || origin.elapsed().as_secs_f64() * 1e3;
+    let mut config = ClientConfig::new("resume-test");
+    config.mode = Mode::Lockstep;
+    let mut client = ProtocolClient::new(config);
+    let (mut connection, resumed) = Connection::open(&server.ws_url(), &mut client, now_ms).await.expect("connects");
+    assert!(!resumed);
+    let session_id = client.server().map(|s| s.session_id.clone());
+    let step =
+        |i: u32| FeetInput { feet: [Some(Vec2::new(0.1, 0.3 - 0.04 * (i % 15) as f32)), None], facing_rad: None };
+    let mut ticks = Vec::new();
+    for i in 0..10 {
+        connection.send(client.input_frame(&step(i), now_ms()).expect("input")).await.expect("sends");
+        let received = client.receive(connection.next_frame().await.expect("a frame"), now_ms()).expect("decodes");
+        assert!(matches!(received, Received::Pose { .. }), "expected a pose, got {received:?}");
+        ticks.push(client.pose().map(|p| p.tick));
+    }
+    // Drop the socket without a close, as a tablet walking out of Wi-Fi range would.
+    drop(connection);
+    client.disconnected();
+    let (mut connection, resumed) = Connection::open(&server.ws_url(), &mut client, now_ms).await.expect("reconnects");
+    assert!(resumed, "the second hello resumes");
+    assert_eq!(client.server().map(|s| s.session_id.clone()), session_id, "the same session");
+    assert_eq!(client.server().and_then(|s| s.last_input_seq), Some(10));
+    connection.send(client.input_frame(&step(10), now_ms()).expect("input")).await.expect("sends");
+    let pose = loop {
+        if let Received::Pose { .. } =
+            client.receive(connection.next_frame().await.expect("a frame"), now_ms()).expect("decodes")
+        {
+            break client.pose().cloned().expect("a pose");
+        }
+    };
+    assert_eq!((pose.tick, pose.input_seq), (11, Some(11)), "the session continues from tick {:?}", ticks.last());
+}
