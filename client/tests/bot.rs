@@ -42,6 +42,7 @@ fn number(report: &serde_json::Value, path: &[&str]) -> f64 {
 
 #[test]
 fn a_realtime_bot_receives_at_least_99_percent_of_the_ticks_over_10_seconds() {
+    let _turn = common::one_at_a_time();
     let server = Server::start(&[]);
     let report = bot(&server, "realtime", &["--gait", "walk", "--sessions", "2", "--seconds", "10"]);
     assert!(number(&report, &["pose_ratio"]) >= 0.99, "{report}");
@@ -57,6 +58,7 @@ fn a_realtime_bot_receives_at_least_99_percent_of_the_ticks_over_10_seconds() {
 /// x = left, z = front).
 #[test]
 fn every_gait_moves_the_model_the_way_it_should() {
+    let _turn = common::one_at_a_time();
     let server = Server::start(&["--max-sessions", "16"]);
     let run = |gait: &str, encoding: &str| {
         let report = bot(
@@ -85,9 +87,15 @@ fn every_gait_moves_the_model_the_way_it_should() {
     assert!(turned.abs() > 1.0, "turning with the joystick turns the avatar: {turned} rad");
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_dropped_connection_resumes_the_session_where_it_was() {
+#[test]
+fn a_dropped_connection_resumes_the_session_where_it_was() {
+    let _turn = common::one_at_a_time();
     let server = Server::start(&[]);
+    let runtime = tokio::runtime::Runtime::new().expect("a tokio runtime");
+    runtime.block_on(resume(&server));
+}
+
+async fn resume(server: &Server) {
     let origin = Instant::now();
     let now_ms = move || origin.elapsed().as_secs_f64() * 1e3;
     let mut config = ClientConfig::new("resume-test");
