@@ -182,8 +182,8 @@ pub struct Input {
     pub left: Option<[f32; 2]>,
     /// The right foot's, likewise.
     pub right: Option<[f32; 2]>,
-    /// Facing target: the wanted heading relative to the current one (rad, positive = left),
-    /// `null` to keep the heading.
+    /// Turn of the facing target this step (rad, positive = left; clamped to
+    /// `max_turn_rad_per_tick`), `null` or 0 to hold it. The session keeps the target heading.
     pub facing_rad: Option<f32>,
 }
 
