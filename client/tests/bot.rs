@@ -130,3 +130,23 @@ async fn resume(server: &Server) {
     };
     assert_eq!((pose.tick, pose.input_seq), (11, Some(11)), "the session continues from tick {:?}", ticks.last());
 }
+
+#[test]
+fn a_written_trace_replays_through_the_bot() {
+    let _turn = common::one_at_a_time();
+    let trace = std::env::temp_dir().join(format!("touchwalker-trace-walk-{}.jsonl", std::process::id()));
+    let written = Command::new(env!("CARGO_BIN_EXE_touchwalker-client"))
+        .args(["trace", "--gait", "walk", "--seconds", "5", "--out"])
+        .arg(&trace)
+        .output()
+        .expect("the trace command runs");
+    assert!(written.status.success(), "{}", String::from_utf8_lossy(&written.stderr));
+    let server = Server::start(&[]);
+    let trace_arg = trace.to_string_lossy().into_owned();
+    let report = bot(&server, "trace", &["--trace", &trace_arg, "--lockstep", "--seconds", "2", "--input-hz", "100"]);
+    let _ = std::fs::remove_file(&trace);
+    assert_eq!(number(&report, &["errors"]), 0.0, "{report}");
+    let forward = number(&report, &["per_session", "0", "displacement_m", "1"]);
+    assert!(forward > 2.0, "the replayed walk moves the avatar forward: {forward} m");
+    assert!(report["touches"].as_str().is_some_and(|t| t.starts_with("trace")), "{report}");
+}
