@@ -73,7 +73,8 @@ enum Command {
         #[arg(long)]
         ort_lib: Option<PathBuf>,
     },
-    /// Run the motion server: WebSocket sessions on /ws, /healthz, /metrics (see docs/protocol.md).
+    /// Run the motion server: WebSocket sessions on /ws, /healthz, /metrics (see docs/protocol.md)
+    /// and the web client at /.
     ///
     /// Settings come from defaults, then --config, then TOUCHWALKER_* environment variables
     /// (e.g. TOUCHWALKER_STUDY_TOKEN, TOUCHWALKER_MAX_SESSIONS), then these flags.
@@ -102,6 +103,9 @@ enum Command {
         /// error, warn, info, debug or trace [default: info].
         #[arg(long)]
         log_level: Option<String>,
+        /// The built web client served at / [default: build/web].
+        #[arg(long)]
+        web_dir: Option<PathBuf>,
     },
     /// Training data from motion capture.
     Dataset {
@@ -157,7 +161,7 @@ fn serve(file: Option<PathBuf>, flags: Vec<(&str, toml::Value)>) -> anyhow::Resu
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Serve { config, listen, model, ort_lib, threads, max_sessions, allow_origin, log_level } => {
+        Command::Serve { config, listen, model, ort_lib, threads, max_sessions, allow_origin, log_level, web_dir } => {
             let text = |v: String| toml::Value::String(v);
             let path = |p: PathBuf| toml::Value::String(p.display().to_string());
             let count = |n: usize| toml::Value::Integer(i64::try_from(n).unwrap_or(i64::MAX));
@@ -168,6 +172,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             flags.extend(threads.map(|v| ("threads", count(v))));
             flags.extend(max_sessions.map(|v| ("max_sessions", count(v))));
             flags.extend(log_level.map(|v| ("log_level", text(v))));
+            flags.extend(web_dir.map(|v| ("web_dir", path(v))));
             if !allow_origin.is_empty() {
                 flags.push(("allowed_origins", toml::Value::Array(allow_origin.into_iter().map(text).collect())));
             }

@@ -1,7 +1,7 @@
 //! The motion server against the shipped model, over real sockets on 127.0.0.1:0: walking in
 //! both encodings and both modes, bad input, refusals, resume, heartbeats and idle timeout,
 //! shutdown, lockstep determinism, the recorder tap, health and metrics, and the example
-//! exchange of docs/protocol.md replayed verbatim.
+//! exchange of docs/protocol.md replayed verbatim; the web client served at `/`.
 
 // Helpers outside `#[test]` functions: a panic there is a test failure too.
 #![allow(clippy::unwrap_used)]
@@ -73,13 +73,19 @@ impl TestServer {
 
     /// A raw HTTP GET: status line and body.
     async fn get(&self, path: &str) -> (String, String) {
+        let (head, body) = self.get_with_head(path).await;
+        (head.lines().next().unwrap_or_default().to_owned(), body)
+    }
+
+    /// A raw HTTP GET: the whole head (status line and headers) and the body.
+    async fn get_with_head(&self, path: &str) -> (String, String) {
         let mut stream = TcpStream::connect(self.address).await.unwrap();
         let request = format!("GET {path} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n\r\n", self.address);
         stream.write_all(request.as_bytes()).await.unwrap();
         let mut response = String::new();
         tokio::time::timeout(HANG_GUARD, stream.read_to_string(&mut response)).await.unwrap().unwrap();
         let (head, body) = response.split_once("\r\n\r\n").unwrap_or((&response, ""));
-        (head.lines().next().unwrap_or_default().to_owned(), body.to_owned())
+        (head.to_owned(), body.to_owned())
     }
 }
 
@@ -948,4 +954,47 @@ async fn a_dropped_session_ends_when_its_resume_grace_expires() {
         matches!(&ended[..], [TapEvent::SessionEnded { reason, .. }] if reason == "resume grace expired"),
         "{ended:?}"
     );
+}
+
+/// The web client's files at `/` with their content types; nothing outside `web_dir`; and a
+/// missing client named with the command that builds it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_web_client_is_served_at_the_root_and_nothing_outside_it() {
+    let root = std::env::temp_dir().join(format!("touchwalker-web-test-{}", std::process::id()));
+    let web = root.join("web");
+    std::fs::create_dir_all(web.join("pkg")).unwrap();
+    std::fs::write(web.join("index.html"), "<!doctype html><title>TouchWalker</title>").unwrap();
+    std::fs::write(web.join("main.js"), "export {};").unwrap();
+    std::fs::write(web.join("pkg/touchwalker_web_bg.wasm"), "\0asm\u{1}\0\0\0").unwrap();
+    std::fs::write(root.join("secret.txt"), "not for the web").unwrap();
+    let server = TestServer::start(Config { web_dir: web.clone(), ..config() }, Hooks::default()).await;
+
+    let (head, body) = server.get_with_head("/").await;
+    assert!(head.starts_with("HTTP/1.1 200") && head.contains("content-type: text/html"), "{head}");
+    assert!(body.contains("<title>TouchWalker</title>"), "{body}");
+    let (head, _) = server.get_with_head("/main.js").await;
+    assert!(head.contains("content-type: text/javascript"), "{head}");
+    let (head, body) = server.get_with_head("/pkg/touchwalker_web_bg.wasm").await;
+    assert!(head.contains("content-type: application/wasm"), "{head}");
+    assert!(body.starts_with("\0asm"), "{body:?}");
+    for outside in
+        ["/../secret.txt", "/pkg/../../secret.txt", "/%2e%2e/secret.txt", "/pkg/%2e%2e%2f%2e%2e%2fsecret.txt"]
+    {
+        let (status, body) = server.get(outside).await;
+        assert!(status.contains("404") || status.contains("400"), "{outside}: {status}");
+        assert!(!body.contains("not for the web"), "{outside} leaked the file");
+    }
+    let (status, _) = server.get("/no-such-file.js").await;
+    assert!(status.contains("404"), "{status}");
+    let (status, _) = server.get("/healthz").await;
+    assert!(status.contains("200"), "the API routes still win: {status}");
+    server.shutdown().await.unwrap();
+
+    let missing = root.join("not-built");
+    let server = TestServer::start(Config { web_dir: missing.clone(), ..config() }, Hooks::default()).await;
+    let (status, body) = server.get("/").await;
+    assert!(status.contains("404"), "{status}");
+    assert!(body.contains(&missing.display().to_string()) && body.contains("bash scripts/setup.sh"), "{body}");
+    server.shutdown().await.unwrap();
+    let _ = std::fs::remove_dir_all(&root);
 }

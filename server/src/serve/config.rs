@@ -51,6 +51,8 @@ pub struct Config {
     pub shutdown_grace_secs: f32,
     /// `error`, `warn`, `info`, `debug` or `trace`.
     pub log_level: String,
+    /// The built web client served at `/` (made by `scripts/build-web.sh`).
+    pub web_dir: PathBuf,
 }
 
 impl Default for Config {
@@ -73,6 +75,7 @@ impl Default for Config {
             outgoing_queue: 64,
             shutdown_grace_secs: 5.0,
             log_level: "info".into(),
+            web_dir: PathBuf::from("build/web"),
         }
     }
 }
@@ -130,6 +133,7 @@ const KEYS: &[(&str, Kind)] = &[
     ("outgoing_queue", Kind::Integer),
     ("shutdown_grace_secs", Kind::Float),
     ("log_level", Kind::Text),
+    ("web_dir", Kind::Text),
 ];
 
 /// The environment variable for a key: `TOUCHWALKER_` and the key in capitals.

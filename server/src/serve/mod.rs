@@ -1,6 +1,6 @@
 //! `touchwalker-server serve`: the motion server. `GET /ws` upgrades to a session speaking the
 //! [`touchwalker_proto`] protocol (`docs/protocol.md`); `GET /healthz` and `GET /metrics`
-//! (Prometheus text) are for operations.
+//! (Prometheus text) are for operations; every other `GET` is the built web client.
 //!
 //! # Layout
 //! - [`config`]: settings from defaults, a TOML file, the environment and flags.
@@ -12,6 +12,7 @@
 //! - [`source`]: the [`MotionSource`] trait (MotionNet now, a clip-playing baseline later).
 //! - [`tap`]: the frame-path tap a recorder consumes.
 //! - [`metrics`]: counters, histograms and their Prometheus rendering.
+//! - [`web`]: the built browser client as static files at `/`.
 //!
 //! [`run`] takes an already-bound listener and a shutdown future, so tests bind `127.0.0.1:0`
 //! and talk to the real server.
@@ -24,6 +25,7 @@ mod session;
 pub mod source;
 mod stepper;
 pub mod tap;
+mod web;
 
 use std::future::Future;
 use std::sync::{Arc, Mutex};
@@ -77,6 +79,8 @@ fn router(app: Arc<App>) -> Router {
         .route("/ws", get(upgrade))
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics_text))
+        .route("/", get(web::index))
+        .route("/{*path}", get(web::asset))
         .with_state(app)
 }
 
@@ -233,6 +237,14 @@ pub async fn run_with_source<S: MotionSource>(
     );
     if app.config.study_token.is_none() {
         warn!("no study token configured: any local client may connect");
+    }
+    if app.config.web_dir.is_dir() {
+        info!(web_dir = %app.config.web_dir.display(), "serving the web client at /");
+    } else {
+        warn!(
+            web_dir = %app.config.web_dir.display(),
+            "the web client is not built (run `bash scripts/setup.sh`): / answers 404"
+        );
     }
     let signal = async move {
         shutdown.await;

@@ -1,0 +1,356 @@
+//! The TouchWalker browser client's logic, compiled to WebAssembly: [`WebClient`] holds one
+//! tablet's TouchWalker-UI, protocol client, pose playback, terrain and leg IK, and hands the JS
+//! layer (`client/web/www/`) only bytes, numbers, typed arrays and JSON strings. The JS layer owns
+//! the WebSocket, the touch events and three.js.
+//!
+//! # Layout
+//! - [`display`]: display-rate playback of the 30 Hz poses.
+//! - [`idle`]: what the feet do while no finger is on the region.
+//! - [`mesh`]: the terrain as a small mesh for drawing.
+
+pub mod display;
+pub mod idle;
+pub mod mesh;
+
+use glam::{Vec2, Vec3};
+use touchwalker_client::FeetInput;
+use touchwalker_client::legs::LegAdjuster;
+use touchwalker_client::motion::avatar::AvatarFrame;
+use touchwalker_client::pose::{AvatarSkeleton, LocalPose};
+use touchwalker_client::proto::{Encoding, EventCode, Pose, WireFrame};
+use touchwalker_client::protocol::{ClientConfig, Phase, ProtocolClient, Received};
+use touchwalker_client::terrain::Terrain;
+use touchwalker_client::ui::{TouchRegion, TouchWalkerUi};
+use wasm_bindgen::prelude::wasm_bindgen;
+
+use display::{DisplayTrack, Shown};
+use idle::IdleStance;
+use mesh::TerrainMesh;
+
+/// One tablet's client: touches in, frames out, frames in, joints out.
+#[wasm_bindgen]
+pub struct WebClient {
+    protocol: ProtocolClient,
+    ui: TouchWalkerUi,
+    skeleton: Option<AvatarSkeleton>,
+    track: DisplayTrack,
+    terrain: Terrain,
+    mesh: TerrainMesh,
+    legs: LegAdjuster,
+    idle: IdleStance,
+    /// The world joints drawn this display frame, and when it was drawn.
+    joints_m: Vec<Vec3>,
+    drawn_ms: Option<f64>,
+    avatar: AvatarFrame,
+    /// Whether a finger or the joystick has been used: until then no input is sent and the
+    /// avatar waits, as the server's session does.
+    touched: bool,
+    /// The last input sent.
+    sent: Option<FeetInput>,
+}
+
+/// `None` for an empty setting.
+fn setting(value: String) -> Option<String> {
+    if value.trim().is_empty() { None } else { Some(value) }
+}
+
+fn binary(frame: WireFrame) -> Vec<u8> {
+    match frame {
+        WireFrame::Binary(bytes) => bytes,
+        WireFrame::Text(text) => text.into_bytes(),
+    }
+}
+
+#[wasm_bindgen]
+impl WebClient {
+    /// A client that has not connected; empty strings mean "not set". `region_scale` is the
+    /// on-screen region size as a multiple of the paper's 6 cm.
+    #[wasm_bindgen(constructor)]
+    pub fn new(
+        client_name: String,
+        token: String,
+        participant: String,
+        session_label: String,
+        region_scale: f32,
+    ) -> WebClient {
+        let config = ClientConfig {
+            encoding: Encoding::MessagePack,
+            token: setting(token),
+            participant: setting(participant),
+            session_label: setting(session_label),
+            ..ClientConfig::new(client_name)
+        };
+        let terrain = Terrain::demo();
+        WebClient {
+            protocol: ProtocolClient::new(config),
+            ui: TouchWalkerUi::new(TouchRegion::scaled(region_scale)),
+            skeleton: None,
+            track: DisplayTrack::default(),
+            mesh: TerrainMesh::new(&terrain),
+            terrain,
+            legs: LegAdjuster::default(),
+            idle: IdleStance::default(),
+            joints_m: Vec::new(),
+            drawn_ms: None,
+            avatar: AvatarFrame::IDENTITY,
+            touched: false,
+            sent: None,
+        }
+    }
+
+    /// The terrain mesh's grid lines along x (m); see [`mesh::TerrainMesh`].
+    pub fn terrain_xs(&self) -> Vec<f32> {
+        self.mesh.xs_m.clone()
+    }
+
+    /// The terrain mesh's grid lines along z (m).
+    pub fn terrain_zs(&self) -> Vec<f32> {
+        self.mesh.zs_m.clone()
+    }
+
+    /// The terrain mesh's heights (m), row by row along x.
+    pub fn terrain_heights(&self) -> Vec<f32> {
+        self.mesh.heights_m.clone()
+    }
+
+    /// Side of the ground patch the touch region shows (m).
+    pub fn region_ground_side_m(&self) -> f32 {
+        self.ui.region.ground_side_m
+    }
+
+    /// A new on-screen region size (multiple of 6 cm); the ground it covers stays.
+    pub fn set_region_scale(&mut self, scale: f32) {
+        self.ui.region = TouchRegion::scaled(scale);
+    }
+
+    // --- protocol ---------------------------------------------------------------------------
+
+    /// The first frame of a connection: a hello, resuming the session if there is one.
+    pub fn hello_frame(&mut self) -> Vec<u8> {
+        // Encoding a hello of strings cannot fail; an empty frame would be refused as bad_hello.
+        self.protocol.hello_frame().map(binary).unwrap_or_default()
+    }
+
+    /// The frame ending the session for good.
+    pub fn bye_frame(&mut self, reason: &str) -> Vec<u8> {
+        self.protocol.bye_frame(reason).map(binary).unwrap_or_default()
+    }
+
+    /// The connection closed or dropped: the next hello resumes.
+    pub fn disconnected(&mut self) {
+        self.protocol.disconnected();
+    }
+
+    /// `disconnected`, `awaiting_hello`, `ready` or `ended`.
+    pub fn phase(&self) -> String {
+        match self.protocol.phase() {
+            Phase::Disconnected => "disconnected",
+            Phase::AwaitingHello => "awaiting_hello",
+            Phase::Ready => "ready",
+            Phase::Ended => "ended",
+        }
+        .into()
+    }
+
+    /// Reads one server frame (MessagePack bytes) at `now_ms` (`performance.now()`); returns
+    /// what it was as JSON: `{kind: "hello", resumed, session_id, names, parents, offsets}`,
+    /// `{kind: "pose", latency_ms}`, `{kind: "event", code, message, fatal}`,
+    /// `{kind: "bye", reason}` or `{kind: "error", message}`.
+    pub fn receive(&mut self, frame: &[u8], now_ms: f64) -> String {
+        let answer = match self.protocol.receive(WireFrame::Binary(frame.to_vec()), now_ms) {
+            Ok(Received::Hello { resumed }) => self.on_hello(resumed, now_ms),
+            Ok(Received::Pose { latency_ms }) => match self.on_pose(now_ms) {
+                Ok(()) => serde_json::json!({ "kind": "pose", "latency_ms": latency_ms }),
+                Err(message) => serde_json::json!({ "kind": "error", "message": message }),
+            },
+            Ok(Received::Event(event)) => serde_json::json!({
+                "kind": "event",
+                "code": event.code.as_str(),
+                "message": event.message,
+                "fatal": event.code.close_code().is_some()
+                    && !matches!(event.code, EventCode::IdleTimeout | EventCode::UnknownResumeToken),
+            }),
+            Ok(Received::Bye(reason)) => serde_json::json!({ "kind": "bye", "reason": reason }),
+            Err(e) => serde_json::json!({ "kind": "error", "message": e.to_string() }),
+        };
+        answer.to_string()
+    }
+
+    fn on_hello(&mut self, resumed: bool, now_ms: f64) -> serde_json::Value {
+        let Some(hello) = self.protocol.server() else {
+            return serde_json::json!({ "kind": "error", "message": "hello without a session" });
+        };
+        let info = hello.skeleton.clone();
+        let (session_id, tick_hz) = (hello.session_id.clone(), hello.tick_hz);
+        match AvatarSkeleton::from_info(&info) {
+            Ok(skeleton) => self.skeleton = Some(skeleton),
+            Err(e) => return serde_json::json!({ "kind": "error", "message": e.to_string() }),
+        }
+        self.track = DisplayTrack::new(tick_hz);
+        self.legs.reset();
+        self.idle = IdleStance::default();
+        if let Some(shown) = self.latest_shown() {
+            self.track.reset(shown, now_ms);
+        }
+        serde_json::json!({
+            "kind": "hello",
+            "resumed": resumed,
+            "session_id": session_id,
+            "names": info.names,
+            "parents": info.parents,
+            "offsets": info.offsets_m,
+        })
+    }
+
+    fn on_pose(&mut self, now_ms: f64) -> Result<(), String> {
+        let shown = self.latest_shown().ok_or("a pose before the skeleton")?;
+        self.track.push(shown, now_ms);
+        Ok(())
+    }
+
+    /// The newest pose, decoded for the skeleton.
+    fn latest_shown(&self) -> Option<Shown> {
+        let (pose, skeleton) = (self.protocol.pose()?, self.skeleton.as_ref()?);
+        let local = LocalPose::from_wire(pose, skeleton).ok()?;
+        let avatar = AvatarFrame { origin_m: Vec2::from(pose.avatar.origin_m), heading_rad: pose.avatar.heading_rad };
+        Some(Shown { pose: local, avatar, contacts: pose.contacts, foot_heights_m: pose.foot_heights_m })
+    }
+
+    /// The input frame for this display frame, or nothing (not in a session, or not touched yet).
+    pub fn input_frame(&mut self, now_ms: f64) -> Option<Vec<u8>> {
+        if !self.touched || self.protocol.phase() != Phase::Ready {
+            return None;
+        }
+        let input = self.idle.apply(self.ui.input(), now_ms);
+        let frame = self.protocol.input_frame(&input, now_ms).ok().map(binary);
+        self.sent = Some(input);
+        frame
+    }
+
+    // --- touches ----------------------------------------------------------------------------
+
+    /// A finger lands at region position (`x`, `y`): (0, 0) bottom-left, (1, 1) top-right.
+    pub fn touch_down(&mut self, id: u32, x: f32, y: f32) {
+        self.touched = true;
+        self.ui.touch_down(id, Vec2::new(x, y));
+    }
+
+    /// A finger moves.
+    pub fn touch_move(&mut self, id: u32, x: f32, y: f32) {
+        self.ui.touch_move(id, Vec2::new(x, y));
+    }
+
+    /// A finger lifts.
+    pub fn touch_up(&mut self, id: u32) {
+        self.ui.touch_up(id);
+    }
+
+    /// Every finger lifts and the joystick centres (touchcancel, lost focus, dropped connection).
+    pub fn cancel_touches(&mut self) {
+        self.ui.cancel_all();
+    }
+
+    /// The joystick's deflection in the unit disc (x right, y up).
+    pub fn set_joystick(&mut self, x: f32, y: f32) {
+        let deflection = Vec2::new(x, y);
+        self.touched |= deflection != Vec2::ZERO;
+        self.ui.set_joystick(deflection);
+    }
+
+    /// Finger markers for the region: `[x, y, foot]` per touch down, region coordinates, foot 0
+    /// left, 1 right, -1 ignored (a third finger).
+    pub fn finger_markers(&self) -> Vec<f32> {
+        let mut out = Vec::new();
+        for (foot, touch) in self.ui.foot_touches().iter().enumerate() {
+            if let Some(t) = touch {
+                out.extend([t.region_pos.x, t.region_pos.y, foot as f32]);
+            }
+        }
+        out
+    }
+
+    // --- drawing ----------------------------------------------------------------------------
+
+    /// Computes what to draw at `now_ms`: the blended pose fitted to the terrain.
+    pub fn advance(&mut self, now_ms: f64) {
+        let (Some(shown), Some(skeleton)) = (self.track.at(now_ms), self.skeleton.as_ref()) else {
+            return;
+        };
+        let dt_secs = self.drawn_ms.map_or(0.0, |then| ((now_ms - then) / 1000.0) as f32);
+        let fitted =
+            self.legs.adjust(skeleton, &shown.pose, shown.contacts, shown.foot_heights_m, &self.terrain, dt_secs);
+        self.joints_m = fitted.world.positions_m;
+        self.drawn_ms = Some(now_ms);
+        self.avatar = shown.avatar;
+    }
+
+    /// Whether there is a pose to draw.
+    pub fn has_pose(&self) -> bool {
+        !self.joints_m.is_empty()
+    }
+
+    /// World joint positions drawn this frame, `[x, y, z]` per joint.
+    pub fn joint_positions(&self) -> Vec<f32> {
+        self.joints_m.iter().flat_map(|p| p.to_array()).collect()
+    }
+
+    /// The drawn avatar frame: `[x, ground height, z, heading_rad]`.
+    pub fn avatar_frame(&self) -> Vec<f32> {
+        let ground_m = self.terrain.height_at(self.avatar.origin_m);
+        vec![self.avatar.origin_m.x, ground_m, self.avatar.origin_m.y, self.avatar.heading_rad]
+    }
+
+    /// The newest pose's contacts `[left, right]` (1 = on the ground).
+    pub fn contacts(&self) -> Vec<u8> {
+        self.protocol.pose().map_or(vec![0, 0], |p| p.contacts.map(u8::from).to_vec())
+    }
+
+    /// The newest pose's tick.
+    pub fn tick(&self) -> f64 {
+        self.protocol.pose().map_or(0.0, |p| p.tick as f64)
+    }
+
+    /// The test hook's view as JSON: `{phase, tick, root, heading, feet: [{contact, position}; 2],
+    /// input}` (root and heading from the newest pose, foot positions as drawn on the terrain,
+    /// `input` the last one sent: `{left, right, facing_rad}`, avatar-local).
+    pub fn state_json(&self) -> String {
+        let pose: Option<&Pose> = self.protocol.pose();
+        let feet: Vec<serde_json::Value> = (0..2)
+            .map(|side| {
+                let position =
+                    self.skeleton.as_ref().and_then(|s| self.joints_m.get(s.legs[side].ankle)).map(|p| p.to_array());
+                serde_json::json!({ "contact": pose.is_some_and(|p| p.contacts[side]), "position": position })
+            })
+            .collect();
+        serde_json::json!({
+            "phase": self.phase(),
+            "tick": pose.map_or(0, |p| p.tick),
+            "root": pose.map(|p| p.root_position_m),
+            "heading": pose.map(|p| p.avatar.heading_rad),
+            "feet": feet,
+            "input": self.sent.map(|i| serde_json::json!({
+                "left": i.feet[0].map(|p| p.to_array()),
+                "right": i.feet[1].map(|p| p.to_array()),
+                "facing_rad": i.facing_rad,
+            })),
+        })
+        .to_string()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nothing_is_sent_before_a_session_or_a_first_touch() {
+        let mut client = WebClient::new("test".into(), "t".into(), "p1".into(), String::new(), 1.0);
+        assert_eq!(client.phase(), "disconnected");
+        assert!(client.input_frame(0.0).is_none());
+        client.touch_down(1, 0.45, 0.6);
+        assert!(client.input_frame(0.0).is_none(), "no session yet");
+        assert_eq!(client.finger_markers(), vec![0.45, 0.6, 0.0]);
+        assert!(!client.hello_frame().is_empty());
+        assert_eq!(client.phase(), "awaiting_hello");
+    }
+}

@@ -1,0 +1,191 @@
+// What the browser tests stand on: the real server (the shipped model) as a child process, a TCP
+// proxy between the page and the server that a test can cut and restore, headless Chromium
+// (Debian's, per the design notes' recipe) and touch input dispatched through the DevTools
+// protocol, so the page's own touch handlers run.
+import { spawn } from 'node:child_process';
+import fs from 'node:fs';
+import net from 'node:net';
+import os from 'node:os';
+import path from 'node:path';
+import { fileURLToPath } from 'node:url';
+import { chromium } from 'playwright-core';
+
+export const REPO = path.resolve(path.dirname(fileURLToPath(import.meta.url)), '../../..');
+export const ARTIFACTS = path.join(REPO, 'build/test-artifacts/web');
+const WEB_DIR = path.join(REPO, 'build/web');
+const CHROMIUM = process.env.TOUCHWALKER_CHROMIUM || '/usr/bin/chromium';
+
+function serverBinary() {
+  if (process.env.TOUCHWALKER_SERVER) return process.env.TOUCHWALKER_SERVER;
+  const target = process.env.CARGO_TARGET_DIR ? path.resolve(REPO, process.env.CARGO_TARGET_DIR) : path.join(REPO, 'target');
+  return path.join(target, 'release/touchwalker-server');
+}
+
+/** Starts `touchwalker-server serve` on a free loopback port; resolves once /healthz answers. */
+export async function startServer() {
+  const binary = serverBinary();
+  if (!fs.existsSync(binary)) throw new Error(`${binary} not found: run bash scripts/setup.sh`);
+  if (!fs.existsSync(path.join(WEB_DIR, 'pkg/touchwalker_web_bg.wasm'))) {
+    throw new Error(`${WEB_DIR} has no built client: run bash scripts/build-web.sh`);
+  }
+  const child = spawn(binary, ['serve', '--listen', '127.0.0.1:0', '--threads', '1', '--web-dir', WEB_DIR], {
+    cwd: REPO,
+    stdio: ['ignore', 'ignore', 'pipe'],
+  });
+  let log = '';
+  const address = await new Promise((resolve, reject) => {
+    const timer = setTimeout(() => reject(new Error(`the server did not start:\n${log}`)), 30_000);
+    child.stderr.on('data', (chunk) => {
+      log += chunk;
+      const match = /address=(127\.0\.0\.1:\d+)/.exec(log);
+      if (match) {
+        clearTimeout(timer);
+        resolve(match[1]);
+      }
+    });
+    child.on('exit', (code) => reject(new Error(`the server exited (${code}):\n${log}`)));
+  });
+  for (let i = 0; ; i++) {
+    try {
+      if ((await fetch(`http://${address}/healthz`)).ok) break;
+    } catch {
+      if (i > 100) throw new Error(`/healthz never answered:\n${log}`);
+    }
+    await sleep(100);
+  }
+  const [host, port] = address.split(':');
+  return {
+    host,
+    port: Number(port),
+    log: () => log,
+    stop: () => new Promise((resolve) => {
+      child.once('exit', resolve);
+      child.kill('SIGTERM');
+    }),
+  };
+}
+
+/**
+ * A TCP proxy on a free loopback port to `target`. `cut()` destroys every connection and refuses
+ * new ones (the page sees the network drop); `restore()` lets connections through again.
+ */
+export async function startProxy(target) {
+  const sockets = new Set();
+  let open = true;
+  const server = net.createServer((client) => {
+    if (!open) {
+      client.destroy();
+      return;
+    }
+    const upstream = net.connect(target.port, target.host);
+    for (const s of [client, upstream]) {
+      sockets.add(s);
+      s.on('close', () => sockets.delete(s));
+      s.on('error', () => {});
+    }
+    client.on('close', () => upstream.destroy());
+    upstream.on('close', () => client.destroy());
+    client.pipe(upstream);
+    upstream.pipe(client);
+  });
+  await new Promise((resolve) => server.listen(0, '127.0.0.1', resolve));
+  return {
+    url: `http://127.0.0.1:${server.address().port}/`,
+    cut() {
+      open = false;
+      for (const s of sockets) s.destroy();
+    },
+    restore() {
+      open = true;
+    },
+    close: () => new Promise((resolve) => {
+      for (const s of sockets) s.destroy();
+      server.close(resolve);
+    }),
+  };
+}
+
+/** Headless Chromium with touch, a landscape tablet-sized viewport, and a CDP session. */
+export async function startBrowser() {
+  const profile = fs.mkdtempSync(path.join(os.tmpdir(), 'touchwalker-chromium-'));
+  const context = await chromium.launchPersistentContext(profile, {
+    executablePath: CHROMIUM,
+    hasTouch: true,
+    viewport: { width: 1180, height: 820 },
+    args: [
+      '--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
+      '--disable-background-networking', '--disable-component-update', '--disable-sync',
+    ],
+  });
+  const page = context.pages()[0] ?? (await context.newPage());
+  const errors = [];
+  page.on('pageerror', (error) => errors.push(error.message));
+  page.on('console', (message) => {
+    if (message.type() === 'error') errors.push(message.text());
+  });
+  const cdp = await context.newCDPSession(page);
+  return {
+    page,
+    errors,
+    touch: new Touchscreen(cdp),
+    close: async () => {
+      await context.close();
+      fs.rmSync(profile, { recursive: true, force: true });
+    },
+  };
+}
+
+/**
+ * Touch points through `Input.dispatchTouchEvent`: `set(points)` makes `points` (id -> {x, y},
+ * page pixels) the fingers on the screen, sending the starts, moves and ends that take the
+ * screen there.
+ */
+export class Touchscreen {
+  constructor(cdp) {
+    this.cdp = cdp;
+    this.down = new Map();
+  }
+
+  async set(points) {
+    const list = (map) => [...map].map(([id, p]) => ({ id, x: p.x, y: p.y, radiusX: 8, radiusY: 8, force: 1 }));
+    const lifted = [...this.down.keys()].filter((id) => !points.has(id));
+    if (lifted.length) {
+      const ended = new Map(lifted.map((id) => [id, this.down.get(id)]));
+      await this.cdp.send('Input.dispatchTouchEvent', { type: 'touchEnd', touchPoints: list(ended) });
+      for (const id of lifted) this.down.delete(id);
+    }
+    const landed = [...points.keys()].some((id) => !this.down.has(id));
+    const moved = [...points].some(([id, p]) => this.down.has(id) && (this.down.get(id).x !== p.x || this.down.get(id).y !== p.y));
+    if (landed) {
+      await this.cdp.send('Input.dispatchTouchEvent', { type: 'touchStart', touchPoints: list(points) });
+    } else if (moved) {
+      await this.cdp.send('Input.dispatchTouchEvent', { type: 'touchMove', touchPoints: list(points) });
+    }
+    this.down = new Map(points);
+  }
+
+  async release() {
+    if (this.down.size) await this.cdp.send('Input.dispatchTouchEvent', { type: 'touchEnd', touchPoints: [] });
+    this.down.clear();
+  }
+}
+
+export const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+
+/** Polls `probe` (a page function) until it returns something truthy. */
+export async function waitFor(page, probe, what, timeoutMs = 10_000) {
+  const started = Date.now();
+  for (;;) {
+    const value = await page.evaluate(probe);
+    if (value) return value;
+    if (Date.now() - started > timeoutMs) throw new Error(`timed out waiting for ${what}`);
+    await sleep(50);
+  }
+}
+
+export async function screenshot(page, name) {
+  fs.mkdirSync(ARTIFACTS, { recursive: true });
+  const file = path.join(ARTIFACTS, `${name}.png`);
+  await page.screenshot({ path: file });
+  return file;
+}

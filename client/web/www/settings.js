@@ -1,0 +1,159 @@
+// The study settings: handedness, touch-region size, the screen's physical scale (calibration),
+// server address, study token, participant and session labels. Stored in localStorage; query
+// parameters (?token=, ?participant=, ?session=, ?server=, ?hand=, ?scale=) override them, so a lab
+// can hand out tablets with a prepared link.
+
+const STORAGE_KEY = 'touchwalker.settings';
+/** The paper's touch region: a 6 cm square, offered from x0.5 to x1.5. */
+export const REGION_SIDE_CM = 6;
+export const SCALE_MIN = 0.5;
+export const SCALE_MAX = 1.5;
+/** A bank card (ISO/IEC 7810 ID-1) is 85.60 mm by 53.98 mm. */
+const CARD_WIDTH_CM = 8.56;
+const CARD_ASPECT = 53.98 / 85.6;
+
+/**
+ * CSS pixels per physical centimetre before calibration. Browsers do not expose the display's
+ * density, so this guesses from the platform: iPads lay out 132 CSS px per inch, Android tablets
+ * about 160 (a CSS px is a dp there), desktops the CSS reference of 96.
+ */
+function estimatedCssPxPerCm() {
+  const ios = /iPad|iPhone|iPod/.test(navigator.userAgent)
+    || (navigator.platform === 'MacIntel' && navigator.maxTouchPoints > 1);
+  const perInch = ios ? 132 : navigator.maxTouchPoints > 0 && /Android/.test(navigator.userAgent) ? 160 : 96;
+  return perInch / 2.54;
+}
+
+const DEFAULTS = {
+  hand: 'right',
+  scale: 1,
+  server: '',
+  token: '',
+  participant: '',
+  session: '',
+  // Physical calibration in *device* pixels per cm (CSS px x devicePixelRatio), so it survives
+  // page zoom; 0 = not calibrated, use the estimate.
+  devicePxPerCm: 0,
+};
+
+/** Settings loaded from storage, then the page's query parameters. */
+export function loadSettings() {
+  let stored = {};
+  try {
+    stored = JSON.parse(localStorage.getItem(STORAGE_KEY) || '{}');
+  } catch {
+    stored = {};
+  }
+  const settings = { ...DEFAULTS, ...stored };
+  const query = new URLSearchParams(location.search);
+  for (const key of ['token', 'participant', 'session', 'server', 'hand']) {
+    if (query.has(key)) settings[key] = query.get(key);
+  }
+  if (query.has('scale')) settings.scale = Number(query.get('scale'));
+  settings.hand = settings.hand === 'left' ? 'left' : 'right';
+  settings.scale = clampScale(settings.scale);
+  saveSettings(settings);
+  return settings;
+}
+
+export function saveSettings(settings) {
+  try {
+    localStorage.setItem(STORAGE_KEY, JSON.stringify(settings));
+  } catch {
+    // Private browsing may refuse storage; the settings still hold for this page.
+  }
+}
+
+function clampScale(scale) {
+  return Number.isFinite(scale) ? Math.min(SCALE_MAX, Math.max(SCALE_MIN, scale)) : 1;
+}
+
+/** CSS pixels per physical centimetre: the calibration if there is one, else the estimate. */
+export function cssPxPerCm(settings) {
+  return settings.devicePxPerCm > 0 ? settings.devicePxPerCm / devicePixelRatio : estimatedCssPxPerCm();
+}
+
+/** The touch region's side in CSS pixels, kept on screen. */
+export function regionSidePx(settings) {
+  const wanted = REGION_SIDE_CM * settings.scale * cssPxPerCm(settings);
+  return Math.round(Math.min(wanted, innerHeight - 48, innerWidth / 2 - 48));
+}
+
+/** The WebSocket URL: the server-address setting, else this page's own server. */
+export function socketUrl(settings) {
+  const secure = location.protocol === 'https:';
+  const server = settings.server.trim();
+  if (!server) return `${secure ? 'wss' : 'ws'}://${location.host}/ws`;
+  let url = server;
+  if (/^https?:\/\//i.test(url)) url = url.replace(/^http/i, 'ws');
+  else if (!/^wss?:\/\//i.test(url)) url = `${secure ? 'wss' : 'ws'}://${url}`;
+  const parsed = new URL(url);
+  if (parsed.pathname === '/' || parsed.pathname === '') parsed.pathname = '/ws';
+  return parsed.toString();
+}
+
+/**
+ * The settings form and the calibration dialog. `onLayout` runs when only the layout changed
+ * (hand, size, calibration); `onSession` when the connection or labels did (a new session).
+ */
+export function bindSettingsPanel(settings, { onLayout, onSession }) {
+  const form = document.getElementById('settings');
+  const fields = form.elements;
+  const show = () => {
+    fields.hand.value = settings.hand;
+    fields.scale.value = String(settings.scale);
+    fields['scale-out'].value = `×${settings.scale.toFixed(1)}`;
+    fields.server.value = settings.server;
+    fields.token.value = settings.token;
+    fields.participant.value = settings.participant;
+    fields.session.value = settings.session;
+    form.hidden = false;
+  };
+  document.getElementById('open-settings').addEventListener('click', show);
+  document.getElementById('close-settings').addEventListener('click', () => { form.hidden = true; });
+  fields.scale.addEventListener('input', () => {
+    fields['scale-out'].value = `×${Number(fields.scale.value).toFixed(1)}`;
+  });
+  form.addEventListener('submit', (event) => {
+    event.preventDefault();
+    const before = { server: settings.server, token: settings.token, participant: settings.participant, session: settings.session };
+    settings.hand = fields.hand.value === 'left' ? 'left' : 'right';
+    settings.scale = clampScale(Number(fields.scale.value));
+    settings.server = fields.server.value.trim();
+    settings.token = fields.token.value;
+    settings.participant = fields.participant.value.trim();
+    settings.session = fields.session.value.trim();
+    saveSettings(settings);
+    form.hidden = true;
+    onLayout();
+    if (Object.keys(before).some((k) => before[k] !== settings[k])) onSession();
+  });
+
+  const dialog = document.getElementById('calibration');
+  const card = document.getElementById('card');
+  const slider = document.getElementById('card-width');
+  const drawCard = () => {
+    const width = Number(slider.value);
+    card.style.width = `${width}px`;
+    card.style.height = `${width * CARD_ASPECT}px`;
+  };
+  document.getElementById('calibrate').addEventListener('click', () => {
+    slider.value = String(Math.round(CARD_WIDTH_CM * cssPxPerCm(settings)));
+    drawCard();
+    dialog.hidden = false;
+  });
+  slider.addEventListener('input', drawCard);
+  document.getElementById('calibration-done').addEventListener('click', () => {
+    settings.devicePxPerCm = (Number(slider.value) / CARD_WIDTH_CM) * devicePixelRatio;
+    saveSettings(settings);
+    dialog.hidden = true;
+    onLayout();
+  });
+  document.getElementById('calibration-reset').addEventListener('click', () => {
+    settings.devicePxPerCm = 0;
+    saveSettings(settings);
+    slider.value = String(Math.round(CARD_WIDTH_CM * cssPxPerCm(settings)));
+    drawCard();
+    onLayout();
+  });
+}
