@@ -11,6 +11,7 @@ set -euo pipefail
 
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 TARGET_DIR=${CARGO_TARGET_DIR:-target}
+export PATH="${CARGO_HOME:-$HOME/.cargo}/bin:$PATH"
 OUT=build/web
 fail() { printf 'build-web.sh: error: %s\n' "$*" >&2; exit 1; }
 

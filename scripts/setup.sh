@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Installs what TouchWalker needs on a fresh Debian machine that has rustup/cargo and python3/pip
-# (network: crates.io, PyPI, Debian apt, npm). Idempotent: a second run only checks.
+# (network: crates.io, PyPI, Debian apt, npm), and builds the server and the web client.
+# Idempotent: a second run only checks (and rebuilds what changed).
 #
 #   bash scripts/setup.sh
 #
 # Environment:
 #   PYTHON                        interpreter to install into (default: python3)
 #   TOUCHWALKER_SKIP_CARGO_BUILD  set to 1 to skip the final `cargo build --release --workspace`
+#                                 (the web client is still built, by scripts/build-web.sh)
 set -euo pipefail
 
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -98,19 +100,56 @@ else
   rustup target add wasm32-unknown-unknown || fail "cannot install the wasm32-unknown-unknown target"
 fi
 
-# --- later: browser client build ----------------------------------------------------------------
-# TODO(client issue): cargo install wasm-bindgen-cli --version <the wasm-bindgen crate's version>
-# TODO(client issue): npm ci in client/web (playwright-core for the browser tests)
+# --- 4. The browser client: wasm-bindgen CLI, npm packages, Chromium for its tests ----------------
+# Where `cargo install` puts binaries, so a wasm-bindgen installed here is found.
+export PATH="${CARGO_HOME:-$HOME/.cargo}/bin:$PATH"
+as_root() { if [ "$(id -u)" = 0 ]; then "$@"; else sudo "$@"; fi; }
 
-# --- later: end-to-end browser tests -------------------------------------------------------------
-# TODO(e2e issue): apt-get install -y chromium
+WASM_BINDGEN_VERSION=$(sed -n 's/^wasm-bindgen = "=\([0-9.]*\)".*/\1/p' client/web/Cargo.toml)
+[ -n "$WASM_BINDGEN_VERSION" ] || fail "no wasm-bindgen = \"=<version>\" pin in client/web/Cargo.toml"
+step "wasm-bindgen-cli $WASM_BINDGEN_VERSION (the crate's version)"
+if [ "$(wasm-bindgen --version 2>/dev/null)" = "wasm-bindgen $WASM_BINDGEN_VERSION" ]; then
+  info "present"
+else
+  info "cargo install wasm-bindgen-cli --version $WASM_BINDGEN_VERSION (about 7 minutes, once)"
+  cargo install wasm-bindgen-cli --version "$WASM_BINDGEN_VERSION" \
+    || fail "cannot install wasm-bindgen-cli $WASM_BINDGEN_VERSION"
+fi
 
-# --- 4. Build the workspace -------------------------------------------------------------------
+step "Node.js packages (client/web/package-lock.json)"
+if ! command -v npm >/dev/null; then
+  info "apt-get install -y nodejs npm"
+  as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nodejs npm \
+    || fail "cannot install nodejs and npm"
+fi
+# npm ci when the installed packages are not those of the lock file (a copy of it marks them).
+STAMP=client/web/node_modules/.touchwalker-package-lock.json
+if cmp -s client/web/package-lock.json "$STAMP"; then
+  info "node_modules matches the lock file ($(node --version))"
+else
+  info "npm ci in client/web"
+  (cd client/web && npm ci --no-audit --no-fund) || fail "npm ci failed in client/web"
+  cp client/web/package-lock.json "$STAMP"
+fi
+
+step "Chromium for the browser tests (/usr/bin/chromium)"
+if [ -x /usr/bin/chromium ]; then
+  info "present: $(/usr/bin/chromium --version 2>/dev/null | head -1)"
+else
+  info "apt-get install -y chromium"
+  as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium \
+    || fail "cannot install Debian's chromium"
+fi
+
+# --- 5. Build the workspace and the web client ----------------------------------------------------
 if [ "${TOUCHWALKER_SKIP_CARGO_BUILD:-0}" = 1 ]; then
   step "cargo build --release --workspace (skipped: TOUCHWALKER_SKIP_CARGO_BUILD=1)"
 else
   step "cargo build --release --workspace"
   cargo build --release --workspace
 fi
+# The web client the server serves at / (build/web); quick when nothing changed.
+step "bash scripts/build-web.sh"
+bash scripts/build-web.sh
 
 step "setup done"

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The whole test suite: setup, Rust formatting, lints and tests, then the Python trainer's tests.
+# The whole test suite: setup, Rust formatting, lints and tests, the web client's browser tests,
+# then the Python trainer's tests.
 # Stops at (and exits non-zero on) the first failure.
 #
 #   bash scripts/test.sh
@@ -36,6 +37,10 @@ step "$CURRENT"
 cargo test --workspace --release
 
 export TOUCHWALKER_SERVER="${TOUCHWALKER_SERVER:-${CARGO_TARGET_DIR:-$ROOT/target}/release/touchwalker-server}"
+CURRENT="node --test client/web/tests/ (the web client in headless Chromium; screenshots in build/test-artifacts/web)"
+step "$CURRENT"
+(cd client/web && node --test tests/)
+
 CURRENT="$PYTHON -m pytest -q models/training/tests (TOUCHWALKER_SERVER=$TOUCHWALKER_SERVER)"
 step "$CURRENT"
 "$PYTHON" -m pytest -q models/training/tests

@@ -182,6 +182,8 @@ impl WebClient {
         };
         let info = hello.skeleton.clone();
         let (session_id, tick_hz) = (hello.session_id.clone(), hello.tick_hz);
+        // Full deflection asks for the most the server turns in a step.
+        self.ui.joystick.max_turn_rad = hello.limits.max_turn_rad_per_tick;
         match AvatarSkeleton::from_info(&info) {
             Ok(skeleton) => self.skeleton = Some(skeleton),
             Err(e) => return serde_json::json!({ "kind": "error", "message": e.to_string() }),

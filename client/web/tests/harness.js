@@ -32,6 +32,8 @@ export async function startServer() {
     cwd: REPO,
     stdio: ['ignore', 'ignore', 'pipe'],
   });
+  // A test run that dies still takes its server with it.
+  process.once('exit', () => child.kill('SIGKILL'));
   let log = '';
   const address = await new Promise((resolve, reject) => {
     const timer = setTimeout(() => reject(new Error(`the server did not start:\n${log}`)), 30_000);
@@ -144,27 +146,35 @@ export class Touchscreen {
   constructor(cdp) {
     this.cdp = cdp;
     this.down = new Map();
+    this.moving = [];
   }
 
   async set(points) {
     const list = (map) => [...map].map(([id, p]) => ({ id, x: p.x, y: p.y, radiusX: 8, radiusY: 8, force: 1 }));
     const lifted = [...this.down.keys()].filter((id) => !points.has(id));
-    if (lifted.length) {
-      const ended = new Map(lifted.map((id) => [id, this.down.get(id)]));
-      await this.cdp.send('Input.dispatchTouchEvent', { type: 'touchEnd', touchPoints: list(ended) });
-      for (const id of lifted) this.down.delete(id);
-    }
     const landed = [...points.keys()].some((id) => !this.down.has(id));
     const moved = [...points].some(([id, p]) => this.down.has(id) && (this.down.get(id).x !== p.x || this.down.get(id).y !== p.y));
-    if (landed) {
-      await this.cdp.send('Input.dispatchTouchEvent', { type: 'touchStart', touchPoints: list(points) });
-    } else if (moved) {
-      await this.cdp.send('Input.dispatchTouchEvent', { type: 'touchMove', touchPoints: list(points) });
-    }
     this.down = new Map(points);
+    if (lifted.length || landed) {
+      // Lifts and landings are discrete events: wait until the page has them.
+      await Promise.all(this.moving);
+      this.moving = [];
+      if (lifted.length) {
+        const ended = lifted.map((id) => ({ id, x: 0, y: 0 }));
+        await this.cdp.send('Input.dispatchTouchEvent', { type: 'touchEnd', touchPoints: ended });
+      }
+      if (landed) await this.cdp.send('Input.dispatchTouchEvent', { type: 'touchStart', touchPoints: list(points) });
+    } else if (moved) {
+      // Chromium hands moves to the page once per frame (the latest one); keep a couple in
+      // flight so the fingers move at the page's frame rate rather than at half of it.
+      this.moving.push(this.cdp.send('Input.dispatchTouchEvent', { type: 'touchMove', touchPoints: list(points) }));
+      if (this.moving.length >= 3) await this.moving.shift();
+    }
   }
 
   async release() {
+    await Promise.all(this.moving);
+    this.moving = [];
     if (this.down.size) await this.cdp.send('Input.dispatchTouchEvent', { type: 'touchEnd', touchPoints: [] });
     this.down.clear();
   }

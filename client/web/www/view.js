@@ -6,6 +6,7 @@ import * as THREE from 'three';
 /** Layers: the region's top-down camera sees the ground and the foot discs, not the body. */
 const LAYER_BODY = 1;
 const LAYER_REGION = 2;
+const UP = new THREE.Vector3(0, 1, 0);
 /** The lowest resolution (device pixels per CSS pixel) the frame-rate keeper goes to. */
 const MIN_PIXEL_RATIO = 0.35;
 /** Where the third-person camera sits relative to the avatar (m). */
@@ -27,27 +28,25 @@ function boneRadius(name) {
   return 0.05;
 }
 
-function gridTexture() {
-  const size = 256;
-  const canvas = document.createElement('canvas');
-  canvas.width = canvas.height = size;
-  const g = canvas.getContext('2d');
-  g.fillStyle = '#7d8a76';
-  g.fillRect(0, 0, size, size);
-  g.strokeStyle = '#4c5748';
-  g.lineWidth = 6;
-  g.strokeRect(0, 0, size, size);
-  g.strokeStyle = '#66735f';
-  g.lineWidth = 2;
-  g.beginPath();
-  g.moveTo(size / 2, 0); g.lineTo(size / 2, size);
-  g.moveTo(0, size / 2); g.lineTo(size, size / 2);
-  g.stroke();
-  const texture = new THREE.CanvasTexture(canvas);
-  texture.wrapS = texture.wrapT = THREE.RepeatWrapping;
-  texture.anisotropy = 4;
-  texture.colorSpace = THREE.SRGBColorSpace;
-  return texture;
+/**
+ * The ground's material: a metre grid drawn in the fragment shader from the world position (no
+ * texture: software renderers pay dearly for texture filtering), antialiased by screen-space
+ * derivatives, with flat shading so slopes and steps read clearly.
+ */
+function groundMaterial() {
+  const material = new THREE.MeshStandardMaterial({ color: '#7d8a76', roughness: 0.95, flatShading: true });
+  material.onBeforeCompile = (shader) => {
+    shader.vertexShader = shader.vertexShader
+      .replace('#include <common>', '#include <common>\nvarying vec3 vGroundPos;')
+      .replace('#include <project_vertex>', '#include <project_vertex>\nvGroundPos = (modelMatrix * vec4(transformed, 1.0)).xyz;');
+    shader.fragmentShader = shader.fragmentShader
+      .replace('#include <common>', '#include <common>\nvarying vec3 vGroundPos;')
+      .replace('#include <color_fragment>', `#include <color_fragment>
+        vec2 toLine = abs(fract(vGroundPos.xz - 0.5) - 0.5) / max(fwidth(vGroundPos.xz), vec2(1e-4));
+        float line = 1.0 - min(min(toLine.x, toLine.y) / 1.5, 1.0);
+        diffuseColor.rgb = mix(diffuseColor.rgb, vec3(0.28, 0.32, 0.27), line * 0.85);`);
+  };
+  return material;
 }
 
 export class View {
@@ -82,7 +81,7 @@ export class View {
     this.regionCamera.layers.set(0);
     this.regionCamera.layers.enable(LAYER_REGION);
 
-    this.bones = [];
+    this.body = null;
     this.cameraHeading = null;
     this.footDiscs = [0, 1].map((foot) => {
       const disc = new THREE.Mesh(
@@ -102,12 +101,10 @@ export class View {
     const nz = zs.length;
     const geometry = new THREE.BufferGeometry();
     const positions = new Float32Array(nx * nz * 3);
-    const uvs = new Float32Array(nx * nz * 2);
     for (let j = 0; j < nz; j++) {
       for (let i = 0; i < nx; i++) {
         const k = j * nx + i;
         positions.set([xs[i], heights[k], zs[j]], k * 3);
-        uvs.set([xs[i], zs[j]], k * 2);
       }
     }
     const indices = [];
@@ -118,40 +115,40 @@ export class View {
       }
     }
     geometry.setAttribute('position', new THREE.BufferAttribute(positions, 3));
-    geometry.setAttribute('uv', new THREE.BufferAttribute(uvs, 2));
     geometry.setIndex(indices);
     geometry.computeVertexNormals();
-    const ground = new THREE.Mesh(geometry, new THREE.MeshStandardMaterial({ map: gridTexture(), roughness: 0.95, flatShading: true }));
+    const ground = new THREE.Mesh(geometry, groundMaterial());
     ground.receiveShadow = true;
     this.scene.add(ground);
   }
 
-  /** One capsule per bone (joint to its parent) and a head, from the server's skeleton. */
+  /**
+   * The body from the server's skeleton: a shaded capsule per bone (joint to parent) made of an
+   * open cylinder and a sphere at each joint, plus a head. Two instanced meshes, so the whole
+   * body is two draw calls (software renderers pay per draw call).
+   */
   setSkeleton(names, parents, offsets) {
-    for (const bone of this.bones) this.scene.remove(bone.mesh);
-    this.bones = [];
+    if (this.body) for (const mesh of this.body) this.scene.remove(mesh);
     const material = new THREE.MeshStandardMaterial({ color: '#d9dde3', roughness: 0.55, metalness: 0.05 });
-    const up = new THREE.Vector3(0, 1, 0);
+    this.limbs = [];
     names.forEach((name, joint) => {
       const parent = parents[joint];
-      if (parent < 0) return;
-      const [x, y, z] = offsets[joint];
-      const length = Math.hypot(x, y, z);
-      if (length < 0.02) return;
-      const radius = boneRadius(name);
-      const mesh = new THREE.Mesh(new THREE.CapsuleGeometry(radius, Math.max(0.001, length - radius), 6, 12), material);
-      mesh.castShadow = true;
-      mesh.layers.set(LAYER_BODY);
-      this.scene.add(mesh);
-      this.bones.push({ joint, parent, mesh, up });
+      if (parent < 0 || Math.hypot(...offsets[joint]) < 0.02) return;
+      this.limbs.push({ joint, parent, radius: boneRadius(name) });
     });
+    // A sphere per joint as wide as the bone ending there (the root's as the spine), then the head.
+    this.jointRadii = names.map((name, joint) => (parents[joint] < 0 ? boneRadius('Spine') * 0.9 : boneRadius(name)));
     this.head = names.indexOf('Head');
-    if (this.head >= 0) {
-      const mesh = new THREE.Mesh(new THREE.SphereGeometry(0.11, 20, 14), material);
+    this.neck = this.head >= 0 ? parents[this.head] : -1;
+    const cylinders = new THREE.InstancedMesh(new THREE.CylinderGeometry(1, 1, 1, 14, 1, true), material, this.limbs.length);
+    const spheres = new THREE.InstancedMesh(new THREE.SphereGeometry(1, 16, 12), material, names.length + 1);
+    spheres.count = names.length + (this.head >= 0 ? 1 : 0);
+    this.body = [cylinders, spheres];
+    for (const mesh of this.body) {
       mesh.castShadow = true;
+      mesh.frustumCulled = false;
       mesh.layers.set(LAYER_BODY);
       this.scene.add(mesh);
-      this.bones.push({ joint: this.head, parent: -1, neck: parents[this.head], mesh });
     }
     this.feet = ['Foot_L', 'Foot_R'].map((n) => names.indexOf(n));
   }
@@ -161,20 +158,35 @@ export class View {
    * the region view and moves the cameras to the avatar frame `[x, y, z, heading]`.
    */
   update(positions, avatar, contacts) {
+    const [cylinders, spheres] = this.body;
     const a = new THREE.Vector3();
     const b = new THREE.Vector3();
-    for (const bone of this.bones) {
-      a.fromArray(positions, bone.joint * 3);
-      if (bone.parent < 0) {
-        // The head sphere sits a little beyond the Head joint, along the neck.
-        b.fromArray(positions, bone.neck * 3);
-        bone.mesh.position.copy(a).add(a.clone().sub(b).normalize().multiplyScalar(0.1));
-        continue;
-      }
-      b.fromArray(positions, bone.parent * 3);
-      bone.mesh.position.copy(a).add(b).multiplyScalar(0.5);
-      bone.mesh.quaternion.setFromUnitVectors(bone.up, a.sub(b).normalize());
+    const q = new THREE.Quaternion();
+    const size = new THREE.Vector3();
+    const m = new THREE.Matrix4();
+    this.limbs.forEach((limb, i) => {
+      a.fromArray(positions, limb.joint * 3);
+      b.fromArray(positions, limb.parent * 3);
+      const length = a.distanceTo(b);
+      q.setFromUnitVectors(UP, a.clone().sub(b).divideScalar(length || 1));
+      m.compose(a.add(b).multiplyScalar(0.5), q, size.set(limb.radius, length, limb.radius));
+      cylinders.setMatrixAt(i, m);
+    });
+    q.identity();
+    this.jointRadii.forEach((r, joint) => {
+      m.compose(a.fromArray(positions, joint * 3), q, size.setScalar(r));
+      spheres.setMatrixAt(joint, m);
+    });
+    if (this.head >= 0) {
+      // The head sits a little beyond the Head joint, along the neck.
+      a.fromArray(positions, this.head * 3);
+      b.fromArray(positions, this.neck * 3);
+      a.add(a.clone().sub(b).normalize().multiplyScalar(0.1));
+      m.compose(a, q, size.setScalar(0.11));
+      spheres.setMatrixAt(this.jointRadii.length, m);
     }
+    cylinders.instanceMatrix.needsUpdate = true;
+    spheres.instanceMatrix.needsUpdate = true;
     const [x, y, z, heading] = avatar;
     this.feet?.forEach((joint, foot) => {
       const disc = this.footDiscs[foot];
