@@ -62,16 +62,44 @@ fn a_nan_input_never_reaches_the_history() {
     let mut engine = engine();
     let mut state = engine.new_state(AvatarFrame::IDENTITY);
     let before: Vec<_> = state.history().iter().cloned().collect();
-    let bad = StepInput { feet: [Some(Vec2::new(f32::NAN, 0.0)), None], turn_rad: None };
+    let bad = StepInput { feet: [Some(Vec2::new(f32::NAN, 0.0)), None], turn_rad: None, frame_tick: None };
     let (results, _) = engine.step(&mut [&mut state], &[bad]);
     assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("left foot")), "{:?}", results[0]);
     assert_eq!(state.history().iter().cloned().collect::<Vec<_>>(), before);
-    let far = StepInput { feet: [None, Some(Vec2::new(0.0, 50.0))], turn_rad: Some(f32::INFINITY) };
+    let far = StepInput { feet: [None, Some(Vec2::new(0.0, 50.0))], turn_rad: Some(f32::INFINITY), frame_tick: None };
     let (results, _) = engine.step(&mut [&mut state], &[far]);
     assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("right foot")));
     // The session still works afterwards.
     let (results, _) = engine.step(&mut [&mut state], &[StepInput::default()]);
     assert!(results[0].is_ok());
+}
+
+#[test]
+fn feet_given_in_an_earlier_frame_are_moved_into_the_current_one_through_the_ground() {
+    let mut engine = engine();
+    let walk = SyntheticWalk { fps: engine.model.fps, ..SyntheticWalk::default() };
+    let mut state = engine.new_state(AvatarFrame::IDENTITY);
+    for frame in 0..20 {
+        let (results, _) = engine.step(&mut [&mut state], &[walk.input(frame)]);
+        results[0].as_ref().expect("walks");
+    }
+    let feet = walk.input(20).feet;
+    let (earlier, current) = (state.avatar_at(state.frame - 2).expect("kept"), state.current().avatar);
+    assert_ne!(earlier, current, "the avatar moved in two steps");
+    // The same ground positions, once in frame t-2 and once converted by hand into frame t.
+    let in_current = feet.map(|f| f.map(|p| current.local_from_world_ground(earlier.world_from_local_ground(p))));
+    let mut by_hand = state.clone();
+    let given = StepInput { feet, turn_rad: None, frame_tick: Some(state.frame - 2) };
+    let converted = StepInput { feet: in_current, turn_rad: None, frame_tick: None };
+    let (a, _) = engine.step(&mut [&mut state], &[given]);
+    let (b, _) = engine.step(&mut [&mut by_hand], &[converted]);
+    let (a, b) = (a[0].as_ref().expect("steps"), b[0].as_ref().expect("steps"));
+    assert!((a.root_position_m - b.root_position_m).length() < 1e-4, "{} vs {}", a.root_position_m, b.root_position_m);
+    // Older than the frames kept: the oldest; ahead of the session: refused, naming the field.
+    assert!(state.avatar_at(0).is_ok());
+    let ahead = StepInput { frame_tick: Some(state.frame + 1), ..StepInput::default() };
+    let (results, _) = engine.step(&mut [&mut state], &[ahead]);
+    assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("frame_tick")), "{:?}", results[0]);
 }
 
 #[test]

@@ -28,7 +28,7 @@ const strokes = {
   forward: (s, foot) => ({ x: foot === 0 ? 0.45 : 0.55, y: 0.67 - 0.34 * s }),
   // Side steps: each finger strokes from the avatar's left toward its right, on its own side
   // of the centre line; the body steps left.
-  lateral: (s, foot) => ({ x: (foot === 0 ? 0.35 : 0.47) + 0.13 * s, y: 0.5 }),
+  lateral: (s, foot) => ({ x: (foot === 0 ? 0.34 : 0.52) + 0.14 * s, y: 0.5 }),
 };
 
 async function layout(page) {
@@ -49,6 +49,10 @@ async function layout(page) {
  * half the sampling rate).
  */
 async function walk(browser, { durationMs, stroke, joystick = null }) {
+  // Software rendering takes most of the main thread here, leaving the touch timer ~11 Hz; a
+  // tablet's touch events come at 60-120 Hz. Drawing less often during the walk gives the timer
+  // its 60 Hz (the screenshots are taken after, at the full rate).
+  await browser.page.evaluate(() => window.touchwalker.limitDrawing(8));
   let walking = true;
   const sampler = (async () => {
     let heading = (await state(browser.page)).heading;
@@ -115,7 +119,9 @@ async function walk(browser, { durationMs, stroke, joystick = null }) {
   }), spec);
   await sleep(300);
   walking = false;
-  return sampler;
+  const turned = await sampler;
+  await browser.page.evaluate(() => window.touchwalker.limitDrawing(0));
+  return turned;
 }
 
 const state = (page) => page.evaluate(() => window.touchwalker.state());
@@ -217,10 +223,7 @@ describe('the web client in Chromium', () => {
     await screenshot(browser.page, '3-walked-forward');
   });
 
-  // TODO: in the browser the model turns these side strokes into forward walking (left ~0.3 m,
-  // forward ~2 m in 4 s), while the same avatar-local feet sent by a Python client at 50 Hz give
-  // side steps (left 1.3 m, forward 0.5 m); the difference is not found yet.
-  it('lateral strokes move the avatar sideways', { todo: 'side strokes walk forward in the browser' }, async () => {
+  it('lateral strokes move the avatar sideways', async () => {
     const start = await settle(browser.page);
     await walk(browser, { durationMs: 4000, stroke: 'lateral' });
     const d = moved(start, await state(browser.page));

@@ -285,7 +285,14 @@ setInterval(sendInput, INPUT_INTERVAL_MS);
 
 // --- the display loop ---------------------------------------------------------------------------
 const fps = { frames: 0, since: performance.now(), value: 0 };
+/** The shortest time between drawn frames (ms); 0 draws at the display's rate (test hook). */
+const drawing = { minIntervalMs: 0, lastMs: -Infinity };
 function frame(now) {
+  if (now - drawing.lastMs < drawing.minIntervalMs) {
+    requestAnimationFrame(frame);
+    return;
+  }
+  drawing.lastMs = now;
   client.advance(now);
   if (client.has_pose()) {
     view.update(client.joint_positions(), client.avatar_frame(), client.contacts());
@@ -308,6 +315,13 @@ function frame(now) {
 
 // --- the test hook ------------------------------------------------------------------------------
 window.touchwalker = {
+  /**
+   * Draws at most `fps` frames a second (0: the display's rate). For tests in a software-rendered
+   * headless browser, where drawing at full rate starves the page's timers of the main thread.
+   */
+  limitDrawing(fps) {
+    drawing.minIntervalMs = fps > 0 ? 1000 / fps : 0;
+  },
   /** What the page shows now: connection, latest pose and the drawn feet. */
   state() {
     return {

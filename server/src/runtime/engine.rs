@@ -33,6 +33,10 @@ pub struct StepInput {
     /// clamped per frame); `None` or 0 holds it. The session keeps the target, so an avatar
     /// whose heading drifts while walking straight is steered back to it.
     pub turn_rad: Option<f32>,
+    /// The step (frame count) whose avatar frame `feet` are in; `None`: the current one. Feet
+    /// given in an earlier frame are moved into the current one through the ground, so latency
+    /// and a repeated input keep a planted foot in place.
+    pub frame_tick: Option<u64>,
 }
 
 impl StepInput {
@@ -93,6 +97,10 @@ pub struct PoseFrame {
     pub foot_heights_m: [f32; 2],
 }
 
+/// How many recent avatar frames a session keeps for inputs given in an earlier frame (about a
+/// second at 30 Hz).
+pub const RECENT_FRAMES: usize = 32;
+
 /// One session's motion: the k+1-frame history and the last input.
 #[derive(Clone, Debug)]
 pub struct MotionState {
@@ -106,6 +114,8 @@ pub struct MotionState {
     /// The heading the user asks for (world yaw, rad); near the avatar's (see
     /// [`MAX_FACING_CORRECTION_RAD`]).
     target_heading_rad: f32,
+    /// The avatar frames of the last [`RECENT_FRAMES`] steps, oldest first; the last is frame t.
+    recent_frames: VecDeque<AvatarFrame>,
 }
 
 impl MotionState {
@@ -117,6 +127,20 @@ impl MotionState {
     /// The history, oldest first.
     pub fn history(&self) -> &VecDeque<FrameState> {
         &self.history
+    }
+
+    /// The avatar frame after `frame_tick` steps, if still kept; the oldest kept for an older
+    /// one; an error for one not reached yet.
+    pub fn avatar_at(&self, frame_tick: u64) -> Result<AvatarFrame, StepError> {
+        if frame_tick > self.frame {
+            return Err(StepError::BadInput(format!(
+                "frame_tick {frame_tick} is ahead of the session, which is at step {}",
+                self.frame
+            )));
+        }
+        let back = usize::try_from(self.frame - frame_tick).unwrap_or(usize::MAX);
+        let kept = self.recent_frames.len();
+        Ok(self.recent_frames[kept - 1 - back.min(kept - 1)])
     }
 }
 
@@ -186,6 +210,7 @@ impl Engine {
             foot_points_m,
             contacts: foot_points_m.map(|p| p.y < self.model.contact.height_m),
             target_heading_rad: last.avatar.heading_rad,
+            recent_frames: VecDeque::from([last.avatar]),
         }
     }
 
@@ -224,7 +249,14 @@ impl Engine {
                 continue;
             }
             let current = state.current().avatar;
-            let feet = input.feet.map(|f| f.map(|p| current.world_from_local_ground(p)));
+            let reference = match input.frame_tick.map(|t| state.avatar_at(t)).transpose() {
+                Ok(frame) => frame.unwrap_or(current),
+                Err(e) => {
+                    results[i] = Some(Err(e));
+                    continue;
+                }
+            };
+            let feet = input.feet.map(|f| f.map(|p| reference.world_from_local_ground(p)));
             let max_turn = self.model.max_turn_rad;
             let asked = input.turn_rad.unwrap_or(0.0).clamp(-max_turn, max_turn);
             let lead = wrap_angle(state.target_heading_rad + asked - current.heading_rad)
@@ -297,6 +329,10 @@ impl Engine {
             points[s].y < m.contact.height_m
                 && (points[s] - state.foot_points_m[s]).length() * m.fps < m.contact.speed_m_per_s
         });
+        if state.recent_frames.len() == RECENT_FRAMES {
+            state.recent_frames.pop_front();
+        }
+        state.recent_frames.push_back(next.avatar);
         state.history.pop_front();
         state.history.push_back(next);
         state.foot_points_m = points;
