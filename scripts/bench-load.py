@@ -66,6 +66,10 @@ def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool) -
     return json.loads(json_path.read_text())
 
 
+def bound(ms) -> str:
+    return "> 1000" if ms is None else f"{ms:g}" if ms >= 10 else f"{ms:.2g}"
+
+
 def holds(report: dict) -> tuple[bool, str]:
     server = report.get("server") or {}
     p99 = server.get("tick_p99_ms_at_most")
@@ -94,10 +98,12 @@ def plot(latency_runs: dict, ramp: list, plots: Path, label: str) -> None:
     axes[0].set(xlabel="input-to-pose latency (ms)", ylabel="fraction of inputs", title="Latency (CDF)")
     axes[0].axvline(PERIOD_MS, color="grey", linestyle=":", label="one tick")
     axes[0].legend()
-    counts = [n for n, _ in ramp]
-    axes[1].plot(counts, [r["server"]["tick_p99_ms_at_most"] or 1000 for _, r in ramp], "o-", label="tick p99 (bucket bound)")
-    axes[1].plot(counts, [r["server"]["tick_p50_ms_at_most"] or 1000 for _, r in ramp], "s--", label="tick p50 (bucket bound)")
+    runs = sorted({**dict(ramp), **latency_runs}.items())
+    counts = [n for n, _ in runs]
+    axes[1].plot(counts, [r["server"]["tick_p99_ms_at_most"] or 1000 for _, r in runs], "o-", label="tick p99 (bucket bound)")
+    axes[1].plot(counts, [r["server"]["tick_p50_ms_at_most"] or 1000 for _, r in runs], "s--", label="tick p50 (bucket bound)")
     axes[1].axhline(PERIOD_MS, color="red", linestyle=":", label="33.3 ms period")
+    axes[1].set_xscale("log")
     axes[1].set(xlabel="realtime sessions", ylabel="tick duration (ms)", title="Server tick vs sessions")
     axes[1].legend()
     figure.suptitle(f"Load benchmark, bot and server on one machine: {label}", fontsize=9)
@@ -159,7 +165,7 @@ def main() -> None:
     for n, r in rows:
         s = r.get("server") or {}
         print(f"| {n} | {r['latency_ms']['p50']:.1f} | {r['latency_ms']['p95']:.1f} | {r['latency_ms']['p99']:.1f} "
-              f"| {100 * r['pose_ratio']:.1f} % | {s.get('tick_p50_ms_at_most')} / {s.get('tick_p99_ms_at_most')} "
+              f"| {100 * r['pose_ratio']:.1f} % | {bound(s.get('tick_p50_ms_at_most'))} / {bound(s.get('tick_p99_ms_at_most'))} "
               f"| {s.get('ticks_skipped')} | {r['missed_ticks']} |")
     limit = f"at least {low}" if high is None else f"{low} (fails at {high}: {holds(dict(ramp)[high])[1]})"
     print(f"\nMost realtime sessions held at 30 Hz (p99 tick < 33.3 ms, no missed ticks): {limit}")

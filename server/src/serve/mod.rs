@@ -188,8 +188,14 @@ pub async fn run(
     let (path, ort_lib, threads, beta) =
         (config.model.clone(), config.ort_lib.clone(), config.threads, config.smoothing_beta);
     let engine = tokio::task::spawn_blocking(move || {
-        Model::load(&path, ort_lib.as_deref(), threads)
-            .map(|model| Engine::new(model, EngineOptions { smoothing_beta: beta }))
+        Model::load(&path, ort_lib.as_deref(), threads).map(|model| {
+            let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta });
+            // ONNX Runtime's first run sets itself up (tens of ms): do it now, not in the first
+            // participant's tick.
+            let mut state = engine.new_state(touchwalker_motion::AvatarFrame::IDENTITY);
+            let _ = engine.step(&mut [&mut state], &[crate::runtime::StepInput::default()]);
+            engine
+        })
     })
     .await??;
     run_with_source(listener, config, engine, hooks, shutdown).await
