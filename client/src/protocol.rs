@@ -194,10 +194,7 @@ impl ProtocolClient {
             return Err(ProtocolError::NotFinite("client_time_ms"));
         }
         let seq = self.next_seq;
-        // The UI maps touches into the newest pose's frame.
-        let frame_tick = self.pose.as_ref().map(|p| p.tick);
-        let message =
-            ClientMessage::Input(Input { seq, client_time_ms, frame_tick, left, right, facing_rad: input.facing_rad });
+        let message = ClientMessage::Input(Input { seq, client_time_ms, left, right, facing_rad: input.facing_rad });
         let frame = codec::encode(&message, self.config.encoding)?;
         self.next_seq += 1;
         if self.pending.len() == PENDING_INPUTS {

@@ -150,3 +150,16 @@ fn a_written_trace_replays_through_the_bot() {
     assert!(forward > 2.0, "the replayed walk moves the avatar forward: {forward} m");
     assert!(report["touches"].as_str().is_some_and(|t| t.starts_with("trace")), "{report}");
 }
+
+/// A realtime tick with no new input reuses the latest with its feet kept on the ground; before
+/// that, side steps sent at 10 Hz turned into forward walking (0.2 m left, 2.9 m forward in 5 s).
+#[test]
+fn side_steps_stay_sideways_when_inputs_come_slower_than_the_ticks() {
+    let _turn = common::one_at_a_time();
+    let server = Server::start(&[]);
+    let report = bot(&server, "slow-side", &["--gait", "side", "--input-hz", "10", "--seconds", "5"]);
+    assert_eq!(number(&report, &["errors"]), 0.0, "{report}");
+    let session = &report["per_session"][0];
+    let (left, forward) = (number(session, &["displacement_m", "0"]), number(session, &["displacement_m", "1"]));
+    assert!(left > 1.0 && left > forward.abs(), "side steps at 10 Hz: {left:.2} m left, {forward:.2} m forward");
+}

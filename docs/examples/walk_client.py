@@ -150,18 +150,15 @@ def main():
     start = reply["pose"]
     seq = (reply["last_input_seq"] + 1) if reply["last_input_seq"] is not None else 0
     poses = []
-    latest_tick = start["tick"]
     for i in range(args.steps):
         left, right = finger_walk(start["tick"] + i)
-        # The feet are in the newest pose's avatar frame; frame_tick says which one.
-        send({"type": "input", "seq": seq, "client_time_ms": i * 1000.0 / 30.0, "frame_tick": latest_tick,
+        send({"type": "input", "seq": seq, "client_time_ms": i * 1000.0 / 30.0,
               "left": left, "right": right, "facing_rad": 0.0})
         seq += 1
         message = recv()
         if message["type"] != "pose":
             raise SystemExit(f"expected a pose: {message}")
         poses.append(message)
-        latest_tick = message["tick"]
     send({"type": "bye", "reason": "walk finished"})
     kind, data = ws.recv()
     heading = start["avatar"]["heading_rad"]

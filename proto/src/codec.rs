@@ -126,7 +126,6 @@ mod tests {
 
     fn input() -> ClientMessage {
         ClientMessage::Input(Input {
-            frame_tick: Some(2),
             seq: 3,
             client_time_ms: 16.7,
             left: Some([0.1, 0.3]),
@@ -176,7 +175,7 @@ mod tests {
         let WireFrame::Text(text) = encode(&input(), Encoding::Json).unwrap() else { panic!("JSON is text") };
         assert_eq!(
             text,
-            r#"{"type":"input","seq":3,"client_time_ms":16.7,"frame_tick":2,"left":[0.1,0.3],"right":null,"facing_rad":-0.25}"#
+            r#"{"type":"input","seq":3,"client_time_ms":16.7,"left":[0.1,0.3],"right":null,"facing_rad":-0.25}"#
         );
         // MessagePack carries the same names (a map), so other languages can decode it generically.
         let WireFrame::Binary(bytes) = encode(&input(), Encoding::MessagePack).unwrap() else {

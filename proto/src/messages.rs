@@ -178,13 +178,6 @@ pub struct Input {
     pub seq: u64,
     /// The client's clock when the input was sampled (ms, any origin); echoed in poses.
     pub client_time_ms: f64,
-    /// The `tick` of the pose whose avatar frame `left` and `right` are in: normally the newest
-    /// pose the client has. The server moves them into the frame it steps from, so latency and a
-    /// repeated input keep a planted foot where it was on the ground. Omitted: the session's
-    /// current frame. Must not be ahead of the session; frames older than about a second count as
-    /// the oldest the server keeps.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub frame_tick: Option<u64>,
     /// The left foot's avatar-local ground position `[x, z]` (m), `null` while it swings.
     pub left: Option<[f32; 2]>,
     /// The right foot's, likewise.

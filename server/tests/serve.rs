@@ -243,7 +243,6 @@ fn walk_input(walk: &SyntheticWalk, tick: u64, seq: u64) -> ClientMessage {
     ClientMessage::Input(Input {
         seq,
         client_time_ms: seq as f64 * 1000.0 / 30.0,
-        frame_tick: None,
         left: at(0),
         right: at(1),
         facing_rad: step.turn_rad,
@@ -251,7 +250,7 @@ fn walk_input(walk: &SyntheticWalk, tick: u64, seq: u64) -> ClientMessage {
 }
 
 fn input(seq: u64, left: Option<[f32; 2]>, right: Option<[f32; 2]>) -> ClientMessage {
-    ClientMessage::Input(Input { seq, client_time_ms: 0.0, frame_tick: None, left, right, facing_rad: None })
+    ClientMessage::Input(Input { seq, client_time_ms: 0.0, left, right, facing_rad: None })
 }
 
 /// Walks `ticks` steps from `start`, with sequence numbers from `first_seq`; returns the poses.
@@ -398,21 +397,6 @@ async fn each_bad_input_gets_its_error_and_the_session_keeps_working() {
             (|s, e| frame(&input(s, None, Some([0.3, -1.9])), e), EventCode::BadInput, "right foot"),
             (|s, e| frame(&input(s - 1, None, None), e), EventCode::OutOfOrder, "is not after the last accepted seq"),
             (|_, e| frame(&input(3, None, None), e), EventCode::OutOfOrder, "input seq 3 is not after"),
-            (
-                |s, e| {
-                    let ahead = Input {
-                        frame_tick: Some(1000),
-                        seq: s,
-                        client_time_ms: 0.0,
-                        left: None,
-                        right: None,
-                        facing_rad: None,
-                    };
-                    frame(&ClientMessage::Input(ahead), e)
-                },
-                EventCode::StepFailed,
-                "frame_tick 1000 is ahead of the session",
-            ),
             (|_, e| frame(&ClientMessage::Hello(hello_msg()), e), EventCode::UnexpectedMessage, "already started"),
             (|_, e| oversized(e), EventCode::MessageTooLarge, "exceeds the limit of 1024 bytes"),
         ];
@@ -444,7 +428,6 @@ async fn each_bad_input_gets_its_error_and_the_session_keeps_working() {
                             &ClientMessage::Input(Input {
                                 seq: s,
                                 client_time_ms: 0.0,
-                                frame_tick: None,
                                 left: None,
                                 right: None,
                                 facing_rad: Some(f32::INFINITY),
@@ -461,7 +444,6 @@ async fn each_bad_input_gets_its_error_and_the_session_keeps_working() {
                             &ClientMessage::Input(Input {
                                 seq: s,
                                 client_time_ms: f64::NAN,
-                                frame_tick: None,
                                 left: None,
                                 right: None,
                                 facing_rad: None,

@@ -22,13 +22,12 @@ const THUMB = 3;
  * avatar's foot is planted, lifts, and the other finger does the same half a period later.
  * `stroke(s)` gives a finger's region position at stance progress s in [0, 1] for foot 0 or 1.
  */
-const GAIT = { periodMs: 1000, stance: 0.6 };
 const strokes = {
-  // From ahead of the avatar to behind it: the body walks forward.
-  forward: (s, foot) => ({ x: foot === 0 ? 0.45 : 0.55, y: 0.67 - 0.34 * s }),
-  // Side steps: each finger strokes from the avatar's left toward its right, on its own side
-  // of the centre line; the body steps left.
-  lateral: (s, foot) => ({ x: (foot === 0 ? 0.34 : 0.52) + 0.14 * s, y: 0.5 }),
+  // From ahead of the avatar to behind it: the body walks forward (1.1 m/s).
+  forward: { gait: { periodMs: 1000, stance: 0.6 }, at: (s, foot) => ({ x: foot === 0 ? 0.45 : 0.55, y: 0.67 - 0.34 * s }) },
+  // Side steps as the bot's `side` gait makes them (0.4 m/s): each finger strokes from the
+  // avatar's left toward its right, on its own side of the centre line; the body steps left.
+  lateral: { gait: { periodMs: 1250, stance: 0.55 }, at: (s, foot) => ({ x: (foot === 0 ? 0.34 : 0.52) + 0.14 * s, y: 0.5 }) },
 };
 
 async function layout(page) {
@@ -44,9 +43,10 @@ async function layout(page) {
 /**
  * Walks for `durationMs` with `stroke`, optionally holding the joystick at `joystick` (unit
  * disc): touch events dispatched in the page at 60 Hz to the region and the joystick, with
- * finger positions from the gait. Returns the heading turned meanwhile (rad, positive left),
- * unwrapped from samples taken beside the walk (the avatar turns at most ~2.7 rad/s, far below
- * half the sampling rate).
+ * finger positions from the gait. Returns `end`, the page's state as the last stroke ends
+ * (before the lifted fingers' flight and the avatar's stop), and `turned`, the heading turned
+ * meanwhile (rad, positive left), unwrapped from samples taken beside the walk (the avatar turns
+ * at most ~2.7 rad/s, far below half the sampling rate).
  */
 async function walk(browser, { durationMs, stroke, joystick = null }) {
   // Software rendering takes most of the main thread here, leaving the touch timer ~11 Hz; a
@@ -65,7 +65,8 @@ async function walk(browser, { durationMs, stroke, joystick = null }) {
     }
     return turned;
   })();
-  const spec = { durationMs, joystick, gait: GAIT, stroke: strokes[stroke].toString(), ids: [LEFT_FINGER, RIGHT_FINGER, THUMB] };
+  const { gait, at } = strokes[stroke];
+  const spec = { durationMs, joystick, gait, stroke: at.toString(), ids: [LEFT_FINGER, RIGHT_FINGER, THUMB] };
   await browser.page.evaluate((spec) => new Promise((resolve) => {
     const stroke = new Function(`return (${spec.stroke})`)();
     const region = document.getElementById('region');
@@ -117,11 +118,12 @@ async function walk(browser, { durationMs, stroke, joystick = null }) {
       }
     }, 16);
   }), spec);
+  const end = await state(browser.page);
   await sleep(300);
   walking = false;
   const turned = await sampler;
   await browser.page.evaluate(() => window.touchwalker.limitDrawing(0));
-  return turned;
+  return { turned, end };
 }
 
 const state = (page) => page.evaluate(() => window.touchwalker.state());
@@ -194,7 +196,7 @@ describe('the web client in Chromium', () => {
     await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.5)], [RIGHT_FINGER, at(region, 0.6, 0.3)], [THUMB, at(joystick, 0.1, 0.5)]]));
     const input = await waitFor(page, () => {
       const i = window.touchwalker.state().input;
-      return i && i.left && i.right && i.facing_rad && i.left[1] < 0.05 ? i : null;
+      return i && i.left && i.right && i.facing_rad && i.left[1] < 0.05 && i.right[1] < -0.3 ? i : null;
     }, 'both feet and a turn in the input');
     // Region (0.4, 0.5) is 0.2 m left of the avatar (+x) level with it; (0.6, 0.3) 0.2 m right, 0.4 m behind.
     assert.ok(Math.abs(input.left[0] - 0.2) < 0.02 && Math.abs(input.left[1]) < 0.02, `left foot ${input.left}`);
@@ -214,8 +216,7 @@ describe('the web client in Chromium', () => {
 
   it('two fingers walking in the region move the avatar forward at least 1 m', async () => {
     const start = await settle(browser.page);
-    await walk(browser, { durationMs: 5000, stroke: 'forward' });
-    const end = await state(browser.page);
+    const { end } = await walk(browser, { durationMs: 5000, stroke: 'forward' });
     const d = moved(start, end);
     assert.ok(end.tick > start.tick + 100, `the session stepped: ticks ${start.tick} -> ${end.tick}`);
     assert.ok(d.forward >= 1.0, `forward ${d.forward.toFixed(2)} m (left ${d.left.toFixed(2)} m)`);
@@ -225,18 +226,20 @@ describe('the web client in Chromium', () => {
 
   it('lateral strokes move the avatar sideways', async () => {
     const start = await settle(browser.page);
-    await walk(browser, { durationMs: 4000, stroke: 'lateral' });
-    const d = moved(start, await state(browser.page));
-    assert.ok(d.left >= 0.3, `to the left ${d.left.toFixed(2)} m (forward ${d.forward.toFixed(2)} m)`);
-    assert.ok(d.left > Math.abs(d.forward), `more sideways than forward: ${JSON.stringify(d)}`);
+    const { end } = await walk(browser, { durationMs: 4000, stroke: 'lateral' });
+    const d = moved(start, end);
+    // The strokes ask for 0.4 m/s to the left. The avatar also drifts forward here, ~1 m in 4 s
+    // (the bot's same side gait drifts 0.4 m in 5 s): hence the loose second bound.
+    assert.ok(d.left >= 0.8, `to the left ${d.left.toFixed(2)} m (forward ${d.forward.toFixed(2)} m)`);
+    assert.ok(d.left > 0.5 * Math.abs(d.forward), `mostly sideways: ${JSON.stringify(d)}`);
     await screenshot(browser.page, '4-walked-sideways');
   });
 
   it('a thumb on the joystick turns the avatar while two fingers walk', async () => {
     await settle(browser.page);
-    const turned = await walk(browser, { durationMs: 2500, stroke: 'forward', joystick: { x: -0.9, y: 0.3 } });
+    const { turned } = await walk(browser, { durationMs: 2500, stroke: 'forward', joystick: { x: -0.9, y: 0.3 } });
     assert.ok(turned >= 0.8, `turned left by ${turned.toFixed(2)} rad`);
-    const back = await walk(browser, { durationMs: 2500, stroke: 'forward', joystick: { x: 0.9, y: 0.3 } });
+    const { turned: back } = await walk(browser, { durationMs: 2500, stroke: 'forward', joystick: { x: 0.9, y: 0.3 } });
     assert.ok(back <= -0.8, `and right by ${(-back).toFixed(2)} rad`);
     await screenshot(browser.page, '5-turned');
   });

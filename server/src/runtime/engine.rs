@@ -34,8 +34,8 @@ pub struct StepInput {
     /// whose heading drifts while walking straight is steered back to it.
     pub turn_rad: Option<f32>,
     /// The step (frame count) whose avatar frame `feet` are in; `None`: the current one. Feet
-    /// given in an earlier frame are moved into the current one through the ground, so latency
-    /// and a repeated input keep a planted foot in place.
+    /// given in an earlier frame are moved into the current one through the ground: the stepper
+    /// uses it when a tick reuses an input, so a planted foot stays in place.
     pub frame_tick: Option<u64>,
 }
 

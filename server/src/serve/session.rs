@@ -96,7 +96,7 @@ pub(crate) fn validate_input(
     {
         return bad(format!("facing_rad is {facing}, not a finite number"));
     }
-    Ok(StepInput { feet, turn_rad: input.facing_rad, frame_tick: input.frame_tick })
+    Ok(StepInput { feet, turn_rad: input.facing_rad, frame_tick: None })
 }
 
 /// Serves one upgraded connection until it ends.
@@ -483,7 +483,7 @@ mod tests {
     use super::*;
 
     fn input(seq: u64, left: Option<[f32; 2]>) -> Input {
-        Input { seq, client_time_ms: 0.0, frame_tick: None, left, right: None, facing_rad: None }
+        Input { seq, client_time_ms: 0.0, left, right: None, facing_rad: None }
     }
 
     #[test]

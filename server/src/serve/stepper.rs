@@ -198,6 +198,11 @@ struct Entry<St> {
     link: Arc<SessionLink>,
     /// Sequence number and client time of the last applied input.
     last_applied: Option<(u64, f64)>,
+    /// Steps taken (the pose's `tick`).
+    steps: u64,
+    /// The step at which the latest realtime input was first applied: a tick reusing it gives
+    /// its feet in that step's frame, so planted feet stay on the ground.
+    latest_applied_at: Option<u64>,
 }
 
 struct Stepper<S: MotionSource> {
@@ -285,7 +290,8 @@ impl<S: MotionSource> Stepper<S> {
                     session_label: labels.session_label,
                     model: self.model.clone(),
                 });
-                self.sessions.insert(id, Entry { state, mode, link, last_applied: None });
+                self.sessions
+                    .insert(id, Entry { state, mode, link, last_applied: None, steps: 0, latest_applied_at: None });
                 let _ = reply.send(pose);
             }
             Command::Current { id, reply } => {
@@ -303,6 +309,7 @@ impl<S: MotionSource> Stepper<S> {
                 self.metrics.observe_batch(1, timings.inference);
                 let result = results.pop().unwrap_or_else(|| Err(StepError::Inference("no result".into())));
                 let answer = result.map(|frame| {
+                    entry.steps += 1;
                     self.metrics.lockstep_steps.fetch_add(1, Ordering::Relaxed);
                     entry.last_applied = Some((wire.seq, wire.client_time_ms));
                     let pose = wire_pose(&frame, entry.last_applied, 0);
@@ -334,21 +341,28 @@ impl<S: MotionSource> Stepper<S> {
         let mut wires = Vec::new();
         let mut links = Vec::new();
         let mut lasts = Vec::new();
+        let mut steps = Vec::new();
         for (id, entry) in &mut self.sessions {
             if entry.mode != Mode::Realtime || !entry.link.attached.load(Ordering::Relaxed) {
                 continue;
             }
             let mut latest = lock(&entry.link.latest);
-            let Some((step, wire)) = latest.input.clone() else {
+            let Some((mut step, wire)) = latest.input.clone() else {
                 continue;
             };
             let fresh = std::mem::replace(&mut latest.fresh, false);
             drop(latest);
+            if fresh {
+                entry.latest_applied_at = Some(entry.steps);
+            } else {
+                step.frame_tick = entry.latest_applied_at;
+            }
             ids.push(id);
             inputs.push(step);
             wires.push(fresh.then_some(wire));
             links.push(Arc::clone(&entry.link));
             lasts.push(&mut entry.last_applied);
+            steps.push(&mut entry.steps);
             states.push(&mut entry.state);
         }
         if states.is_empty() {
@@ -360,6 +374,7 @@ impl<S: MotionSource> Stepper<S> {
             let link = &links[i];
             match result {
                 Ok(frame) => {
+                    *steps[i] += 1;
                     self.metrics.realtime_steps.fetch_add(1, Ordering::Relaxed);
                     if let Some(wire) = &wires[i] {
                         *lasts[i] = Some((wire.seq, wire.client_time_ms));
