@@ -13,7 +13,6 @@ and ONNX Runtime in .ort/lib (scripts/setup.sh).
 import argparse
 import json
 import os
-import platform
 import re
 import resource
 import subprocess
@@ -24,16 +23,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 TARGET = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release"
 PERIOD_MS = 1000.0 / 30.0
-
-
-def machine() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return f"{line.split(':', 1)[1].strip()}, {os.cpu_count()} cores"
-    except OSError:
-        pass
-    return f"{platform.machine()}, {os.cpu_count()} cores"
 
 
 def launch_server(max_sessions: int):
@@ -124,7 +113,6 @@ def main() -> None:
     for binary in ("touchwalker-server", "touchwalker-client"):
         if not (TARGET / binary).exists():
             raise SystemExit(f"bench-load: {TARGET / binary} missing: cargo build --release -p {binary}")
-    label = machine()
     # Each session is a socket on both sides: let the children open enough files.
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
@@ -132,6 +120,7 @@ def main() -> None:
     url = f"ws://{address}/ws"
     try:
         latency_runs = {n: run_bot(url, n, args.seconds, args.out, samples=True) for n in (1, 10, 100)}
+        label = latency_runs[1]["machine"]  # the bot's report names the machine it ran on
         ramp = [(100, latency_runs[100])]
         low, high = 100, None
         if not holds(latency_runs[100])[0]:

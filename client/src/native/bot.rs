@@ -169,11 +169,7 @@ struct Progress {
 pub async fn run(options: BotOptions, on_progress: impl Fn(&str)) -> BotReport {
     let options = Arc::new(options);
     let progress = Arc::new(Progress::default());
-    let authority = server_metrics::metrics_address(&options.url);
-    let before = match &authority {
-        Some(a) => server_metrics::scrape(a).await.ok(),
-        None => None,
-    };
+    let before = server_metrics::scrape_for(&options.url).await;
     let origin = Instant::now();
     let tasks: Vec<_> = (0..options.sessions)
         .map(|index| {
@@ -210,10 +206,7 @@ pub async fn run(options: BotOptions, on_progress: impl Fn(&str)) -> BotReport {
             })
         })
         .collect();
-    let after = match &authority {
-        Some(a) => server_metrics::scrape(a).await.ok(),
-        None => None,
-    };
+    let after = server_metrics::scrape_for(&options.url).await;
     summarize(&options, runs, before.zip(after).map(|(b, a)| ServerFigures::between(&b, &a)))
 }
 
@@ -360,7 +353,8 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
     };
     run.report.session_id = server.session_id.clone();
     let start_avatar = server.pose.avatar;
-    let period_ms = 1e3 / f64::from(server.tick_hz);
+    let tick_hz = f64::from(server.tick_hz);
+    let period_ms = 1e3 / tick_hz;
     let (touches, region) = match &options.touches {
         TouchSource::Gait(gait) => {
             (Touches::Gait(GaitSynth::new(*gait, TouchRegion::default())), TouchRegion::default())
@@ -440,11 +434,8 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
             }
         }
     }
-    run.report.expected_poses = if options.lockstep {
-        run.report.inputs
-    } else {
-        (options.seconds * f64::from(client.server().map_or(30.0, |s| s.tick_hz))).round() as u64
-    };
+    run.report.expected_poses =
+        if options.lockstep { run.report.inputs } else { (options.seconds * tick_hz).round() as u64 };
     if client.phase() == Phase::Ready {
         if let Ok(bye) = client.bye_frame("bot finished") {
             let _ = connection.send(bye).await;

@@ -41,6 +41,12 @@ pub fn metrics_address(ws_url: &str) -> Option<String> {
     (!authority.is_empty()).then(|| authority.to_owned())
 }
 
+/// Scrapes the `/metrics` of the server behind the session URL `ws_url`; `None` if it has no
+/// `ws://` address or does not answer.
+pub async fn scrape_for(ws_url: &str) -> Option<Scrape> {
+    scrape(&metrics_address(ws_url)?).await.ok()
+}
+
 /// Scrapes `GET /metrics` from `authority` (`host:port`).
 pub async fn scrape(authority: &str) -> Result<Scrape, String> {
     let fetch = async {

@@ -17,7 +17,7 @@ use touchwalker_client::FeetInput;
 use touchwalker_client::legs::LegAdjuster;
 use touchwalker_client::motion::avatar::AvatarFrame;
 use touchwalker_client::pose::{AvatarSkeleton, LocalPose};
-use touchwalker_client::proto::{Encoding, EventCode, Pose, WireFrame};
+use touchwalker_client::proto::{Encoding, Pose, WireFrame};
 use touchwalker_client::protocol::{ClientConfig, Phase, ProtocolClient, Received};
 use touchwalker_client::terrain::Terrain;
 use touchwalker_client::ui::{TouchRegion, TouchWalkerUi};
@@ -167,8 +167,8 @@ impl WebClient {
                 "kind": "event",
                 "code": event.code.as_str(),
                 "message": event.message,
-                "fatal": event.code.close_code().is_some()
-                    && !matches!(event.code, EventCode::IdleTimeout | EventCode::UnknownResumeToken),
+                // The protocol client has decided whether this refusal ends the session.
+                "fatal": self.protocol.phase() == Phase::Ended,
             }),
             Ok(Received::Bye(reason)) => serde_json::json!({ "kind": "bye", "reason": reason }),
             Err(e) => serde_json::json!({ "kind": "error", "message": e.to_string() }),
