@@ -387,9 +387,9 @@ mod tests {
     #[test]
     fn turning_asks_for_a_left_turn_while_walking() {
         let frames = through_ui(&gait(Gait::Turn), 30.0, 3.0);
-        assert!(frames.iter().all(|(f, _)| f.facing_rad.is_some_and(|t| t > 0.01)), "{:?}", frames[0].0);
+        assert!(frames.iter().all(|(f, _)| f.turn_rad.is_some_and(|t| t > 0.01)), "{:?}", frames[0].0);
         assert!(frames.iter().any(|(f, _)| f.feet.iter().all(Option::is_some)));
-        assert!(through_ui(&gait(Gait::Walk), 30.0, 1.0).iter().all(|(f, _)| f.facing_rad.is_none()));
+        assert!(through_ui(&gait(Gait::Walk), 30.0, 1.0).iter().all(|(f, _)| f.turn_rad.is_none()));
     }
 
     #[test]
@@ -441,7 +441,7 @@ mod tests {
         assert!(slides.iter().any(|d| d.y < -0.01), "walks forward");
         assert!(slides.iter().any(|d| d.y > 0.01), "walks backwards");
         assert!(slides.iter().any(|d| d.x > 0.005) && slides.iter().any(|d| d.x < -0.005), "side steps both ways");
-        assert!(frames.iter().any(|(f, _)| f.facing_rad.is_some()), "turns");
+        assert!(frames.iter().any(|(f, _)| f.turn_rad.is_some()), "turns");
         assert!(frames.iter().any(|(f, _)| f.feet == [None, None]), "runs");
         // It loops: the second lap starts standing again.
         assert_eq!(synth.frame_at(synth.duration_secs() + 0.5).touches.len(), 2);

@@ -10,10 +10,10 @@ pub struct FeetInput {
     /// Avatar-local ground position of each stance foot `[left, right]`; `None` while it swings.
     pub feet: [Option<Vec2>; 2],
     /// Wanted heading relative to the current one (rad, positive = left); `None` keeps it.
-    pub facing_rad: Option<f32>,
+    pub turn_rad: Option<f32>,
 }
 
 impl FeetInput {
     /// No finger down and no turn: both feet swing.
-    pub const NONE: Self = Self { feet: [None, None], facing_rad: None };
+    pub const NONE: Self = Self { feet: [None, None], turn_rad: None };
 }

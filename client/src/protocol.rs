@@ -187,14 +187,21 @@ impl ProtocolClient {
         };
         let left = finite(input.feet[0], "the left foot position")?;
         let right = finite(input.feet[1], "the right foot position")?;
-        if input.facing_rad.is_some_and(|f| !f.is_finite()) {
+        if input.turn_rad.is_some_and(|f| !f.is_finite()) {
             return Err(ProtocolError::NotFinite("the facing target"));
         }
         if !client_time_ms.is_finite() {
             return Err(ProtocolError::NotFinite("client_time_ms"));
         }
         let seq = self.next_seq;
-        let message = ClientMessage::Input(Input { seq, client_time_ms, left, right, facing_rad: input.facing_rad });
+        let message = ClientMessage::Input(Input {
+            seq,
+            client_time_ms,
+            left,
+            right,
+            turn_rad: input.turn_rad,
+            frame_tick: None,
+        });
         let frame = codec::encode(&message, self.config.encoding)?;
         self.next_seq += 1;
         if self.pending.len() == PENDING_INPUTS {
@@ -350,7 +357,7 @@ mod tests {
     }
 
     fn walk_input() -> FeetInput {
-        FeetInput { feet: [Some(Vec2::new(0.1, 0.2)), None], facing_rad: Some(0.1) }
+        FeetInput { feet: [Some(Vec2::new(0.1, 0.2)), None], turn_rad: Some(0.1) }
     }
 
     fn ready_client() -> ProtocolClient {
@@ -373,7 +380,7 @@ mod tests {
         let seqs: Vec<u64> = (0..3)
             .map(|i| match sent(&client.input_frame(&walk_input(), f64::from(i)).unwrap()) {
                 ClientMessage::Input(input) => {
-                    assert_eq!((input.left, input.right, input.facing_rad), (Some([0.1, 0.2]), None, Some(0.1)));
+                    assert_eq!((input.left, input.right, input.turn_rad), (Some([0.1, 0.2]), None, Some(0.1)));
                     input.seq
                 }
                 other => panic!("not an input: {other:?}"),
@@ -436,7 +443,7 @@ mod tests {
     #[test]
     fn bad_frames_and_inputs_are_refused_with_what_was_wrong() {
         let mut client = ready_client();
-        let nan = FeetInput { feet: [None, Some(Vec2::new(f32::NAN, 0.0))], facing_rad: None };
+        let nan = FeetInput { feet: [None, Some(Vec2::new(f32::NAN, 0.0))], turn_rad: None };
         let error = client.input_frame(&nan, 0.0).unwrap_err().to_string();
         assert!(error.contains("right foot"), "{error}");
         let error = client.receive(WireFrame::Text("{}".into()), 0.0).unwrap_err().to_string();

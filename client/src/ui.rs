@@ -302,7 +302,7 @@ impl TouchWalkerUi {
     pub fn input(&self) -> FeetInput {
         FeetInput {
             feet: self.assigner.feet().map(|t| t.map(|t| self.region.avatar_from_region(t.region_pos))),
-            facing_rad: self.joystick.turn_rad(self.deflection),
+            turn_rad: self.joystick.turn_rad(self.deflection),
         }
     }
 }
@@ -480,7 +480,7 @@ mod tests {
         assert!((down - stick.max_turn_rad).abs() < 1e-6, "straight down is capped: {down}");
         let mut ui = TouchWalkerUi::default();
         ui.set_joystick(Vec2::new(-0.8, 0.8));
-        assert!(ui.input().facing_rad.unwrap() > 0.0);
+        assert!(ui.input().turn_rad.unwrap() > 0.0);
     }
 
     #[test]

@@ -104,8 +104,7 @@ async fn resume(server: &Server) {
     let (mut connection, resumed) = Connection::open(&server.ws_url(), &mut client, now_ms).await.expect("connects");
     assert!(!resumed);
     let session_id = client.server().map(|s| s.session_id.clone());
-    let step =
-        |i: u32| FeetInput { feet: [Some(Vec2::new(0.1, 0.3 - 0.04 * (i % 15) as f32)), None], facing_rad: None };
+    let step = |i: u32| FeetInput { feet: [Some(Vec2::new(0.1, 0.3 - 0.04 * (i % 15) as f32)), None], turn_rad: None };
     let mut ticks = Vec::new();
     for i in 0..10 {
         connection.send(client.input_frame(&step(i), now_ms()).expect("input")).await.expect("sends");

@@ -153,7 +153,7 @@ def main():
     for i in range(args.steps):
         left, right = finger_walk(start["tick"] + i)
         send({"type": "input", "seq": seq, "client_time_ms": i * 1000.0 / 30.0,
-              "left": left, "right": right, "facing_rad": 0.0})
+              "left": left, "right": right, "turn_rad": 0.0})
         seq += 1
         message = recv()
         if message["type"] != "pose":

@@ -130,7 +130,8 @@ mod tests {
             client_time_ms: 16.7,
             left: Some([0.1, 0.3]),
             right: None,
-            facing_rad: Some(-0.25),
+            turn_rad: Some(-0.25),
+            frame_tick: None,
         })
     }
 
@@ -175,7 +176,7 @@ mod tests {
         let WireFrame::Text(text) = encode(&input(), Encoding::Json).unwrap() else { panic!("JSON is text") };
         assert_eq!(
             text,
-            r#"{"type":"input","seq":3,"client_time_ms":16.7,"left":[0.1,0.3],"right":null,"facing_rad":-0.25}"#
+            r#"{"type":"input","seq":3,"client_time_ms":16.7,"left":[0.1,0.3],"right":null,"turn_rad":-0.25}"#
         );
         // MessagePack carries the same names (a map), so other languages can decode it generically.
         let WireFrame::Binary(bytes) = encode(&input(), Encoding::MessagePack).unwrap() else {
@@ -191,14 +192,40 @@ mod tests {
         let err = decode::<ClientMessage>(&WireFrame::Binary(vec![1, 2]), Encoding::Json).unwrap_err();
         assert!(err.to_string().contains("text frames"), "{err}");
         let err = decode::<ClientMessage>(
-            &WireFrame::Text(
-                r#"{"type":"input","client_time_ms":0,"left":null,"right":null,"facing_rad":null}"#.into(),
-            ),
+            &WireFrame::Text(r#"{"type":"input","client_time_ms":0,"left":null,"right":null,"turn_rad":null}"#.into()),
             Encoding::Json,
         )
         .unwrap_err();
         assert!(err.to_string().contains("seq"), "{err}");
         assert_eq!(Encoding::from_subprotocol("touchwalker.msgpack"), Some(Encoding::MessagePack));
+    }
+
+    #[test]
+    fn feet_must_be_present_and_the_turn_may_be_omitted_or_use_its_old_name() {
+        let text = |t: &str| decode::<ClientMessage>(&WireFrame::Text(t.into()), Encoding::Json);
+        for missing in [
+            r#"{"type":"input","seq":1,"client_time_ms":0,"right":null}"#,
+            r#"{"type":"input","seq":1,"client_time_ms":0,"left":null}"#,
+        ] {
+            let err = text(missing).unwrap_err().to_string();
+            assert!(err.contains("missing field"), "{missing}: {err}");
+        }
+        let Ok(ClientMessage::Input(input)) =
+            text(r#"{"type":"input","seq":1,"client_time_ms":0,"left":null,"right":[0.1,0.2]}"#)
+        else {
+            panic!("the turn may be omitted")
+        };
+        assert_eq!((input.turn_rad, input.frame_tick), (None, None));
+        let Ok(ClientMessage::Input(input)) = text(
+            r#"{"type":"input","seq":1,"client_time_ms":0,"left":null,"right":null,"facing_rad":0.5,"frame_tick":7}"#,
+        ) else {
+            panic!("facing_rad is the turn's old name")
+        };
+        assert_eq!((input.turn_rad, input.frame_tick), (Some(0.5), Some(7)));
+        // MessagePack likewise requires the feet.
+        let map = serde_json::json!({"type": "input", "seq": 1, "client_time_ms": 0.0, "left": null});
+        let bytes = rmp_serde::to_vec_named(&map).unwrap();
+        assert!(decode::<ClientMessage>(&WireFrame::Binary(bytes), Encoding::MessagePack).is_err());
         assert_eq!(Encoding::from_subprotocol("chat"), None);
     }
 }

@@ -171,20 +171,36 @@ pub struct Limits {
     pub resume_grace_secs: f32,
 }
 
-/// One frame of finger input, in the avatar's current frame.
+/// One frame of finger input.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Input {
     /// Sequence number; strictly increasing within a session (gaps are fine).
     pub seq: u64,
     /// The client's clock when the input was sampled (ms, any origin); echoed in poses.
     pub client_time_ms: f64,
-    /// The left foot's avatar-local ground position `[x, z]` (m), `null` while it swings.
+    /// The left foot's avatar-local ground position `[x, z]` (m), `null` while it swings. Must be
+    /// present.
+    #[serde(deserialize_with = "present_or_null")]
     pub left: Option<[f32; 2]>,
     /// The right foot's, likewise.
+    #[serde(deserialize_with = "present_or_null")]
     pub right: Option<[f32; 2]>,
     /// Turn of the facing target this step (rad, positive = left; clamped to
-    /// `max_turn_rad_per_tick`), `null` or 0 to hold it. The session keeps the target heading.
-    pub facing_rad: Option<f32>,
+    /// `max_turn_rad_per_tick`); absent, `null` or 0 holds it. The session keeps the target
+    /// heading. `facing_rad`, its name in protocol 1's first documents, is accepted too.
+    #[serde(default, alias = "facing_rad")]
+    pub turn_rad: Option<f32>,
+    /// The `tick` of the pose whose avatar frame `left` and `right` are in. The server carries
+    /// them through the ground into the frame it steps in, so feet placed in the world land where
+    /// the client meant however late the input arrives. Absent or `null`: the frame of the tick
+    /// that applies the input (a finger sliding under the body, as in TouchWalker-UI).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame_tick: Option<u64>,
+}
+
+/// A field that must be present but may be `null` (serde's `Option` alone makes it optional).
+fn present_or_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<[f32; 2]>, D::Error> {
+    Option::<[f32; 2]>::deserialize(d)
 }
 
 /// The avatar's pose after a step.

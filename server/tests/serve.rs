@@ -6,231 +6,21 @@
 // Helpers outside `#[test]` functions: a panic there is a test failure too.
 #![allow(clippy::unwrap_used)]
 
-use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+mod ws;
+
 use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
-use futures_util::{SinkExt, StreamExt};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::net::TcpStream;
-use tokio::sync::oneshot;
-use tokio::task::JoinHandle;
+use std::net::SocketAddr;
+
+use tokio_tungstenite::tungstenite;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-use tokio_tungstenite::tungstenite::{self, Message};
-use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
 use touchwalker_proto::{
-    Bye, ClientHello, ClientMessage, Encoding, Event, EventCode, Input, Mode, PROTOCOL_VERSION, Pose, Secret,
-    ServerHello, ServerMessage, WireFrame, close,
+    Bye, ClientHello, ClientMessage, Encoding, EventCode, Input, Mode, Pose, Secret, ServerMessage, WireFrame, close,
 };
 use touchwalker_server::runtime::synthetic::SyntheticWalk;
-use touchwalker_server::serve::{self, Config, Hooks, Tap, TapEvent};
-
-/// Guards every wait on the network so a broken server fails the test instead of hanging it.
-const HANG_GUARD: Duration = Duration::from_secs(60);
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn config() -> Config {
-    Config {
-        listen: "127.0.0.1:0".parse().unwrap(),
-        model: repo().join("models/motionnet.onnx"),
-        threads: 1,
-        ..Config::default()
-    }
-}
-
-struct TestServer {
-    address: SocketAddr,
-    stop: Option<oneshot::Sender<()>>,
-    handle: JoinHandle<anyhow::Result<()>>,
-}
-
-impl TestServer {
-    async fn start(config: Config, hooks: Hooks) -> Self {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let address = listener.local_addr().unwrap();
-        let (stop, stopped) = oneshot::channel::<()>();
-        let handle = tokio::spawn(serve::run(listener, config, hooks, async {
-            let _ = stopped.await;
-        }));
-        Self { address, stop: Some(stop), handle }
-    }
-
-    /// Triggers shutdown and waits for `run` to return.
-    async fn shutdown(mut self) -> anyhow::Result<()> {
-        if let Some(stop) = self.stop.take() {
-            let _ = stop.send(());
-        }
-        tokio::time::timeout(HANG_GUARD, &mut self.handle).await.expect("the server stops").unwrap()
-    }
-
-    async fn connect(&self, encoding: Encoding) -> Client {
-        Client::connect(self.address, Some(encoding), None).await.expect("connects")
-    }
-
-    /// A raw HTTP GET: status line and body.
-    async fn get(&self, path: &str) -> (String, String) {
-        let (head, body) = self.get_with_head(path).await;
-        (head.lines().next().unwrap_or_default().to_owned(), body)
-    }
-
-    /// A raw HTTP GET: the whole head (status line and headers) and the body.
-    async fn get_with_head(&self, path: &str) -> (String, String) {
-        let mut stream = TcpStream::connect(self.address).await.unwrap();
-        let request = format!("GET {path} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n\r\n", self.address);
-        stream.write_all(request.as_bytes()).await.unwrap();
-        let mut response = String::new();
-        tokio::time::timeout(HANG_GUARD, stream.read_to_string(&mut response)).await.unwrap().unwrap();
-        let (head, body) = response.split_once("\r\n\r\n").unwrap_or((&response, ""));
-        (head.to_owned(), body.to_owned())
-    }
-}
-
-struct Client {
-    ws: WebSocketStream<MaybeTlsStream<TcpStream>>,
-    encoding: Encoding,
-    pings: usize,
-}
-
-/// How a connection ended: the messages before the close, then the close code and reason.
-#[derive(Debug)]
-struct Closed {
-    messages: Vec<ServerMessage>,
-    code: Option<u16>,
-    reason: String,
-}
-
-impl Client {
-    async fn connect(
-        address: SocketAddr,
-        encoding: Option<Encoding>,
-        origin: Option<&str>,
-    ) -> Result<Client, tungstenite::Error> {
-        let mut request = format!("ws://{address}/ws").into_client_request().unwrap();
-        if let Some(e) = encoding {
-            request.headers_mut().insert("Sec-WebSocket-Protocol", e.subprotocol().parse().unwrap());
-        }
-        if let Some(origin) = origin {
-            request.headers_mut().insert("Origin", origin.parse().unwrap());
-        }
-        let (ws, _) = tokio_tungstenite::connect_async(request).await?;
-        Ok(Client { ws, encoding: encoding.unwrap_or(Encoding::Json), pings: 0 })
-    }
-
-    async fn send(&mut self, message: &ClientMessage) {
-        let frame = touchwalker_proto::encode(message, self.encoding).unwrap();
-        self.send_frame(frame).await;
-    }
-
-    async fn send_frame(&mut self, frame: WireFrame) {
-        let message = match frame {
-            WireFrame::Text(t) => Message::Text(t.into()),
-            WireFrame::Binary(b) => Message::Binary(b.into()),
-        };
-        self.ws.send(message).await.expect("sends");
-    }
-
-    /// The next message, or how the connection closed.
-    async fn next(&mut self) -> Result<ServerMessage, Closed> {
-        loop {
-            let item = tokio::time::timeout(HANG_GUARD, self.ws.next()).await.expect("the server answers");
-            let frame = match item {
-                Some(Ok(Message::Text(t))) => WireFrame::Text(t.as_str().to_owned()),
-                Some(Ok(Message::Binary(b))) => WireFrame::Binary(b.to_vec()),
-                Some(Ok(Message::Ping(_))) => {
-                    self.pings += 1;
-                    continue;
-                }
-                Some(Ok(Message::Pong(_) | Message::Frame(_))) => continue,
-                Some(Ok(Message::Close(frame))) => {
-                    return Err(Closed {
-                        messages: Vec::new(),
-                        code: frame.as_ref().map(|f| u16::from(f.code)),
-                        reason: frame.map(|f| f.reason.as_str().to_owned()).unwrap_or_default(),
-                    });
-                }
-                Some(Err(e)) => {
-                    return Err(Closed { messages: Vec::new(), code: None, reason: e.to_string() });
-                }
-                None => {
-                    return Err(Closed { messages: Vec::new(), code: None, reason: "ended".into() });
-                }
-            };
-            return Ok(touchwalker_proto::decode(&frame, self.encoding).expect("the server sends valid messages"));
-        }
-    }
-
-    async fn recv(&mut self) -> ServerMessage {
-        match self.next().await {
-            Ok(m) => m,
-            Err(closed) => panic!("the connection closed: {closed:?}"),
-        }
-    }
-
-    /// Reads until the close, keeping the messages before it.
-    async fn until_close(&mut self) -> Closed {
-        let mut messages = Vec::new();
-        loop {
-            match self.next().await {
-                Ok(m) => messages.push(m),
-                Err(mut closed) => {
-                    closed.messages = messages;
-                    return closed;
-                }
-            }
-        }
-    }
-
-    async fn recv_pose(&mut self) -> Pose {
-        match self.recv().await {
-            ServerMessage::Pose(p) => p,
-            other => panic!("expected a pose, got {other:?}"),
-        }
-    }
-
-    async fn recv_event(&mut self) -> Event {
-        loop {
-            match self.recv().await {
-                ServerMessage::Event(e) => return e,
-                // Realtime sessions may have a pose in flight.
-                ServerMessage::Pose(_) => continue,
-                other => panic!("expected an event, got {other:?}"),
-            }
-        }
-    }
-
-    async fn hello_with(&mut self, hello: ClientHello) -> Result<ServerHello, Closed> {
-        self.send(&ClientMessage::Hello(hello)).await;
-        match self.next().await {
-            Ok(ServerMessage::Hello(h)) => Ok(*h),
-            Ok(other) => {
-                let mut closed = self.until_close().await;
-                closed.messages.insert(0, other);
-                Err(closed)
-            }
-            Err(closed) => Err(closed),
-        }
-    }
-
-    async fn hello(&mut self, mode: Mode) -> ServerHello {
-        self.hello_with(hello(mode)).await.expect("the hello is accepted")
-    }
-}
-
-fn hello(mode: Mode) -> ClientHello {
-    ClientHello {
-        protocol: PROTOCOL_VERSION,
-        token: None,
-        client: "serve-test".into(),
-        participant: Some("P01".into()),
-        session_label: Some("walk".into()),
-        mode,
-        resume_token: None,
-    }
-}
+use touchwalker_server::serve::{Config, Hooks, Tap, TapEvent};
+use ws::{Client, TestServer, config, hello, repo};
 
 fn walk() -> SyntheticWalk {
     SyntheticWalk::default()
@@ -245,12 +35,13 @@ fn walk_input(walk: &SyntheticWalk, tick: u64, seq: u64) -> ClientMessage {
         client_time_ms: seq as f64 * 1000.0 / 30.0,
         left: at(0),
         right: at(1),
-        facing_rad: step.turn_rad,
+        turn_rad: step.turn_rad,
+        frame_tick: None,
     })
 }
 
 fn input(seq: u64, left: Option<[f32; 2]>, right: Option<[f32; 2]>) -> ClientMessage {
-    ClientMessage::Input(Input { seq, client_time_ms: 0.0, left, right, facing_rad: None })
+    ClientMessage::Input(Input { seq, client_time_ms: 0.0, left, right, turn_rad: None, frame_tick: None })
 }
 
 /// Walks `ticks` steps from `start`, with sequence numbers from `first_seq`; returns the poses.
@@ -406,7 +197,7 @@ async fn each_bad_input_gets_its_error_and_the_session_keeps_working() {
                 cases.push((
                     |_, _| {
                         WireFrame::Text(
-                            r#"{"type":"input","client_time_ms":0,"left":null,"right":null,"facing_rad":null}"#.into(),
+                            r#"{"type":"input","client_time_ms":0,"left":null,"right":null,"turn_rad":null}"#.into(),
                         )
                     },
                     EventCode::BadMessage,
@@ -430,13 +221,14 @@ async fn each_bad_input_gets_its_error_and_the_session_keeps_working() {
                                 client_time_ms: 0.0,
                                 left: None,
                                 right: None,
-                                facing_rad: Some(f32::INFINITY),
+                                turn_rad: Some(f32::INFINITY),
+                                frame_tick: None,
                             }),
                             e,
                         )
                     },
                     EventCode::BadInput,
-                    "facing_rad is inf",
+                    "turn_rad is inf",
                 ));
                 cases.push((
                     |s, e| {
@@ -446,7 +238,8 @@ async fn each_bad_input_gets_its_error_and_the_session_keeps_working() {
                                 client_time_ms: f64::NAN,
                                 left: None,
                                 right: None,
-                                facing_rad: None,
+                                turn_rad: None,
+                                frame_tick: None,
                             }),
                             e,
                         )

@@ -48,14 +48,14 @@ mod tests {
     #[test]
     fn a_short_flight_passes_and_a_long_one_becomes_standing() {
         let mut idle = IdleStance::default();
-        let step = FeetInput { feet: [Some(Vec2::new(0.1, 0.2)), None], facing_rad: None };
+        let step = FeetInput { feet: [Some(Vec2::new(0.1, 0.2)), None], turn_rad: None };
         assert_eq!(idle.apply(step, 0.0), step);
-        let flight = FeetInput { feet: [None, None], facing_rad: Some(0.5) };
+        let flight = FeetInput { feet: [None, None], turn_rad: Some(0.5) };
         assert_eq!(idle.apply(flight, 10.0), flight, "a flight phase is sent as it is");
         assert_eq!(idle.apply(flight, 200.0), flight);
         let standing = idle.apply(flight, 300.0);
         assert_eq!(standing.feet, [Some(Vec2::new(0.1, 0.0)), Some(Vec2::new(-0.1, 0.0))]);
-        assert_eq!(standing.facing_rad, Some(0.5), "the joystick still turns a standing avatar");
+        assert_eq!(standing.turn_rad, Some(0.5), "the joystick still turns a standing avatar");
         assert_eq!(idle.apply(step, 310.0), step, "a finger down walks again at once");
         assert_eq!(idle.apply(flight, 320.0), flight, "and the next flight is timed afresh");
     }

@@ -314,7 +314,7 @@ impl WebClient {
 
     /// The test hook's view as JSON: `{phase, tick, root, heading, feet: [{contact, position}; 2],
     /// input}` (root and heading from the newest pose, foot positions as drawn on the terrain,
-    /// `input` the last one sent: `{left, right, facing_rad}`, avatar-local).
+    /// `input` the last one sent: `{left, right, turn_rad}`, avatar-local).
     pub fn state_json(&self) -> String {
         let pose: Option<&Pose> = self.protocol.pose();
         let feet: Vec<serde_json::Value> = (0..2)
@@ -333,7 +333,7 @@ impl WebClient {
             "input": self.sent.map(|i| serde_json::json!({
                 "left": i.feet[0].map(|p| p.to_array()),
                 "right": i.feet[1].map(|p| p.to_array()),
-                "facing_rad": i.facing_rad,
+                "turn_rad": i.turn_rad,
             })),
         })
         .to_string()

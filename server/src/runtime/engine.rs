@@ -14,9 +14,6 @@ use touchwalker_motion::rotation::{nlerp, wrap_angle};
 
 use super::model::{Model, ModelError};
 
-/// Largest accepted distance of a stance foot from the avatar (m).
-pub const MAX_FOOT_DISTANCE_M: f32 = 3.0;
-
 /// How far the held facing target may lead the avatar's heading beyond this frame's asked turn
 /// (rad): enough to steer a drifting heading back, little enough that releasing the joystick
 /// stops the turn at once. Without it a straight finger walk curved by ~0.8 rad per 10 s; with it
@@ -40,19 +37,12 @@ pub struct StepInput {
 }
 
 impl StepInput {
-    /// Checks the input; the error names the bad field.
+    /// Refuses non-finite values, which would poison a session's history. (Range limits are the
+    /// server's, checked where input enters: `serve::adapter`.)
     pub fn validate(&self) -> Result<(), StepError> {
         for (side, foot) in ["left", "right"].iter().zip(self.feet) {
-            if let Some(p) = foot {
-                if !p.is_finite() {
-                    return Err(StepError::BadInput(format!("{side} foot position is not finite")));
-                }
-                if p.length() > MAX_FOOT_DISTANCE_M {
-                    return Err(StepError::BadInput(format!(
-                        "{side} foot is {:.2} m from the avatar (at most {MAX_FOOT_DISTANCE_M} m)",
-                        p.length()
-                    )));
-                }
+            if foot.is_some_and(|p| !p.is_finite()) {
+                return Err(StepError::BadInput(format!("{side} foot position is not finite")));
             }
         }
         if self.turn_rad.is_some_and(|turn| !turn.is_finite()) {

@@ -9,7 +9,9 @@ use std::time::Duration;
 use serde::Deserialize;
 use touchwalker_proto::Secret;
 
-use crate::runtime::engine::MAX_FOOT_DISTANCE_M;
+/// The largest `max_foot_distance_m` a server may be configured with (m): beyond what a stance
+/// foot can reach from the pelvis, inputs are not walking.
+pub const MAX_FOOT_DISTANCE_M: f32 = 3.0;
 
 /// The server's settings. `Debug` never shows the study token.
 #[derive(Clone, Debug, PartialEq, Deserialize)]

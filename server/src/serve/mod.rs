@@ -5,11 +5,16 @@
 //! # Layout
 //! - [`config`]: settings from defaults, a TOML file, the environment and flags.
 //! - [`connection`]: the one type owning a socket and its codec.
-//! - [`session`]: one connection's session logic (hello, inputs, events, end, resume).
-//! - [`registry`]: which sessions exist, their resume tokens and grace periods.
+//! - [`adapter`]: every proto <-> runtime conversion (input validation, poses, step errors).
+//! - [`handshake`]: a connection's hello, turned into a new or resumed session or a refusal.
+//! - [`session`]: a session's message loop and send task.
+//! - [`lifetime`]: what happens to a session whose connection goes (resume grace).
+//! - [`registry`]: which sessions exist, their resume tokens and attaches.
+//! - [`link`]: what a session's connection and the stepper share (latest input, outbox).
 //! - [`stepper`]: the thread owning the motion source; the 30 Hz batched realtime tick and
 //!   lockstep steps.
-//! - [`source`]: the [`MotionSource`] trait (MotionNet now, a clip-playing baseline later).
+//! - [`source`]: the [`MotionSource`] trait and its MotionNet implementation;
+//!   [`scripted`]: a model-free source for tests.
 //! - [`tap`]: the frame-path tap a recorder consumes.
 //! - [`metrics`]: counters, histograms and their Prometheus rendering.
 //! - [`web`]: the built browser client as static files at `/`.
@@ -17,10 +22,15 @@
 //! [`run`] takes an already-bound listener and a shutdown future, so tests bind `127.0.0.1:0`
 //! and talk to the real server.
 
+mod adapter;
 pub mod config;
 mod connection;
+mod handshake;
+mod lifetime;
+mod link;
 pub mod metrics;
 mod registry;
+pub mod scripted;
 mod session;
 pub mod source;
 mod stepper;
@@ -42,13 +52,15 @@ use touchwalker_proto::{Encoding, Limits};
 use tracing::{info, warn};
 
 pub use config::Config;
+pub use scripted::ScriptedSource;
 pub use source::{MotionSource, SourceInfo};
 pub use tap::{Tap, TapEvent};
 
 use connection::Connection;
+use link::lock;
 use metrics::Metrics;
 use registry::Registry;
-use stepper::{StepperHandle, lock};
+use stepper::StepperHandle;
 
 use crate::runtime::{Engine, EngineOptions, Model};
 

@@ -9,8 +9,8 @@ use std::sync::atomic::Ordering;
 use tokio::sync::Notify;
 use touchwalker_proto::{Mode, Secret};
 
+use super::link::SessionLink;
 use super::metrics::SessionCounts;
-use super::stepper::SessionLink;
 
 /// `bytes` random bytes from the operating system, as lowercase hex.
 fn random_hex(bytes: usize) -> String {

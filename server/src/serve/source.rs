@@ -1,10 +1,12 @@
 //! What moves a session's avatar: the [`MotionSource`] trait the stepper drives, and its
 //! MotionNet implementation over the runtime's [`Engine`]. A clip-playing virtual-joystick
-//! baseline (the paper's comparison condition) plugs in here by implementing the same trait.
+//! baseline (the paper's comparison condition) plugs in here by implementing the same trait, as
+//! the model-free [`ScriptedSource`](super::scripted::ScriptedSource) for tests does.
 
 use touchwalker_motion::AvatarFrame;
 use touchwalker_proto::{ModelInfo, SkeletonInfo};
 
+use super::adapter::skeleton_info;
 use crate::runtime::{Engine, PoseFrame, StepError, StepInput, StepTimings};
 
 /// What a source tells clients about itself (in the server hello).
@@ -35,6 +37,9 @@ pub trait MotionSource: Send + 'static {
     /// The pose a state shows now.
     fn pose(&self, state: &Self::State) -> PoseFrame;
 
+    /// Steps a state has taken (its pose's `tick`).
+    fn steps(&self, state: &Self::State) -> u64;
+
     /// Steps every state with its input, in one batch where the source can; results in order.
     /// A state whose result is an error is unchanged.
     fn step(
@@ -49,22 +54,9 @@ impl MotionSource for Engine {
 
     fn info(&self) -> SourceInfo {
         let m = &self.model;
-        let index = |i: usize| u32::try_from(i).unwrap_or(u32::MAX);
         SourceInfo {
             model: ModelInfo { name: m.name.clone(), hash: m.manifest_sha256.clone() },
-            skeleton: SkeletonInfo {
-                names: m.skeleton.names.clone(),
-                parents: m
-                    .skeleton
-                    .parents
-                    .iter()
-                    .map(|p| p.and_then(|p| i32::try_from(p).ok()).unwrap_or(-1))
-                    .collect(),
-                offsets_m: m.skeleton.offsets_m.iter().map(|o| o.to_array()).collect(),
-                hips: m.roles.hips.map(index),
-                feet: m.roles.feet.map(index),
-                toes: m.roles.toes.map(index),
-            },
+            skeleton: skeleton_info(&m.skeleton, m.roles),
             fps: m.fps,
             max_turn_rad: m.max_turn_rad,
         }
@@ -76,6 +68,10 @@ impl MotionSource for Engine {
 
     fn pose(&self, state: &Self::State) -> PoseFrame {
         Engine::pose(self, state)
+    }
+
+    fn steps(&self, state: &Self::State) -> u64 {
+        state.frame
     }
 
     fn step(

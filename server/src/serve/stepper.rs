@@ -1,122 +1,33 @@
-//! The stepper: one thread that owns the motion source and every session's motion state. It
-//! steps all attached realtime sessions together at the source's frame rate (one batched
-//! inference call per tick, each with its latest input) and answers lockstep steps as they come,
-//! each in a batch of its own so that a lockstep session's poses do not depend on what else the
-//! server is doing.
+//! The stepper: one thread that owns the motion source and every session's motion state, and only
+//! schedules. It steps all attached realtime sessions together at the source's frame rate (one
+//! batched call per tick, each with its latest input from its [`SessionLink`]) and answers
+//! lockstep steps as they come, each in a batch of its own so that a lockstep session's poses do
+//! not depend on what else the server is doing. Conversions to and from the wire are the
+//! [`adapter`](super::adapter)'s.
 //!
-//! Connections talk to it through [`StepperHandle`] (commands in, oneshot replies out) and, for
-//! realtime sessions, through their [`SessionLink`]: the connection writes the latest input
-//! there, the stepper writes the latest pose and any step errors into its outbox. The command
-//! channel needs no bound of its own: a connection has at most one request in flight (it awaits
-//! the reply), and connections are capped.
+//! Connections talk to it through [`StepperHandle`]: commands on a bounded queue (a sender waits
+//! for a free slot, inside its own `select!`), replies on oneshot channels.
 
-use std::collections::{HashMap, VecDeque};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
+use std::collections::HashMap;
+use std::sync::atomic::Ordering;
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
-use tokio::sync::{Notify, oneshot};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
 use touchwalker_motion::AvatarFrame;
-use touchwalker_proto::{AvatarInfo, Event, EventCode, Input, Mode, Pose};
+use touchwalker_proto::{EventCode, Input, Mode, Pose};
 
+use super::adapter::{step_error_event, wire_pose};
+use super::link::{SessionLink, lock};
 use super::metrics::Metrics;
 use super::source::{MotionSource, SourceInfo};
 use super::tap::{Tap, TapEvent};
-use crate::runtime::{PoseFrame, StepError, StepInput};
+use crate::runtime::{StepError, StepInput};
 
-/// Step errors a realtime session's outbox keeps before dropping the oldest.
-const OUTBOX_EVENTS: usize = 16;
-
-/// Locks a mutex, taking the data even if a holder panicked (the data stays consistent: every
-/// critical section here is a plain assignment).
-pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-/// The latest realtime input of a session.
-#[derive(Debug, Default)]
-struct LatestInput {
-    /// The input to apply at the next tick (kept and reused until a newer one arrives).
-    input: Option<(StepInput, Input)>,
-    /// Whether it has not been applied yet.
-    fresh: bool,
-}
-
-/// What the stepper has for a realtime session's connection: the newest pose (a slow reader
-/// only ever gets the newest; replaced ones are counted) and step errors.
-#[derive(Debug, Default)]
-pub(crate) struct Outbox {
-    /// The newest unsent pose.
-    pub pose: Option<Pose>,
-    /// Unsent step-error events.
-    pub events: VecDeque<Event>,
-}
-
-/// What a session's connection and the stepper share. It outlives connections: a resumed
-/// session's new connection picks up the same link.
-#[derive(Debug, Default)]
-pub(crate) struct SessionLink {
-    latest: Mutex<LatestInput>,
-    outbox: Mutex<Outbox>,
-    /// Signalled whenever the outbox gains something.
-    pub ready: Notify,
-    /// Whether a connection is attached (realtime sessions are stepped only then).
-    pub attached: AtomicBool,
-    /// Poses replaced before they were sent.
-    pub dropped_poses: AtomicU64,
-    /// The last accepted input sequence number (`u64::MAX` for none).
-    last_seq: AtomicU64,
-}
-
-impl SessionLink {
-    pub fn new() -> Self {
-        Self { last_seq: AtomicU64::new(u64::MAX), ..Self::default() }
-    }
-
-    /// Sets the input the next realtime tick applies.
-    pub fn set_latest(&self, step: StepInput, wire: Input) {
-        *lock(&self.latest) = LatestInput { input: Some((step, wire)), fresh: true };
-    }
-
-    /// Forgets the pending input (on disconnect: a resumed avatar waits for new input).
-    pub fn clear_latest(&self) {
-        *lock(&self.latest) = LatestInput::default();
-    }
-
-    /// Takes what is waiting to be sent.
-    pub fn take_outbox(&self) -> Outbox {
-        std::mem::take(&mut *lock(&self.outbox))
-    }
-
-    /// The last accepted input sequence number.
-    pub fn last_seq(&self) -> Option<u64> {
-        let v = self.last_seq.load(Ordering::Relaxed);
-        (v != u64::MAX).then_some(v)
-    }
-
-    /// Records an accepted input sequence number.
-    pub fn set_last_seq(&self, seq: u64) {
-        self.last_seq.store(seq, Ordering::Relaxed);
-    }
-
-    fn put_pose(&self, pose: Pose) -> bool {
-        let replaced = lock(&self.outbox).pose.replace(pose).is_some();
-        self.ready.notify_one();
-        replaced
-    }
-
-    fn put_event(&self, event: Event) {
-        let mut outbox = lock(&self.outbox);
-        if outbox.events.len() >= OUTBOX_EVENTS {
-            outbox.events.pop_front();
-        }
-        outbox.events.push_back(event);
-        drop(outbox);
-        self.ready.notify_one();
-    }
-}
+/// Commands queued for the stepper at most; a further sender waits for a slot.
+pub(crate) const COMMAND_QUEUE: usize = 256;
 
 /// Labels a new session carries into the tap.
 #[derive(Clone, Debug)]
@@ -140,9 +51,16 @@ pub(crate) enum Command {
     Stop,
 }
 
+/// A command with the queue slot it holds until the stepper takes it.
+struct Queued {
+    command: Command,
+    _slot: Option<OwnedSemaphorePermit>,
+}
+
 /// The async side's handle on the stepper thread.
 pub(crate) struct StepperHandle {
-    commands: Sender<Command>,
+    commands: SyncSender<Queued>,
+    slots: Arc<Semaphore>,
     thread: Mutex<Option<JoinHandle<()>>>,
     /// What the source says about itself.
     pub info: SourceInfo,
@@ -157,24 +75,28 @@ impl StepperHandle {
     /// Starts the stepper thread with `source`.
     pub fn spawn<S: MotionSource>(source: S, metrics: Arc<Metrics>, tap: Option<Tap>) -> std::io::Result<Self> {
         let info = source.info();
-        let (commands, receiver) = channel();
+        // One slot beyond the permits, for `Stop`.
+        let (commands, receiver) = sync_channel(COMMAND_QUEUE + 1);
         let period = Duration::from_secs_f64(1.0 / f64::from(info.fps.max(1.0)));
         let model = format!("{} {}", info.model.name, info.model.hash);
         let thread = std::thread::Builder::new().name("touchwalker-stepper".into()).spawn(move || {
             Stepper { source, sessions: HashMap::new(), metrics, tap, model }.run(&receiver, period);
         })?;
-        Ok(Self { commands, thread: Mutex::new(Some(thread)), info })
+        let slots = Arc::new(Semaphore::new(COMMAND_QUEUE));
+        Ok(Self { commands, slots, thread: Mutex::new(Some(thread)), info })
     }
 
-    /// Sends a command that needs no answer.
-    pub fn send(&self, command: Command) -> Result<(), StepperGone> {
-        self.commands.send(command).map_err(|_| StepperGone)
+    /// Queues a command that needs no answer, waiting for a free slot.
+    pub async fn send(&self, command: Command) -> Result<(), StepperGone> {
+        let slot = Arc::clone(&self.slots).acquire_owned().await.map_err(|_| StepperGone)?;
+        // Never full: every queued command but `Stop` holds one of the permits.
+        self.commands.try_send(Queued { command, _slot: Some(slot) }).map_err(|_| StepperGone)
     }
 
     /// Sends a command and waits for its reply.
     pub async fn request<T>(&self, make: impl FnOnce(oneshot::Sender<T>) -> Command) -> Result<T, StepperGone> {
         let (reply, answer) = oneshot::channel();
-        self.send(make(reply))?;
+        self.send(make(reply)).await?;
         answer.await.map_err(|_| StepperGone)
     }
 
@@ -185,7 +107,8 @@ impl StepperHandle {
 
     /// Stops the thread and waits for it (blocking; call from a blocking context).
     pub fn stop(&self) {
-        let _ = self.commands.send(Command::Stop);
+        self.slots.close();
+        let _ = self.commands.send(Queued { command: Command::Stop, _slot: None });
         if let Some(thread) = lock(&self.thread).take() {
             let _ = thread.join();
         }
@@ -198,8 +121,6 @@ struct Entry<St> {
     link: Arc<SessionLink>,
     /// Sequence number and client time of the last applied input.
     last_applied: Option<(u64, f64)>,
-    /// Steps taken (the pose's `tick`).
-    steps: u64,
     /// The step at which the latest realtime input was first applied: a tick reusing it gives
     /// its feet in that step's frame, so planted feet stay on the ground.
     latest_applied_at: Option<u64>,
@@ -213,38 +134,16 @@ struct Stepper<S: MotionSource> {
     model: String,
 }
 
-fn now_ms() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX)).unwrap_or(0)
-}
-
-/// The wire form of a pose.
-fn wire_pose(frame: &PoseFrame, last_applied: Option<(u64, f64)>, dropped_poses: u64) -> Pose {
-    Pose {
-        tick: frame.frame,
-        input_seq: last_applied.map(|(seq, _)| seq),
-        client_time_ms: last_applied.map(|(_, t)| t),
-        server_time_ms: now_ms(),
-        root_position_m: frame.root_position_m.to_array(),
-        root_rotation: frame.root_rotation.to_array(),
-        local_rotations: frame.local_rotations.iter().map(|q| q.to_array()).collect(),
-        avatar: AvatarInfo { origin_m: frame.avatar.origin_m.to_array(), heading_rad: frame.avatar.heading_rad },
-        contacts: frame.contacts,
-        foot_heights_m: frame.foot_heights_m,
-        dropped_poses,
-    }
-}
-
-/// The event a refused step becomes.
-pub(crate) fn step_error_event(error: &StepError, seq: Option<u64>) -> Event {
-    Event {
-        code: EventCode::StepFailed,
-        message: format!("the step was not taken (the avatar keeps its last pose): {error}"),
-        seq,
-    }
+/// A realtime session due in this tick (its state goes into the batch beside it).
+struct Due<'a> {
+    id: &'a str,
+    link: &'a SessionLink,
+    last_applied: &'a mut Option<(u64, f64)>,
+    fresh: Option<Input>,
 }
 
 impl<S: MotionSource> Stepper<S> {
-    fn run(mut self, commands: &Receiver<Command>, period: Duration) {
+    fn run(mut self, commands: &Receiver<Queued>, period: Duration) {
         let mut next_tick = Instant::now() + period;
         loop {
             let now = Instant::now();
@@ -261,8 +160,8 @@ impl<S: MotionSource> Stepper<S> {
                 continue;
             }
             match commands.recv_timeout(next_tick - now) {
-                Ok(Command::Stop) | Err(RecvTimeoutError::Disconnected) => break,
-                Ok(command) => self.handle(command),
+                Ok(Queued { command: Command::Stop, .. }) | Err(RecvTimeoutError::Disconnected) => break,
+                Ok(queued) => self.handle(queued.command),
                 Err(RecvTimeoutError::Timeout) => {}
             }
         }
@@ -290,8 +189,7 @@ impl<S: MotionSource> Stepper<S> {
                     session_label: labels.session_label,
                     model: self.model.clone(),
                 });
-                self.sessions
-                    .insert(id, Entry { state, mode, link, last_applied: None, steps: 0, latest_applied_at: None });
+                self.sessions.insert(id, Entry { state, mode, link, last_applied: None, latest_applied_at: None });
                 let _ = reply.send(pose);
             }
             Command::Current { id, reply } => {
@@ -301,27 +199,7 @@ impl<S: MotionSource> Stepper<S> {
                 let _ = reply.send(pose);
             }
             Command::Lockstep { id, step, wire, reply } => {
-                let Some(entry) = self.sessions.get_mut(&id) else {
-                    let _ = reply.send(Err(StepError::Inference(format!("session {id} is gone"))));
-                    return;
-                };
-                let (mut results, timings) = self.source.step(&mut [&mut entry.state], &[step]);
-                self.metrics.observe_batch(1, timings.inference);
-                let result = results.pop().unwrap_or_else(|| Err(StepError::Inference("no result".into())));
-                let answer = result.map(|frame| {
-                    entry.steps += 1;
-                    self.metrics.lockstep_steps.fetch_add(1, Ordering::Relaxed);
-                    entry.last_applied = Some((wire.seq, wire.client_time_ms));
-                    let pose = wire_pose(&frame, entry.last_applied, 0);
-                    if let Some(tap) = &self.tap {
-                        tap.offer(
-                            TapEvent::Frame { session_id: id.clone(), input: Some(wire), pose: pose.clone() },
-                            &self.metrics,
-                        );
-                    }
-                    pose
-                });
-                let _ = reply.send(answer);
+                let _ = reply.send(self.lockstep(&id, step, wire));
             }
             Command::Close { id, reason } => {
                 if self.sessions.remove(&id).is_some() {
@@ -332,60 +210,69 @@ impl<S: MotionSource> Stepper<S> {
         }
     }
 
+    /// One lockstep step, in a batch of its own.
+    fn lockstep(&mut self, id: &str, step: StepInput, wire: Input) -> Result<Pose, StepError> {
+        let Some(entry) = self.sessions.get_mut(id) else {
+            return Err(StepError::Inference(format!("session {id} is gone")));
+        };
+        let (mut results, timings) = self.source.step(&mut [&mut entry.state], &[step]);
+        self.metrics.observe_batch(1, timings.inference);
+        let frame = results.pop().unwrap_or_else(|| Err(StepError::Inference("no result".into())))?;
+        self.metrics.lockstep_steps.fetch_add(1, Ordering::Relaxed);
+        entry.last_applied = Some((wire.seq, wire.client_time_ms));
+        let pose = wire_pose(&frame, entry.last_applied, 0);
+        if let Some(tap) = &self.tap {
+            let event = TapEvent::Frame { session_id: id.to_owned(), input: Some(wire), pose: pose.clone() };
+            tap.offer(event, &self.metrics);
+        }
+        Ok(pose)
+    }
+
     /// One realtime tick: every attached realtime session with an input, in one batch.
     fn tick(&mut self) {
         let started = Instant::now();
-        let mut ids = Vec::new();
+        let mut due = Vec::new();
         let mut states = Vec::new();
         let mut inputs = Vec::new();
-        let mut wires = Vec::new();
-        let mut links = Vec::new();
-        let mut lasts = Vec::new();
-        let mut steps = Vec::new();
         for (id, entry) in &mut self.sessions {
-            if entry.mode != Mode::Realtime || !entry.link.attached.load(Ordering::Relaxed) {
+            let Entry { state, mode, link, last_applied, latest_applied_at } = entry;
+            if *mode != Mode::Realtime || !link.attached.load(Ordering::Relaxed) {
                 continue;
             }
-            let mut latest = lock(&entry.link.latest);
-            let Some((mut step, wire)) = latest.input.clone() else {
+            let Some(taken) = link.take_latest() else {
                 continue;
             };
-            let fresh = std::mem::replace(&mut latest.fresh, false);
-            drop(latest);
-            if fresh {
-                entry.latest_applied_at = Some(entry.steps);
-            } else {
-                step.frame_tick = entry.latest_applied_at;
+            let mut step = taken.step;
+            if taken.fresh.is_some() {
+                *latest_applied_at = Some(self.source.steps(state));
+            } else if step.frame_tick.is_none() {
+                step.frame_tick = *latest_applied_at;
             }
-            ids.push(id);
+            due.push(Due { id, link, last_applied, fresh: taken.fresh });
             inputs.push(step);
-            wires.push(fresh.then_some(wire));
-            links.push(Arc::clone(&entry.link));
-            lasts.push(&mut entry.last_applied);
-            steps.push(&mut entry.steps);
-            states.push(&mut entry.state);
+            states.push(state);
         }
         if states.is_empty() {
             return;
         }
         let (results, timings) = self.source.step(&mut states, &inputs);
         self.metrics.observe_batch(states.len(), timings.inference);
-        for (i, result) in results.into_iter().enumerate() {
-            let link = &links[i];
+        for (session, result) in due.into_iter().zip(results) {
+            let link = session.link;
             match result {
                 Ok(frame) => {
-                    *steps[i] += 1;
                     self.metrics.realtime_steps.fetch_add(1, Ordering::Relaxed);
-                    if let Some(wire) = &wires[i] {
-                        *lasts[i] = Some((wire.seq, wire.client_time_ms));
+                    if let Some(wire) = &session.fresh {
+                        *session.last_applied = Some((wire.seq, wire.client_time_ms));
                     }
-                    let dropped = link.dropped_poses.load(Ordering::Relaxed);
-                    let pose = wire_pose(&frame, *lasts[i], dropped);
+                    let pose = wire_pose(&frame, *session.last_applied, link.dropped_poses.load(Ordering::Relaxed));
                     if let Some(tap) = &self.tap {
-                        tap.offer(
-                            TapEvent::Frame { session_id: ids[i].clone(), input: wires[i].clone(), pose: pose.clone() },
-                            &self.metrics,
-                        );
+                        let event = TapEvent::Frame {
+                            session_id: session.id.to_owned(),
+                            input: session.fresh,
+                            pose: pose.clone(),
+                        };
+                        tap.offer(event, &self.metrics);
                     }
                     if link.put_pose(pose) {
                         link.dropped_poses.fetch_add(1, Ordering::Relaxed);
@@ -395,7 +282,7 @@ impl<S: MotionSource> Stepper<S> {
                 Err(error) => {
                     // Stop reusing an input the source refused; the next input restarts stepping.
                     link.clear_latest();
-                    let seq = wires[i].as_ref().map(|w| w.seq);
+                    let seq = session.fresh.as_ref().map(|w| w.seq);
                     self.metrics.count_event(EventCode::StepFailed);
                     link.put_event(step_error_event(&error, seq));
                 }
@@ -408,35 +295,59 @@ impl<S: MotionSource> Stepper<S> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::serve::scripted::ScriptedSource;
 
-    fn pose(tick: u64) -> Pose {
-        Pose {
-            tick,
-            input_seq: None,
-            client_time_ms: None,
-            server_time_ms: 0,
-            root_position_m: [0.0; 3],
-            root_rotation: [0.0, 0.0, 0.0, 1.0],
-            local_rotations: Vec::new(),
-            avatar: AvatarInfo { origin_m: [0.0; 2], heading_rad: 0.0 },
-            contacts: [false; 2],
-            foot_heights_m: [0.0; 2],
-            dropped_poses: 0,
-        }
+    fn input(seq: u64, left: [f32; 2]) -> Input {
+        Input { seq, client_time_ms: seq as f64, left: Some(left), right: None, turn_rad: None, frame_tick: None }
+    }
+
+    fn runtime() -> tokio::runtime::Runtime {
+        tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
     }
 
     #[test]
-    fn a_slow_reader_gets_only_the_newest_pose_and_replacements_are_reported() {
-        let link = SessionLink::new();
-        assert!(!link.put_pose(pose(1)));
-        assert!(link.put_pose(pose(2)), "pose 1 was never sent: replaced");
-        for i in 0..20 {
-            link.put_event(step_error_event(&StepError::BadOutput("x".into()), Some(i)));
-        }
-        let outbox = link.take_outbox();
-        assert_eq!(outbox.pose.map(|p| p.tick), Some(2));
-        assert_eq!(outbox.events.len(), OUTBOX_EVENTS, "events are bounded");
-        assert_eq!(outbox.events.back().and_then(|e| e.seq), Some(19), "the newest are kept");
-        assert!(!link.put_pose(pose(3)), "after a send nothing is replaced");
+    fn lockstep_steps_answer_in_order_and_realtime_sessions_tick_with_their_latest_input() {
+        let stepper = StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None).unwrap();
+        runtime().block_on(async {
+            let labels = SessionLabels { client: "test".into(), participant: None, session_label: None };
+            let lockstep = Arc::new(SessionLink::new());
+            let (id, link) = ("a".to_string(), Arc::clone(&lockstep));
+            let first = stepper
+                .request(|reply| Command::Open { id, mode: Mode::Lockstep, labels: labels.clone(), link, reply })
+                .await
+                .unwrap();
+            assert_eq!(first.tick, 0);
+            for seq in 1..=3 {
+                let wire = input(seq, [0.1, 0.3 - 0.02 * seq as f32]);
+                let step = StepInput {
+                    feet: [Some(glam::Vec2::new(wire.left.unwrap()[0], wire.left.unwrap()[1])), None],
+                    ..StepInput::default()
+                };
+                let id = "a".to_string();
+                let pose = stepper.request(|reply| Command::Lockstep { id, step, wire, reply }).await.unwrap().unwrap();
+                assert_eq!((pose.tick, pose.input_seq), (seq, Some(seq)));
+            }
+            let realtime = Arc::new(SessionLink::new());
+            realtime.attached.store(true, Ordering::Relaxed);
+            let (id, link) = ("b".to_string(), Arc::clone(&realtime));
+            stepper.request(|reply| Command::Open { id, mode: Mode::Realtime, labels, link, reply }).await.unwrap();
+            realtime.set_latest(StepInput::default(), input(9, [0.0, 0.0]));
+            tokio::time::timeout(Duration::from_secs(2), realtime.ready.notified()).await.unwrap();
+            let pose = realtime.take_outbox().pose.unwrap();
+            assert_eq!(pose.input_seq, Some(9), "the tick applied the latest input");
+            let id = "b".to_string();
+            let current = stepper.request(|reply| Command::Current { id, reply }).await.unwrap().unwrap();
+            assert!(current.tick >= pose.tick, "a reused input keeps the session ticking");
+        });
+        stepper.stop();
+        assert!(!stepper.is_running());
+    }
+
+    #[test]
+    fn commands_after_stop_report_the_stepper_gone() {
+        let stepper = StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None).unwrap();
+        stepper.stop();
+        let answer = runtime().block_on(stepper.request(|reply| Command::Current { id: "x".into(), reply }));
+        assert!(answer.is_err());
     }
 }

@@ -1,0 +1,152 @@
+//! The one place where the protocol's types meet the runtime's: a wire [`Input`] is validated
+//! (once, against the configured limits) and becomes a [`StepInput`]; a [`PoseFrame`] becomes a
+//! wire [`Pose`]; a [`StepError`] becomes an [`Event`]; the model's skeleton becomes the hello's
+//! [`SkeletonInfo`]; text a client sent becomes safe to log. The stepper and the session only
+//! schedule and route.
+
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use glam::Vec2;
+use touchwalker_motion::Skeleton;
+use touchwalker_motion::profile::JointRoles;
+use touchwalker_proto::{AvatarInfo, Event, EventCode, Input, Pose, SkeletonInfo};
+
+use crate::runtime::{PoseFrame, StepError, StepInput};
+
+/// An event with `code`, `message` and the input it concerns.
+pub(crate) fn event(code: EventCode, message: impl Into<String>, seq: Option<u64>) -> Event {
+    Event { code, message: message.into(), seq }
+}
+
+/// Checks an input against the session's last sequence number and the configured foot distance,
+/// and turns it into the runtime's input. The error names the field and what was wrong.
+pub(crate) fn input_from_wire(
+    input: &Input,
+    last_seq: Option<u64>,
+    max_foot_distance_m: f32,
+) -> Result<StepInput, Event> {
+    let seq = Some(input.seq);
+    if let Some(last) = last_seq
+        && input.seq <= last
+    {
+        return Err(event(
+            EventCode::OutOfOrder,
+            format!("input seq {} is not after the last accepted seq {last}; it was not applied", input.seq),
+            seq,
+        ));
+    }
+    let bad = |message: String| {
+        Err(event(EventCode::BadInput, format!("input {}: {message}; it was not applied", input.seq), seq))
+    };
+    if !input.client_time_ms.is_finite() {
+        return bad(format!("client_time_ms is {}, not a finite number", input.client_time_ms));
+    }
+    let mut feet = [None; 2];
+    for (i, (side, foot)) in [("left", input.left), ("right", input.right)].into_iter().enumerate() {
+        if let Some([x, z]) = foot {
+            if !(x.is_finite() && z.is_finite()) {
+                return bad(format!("{side} foot [{x}, {z}] is not finite"));
+            }
+            let p = Vec2::new(x, z);
+            if p.length() > max_foot_distance_m {
+                return bad(format!(
+                    "{side} foot is {:.2} m from the avatar, the limit is {max_foot_distance_m} m",
+                    p.length()
+                ));
+            }
+            feet[i] = Some(p);
+        }
+    }
+    if let Some(turn) = input.turn_rad
+        && !turn.is_finite()
+    {
+        return bad(format!("turn_rad is {turn}, not a finite number"));
+    }
+    Ok(StepInput { feet, turn_rad: input.turn_rad, frame_tick: None })
+}
+
+fn now_ms() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX)).unwrap_or(0)
+}
+
+/// The wire form of a pose: `last_applied` is the sequence number and client time of the input
+/// the session last applied.
+pub(crate) fn wire_pose(frame: &PoseFrame, last_applied: Option<(u64, f64)>, dropped_poses: u64) -> Pose {
+    Pose {
+        tick: frame.frame,
+        input_seq: last_applied.map(|(seq, _)| seq),
+        client_time_ms: last_applied.map(|(_, t)| t),
+        server_time_ms: now_ms(),
+        root_position_m: frame.root_position_m.to_array(),
+        root_rotation: frame.root_rotation.to_array(),
+        local_rotations: frame.local_rotations.iter().map(|q| q.to_array()).collect(),
+        avatar: AvatarInfo { origin_m: frame.avatar.origin_m.to_array(), heading_rad: frame.avatar.heading_rad },
+        contacts: frame.contacts,
+        foot_heights_m: frame.foot_heights_m,
+        dropped_poses,
+    }
+}
+
+/// Most characters of one client-sent text that reach the logs.
+const LOGGED_CHARS: usize = 200;
+
+/// Client-sent text as it may appear in a log line: control characters, newlines and quotes
+/// escaped (a client cannot forge lines), cut to [`LOGGED_CHARS`].
+pub(crate) fn loggable(text: &str) -> String {
+    let mut shown: String = text.chars().take(LOGGED_CHARS).flat_map(char::escape_debug).collect();
+    if text.chars().nth(LOGGED_CHARS).is_some() {
+        shown.push('…');
+    }
+    shown
+}
+
+/// The event a refused step becomes.
+pub(crate) fn step_error_event(error: &StepError, seq: Option<u64>) -> Event {
+    event(EventCode::StepFailed, format!("the step was not taken (the avatar keeps its last pose): {error}"), seq)
+}
+
+/// The hello's description of a skeleton.
+pub fn skeleton_info(skeleton: &Skeleton, roles: JointRoles) -> SkeletonInfo {
+    let index = |i: usize| u32::try_from(i).unwrap_or(u32::MAX);
+    SkeletonInfo {
+        names: skeleton.names.clone(),
+        parents: skeleton.parents.iter().map(|p| p.and_then(|p| i32::try_from(p).ok()).unwrap_or(-1)).collect(),
+        offsets_m: skeleton.offsets_m.iter().map(|o| o.to_array()).collect(),
+        hips: roles.hips.map(index),
+        feet: roles.feet.map(index),
+        toes: roles.toes.map(index),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn input(seq: u64, left: Option<[f32; 2]>) -> Input {
+        Input { seq, client_time_ms: 0.0, left, right: None, turn_rad: None, frame_tick: None }
+    }
+
+    #[test]
+    fn inputs_are_refused_naming_the_field() {
+        let e = input_from_wire(&input(3, Some([f32::NAN, 0.0])), Some(2), 1.5).unwrap_err();
+        assert_eq!(e.code, EventCode::BadInput);
+        assert!(e.message.contains("left foot") && e.message.contains("not finite"), "{}", e.message);
+        let e = input_from_wire(&input(3, Some([0.0, 2.0])), Some(2), 1.5).unwrap_err();
+        assert!(e.message.contains("2.00 m") && e.message.contains("1.5 m"), "{}", e.message);
+        let e = input_from_wire(&input(2, None), Some(2), 1.5).unwrap_err();
+        assert_eq!((e.code, e.seq), (EventCode::OutOfOrder, Some(2)));
+        let ok = input_from_wire(&input(3, Some([0.1, 0.2])), Some(2), 1.5).unwrap();
+        assert_eq!(ok.feet, [Some(Vec2::new(0.1, 0.2)), None]);
+        assert!(input_from_wire(&input(0, None), None, 1.5).is_ok(), "any first seq is fine");
+        let e = input_from_wire(&input(0, None), Some(u64::MAX), 1.5).unwrap_err();
+        assert_eq!(e.code, EventCode::OutOfOrder, "nothing follows the largest seq");
+    }
+
+    #[test]
+    fn client_text_cannot_forge_log_lines() {
+        let shown = loggable("bye\n2026-12-16T00:00:00Z  INFO forged\u{1b}[31m");
+        assert!(!shown.contains('\n') && !shown.contains('\u{1b}'), "{shown}");
+        assert!(shown.contains("\\n"), "{shown}");
+        assert_eq!(loggable(&"x".repeat(500)).chars().count(), LOGGED_CHARS + 1);
+    }
+}

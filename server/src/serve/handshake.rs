@@ -1,0 +1,191 @@
+//! The handshake: a new connection's hello checked (version, study token) and turned into a
+//! claimed session (a new one, or a resumed one with its current pose), answered with the
+//! server's hello; or refused with an event and a close code. Waiting for the hello sits beside
+//! the hello timeout and shutdown.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::time::Instant;
+use touchwalker_proto::{
+    Bye, ClientHello, ClientMessage, Event, EventCode, PROTOCOL_VERSION, ServerHello, ServerMessage, close,
+};
+use tracing::{debug, info, warn};
+
+use super::App;
+use super::adapter::{event, loggable};
+use super::config::Config;
+use super::connection::{Reader, Received, Writer};
+use super::lifetime::{detach, stopping};
+use super::link::lock;
+use super::registry::{ClaimError, Claimed};
+use super::stepper::{Command, SessionLabels};
+
+/// How long a refused connection's last messages may take to flush.
+pub(crate) const FLUSH_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Sends a refusal (an event, then a close with its code).
+pub(crate) async fn refuse(app: &App, reader: &mut Reader, writer: &mut Writer, refusal: Event) {
+    info!(code = refusal.code.as_str(), "refused: {}", refusal.message);
+    app.metrics.count_event(refusal.code);
+    let code = refusal.code.close_code().unwrap_or(close::BAD_HELLO);
+    let reason = refusal.message.clone();
+    if writer.send(&ServerMessage::Event(refusal)).await.is_ok() && writer.close(code, &reason).await.is_ok() {
+        reader.finish(FLUSH_TIMEOUT).await;
+    }
+}
+
+/// The hello: checks it and claims a new or resumed session; `None` when refused.
+pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer) -> Option<Claimed> {
+    let hello_timeout = Config::secs(app.config.hello_timeout_secs);
+    let deadline = Instant::now() + hello_timeout;
+    let mut shutdown = app.shutdown.clone();
+    let first = loop {
+        let received = tokio::select! {
+            received = tokio::time::timeout_at(deadline, reader.next()) => received,
+            () = stopping(&mut shutdown) => {
+                let reason = "the server is shutting down";
+                let bye = ServerMessage::Bye(Bye { reason: reason.into() });
+                if writer.send(&bye).await.is_ok() && writer.close(close::GOING_AWAY, reason).await.is_ok() {
+                    reader.finish(FLUSH_TIMEOUT).await;
+                }
+                return None;
+            }
+        };
+        match received {
+            Err(_) => {
+                let message = format!("no hello within {} s", app.config.hello_timeout_secs);
+                refuse(app, reader, writer, event(EventCode::BadHello, message, None)).await;
+                return None;
+            }
+            Ok(Received::Heartbeat) => continue,
+            Ok(Received::Closed(why)) => {
+                debug!("closed before its hello: {why}");
+                return None;
+            }
+            Ok(other) => break other,
+        }
+    };
+    let hello = match first {
+        Received::Message(ClientMessage::Hello(hello)) => hello,
+        Received::Message(other) => {
+            let kind = match other {
+                ClientMessage::Input(_) => "input",
+                _ => "bye",
+            };
+            let message = format!("the first message must be a hello, not {kind}");
+            refuse(app, reader, writer, event(EventCode::BadHello, message, None)).await;
+            return None;
+        }
+        Received::Refused(e) => {
+            let message = format!("the first message must be a valid hello: {}", e.message);
+            refuse(app, reader, writer, event(EventCode::BadHello, message, None)).await;
+            return None;
+        }
+        Received::Heartbeat | Received::Closed(_) => return None,
+    };
+    if let Err(refusal) = check_hello(app, &hello) {
+        refuse(app, reader, writer, refusal).await;
+        return None;
+    }
+    let claim = {
+        let mut registry = lock(&app.registry);
+        match &hello.resume_token {
+            Some(token) => registry.resume(token),
+            None => registry.open(hello.mode, app.config.max_sessions),
+        }
+    };
+    let claimed = match claim {
+        Ok(claimed) => claimed,
+        Err(ClaimError::Full(n)) => {
+            let message = format!("the server holds its maximum of {n} sessions; try again later");
+            refuse(app, reader, writer, event(EventCode::ServerFull, message, None)).await;
+            return None;
+        }
+        Err(ClaimError::UnknownToken) => {
+            let message = "no session has this resume token (unknown, expired, or replaced by a newer one)";
+            refuse(app, reader, writer, event(EventCode::UnknownResumeToken, message, None)).await;
+            return None;
+        }
+    };
+    tracing::Span::current().record("id", claimed.id.as_str());
+    let pose = if claimed.resumed {
+        let id = claimed.id.clone();
+        let current = app.stepper.request(|reply| Command::Current { id, reply });
+        tokio::select! {
+            pose = current => pose.ok().flatten(),
+            () = stopping(&mut shutdown) => None,
+        }
+    } else {
+        let labels = SessionLabels {
+            client: hello.client.clone(),
+            participant: hello.participant.clone(),
+            session_label: hello.session_label.clone(),
+        };
+        let (id, link, mode) = (claimed.id.clone(), Arc::clone(&claimed.link), claimed.mode);
+        let open = app.stepper.request(|reply| Command::Open { id, mode, labels, link, reply });
+        tokio::select! {
+            pose = open => pose.ok(),
+            () = stopping(&mut shutdown) => None,
+        }
+    };
+    let Some(pose) = pose else {
+        lock(&app.registry).remove(&claimed.id, claimed.epoch);
+        warn!("the stepper is gone or the server is stopping; refusing the session");
+        let _ = writer.close(1011, "the server cannot step sessions now").await;
+        return None;
+    };
+    let reply = ServerHello {
+        protocol: PROTOCOL_VERSION,
+        session_id: claimed.id.clone(),
+        resume_token: claimed.resume_token.clone(),
+        resumed: claimed.resumed,
+        mode: claimed.mode,
+        tick_hz: app.stepper.info.fps,
+        model: app.stepper.info.model.clone(),
+        skeleton: app.stepper.info.skeleton.clone(),
+        limits: app.limits.clone(),
+        last_input_seq: claimed.link.last_seq(),
+        pose,
+    };
+    if writer.send(&ServerMessage::Hello(Box::new(reply))).await.is_err() {
+        detach(app, &claimed);
+        return None;
+    }
+    info!(
+        mode = ?claimed.mode,
+        client = loggable(&hello.client),
+        participant = loggable(hello.participant.as_deref().unwrap_or("-")),
+        label = loggable(hello.session_label.as_deref().unwrap_or("-")),
+        "session {}",
+        if claimed.resumed { "resumed" } else { "opened" }
+    );
+    Some(claimed)
+}
+
+/// Version and study token.
+fn check_hello(app: &App, hello: &ClientHello) -> Result<(), Event> {
+    if hello.protocol != PROTOCOL_VERSION {
+        return Err(event(
+            EventCode::UnsupportedVersion,
+            format!("this server speaks protocol version {PROTOCOL_VERSION}, the hello asked for {}", hello.protocol),
+            None,
+        ));
+    }
+    if let Some(required) = &app.config.study_token {
+        match &hello.token {
+            None => {
+                return Err(event(
+                    EventCode::BadToken,
+                    "this server requires a study token in the hello (`token`)",
+                    None,
+                ));
+            }
+            Some(token) if !token.matches(required) => {
+                return Err(event(EventCode::BadToken, "the study token is wrong", None));
+            }
+            Some(_) => {}
+        }
+    }
+    Ok(())
+}

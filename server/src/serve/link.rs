@@ -1,0 +1,174 @@
+//! What a session's connection, the registry and the stepper share: [`SessionLink`]. It outlives
+//! connections (a resumed session's new connection picks up the same link). The connection writes
+//! the latest realtime input into it; the stepper writes the newest pose and any step errors into
+//! its outbox. Both sides are bounded: one pending input, one pending pose, [`OUTBOX_EVENTS`]
+//! events.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Mutex, MutexGuard};
+
+use tokio::sync::Notify;
+use touchwalker_proto::{Event, Input, Pose};
+
+use crate::runtime::StepInput;
+
+/// Step errors an outbox keeps before dropping the oldest.
+pub(crate) const OUTBOX_EVENTS: usize = 16;
+
+/// Locks a mutex, taking the data even if a holder panicked (the data stays consistent: every
+/// critical section here is a plain assignment).
+pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The latest realtime input of a session.
+#[derive(Debug, Default)]
+struct LatestInput {
+    /// The input to apply at the next tick (kept and reused until a newer one arrives).
+    input: Option<(StepInput, Input)>,
+    /// Whether it has not been applied yet.
+    fresh: bool,
+}
+
+/// A realtime input as a tick takes it.
+#[derive(Clone, Debug)]
+pub(crate) struct TakenInput {
+    /// The runtime's form.
+    pub step: StepInput,
+    /// The wire form, when this is its first application (`None`: a reuse).
+    pub fresh: Option<Input>,
+}
+
+/// What the stepper has for a session's connection: the newest pose (a slow reader only ever gets
+/// the newest; replaced ones are counted) and step errors.
+#[derive(Debug, Default)]
+pub(crate) struct Outbox {
+    /// The newest unsent pose.
+    pub pose: Option<Pose>,
+    /// Unsent step-error events.
+    pub events: VecDeque<Event>,
+}
+
+/// What a session's connection and the stepper share.
+#[derive(Debug, Default)]
+pub(crate) struct SessionLink {
+    latest: Mutex<LatestInput>,
+    outbox: Mutex<Outbox>,
+    /// Signalled whenever the outbox gains something.
+    pub ready: Notify,
+    /// Whether a connection is attached (realtime sessions are stepped only then).
+    pub attached: AtomicBool,
+    /// Poses replaced before they were sent.
+    pub dropped_poses: AtomicU64,
+    /// The last accepted input sequence number (`u64::MAX` for none).
+    last_seq: AtomicU64,
+    /// Whether the last accepted `seq` was `u64::MAX` itself (then nothing can follow it).
+    seq_exhausted: AtomicBool,
+}
+
+impl SessionLink {
+    pub fn new() -> Self {
+        Self { last_seq: AtomicU64::new(u64::MAX), ..Self::default() }
+    }
+
+    /// Sets the input the next realtime tick applies.
+    pub fn set_latest(&self, step: StepInput, wire: Input) {
+        *lock(&self.latest) = LatestInput { input: Some((step, wire)), fresh: true };
+    }
+
+    /// Forgets the pending input (on disconnect: a resumed avatar waits for new input).
+    pub fn clear_latest(&self) {
+        *lock(&self.latest) = LatestInput::default();
+    }
+
+    /// The input for this tick, if any: the newest, marked fresh the first time it is taken.
+    pub fn take_latest(&self) -> Option<TakenInput> {
+        let mut latest = lock(&self.latest);
+        let fresh = std::mem::replace(&mut latest.fresh, false);
+        let (step, wire) = latest.input.as_ref()?;
+        Some(TakenInput { step: *step, fresh: fresh.then(|| wire.clone()) })
+    }
+
+    /// Takes what is waiting to be sent.
+    pub fn take_outbox(&self) -> Outbox {
+        std::mem::take(&mut *lock(&self.outbox))
+    }
+
+    /// The last accepted input sequence number.
+    pub fn last_seq(&self) -> Option<u64> {
+        let v = self.last_seq.load(Ordering::Relaxed);
+        (v != u64::MAX || self.seq_exhausted.load(Ordering::Relaxed)).then_some(v)
+    }
+
+    /// Records an accepted input sequence number.
+    pub fn set_last_seq(&self, seq: u64) {
+        self.last_seq.store(seq, Ordering::Relaxed);
+        if seq == u64::MAX {
+            self.seq_exhausted.store(true, Ordering::Relaxed);
+        }
+    }
+
+    /// Offers the newest pose; whether it replaced one that was never sent.
+    pub fn put_pose(&self, pose: Pose) -> bool {
+        let replaced = lock(&self.outbox).pose.replace(pose).is_some();
+        self.ready.notify_one();
+        replaced
+    }
+
+    /// Queues a step-error event (the oldest goes when full).
+    pub fn put_event(&self, event: Event) {
+        let mut outbox = lock(&self.outbox);
+        if outbox.events.len() >= OUTBOX_EVENTS {
+            outbox.events.pop_front();
+        }
+        outbox.events.push_back(event);
+        drop(outbox);
+        self.ready.notify_one();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use touchwalker_proto::{AvatarInfo, EventCode};
+
+    fn pose(tick: u64) -> Pose {
+        Pose {
+            tick,
+            input_seq: None,
+            client_time_ms: None,
+            server_time_ms: 0,
+            root_position_m: [0.0; 3],
+            root_rotation: [0.0, 0.0, 0.0, 1.0],
+            local_rotations: Vec::new(),
+            avatar: AvatarInfo { origin_m: [0.0; 2], heading_rad: 0.0 },
+            contacts: [false; 2],
+            foot_heights_m: [0.0; 2],
+            dropped_poses: 0,
+        }
+    }
+
+    #[test]
+    fn a_slow_reader_gets_only_the_newest_pose_and_replacements_are_reported() {
+        let link = SessionLink::new();
+        assert!(!link.put_pose(pose(1)));
+        assert!(link.put_pose(pose(2)), "pose 1 was never sent: replaced");
+        for i in 0..20 {
+            link.put_event(Event { code: EventCode::StepFailed, message: "x".into(), seq: Some(i) });
+        }
+        let outbox = link.take_outbox();
+        assert_eq!(outbox.pose.map(|p| p.tick), Some(2));
+        assert_eq!(outbox.events.len(), OUTBOX_EVENTS, "events are bounded");
+        assert_eq!(outbox.events.back().and_then(|e| e.seq), Some(19), "the newest are kept");
+        assert!(!link.put_pose(pose(3)), "after a send nothing is replaced");
+    }
+
+    #[test]
+    fn the_largest_seq_is_remembered_as_accepted() {
+        let link = SessionLink::new();
+        assert_eq!(link.last_seq(), None);
+        link.set_last_seq(u64::MAX);
+        assert_eq!(link.last_seq(), Some(u64::MAX), "u64::MAX is a seq, not 'none'");
+    }
+}
