@@ -277,7 +277,7 @@ pub struct Prediction {
 pub const MAX_STEP_M: f32 = 1.0;
 /// Highest plausible root height (m).
 pub const MAX_ROOT_HEIGHT_M: f32 = 3.0;
-/// Fastest plausible joint (m/s).
+/// Fastest plausible joint (m/s); faster predicted velocities are clamped to it.
 pub const MAX_JOINT_SPEED_M_PER_S: f32 = 40.0;
 
 /// Decodes y_t; an error names the first non-finite or implausible part.
@@ -306,10 +306,9 @@ pub fn decode_output(layout: &FeatureLayout, y: &[f32]) -> Result<Prediction, St
         return Err(format!("root height {root_height_m:.2} m"));
     }
     let v = &y[5 + 6 * j..];
-    let velocities: Vec<Vec3> = v.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect();
-    if let Some(i) = velocities.iter().position(|v| v.length() > MAX_JOINT_SPEED_M_PER_S) {
-        return Err(format!("joint `{}` moving at {:.1} m/s", layout.joints[i], velocities[i].length()));
-    }
+    // The predicted velocities do not pose the body, so a wild one is clamped, not refused.
+    let velocities: Vec<Vec3> =
+        v.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2]).clamp_length_max(MAX_JOINT_SPEED_M_PER_S)).collect();
     Ok(Prediction { origin_m, turn_rad: r[2].atan2(r[3]), rotations, root_height_m, velocities })
 }
 

@@ -75,10 +75,70 @@ impl fmt::Debug for Secret {
     }
 }
 
+/// What [`ClientHello::protocol`] reads as when the hello's value is not a version number (a
+/// string, a fraction, a negative or too large number, `null`): no version is 0.
+pub const NOT_A_VERSION: u32 = 0;
+
+/// Reads any value as a protocol version: a whole number in `u32`'s range as itself, anything
+/// else as [`NOT_A_VERSION`], so that a wrong version is refused as one, not as a bad hello.
+fn version_number<'de, D: serde::Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
+    struct Version;
+    impl<'de> serde::de::Visitor<'de> for Version {
+        type Value = u32;
+        fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+            f.write_str("a protocol version")
+        }
+        fn visit_u64<E>(self, v: u64) -> Result<u32, E> {
+            Ok(u32::try_from(v).unwrap_or(NOT_A_VERSION))
+        }
+        fn visit_i64<E>(self, v: i64) -> Result<u32, E> {
+            Ok(u32::try_from(v).unwrap_or(NOT_A_VERSION))
+        }
+        fn visit_u128<E>(self, _: u128) -> Result<u32, E> {
+            Ok(NOT_A_VERSION)
+        }
+        fn visit_i128<E>(self, _: i128) -> Result<u32, E> {
+            Ok(NOT_A_VERSION)
+        }
+        fn visit_f64<E>(self, _: f64) -> Result<u32, E> {
+            Ok(NOT_A_VERSION)
+        }
+        fn visit_str<E>(self, _: &str) -> Result<u32, E> {
+            Ok(NOT_A_VERSION)
+        }
+        fn visit_bytes<E>(self, _: &[u8]) -> Result<u32, E> {
+            Ok(NOT_A_VERSION)
+        }
+        fn visit_bool<E>(self, _: bool) -> Result<u32, E> {
+            Ok(NOT_A_VERSION)
+        }
+        fn visit_unit<E>(self) -> Result<u32, E> {
+            Ok(NOT_A_VERSION)
+        }
+        fn visit_none<E>(self) -> Result<u32, E> {
+            Ok(NOT_A_VERSION)
+        }
+        fn visit_some<D: serde::Deserializer<'de>>(self, d: D) -> Result<u32, D::Error> {
+            d.deserialize_any(self)
+        }
+        fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<u32, A::Error> {
+            while seq.next_element::<serde::de::IgnoredAny>()?.is_some() {}
+            Ok(NOT_A_VERSION)
+        }
+        fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<u32, A::Error> {
+            while map.next_entry::<serde::de::IgnoredAny, serde::de::IgnoredAny>()?.is_some() {}
+            Ok(NOT_A_VERSION)
+        }
+    }
+    d.deserialize_any(Version)
+}
+
 /// The client's first message.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ClientHello {
-    /// Must equal [`crate::PROTOCOL_VERSION`].
+    /// Must equal [`crate::PROTOCOL_VERSION`]; a value that is not a version number reads as
+    /// [`NOT_A_VERSION`].
+    #[serde(deserialize_with = "version_number")]
     pub protocol: u32,
     /// The study token, when the server requires one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -333,6 +393,8 @@ pub mod close {
     pub const NORMAL: u16 = 1000;
     /// The server shuts down (after its bye).
     pub const GOING_AWAY: u16 = 1001;
+    /// A text frame was not valid UTF-8.
+    pub const INVALID_DATA: u16 = 1007;
     /// A message exceeded the transport limit (far beyond `max_message_bytes`).
     pub const TOO_BIG: u16 = 1009;
     /// The first message was not a hello, or none came in time.

@@ -20,6 +20,11 @@ use super::model::{Model, ModelError};
 /// the validation figures move by under 4 % (docs/evaluation.md).
 pub const MAX_FACING_CORRECTION_RAD: f32 = 0.05;
 
+/// How far a stance foot may move between two steps and still be the same stance (m): a foot
+/// that jumps farther was lifted and put down elsewhere, so it is stepped as a swing first and
+/// lands at the next step (the model never saw a planted foot teleport).
+pub const MAX_STANCE_MOVE_M: f32 = 0.5;
+
 /// One frame of user input, in the avatar's current frame {t}.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct StepInput {
@@ -106,6 +111,8 @@ pub struct MotionState {
     target_heading_rad: f32,
     /// The avatar frames of the last [`RECENT_FRAMES`] steps, oldest first; the last is frame t.
     recent_frames: VecDeque<AvatarFrame>,
+    /// The world ground positions of the stance feet the last step applied.
+    stance_world_m: [Option<Vec2>; 2],
 }
 
 impl MotionState {
@@ -201,6 +208,7 @@ impl Engine {
             contacts: foot_points_m.map(|p| p.y < self.model.contact.height_m),
             target_heading_rad: last.avatar.heading_rad,
             recent_frames: VecDeque::from([last.avatar]),
+            stance_world_m: [None; 2],
         }
     }
 
@@ -246,7 +254,11 @@ impl Engine {
                     continue;
                 }
             };
-            let feet = input.feet.map(|f| f.map(|p| reference.world_from_local_ground(p)));
+            let asked_feet = input.feet.map(|f| f.map(|p| reference.world_from_local_ground(p)));
+            let feet = [0, 1].map(|s| match (state.stance_world_m[s], asked_feet[s]) {
+                (Some(before), Some(now)) if before.distance(now) > MAX_STANCE_MOVE_M => None,
+                (_, now) => now,
+            });
             let max_turn = self.model.max_turn_rad;
             let asked = input.turn_rad.unwrap_or(0.0).clamp(-max_turn, max_turn);
             let lead = wrap_angle(state.target_heading_rad + asked - current.heading_rad)
@@ -326,6 +338,7 @@ impl Engine {
         state.history.pop_front();
         state.history.push_back(next);
         state.foot_points_m = points;
+        state.stance_world_m = feet;
         state.contacts = contacts;
         state.last_input = input;
         state.frame += 1;

@@ -18,13 +18,19 @@ pub(crate) fn event(code: EventCode, message: impl Into<String>, seq: Option<u64
     Event { code, message: message.into(), seq }
 }
 
-/// Checks an input against the session's last sequence number and the configured foot distance,
-/// and turns it into the runtime's input. The error names the field and what was wrong.
-pub(crate) fn input_from_wire(
-    input: &Input,
-    last_seq: Option<u64>,
-    max_foot_distance_m: f32,
-) -> Result<StepInput, Event> {
+/// What an input is checked against: the session's last accepted `seq`, the tick of its newest
+/// pose, and the configured foot distance.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct InputCheck {
+    pub last_seq: Option<u64>,
+    pub latest_tick: u64,
+    pub max_foot_distance_m: f32,
+}
+
+/// Checks an input (see [`InputCheck`]) and turns it into the runtime's input. The error names
+/// the field and what was wrong.
+pub(crate) fn input_from_wire(input: &Input, check: InputCheck) -> Result<StepInput, Event> {
+    let InputCheck { last_seq, latest_tick, max_foot_distance_m } = check;
     let seq = Some(input.seq);
     if let Some(last) = last_seq
         && input.seq <= last
@@ -62,7 +68,12 @@ pub(crate) fn input_from_wire(
     {
         return bad(format!("turn_rad is {turn}, not a finite number"));
     }
-    Ok(StepInput { feet, turn_rad: input.turn_rad, frame_tick: None })
+    if let Some(tick) = input.frame_tick
+        && tick > latest_tick
+    {
+        return bad(format!("frame_tick {tick} is ahead of the session's newest pose (tick {latest_tick})"));
+    }
+    Ok(StepInput { feet, turn_rad: input.turn_rad, frame_tick: input.frame_tick })
 }
 
 fn now_ms() -> u64 {
@@ -126,20 +137,29 @@ mod tests {
         Input { seq, client_time_ms: 0.0, left, right: None, turn_rad: None, frame_tick: None }
     }
 
+    fn after(last_seq: Option<u64>) -> InputCheck {
+        InputCheck { last_seq, latest_tick: 10, max_foot_distance_m: 1.5 }
+    }
+
     #[test]
     fn inputs_are_refused_naming_the_field() {
-        let e = input_from_wire(&input(3, Some([f32::NAN, 0.0])), Some(2), 1.5).unwrap_err();
+        let e = input_from_wire(&input(3, Some([f32::NAN, 0.0])), after(Some(2))).unwrap_err();
         assert_eq!(e.code, EventCode::BadInput);
         assert!(e.message.contains("left foot") && e.message.contains("not finite"), "{}", e.message);
-        let e = input_from_wire(&input(3, Some([0.0, 2.0])), Some(2), 1.5).unwrap_err();
+        let e = input_from_wire(&input(3, Some([0.0, 2.0])), after(Some(2))).unwrap_err();
         assert!(e.message.contains("2.00 m") && e.message.contains("1.5 m"), "{}", e.message);
-        let e = input_from_wire(&input(2, None), Some(2), 1.5).unwrap_err();
+        let e = input_from_wire(&input(2, None), after(Some(2))).unwrap_err();
         assert_eq!((e.code, e.seq), (EventCode::OutOfOrder, Some(2)));
-        let ok = input_from_wire(&input(3, Some([0.1, 0.2])), Some(2), 1.5).unwrap();
+        let ok = input_from_wire(&input(3, Some([0.1, 0.2])), after(Some(2))).unwrap();
         assert_eq!(ok.feet, [Some(Vec2::new(0.1, 0.2)), None]);
-        assert!(input_from_wire(&input(0, None), None, 1.5).is_ok(), "any first seq is fine");
-        let e = input_from_wire(&input(0, None), Some(u64::MAX), 1.5).unwrap_err();
+        assert!(input_from_wire(&input(0, None), after(None)).is_ok(), "any first seq is fine");
+        let e = input_from_wire(&input(0, None), after(Some(u64::MAX))).unwrap_err();
         assert_eq!(e.code, EventCode::OutOfOrder, "nothing follows the largest seq");
+        let ahead = Input { frame_tick: Some(11), ..input(3, None) };
+        let e = input_from_wire(&ahead, after(Some(2))).unwrap_err();
+        assert!(e.message.contains("frame_tick 11") && e.message.contains("tick 10"), "{}", e.message);
+        let known = Input { frame_tick: Some(4), ..input(3, None) };
+        assert_eq!(input_from_wire(&known, after(Some(2))).unwrap().frame_tick, Some(4));
     }
 
     #[test]

@@ -9,6 +9,9 @@ use std::time::Duration;
 use serde::Deserialize;
 use touchwalker_proto::Secret;
 
+/// The shortest study token accepted.
+pub const MIN_TOKEN_CHARS: usize = 8;
+
 /// The largest `max_foot_distance_m` a server may be configured with (m): beyond what a stance
 /// foot can reach from the pelvis, inputs are not walking.
 pub const MAX_FOOT_DISTANCE_M: f32 = 3.0;
@@ -30,9 +33,20 @@ pub struct Config {
     /// The study token every hello must carry; `None` admits any client (loopback only).
     pub study_token: Option<Secret>,
     /// Browser origins allowed to connect (exact, e.g. `"http://lab-pc:8080"`; `"*"` for any).
-    /// Requests without an `Origin` header (non-browser clients) and same-origin requests are
-    /// always allowed.
+    /// Requests without an `Origin` header (non-browser clients) are always allowed, same-origin
+    /// requests when their `Host` is trusted (see `allowed_hosts`).
     pub allowed_origins: Vec<String>,
+    /// Host names a same-origin browser page may use to reach the server (without port, e.g.
+    /// `"lab-pc"`). IP addresses and `localhost` are always trusted, and with a study token every
+    /// name is; without one, any other name is refused (a DNS-rebinding page).
+    pub allowed_hosts: Vec<String>,
+    /// Most connections from one IP address at once (HTTP and WebSocket); more are closed at
+    /// accept.
+    pub max_connections_per_address: usize,
+    /// How long a new TCP connection has to send its first HTTP request head (seconds).
+    pub request_timeout_secs: f32,
+    /// Most WebSocket connections from one IP address that have not said hello yet.
+    pub max_pending_per_address: usize,
     /// Most sessions held at once (connected or awaiting resume).
     pub max_sessions: usize,
     /// Largest accepted client message (bytes).
@@ -67,13 +81,17 @@ impl Default for Config {
             smoothing_beta: 0.7,
             study_token: None,
             allowed_origins: Vec::new(),
+            allowed_hosts: Vec::new(),
+            max_connections_per_address: 256,
+            request_timeout_secs: 5.0,
+            max_pending_per_address: 8,
             max_sessions: 64,
             max_message_bytes: 16 * 1024,
             max_foot_distance_m: 1.5,
             heartbeat_secs: 5.0,
             idle_timeout_secs: 30.0,
             resume_grace_secs: 60.0,
-            hello_timeout_secs: 10.0,
+            hello_timeout_secs: 5.0,
             outgoing_queue: 64,
             shutdown_grace_secs: 5.0,
             log_level: "info".into(),
@@ -125,6 +143,10 @@ const KEYS: &[(&str, Kind)] = &[
     ("smoothing_beta", Kind::Float),
     ("study_token", Kind::Text),
     ("allowed_origins", Kind::List),
+    ("allowed_hosts", Kind::List),
+    ("max_connections_per_address", Kind::Integer),
+    ("request_timeout_secs", Kind::Float),
+    ("max_pending_per_address", Kind::Integer),
     ("max_sessions", Kind::Integer),
     ("max_message_bytes", Kind::Integer),
     ("max_foot_distance_m", Kind::Float),
@@ -226,6 +248,7 @@ impl Config {
             ("idle_timeout_secs", self.idle_timeout_secs),
             ("resume_grace_secs", self.resume_grace_secs),
             ("hello_timeout_secs", self.hello_timeout_secs),
+            ("request_timeout_secs", self.request_timeout_secs),
             ("shutdown_grace_secs", self.shutdown_grace_secs),
         ] {
             if !(secs.is_finite() && secs > 0.0 && secs < 86_400.0) {
@@ -248,8 +271,20 @@ impl Config {
                 env_name("study_token")
             ));
         }
-        if self.study_token.as_ref().is_some_and(|t| t.expose().is_empty()) {
-            return invalid("study_token is empty".into());
+        if let Some(token) = &self.study_token {
+            let token = token.expose();
+            if token.trim().is_empty() {
+                return invalid("study_token is empty or only whitespace".into());
+            }
+            if token.chars().count() < MIN_TOKEN_CHARS || token.trim() != token {
+                return invalid(format!(
+                    "study_token must be at least {MIN_TOKEN_CHARS} characters without leading or trailing spaces \
+                     (it guards every session; try `openssl rand -hex 8`)"
+                ));
+            }
+        }
+        if self.max_connections_per_address == 0 || self.max_pending_per_address == 0 {
+            return invalid("max_connections_per_address and max_pending_per_address must be at least 1".into());
         }
         Ok(())
     }
@@ -319,7 +354,7 @@ mod tests {
             env(&[
                 ("TOUCHWALKER_MAX_SESSIONS", "9"),
                 ("TOUCHWALKER_ALLOWED_ORIGINS", "http://b, http://c"),
-                ("TOUCHWALKER_STUDY_TOKEN", "12345"),
+                ("TOUCHWALKER_STUDY_TOKEN", "12345678"),
                 ("UNRELATED", "x"),
             ]),
             vec![("max_sessions", toml::Value::Integer(10))],
@@ -328,8 +363,8 @@ mod tests {
         assert_eq!(config.max_sessions, 10);
         assert_eq!(config.threads, 1);
         assert_eq!(config.allowed_origins, vec!["http://b".to_string(), "http://c".to_string()]);
-        assert_eq!(config.study_token, Some(Secret::new("12345")));
-        assert!(!format!("{config:?}").contains("12345"), "the token never shows in Debug");
+        assert_eq!(config.study_token, Some(Secret::new("12345678")));
+        assert!(!format!("{config:?}").contains("12345678"), "the token never shows in Debug");
     }
 
     #[test]
@@ -347,5 +382,11 @@ mod tests {
         assert!(err.to_string().contains("without a study token"), "{err}");
         let err = Config::load(None, Vec::new(), vec![("max_foot_distance_m", toml::Value::Float(9.0))]).unwrap_err();
         assert!(err.to_string().contains("max_foot_distance_m"), "{err}");
+        for weak in [" ", "   \t", "abc", " padded-token "] {
+            let listen = toml::Value::String("0.0.0.0:8620".into());
+            let token = toml::Value::String(weak.into());
+            let err = Config::load(None, Vec::new(), vec![("listen", listen), ("study_token", token)]).unwrap_err();
+            assert!(err.to_string().contains("study_token"), "`{weak}`: {err}");
+        }
     }
 }

@@ -5,7 +5,7 @@
 use axum::extract::ws::{CloseFrame, Message, WebSocket};
 use futures_util::stream::{SplitSink, SplitStream};
 use futures_util::{SinkExt, StreamExt};
-use touchwalker_proto::{ClientMessage, Encoding, Event, EventCode, ServerMessage, WireFrame};
+use touchwalker_proto::{ClientMessage, Encoding, Event, EventCode, ServerMessage, WireFrame, close};
 
 /// What reading the socket produced.
 #[derive(Debug)]
@@ -17,6 +17,14 @@ pub(crate) enum Received {
     Refused(Event),
     /// A ping or pong: the peer is alive.
     Heartbeat,
+    /// A frame the transport cannot take (beyond the hard size limit, or a text frame that is not
+    /// UTF-8): the connection must close with `code`.
+    Violation {
+        /// The WebSocket close code (1009, 1007).
+        code: u16,
+        /// What was wrong.
+        reason: String,
+    },
     /// The connection ended (close frame, error or EOF), with a description for logs.
     Closed(String),
 }
@@ -56,7 +64,7 @@ impl Reader {
     pub async fn next(&mut self) -> Received {
         let frame = match self.stream.next().await {
             None => return Received::Closed("connection ended".into()),
-            Some(Err(e)) => return Received::Closed(format!("connection error: {e}")),
+            Some(Err(e)) => return violation(e),
             Some(Ok(Message::Ping(_) | Message::Pong(_))) => return Received::Heartbeat,
             Some(Ok(Message::Close(frame))) => {
                 return Received::Closed(match frame {
@@ -82,6 +90,24 @@ impl Reader {
             Ok(message) => Received::Message(message),
             Err(e) => Received::Refused(Event { code: EventCode::BadMessage, message: e.to_string(), seq: None }),
         }
+    }
+}
+
+/// A read error as a [`Received`]: a violation the peer is told about, or the end.
+fn violation(error: axum::Error) -> Received {
+    use tokio_tungstenite::tungstenite::Error as WsError;
+    use tokio_tungstenite::tungstenite::error::CapacityError;
+    let shown = error.to_string();
+    match error.into_inner().downcast::<WsError>().map(|e| *e) {
+        Ok(WsError::Capacity(CapacityError::MessageTooLong { size, max_size })) => Received::Violation {
+            code: close::TOO_BIG,
+            reason: format!("a message of {size} bytes exceeds the transport limit of {max_size} bytes"),
+        },
+        Ok(WsError::Capacity(e)) => Received::Violation { code: close::TOO_BIG, reason: e.to_string() },
+        Ok(WsError::Utf8(_)) => {
+            Received::Violation { code: close::INVALID_DATA, reason: "a text frame was not valid UTF-8".into() }
+        }
+        _ => Received::Closed(format!("connection error: {shown}")),
     }
 }
 

@@ -8,7 +8,8 @@ use std::time::Duration;
 
 use tokio::time::Instant;
 use touchwalker_proto::{
-    Bye, ClientHello, ClientMessage, Event, EventCode, PROTOCOL_VERSION, ServerHello, ServerMessage, close,
+    Bye, ClientHello, ClientMessage, Event, EventCode, NOT_A_VERSION, PROTOCOL_VERSION, ServerHello, ServerMessage,
+    close,
 };
 use tracing::{debug, info, warn};
 
@@ -26,7 +27,7 @@ pub(crate) const FLUSH_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Sends a refusal (an event, then a close with its code).
 pub(crate) async fn refuse(app: &App, reader: &mut Reader, writer: &mut Writer, refusal: Event) {
-    info!(code = refusal.code.as_str(), "refused: {}", refusal.message);
+    info!(code = refusal.code.as_str(), "refused: {}", loggable(&refusal.message));
     app.metrics.count_event(refusal.code);
     let code = refusal.code.close_code().unwrap_or(close::BAD_HELLO);
     let reason = refusal.message.clone();
@@ -63,6 +64,13 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
                 debug!("closed before its hello: {why}");
                 return None;
             }
+            Ok(Received::Violation { code, reason }) => {
+                info!("closed before its hello: {reason}");
+                if writer.close(code, &reason).await.is_ok() {
+                    reader.finish(FLUSH_TIMEOUT).await;
+                }
+                return None;
+            }
             Ok(other) => break other,
         }
     };
@@ -82,7 +90,7 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
             refuse(app, reader, writer, event(EventCode::BadHello, message, None)).await;
             return None;
         }
-        Received::Heartbeat | Received::Closed(_) => return None,
+        Received::Heartbeat | Received::Closed(_) | Received::Violation { .. } => return None,
     };
     if let Err(refusal) = check_hello(app, &hello) {
         refuse(app, reader, writer, refusal).await;
@@ -165,6 +173,15 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
 
 /// Version and study token.
 fn check_hello(app: &App, hello: &ClientHello) -> Result<(), Event> {
+    if hello.protocol == NOT_A_VERSION {
+        return Err(event(
+            EventCode::UnsupportedVersion,
+            format!(
+                "the hello's `protocol` is not a version number; this server speaks protocol version {PROTOCOL_VERSION}"
+            ),
+            None,
+        ));
+    }
     if hello.protocol != PROTOCOL_VERSION {
         return Err(event(
             EventCode::UnsupportedVersion,

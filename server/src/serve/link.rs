@@ -65,6 +65,8 @@ pub(crate) struct SessionLink {
     last_seq: AtomicU64,
     /// Whether the last accepted `seq` was `u64::MAX` itself (then nothing can follow it).
     seq_exhausted: AtomicBool,
+    /// The tick of the session's newest pose.
+    latest_tick: AtomicU64,
 }
 
 impl SessionLink {
@@ -109,8 +111,19 @@ impl SessionLink {
         }
     }
 
+    /// The tick of the session's newest pose.
+    pub fn latest_tick(&self) -> u64 {
+        self.latest_tick.load(Ordering::Relaxed)
+    }
+
+    /// Records the tick of the session's newest pose.
+    pub fn set_latest_tick(&self, tick: u64) {
+        self.latest_tick.store(tick, Ordering::Relaxed);
+    }
+
     /// Offers the newest pose; whether it replaced one that was never sent.
     pub fn put_pose(&self, pose: Pose) -> bool {
+        self.set_latest_tick(pose.tick);
         let replaced = lock(&self.outbox).pose.replace(pose).is_some();
         self.ready.notify_one();
         replaced

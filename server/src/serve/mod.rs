@@ -9,6 +9,7 @@
 //! - [`handshake`]: a connection's hello, turned into a new or resumed session or a refusal.
 //! - [`session`]: a session's message loop and send task.
 //! - [`lifetime`]: what happens to a session whose connection goes (resume grace).
+//! - [`listener`]: TCP accept: per-address limits, the request-head timeout, socket options.
 //! - [`registry`]: which sessions exist, their resume tokens and attaches.
 //! - [`link`]: what a session's connection and the stepper share (latest input, outbox).
 //! - [`stepper`]: the thread owning the motion source; the 30 Hz batched realtime tick and
@@ -28,6 +29,7 @@ mod connection;
 mod handshake;
 mod lifetime;
 mod link;
+mod listener;
 pub mod metrics;
 mod registry;
 pub mod scripted;
@@ -41,8 +43,8 @@ use std::future::Future;
 use std::sync::{Arc, Mutex};
 
 use axum::Router;
-use axum::extract::State;
 use axum::extract::ws::WebSocketUpgrade;
+use axum::extract::{ConnectInfo, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
@@ -58,6 +60,7 @@ pub use tap::{Tap, TapEvent};
 
 use connection::Connection;
 use link::lock;
+use listener::{AddressBook, GuardedListener, PeerAddr};
 use metrics::Metrics;
 use registry::Registry;
 use stepper::StepperHandle;
@@ -80,6 +83,8 @@ pub(crate) struct App {
     registry: Mutex<Registry>,
     shutdown: watch::Receiver<bool>,
     connections: Arc<Semaphore>,
+    /// WebSocket connections per address that have not said hello yet.
+    pending: Arc<AddressBook>,
     /// Each connection holds a clone; shutdown waits until all are dropped. `None` once
     /// shutting down.
     done: Mutex<Option<mpsc::Sender<()>>>,
@@ -113,22 +118,45 @@ async fn metrics_text(State(app): State<Arc<App>>) -> Response {
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], app.metrics.render(counts)).into_response()
 }
 
-/// Whether a browser `Origin` may connect: no header (not a browser), same origin as `Host`,
-/// `*` or an exact entry in the allow-list.
-fn check_origin(headers: &HeaderMap, allowed: &[String]) -> Result<(), String> {
+/// Whether a browser `Origin` may connect: no header (not a browser), `*` or an exact entry in
+/// `allowed_origins`, or the same origin as a trusted `Host` ([`host_is_trusted`]).
+fn check_origin(headers: &HeaderMap, config: &Config) -> Result<(), String> {
     let Some(origin) = headers.get(header::ORIGIN) else {
         return Ok(());
     };
     let origin = origin.to_str().unwrap_or_default();
-    if allowed.iter().any(|a| a == "*" || a == origin) {
+    if config.allowed_origins.iter().any(|a| a == "*" || a == origin) {
         return Ok(());
     }
     let host = headers.get(header::HOST).and_then(|h| h.to_str().ok());
     let origin_host = origin.split_once("://").map(|(_, rest)| rest);
-    if host.is_some() && origin_host == host {
-        return Ok(());
+    match host {
+        Some(host) if origin_host == Some(host) => {
+            if config.study_token.is_some() || host_is_trusted(host, &config.allowed_hosts) {
+                Ok(())
+            } else {
+                Err(format!(
+                    "host `{}` is not a name this server answers to without a study token; add it to allowed_hosts",
+                    adapter::loggable(host)
+                ))
+            }
+        }
+        _ => {
+            Err(format!("origin `{}` is not allowed to connect; add it to allowed_origins", adapter::loggable(origin)))
+        }
     }
-    Err(format!("origin `{origin}` is not allowed to connect; add it to allowed_origins"))
+}
+
+/// Whether a `Host` header (name or address, with or without port) is one the server trusts: an
+/// IP address, `localhost`, or an entry of `allowed_hosts`.
+fn host_is_trusted(host: &str, allowed_hosts: &[String]) -> bool {
+    let name = match host.strip_prefix('[') {
+        Some(bracketed) => bracketed.split(']').next().unwrap_or_default(),
+        None => host.rsplit_once(':').map_or(host, |(name, _)| name),
+    };
+    name.parse::<std::net::IpAddr>().is_ok()
+        || name.eq_ignore_ascii_case("localhost")
+        || allowed_hosts.iter().any(|a| a.eq_ignore_ascii_case(name))
 }
 
 /// The encoding from the offered subprotocols (the client's order); JSON when none is offered.
@@ -154,18 +182,31 @@ fn choose_encoding(headers: &HeaderMap) -> Result<(Encoding, bool), String> {
     })
 }
 
-async fn upgrade(State(app): State<Arc<App>>, headers: HeaderMap, ws: WebSocketUpgrade) -> Response {
+async fn upgrade(
+    State(app): State<Arc<App>>,
+    ConnectInfo(peer): ConnectInfo<PeerAddr>,
+    headers: HeaderMap,
+    ws: WebSocketUpgrade,
+) -> Response {
     let refuse = |status: StatusCode, message: String| {
         app.metrics.upgrades_refused.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         info!("upgrade refused: {message}");
         (status, message + "\n").into_response()
     };
-    if let Err(message) = check_origin(&headers, &app.config.allowed_origins) {
+    if let Err(message) = check_origin(&headers, &app.config) {
         return refuse(StatusCode::FORBIDDEN, message);
     }
     let (encoding, echo) = match choose_encoding(&headers) {
         Ok(chosen) => chosen,
         Err(message) => return refuse(StatusCode::BAD_REQUEST, message),
+    };
+    let Some(pending) = app.pending.admit(peer.0.ip(), app.config.max_pending_per_address) else {
+        let message = format!(
+            "{} connections from {} have not sent their hello yet; try again later",
+            app.config.max_pending_per_address,
+            peer.0.ip()
+        );
+        return refuse(StatusCode::TOO_MANY_REQUESTS, message);
     };
     let Ok(permit) = Arc::clone(&app.connections).try_acquire_owned() else {
         let message =
@@ -183,7 +224,7 @@ async fn upgrade(State(app): State<Arc<App>>, headers: HeaderMap, ws: WebSocketU
     let max_message_bytes = app.config.max_message_bytes;
     ws.on_upgrade(move |socket| async move {
         let _held = (permit, done);
-        session::run(Connection::new(socket, encoding, max_message_bytes), app).await;
+        session::run(Connection::new(socket, encoding, max_message_bytes), app, pending).await;
     })
 }
 
@@ -237,6 +278,7 @@ pub async fn run_with_source<S: MotionSource>(
             resume_grace_secs: config.resume_grace_secs,
         },
         connections: Arc::new(Semaphore::new(config.max_connections())),
+        pending: Arc::default(),
         config,
         metrics,
         stepper,
@@ -269,7 +311,13 @@ pub async fn run_with_source<S: MotionSource>(
         info!("shutting down: saying bye to every client");
         let _ = stopping.send(true);
     };
-    let served = axum::serve(listener, router(Arc::clone(&app))).with_graceful_shutdown(signal).await;
+    let listener = GuardedListener::new(
+        listener,
+        app.config.max_connections_per_address,
+        Config::secs(app.config.request_timeout_secs),
+    );
+    let service = router(Arc::clone(&app)).into_make_service_with_connect_info::<PeerAddr>();
+    let served = axum::serve(listener, service).with_graceful_shutdown(signal).await;
     // Upgraded connections outlive axum's own tracking: wait for ours to finish their bye.
     lock(&app.done).take();
     let grace = Config::secs(app.config.shutdown_grace_secs);
@@ -327,14 +375,31 @@ mod tests {
 
     #[test]
     fn origins_are_checked_against_the_allow_list_and_the_host() {
-        let allowed = vec!["http://lab:8080".to_string()];
-        assert!(check_origin(&headers(&[]), &allowed).is_ok(), "no Origin: not a browser");
-        assert!(check_origin(&headers(&[(header::ORIGIN, "http://lab:8080")]), &allowed).is_ok());
+        let config = Config { allowed_origins: vec!["http://lab:8080".to_string()], ..Config::default() };
+        assert!(check_origin(&headers(&[]), &config).is_ok(), "no Origin: not a browser");
+        assert!(check_origin(&headers(&[(header::ORIGIN, "http://lab:8080")]), &config).is_ok());
         let same = headers(&[(header::ORIGIN, "http://127.0.0.1:8620"), (header::HOST, "127.0.0.1:8620")]);
-        assert!(check_origin(&same, &allowed).is_ok(), "same origin");
-        let err = check_origin(&headers(&[(header::ORIGIN, "http://evil.example")]), &allowed).unwrap_err();
+        assert!(check_origin(&same, &config).is_ok(), "same origin");
+        let err = check_origin(&headers(&[(header::ORIGIN, "http://evil.example")]), &config).unwrap_err();
         assert!(err.contains("http://evil.example"), "{err}");
-        assert!(check_origin(&headers(&[(header::ORIGIN, "http://x")]), &["*".into()]).is_ok());
+        let any = Config { allowed_origins: vec!["*".into()], ..Config::default() };
+        assert!(check_origin(&headers(&[(header::ORIGIN, "http://x")]), &any).is_ok());
+    }
+
+    #[test]
+    fn a_dns_rebinding_page_is_refused_without_a_token() {
+        let rebound = headers(&[(header::ORIGIN, "http://evil.example:8620"), (header::HOST, "evil.example:8620")]);
+        let err = check_origin(&rebound, &Config::default()).unwrap_err();
+        assert!(err.contains("evil.example") && err.contains("allowed_hosts"), "{err}");
+        let named = Config { allowed_hosts: vec!["evil.example".into()], ..Config::default() };
+        assert!(check_origin(&rebound, &named).is_ok(), "a listed name is trusted");
+        let tokened =
+            Config { study_token: Some(touchwalker_proto::Secret::new("lab-token-123")), ..Config::default() };
+        assert!(check_origin(&rebound, &tokened).is_ok(), "with a token the token guards the session");
+        for host in ["localhost:8620", "[::1]:8620", "10.0.0.7:8620", "LOCALHOST"] {
+            assert!(host_is_trusted(host, &[]), "{host}");
+        }
+        assert!(!host_is_trusted("lab-pc:8620", &[]));
     }
 
     #[test]

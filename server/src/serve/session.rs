@@ -18,12 +18,13 @@ use touchwalker_proto::{Bye, ClientMessage, EventCode, Input, Mode, ServerMessag
 use tracing::{Instrument, debug, info};
 
 use super::App;
-use super::adapter::{event, input_from_wire, loggable, step_error_event};
+use super::adapter::{InputCheck, event, input_from_wire, loggable, step_error_event};
 use super::config::Config;
 use super::connection::{Connection, Reader, Received, Writer};
 use super::handshake::{FLUSH_TIMEOUT, admit};
 use super::lifetime::{detach, stopping};
 use super::link::{SessionLink, lock};
+use super::listener::AddressGuard;
 use super::registry::Claimed;
 use super::stepper::Command;
 
@@ -44,6 +45,8 @@ enum End {
     TakenOver,
     Shutdown,
     Idle,
+    /// The client sent what the transport cannot take; close with this code.
+    Violation(u16, String),
     Dropped(String),
 }
 
@@ -67,12 +70,15 @@ impl Watch {
     }
 }
 
-/// Serves one upgraded connection until it ends.
-pub(crate) async fn run(connection: Connection, app: Arc<App>) {
+/// Serves one upgraded connection until it ends; `pending` counts it among its address's
+/// connections that have not said hello until the handshake is over.
+pub(crate) async fn run(connection: Connection, app: Arc<App>, pending: AddressGuard) {
     let span = tracing::info_span!("session", id = tracing::field::Empty);
     async move {
         let (mut reader, mut writer) = connection.split();
-        let Some(claimed) = admit(&app, &mut reader, &mut writer).await else {
+        let admitted = admit(&app, &mut reader, &mut writer).await;
+        drop(pending);
+        let Some(claimed) = admitted else {
             return;
         };
         serve_session(&app, claimed, reader, writer).await;
@@ -156,6 +162,11 @@ async fn closing(app: &Arc<App>, claimed: &Claimed, end: End) -> Option<Outgoing
             let last = vec![ServerMessage::Event(event(EventCode::IdleTimeout, message.clone(), None))];
             Some(Outgoing::Close { last, code: close::IDLE_TIMEOUT, reason: message })
         }
+        End::Violation(code, reason) => {
+            info!("closing: {reason}; resumable for {} s", app.config.resume_grace_secs);
+            detach(app, claimed);
+            Some(Outgoing::Close { last: Vec::new(), code, reason })
+        }
         End::Dropped(why) => {
             info!("connection dropped ({why}); resumable for {} s", app.config.resume_grace_secs);
             detach(app, claimed);
@@ -177,6 +188,7 @@ async fn handle(
         Received::Heartbeat => return Ok(()),
         Received::Refused(e) => return queue(app, out, watch, ServerMessage::Event(e)).await,
         Received::Closed(why) => return Err(End::Dropped(why)),
+        Received::Violation { code, reason } => return Err(End::Violation(code, reason)),
     };
     match message {
         ClientMessage::Bye(bye) => {
@@ -208,7 +220,12 @@ async fn apply_input(
     watch: &mut Watch,
 ) -> Result<(), End> {
     let link: &SessionLink = &claimed.link;
-    let step = match input_from_wire(&input, link.last_seq(), app.config.max_foot_distance_m) {
+    let check = InputCheck {
+        last_seq: link.last_seq(),
+        latest_tick: link.latest_tick(),
+        max_foot_distance_m: app.config.max_foot_distance_m,
+    };
+    let step = match input_from_wire(&input, check) {
         Ok(step) => step,
         Err(e) => {
             debug!(code = e.code.as_str(), "{}", e.message);

@@ -221,6 +221,7 @@ impl<S: MotionSource> Stepper<S> {
         self.metrics.lockstep_steps.fetch_add(1, Ordering::Relaxed);
         entry.last_applied = Some((wire.seq, wire.client_time_ms));
         let pose = wire_pose(&frame, entry.last_applied, 0);
+        entry.link.set_latest_tick(pose.tick);
         if let Some(tap) = &self.tap {
             let event = TapEvent::Frame { session_id: id.to_owned(), input: Some(wire), pose: pose.clone() };
             tap.offer(event, &self.metrics);
