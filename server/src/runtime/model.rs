@@ -236,6 +236,10 @@ impl Model {
             .map_err(|e| ModelError::Inference(e.to_string()))?
             .with_intra_threads(threads.max(1))
             .map_err(|e| ModelError::Inference(e.to_string()))?
+            // Worker threads sleep between steps instead of spinning: a 30 Hz tick leaves them
+            // idle most of the time, and a spinning pool burns a core for it.
+            .with_intra_op_spinning(false)
+            .map_err(|e| ModelError::Inference(e.to_string()))?
             .commit_from_file(onnx_path)
             .map_err(|e| files(format!("ONNX Runtime cannot open it: {e}")))?;
         Ok(Self {

@@ -22,8 +22,8 @@ use tracing::debug;
 use super::link::lock;
 
 /// The kernel send buffer asked for per connection (bytes; Linux doubles it for bookkeeping).
-/// About a second of JSON poses at 30 Hz, far less than the megabytes autotuning would allow.
-pub(crate) const SEND_BUFFER_BYTES: usize = 16 * 1024;
+/// About ten MotionNet poses in JSON, where autotuning would allow megabytes (minutes of poses).
+pub(crate) const SEND_BUFFER_BYTES: usize = 8 * 1024;
 
 /// Open connections per IP address.
 #[derive(Default)]
