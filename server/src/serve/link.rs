@@ -1,8 +1,8 @@
 //! What a session's connection, the registry and the stepper share: [`SessionLink`]. It outlives
 //! connections (a resumed session's new connection picks up the same link). The connection writes
-//! the latest realtime input into it; the stepper writes the newest pose and any step errors into
-//! its outbox. Both sides are bounded: one pending input, one pending pose, [`OUTBOX_EVENTS`]
-//! events.
+//! realtime inputs into it (a [`Playout`] buffer that evens out network jitter); the stepper
+//! writes the newest pose and any step errors into its outbox. Both sides are bounded: at most
+//! [`MAX_QUEUED`](super::playout::MAX_QUEUED) inputs, one pending pose, [`OUTBOX_EVENTS`] events.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -11,6 +11,7 @@ use std::sync::{Mutex, MutexGuard};
 use tokio::sync::Notify;
 use touchwalker_proto::{Event, Input, Pose};
 
+use super::playout::{Playout, monotonic_ms};
 use crate::runtime::StepInput;
 
 /// Step errors an outbox keeps before dropping the oldest.
@@ -20,15 +21,6 @@ pub(crate) const OUTBOX_EVENTS: usize = 16;
 /// critical section here is a plain assignment).
 pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-/// The latest realtime input of a session.
-#[derive(Debug, Default)]
-struct LatestInput {
-    /// The input to apply at the next tick (kept and reused until a newer one arrives).
-    input: Option<(StepInput, Input)>,
-    /// Whether it has not been applied yet.
-    fresh: bool,
 }
 
 /// A realtime input as a tick takes it.
@@ -53,7 +45,7 @@ pub(crate) struct Outbox {
 /// What a session's connection and the stepper share.
 #[derive(Debug, Default)]
 pub(crate) struct SessionLink {
-    latest: Mutex<LatestInput>,
+    latest: Mutex<Playout<(StepInput, Input)>>,
     outbox: Mutex<Outbox>,
     /// Signalled whenever the outbox gains something.
     pub ready: Notify,
@@ -74,22 +66,21 @@ impl SessionLink {
         Self { last_seq: AtomicU64::new(u64::MAX), ..Self::default() }
     }
 
-    /// Sets the input the next realtime tick applies.
+    /// Queues a realtime input for the tick its playout time falls in.
     pub fn set_latest(&self, step: StepInput, wire: Input) {
-        *lock(&self.latest) = LatestInput { input: Some((step, wire)), fresh: true };
+        let client_ms = wire.client_time_ms;
+        lock(&self.latest).arrive(monotonic_ms(), client_ms, (step, wire));
     }
 
-    /// Forgets the pending input (on disconnect: a resumed avatar waits for new input).
+    /// Forgets the pending inputs (on disconnect: a resumed avatar waits for new input).
     pub fn clear_latest(&self) {
-        *lock(&self.latest) = LatestInput::default();
+        *lock(&self.latest) = Playout::default();
     }
 
-    /// The input for this tick, if any: the newest, marked fresh the first time it is taken.
+    /// The input for this tick, if any: the newest due, marked fresh the first time it is taken.
     pub fn take_latest(&self) -> Option<TakenInput> {
-        let mut latest = lock(&self.latest);
-        let fresh = std::mem::replace(&mut latest.fresh, false);
-        let (step, wire) = latest.input.as_ref()?;
-        Some(TakenInput { step: *step, fresh: fresh.then(|| wire.clone()) })
+        let ((step, wire), fresh) = lock(&self.latest).take(monotonic_ms())?;
+        Some(TakenInput { step, fresh: fresh.then_some(wire) })
     }
 
     /// Takes what is waiting to be sent.

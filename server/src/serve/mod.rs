@@ -11,7 +11,8 @@
 //! - [`lifetime`]: what happens to a session whose connection goes (resume grace).
 //! - [`listener`]: TCP accept: per-address limits, the request-head timeout, socket options.
 //! - [`registry`]: which sessions exist, their resume tokens and attaches.
-//! - [`link`]: what a session's connection and the stepper share (latest input, outbox).
+//! - [`link`]: what a session's connection and the stepper share (inputs, outbox);
+//!   [`playout`]: the buffer that applies realtime inputs at their sampling cadence.
 //! - [`stepper`]: the thread owning the motion source; the 30 Hz batched realtime tick and
 //!   lockstep steps.
 //! - [`source`]: the [`MotionSource`] trait and its MotionNet implementation;
@@ -31,6 +32,7 @@ mod lifetime;
 mod link;
 mod listener;
 pub mod metrics;
+mod playout;
 mod registry;
 pub mod scripted;
 mod session;

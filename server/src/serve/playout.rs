@@ -1,0 +1,154 @@
+//! The realtime input playout buffer: inputs that cross a jittery network arrive bunched and
+//! gapped; this applies them at the cadence the client sampled them, a little later. Each input's
+//! `client_time_ms` and arrival time give a clock offset; the smallest recent offset is the
+//! network's fastest path, and how much later inputs tend to arrive than that is the jitter. An
+//! input is due once `client_time_ms + fastest offset + jitter allowance` has passed. On a quiet
+//! link the allowance is near zero and every input is due on arrival.
+//!
+//! Without it, a tick that finds no fresh input reuses the last and the next tick skips one,
+//! which under ±30 ms of jitter cost a finger walk a quarter of its distance.
+
+use std::collections::VecDeque;
+use std::sync::OnceLock;
+use std::time::Instant;
+
+/// The most a jitter allowance may add to an input's delay (ms).
+pub const MAX_ALLOWANCE_MS: f64 = 120.0;
+/// Inputs held at most; a longer queue drops its oldest.
+pub const MAX_QUEUED: usize = 64;
+/// How fast the allowance follows a later arrival (fraction of the difference per input).
+const ATTACK: f64 = 0.25;
+/// How fast the allowance shrinks when arrivals are early again (ms per input).
+const RELEASE_MS: f64 = 0.3;
+/// How fast the fastest-path offset may rise, so a client clock that runs slow is followed
+/// (ms per input; 0.01 ms at 30 inputs/s is 300 ppm).
+const OFFSET_DRIFT_MS: f64 = 0.01;
+
+/// Milliseconds on the server's monotonic clock (its origin is the first call).
+pub fn monotonic_ms() -> f64 {
+    static ORIGIN: OnceLock<Instant> = OnceLock::new();
+    ORIGIN.get_or_init(Instant::now).elapsed().as_secs_f64() * 1e3
+}
+
+/// Queued inputs of type `T` and the clock estimates.
+#[derive(Debug)]
+pub struct Playout<T> {
+    queue: VecDeque<(f64, T)>,
+    /// The input applied last (kept for ticks with nothing due).
+    current: Option<T>,
+    fastest_offset_ms: Option<f64>,
+    allowance_ms: f64,
+}
+
+impl<T> Default for Playout<T> {
+    fn default() -> Self {
+        Self { queue: VecDeque::new(), current: None, fastest_offset_ms: None, allowance_ms: 0.0 }
+    }
+}
+
+impl<T: Clone> Playout<T> {
+    /// An input sampled at `client_ms` on the client's clock arrived at `now_ms`.
+    pub fn arrive(&mut self, now_ms: f64, client_ms: f64, input: T) {
+        let offset = now_ms - client_ms;
+        let fastest = match self.fastest_offset_ms {
+            Some(f) => offset.min(f + OFFSET_DRIFT_MS),
+            None => offset,
+        };
+        self.fastest_offset_ms = Some(fastest);
+        let late = (offset - fastest).min(MAX_ALLOWANCE_MS);
+        self.allowance_ms = if late > self.allowance_ms {
+            self.allowance_ms + ATTACK * (late - self.allowance_ms)
+        } else {
+            (self.allowance_ms - RELEASE_MS).max(late)
+        };
+        if self.queue.len() == MAX_QUEUED {
+            self.queue.pop_front();
+        }
+        self.queue.push_back((client_ms, input));
+    }
+
+    /// The input for a tick at `now_ms`: the newest that is due, fresh (`true`), or the last one
+    /// applied again (`false`); `None` before any.
+    pub fn take(&mut self, now_ms: f64) -> Option<(T, bool)> {
+        let fastest = self.fastest_offset_ms.unwrap_or(0.0);
+        let mut fresh = None;
+        while let Some((client_ms, _)) = self.queue.front() {
+            if client_ms + fastest + self.allowance_ms > now_ms {
+                break;
+            }
+            fresh = self.queue.pop_front().map(|(_, input)| input);
+        }
+        match fresh {
+            Some(input) => {
+                self.current = Some(input.clone());
+                Some((input, true))
+            }
+            None => self.current.clone().map(|input| (input, false)),
+        }
+    }
+
+    /// The jitter allowance now (ms).
+    #[cfg(test)]
+    pub fn allowance_ms(&self) -> f64 {
+        self.allowance_ms
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn on_a_steady_link_every_input_is_due_on_arrival() {
+        let mut playout = Playout::default();
+        for i in 0..30 {
+            let sampled = f64::from(i) * 33.3;
+            playout.arrive(sampled + 40.0, sampled, i);
+            assert_eq!(playout.take(sampled + 40.0), Some((i, true)));
+        }
+        assert!(playout.allowance_ms() < 1e-9);
+    }
+
+    #[test]
+    fn jittered_inputs_come_out_one_per_tick_in_order() {
+        // Inputs every 33.3 ms, arriving 40 ms later give or take 30 ms (fixed pseudo-random),
+        // bunched by TCP: never before the one ahead of them.
+        let mut playout = Playout::default();
+        let mut arrivals = Vec::new();
+        let mut last = 0.0f64;
+        for i in 0..300u32 {
+            let sampled = f64::from(i) * 33.3;
+            let jitter = f64::from((i * 7919) % 61) - 30.0;
+            last = last.max(sampled + 40.0 + jitter);
+            arrivals.push((last, sampled, i));
+        }
+        let (mut next, mut applied, mut fresh_ticks) = (0, Vec::new(), 0);
+        for tick in 0..320u32 {
+            let now = f64::from(tick) * 33.3 + 16.0;
+            while next < arrivals.len() && arrivals[next].0 <= now {
+                let (at, sampled, i) = arrivals[next];
+                playout.arrive(at, sampled, i);
+                next += 1;
+            }
+            if let Some((i, fresh)) = playout.take(now) {
+                applied.push(i);
+                fresh_ticks += u32::from(fresh);
+            }
+        }
+        // After the allowance has grown (the first second), every tick applies the next input.
+        let settled = &applied[60..280];
+        let steps: Vec<u32> = settled.windows(2).map(|w| w[1] - w[0]).collect();
+        assert!(steps.iter().all(|&d| d == 1), "{steps:?}");
+        assert!(fresh_ticks >= 290, "{fresh_ticks}");
+        assert!(playout.allowance_ms() < MAX_ALLOWANCE_MS);
+    }
+
+    #[test]
+    fn a_client_clock_that_never_moves_still_gets_its_newest_input_at_once() {
+        let mut playout = Playout::default();
+        for i in 0..10 {
+            playout.arrive(f64::from(i) * 33.0, 0.0, i);
+            assert_eq!(playout.take(f64::from(i) * 33.0), Some((i, true)));
+        }
+    }
+}
