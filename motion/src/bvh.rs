@@ -11,7 +11,7 @@ use std::path::Path;
 
 use glam::{EulerRot, Quat, Vec3};
 
-use crate::skeleton::{Motion, Pose, Skeleton};
+use crate::skeleton::{Motion, MotionFrame, Skeleton};
 
 /// A BVH file that could not be read, with where and why.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -323,7 +323,7 @@ impl Bvh {
                     translations_m.push(t * unit_m);
                     rotations.push(q.normalize());
                 }
-                Pose { translations_m, rotations }
+                MotionFrame { translations_m, rotations }
             })
             .collect();
         Motion { skeleton, frame_time_secs: self.frame_time_secs, frames }

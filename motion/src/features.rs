@@ -90,6 +90,25 @@ pub struct Segment {
     pub size: usize,
     /// What the values are.
     pub description: String,
+    /// Equal blocks the segment is made of, one per frame, oldest first (k+1 for the history
+    /// segments, 1 for the others).
+    pub frames: usize,
+    /// What one frame's block holds, offsets from the block's start.
+    pub parts: Vec<Part>,
+}
+
+/// A named run of values inside one frame's block of a [`Segment`] (or inside a larger part).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Part {
+    /// Short name (`left`, `position`, `rotations`, ...).
+    pub name: String,
+    /// First index, from the start of the enclosing block.
+    pub offset: usize,
+    /// Number of values (per-joint parts: joints x values per joint).
+    pub size: usize,
+    /// Finer parts, offsets from this part's start.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub parts: Vec<Part>,
 }
 
 /// The layout of x_t and y_t for one skeleton.
@@ -97,7 +116,7 @@ pub struct Segment {
 pub struct FeatureLayout {
     /// Layout version.
     pub version: u32,
-    /// k.
+    /// The paper's k.
     pub k: usize,
     /// Joint names in feature order.
     pub joints: Vec<String>,
@@ -107,12 +126,26 @@ pub struct FeatureLayout {
     pub output: Vec<Segment>,
 }
 
-fn segments(parts: &[(&str, usize, &str)]) -> Vec<Segment> {
+/// Parts laid end to end from offset 0.
+fn parts(list: &[(&str, usize, Vec<Part>)]) -> Vec<Part> {
     let mut offset = 0;
-    parts
-        .iter()
-        .map(|(name, size, description)| {
-            let s = Segment { name: (*name).into(), offset, size: *size, description: (*description).into() };
+    list.iter()
+        .map(|(name, size, inner)| {
+            let p = Part { name: (*name).into(), offset, size: *size, parts: inner.clone() };
+            offset += size;
+            p
+        })
+        .collect()
+}
+
+/// Segments laid end to end: (name, frames, description, one frame's parts); each size is
+/// `frames` times the parts' total.
+fn segments(list: Vec<(&str, usize, &str, Vec<Part>)>) -> Vec<Segment> {
+    let mut offset = 0;
+    list.into_iter()
+        .map(|(name, frames, description, parts)| {
+            let size = frames * parts.iter().map(|p| p.size).sum::<usize>();
+            let s = Segment { name: name.into(), offset, size, description: description.into(), frames, parts };
             offset += size;
             s
         })
@@ -123,17 +156,29 @@ impl FeatureLayout {
     /// The layout for a skeleton with these joint names.
     pub fn new(joints: &[String]) -> Self {
         let j = joints.len();
-        let input = segments(&[
-            ("f", HISTORY * 2 * FOOT_VALUES, "frames t-4..t+1 x feet (L,R) x [px, pz, vx, vz, contact]"),
-            ("d", 2, "desired facing of {t+1}: [sin, cos] of the heading change"),
-            ("r", HISTORY * 4, "frames t-5..t x [px, pz, sin, cos] of the avatar frame"),
-            ("c", HISTORY * j * 9, "frames t-5..t x (joints x [x, y, z], then joints x 6D rotation)"),
+        let foot = parts(&[("position", 2, vec![]), ("velocity", 2, vec![]), ("contact", 1, vec![])]);
+        let frame = || parts(&[("origin", 2, vec![]), ("facing", 2, vec![])]);
+        let input = segments(vec![
+            (
+                "f",
+                HISTORY,
+                "frames t-4..t+1 x feet (L,R) x [px, pz, vx, vz, contact]",
+                parts(&[("left", FOOT_VALUES, foot.clone()), ("right", FOOT_VALUES, foot)]),
+            ),
+            ("d", 1, "desired facing of {t+1}: [sin, cos] of the heading change", parts(&[("facing", 2, vec![])])),
+            ("r", HISTORY, "frames t-5..t x [px, pz, sin, cos] of the avatar frame", frame()),
+            (
+                "c",
+                HISTORY,
+                "frames t-5..t x (joints x [x, y, z], then joints x 6D rotation)",
+                parts(&[("positions", j * 3, vec![]), ("rotations", j * 6, vec![])]),
+            ),
         ]);
-        let output = segments(&[
-            ("r", 4, "{t+1} in {t}: [px, pz, sin, cos]"),
-            ("o", j * 6, "joints x 6D rotation at t+1"),
-            ("h", 1, "root height at t+1 (m)"),
-            ("v", j * 3, "joints x velocity at t+1 (m/s)"),
+        let output = segments(vec![
+            ("r", 1, "{t+1} in {t}: [px, pz, sin, cos]", frame()),
+            ("o", 1, "joints x 6D rotation at t+1", parts(&[("rotations", j * 6, vec![])])),
+            ("h", 1, "root height at t+1 (m)", parts(&[("height", 1, vec![])])),
+            ("v", 1, "joints x velocity at t+1 (m/s)", parts(&[("velocities", j * 3, vec![])])),
         ]);
         Self { version: LAYOUT_VERSION, k: K, joints: joints.to_vec(), input, output }
     }
@@ -159,7 +204,8 @@ impl FeatureLayout {
         list.iter().find(|s| s.name == name).unwrap_or_else(|| panic!("no segment `{name}` in the layout"))
     }
 
-    /// A stable hash of everything that fixes the meaning of each value (FNV-1a, hex).
+    /// A stable hash of everything that fixes the meaning of each value (FNV-1a, hex). The parts
+    /// follow from the version, k and the joints, so they are not hashed again.
     pub fn hash(&self) -> String {
         let mut text = format!("touchwalker-features v{} k={} joints={};", self.version, self.k, self.joints.join(","));
         for s in self.input.iter().chain(&self.output) {
@@ -379,6 +425,13 @@ mod tests {
         other[3] = "renamed".into();
         assert_ne!(layout.hash(), FeatureLayout::new(&other).hash());
         assert!(layout.describe().contains("offset    86"));
+        let c = layout.segment(true, "c");
+        assert_eq!((c.frames, c.parts[1].offset, c.parts[1].size), (HISTORY, 21 * 3, 21 * 6));
+        let f = layout.segment(true, "f");
+        assert_eq!(
+            (f.parts[1].offset, f.parts[1].parts[2].name.as_str(), f.parts[1].parts[2].offset),
+            (5, "contact", 4)
+        );
     }
 
     #[test]

@@ -11,14 +11,18 @@
 //! - [`contact`]: foot-contact labels.
 //! - [`mirror`]: left/right mirroring of a motion.
 //! - [`features`]: the MotionNet input/output layout x_t, y_t and the code that fills it.
+//! - [`contract`]: the typed, versioned dataset manifest and model sidecar (the Rust/Python contract).
+//! - [`quality`]: the paper's clip-quality figures (FCPE, FCTE, MPJPE, FS) of generated motion.
 
 pub mod avatar;
 pub mod bvh;
 pub mod clip;
 pub mod contact;
+pub mod contract;
 pub mod features;
 pub mod mirror;
 pub mod profile;
+pub mod quality;
 pub mod rotation;
 pub mod skeleton;
 
@@ -27,4 +31,4 @@ pub use bvh::{BvhError, read_bvh_file, read_bvh_str, write_bvh};
 pub use clip::Clip;
 pub use features::{FeatureLayout, FrameState};
 pub use profile::SkeletonProfile;
-pub use skeleton::{Motion, Pose, Skeleton};
+pub use skeleton::{Motion, MotionFrame, Skeleton};

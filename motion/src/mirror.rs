@@ -6,7 +6,7 @@
 use glam::{Mat3, Quat, Vec3};
 use serde::{Deserialize, Serialize};
 
-use crate::skeleton::{Motion, Pose};
+use crate::skeleton::{Motion, MotionFrame};
 
 /// How each joint mirrors: its partner and the signs of its local reflection (det = -1).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -78,7 +78,7 @@ pub fn mirror_motion(motion: &Motion, map: &MirrorMap) -> Motion {
                 rotations.push(Quat::from_mat3(&m).normalize());
                 translations_m.push(parent_reflection * f.translations_m[partner]);
             }
-            Pose { translations_m, rotations }
+            MotionFrame { translations_m, rotations }
         })
         .collect();
     Motion { skeleton: motion.skeleton.clone(), frame_time_secs: motion.frame_time_secs, frames }

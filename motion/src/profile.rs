@@ -7,7 +7,7 @@ use glam::Quat;
 use serde::{Deserialize, Serialize};
 
 use crate::bvh::Bvh;
-use crate::skeleton::{Motion, Pose, Skeleton};
+use crate::skeleton::{Motion, MotionFrame, Skeleton};
 
 /// The joints the motion core needs by role, as indices into a skeleton. Pairs are `[left, right]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -218,7 +218,7 @@ fn drop_joint(motion: &mut Motion, joint: usize) -> Result<(), String> {
     s.end_sites_m.remove(joint);
     s.parents = s.parents.iter().map(|&p| remap(p)).collect();
     for frame in &mut motion.frames {
-        let Pose { translations_m, rotations } = frame;
+        let MotionFrame { translations_m, rotations } = frame;
         translations_m.remove(joint);
         rotations.remove(joint);
     }

@@ -42,7 +42,7 @@ impl Skeleton {
 /// One frame: each joint's local translation (metres) and local rotation. The root's are in
 /// world space.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Pose {
+pub struct MotionFrame {
     /// Local translation of each joint from its parent (metres).
     pub translations_m: Vec<Vec3>,
     /// Local rotation of each joint relative to its parent.
@@ -57,7 +57,7 @@ pub struct Motion {
     /// Seconds per frame.
     pub frame_time_secs: f32,
     /// The frames.
-    pub frames: Vec<Pose>,
+    pub frames: Vec<MotionFrame>,
 }
 
 /// World-space joint transforms of one pose.

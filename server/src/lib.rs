@@ -1,21 +1,16 @@
 //! The TouchWalker motion server and its tools.
 //!
 //! # Layout
-//! - [`eval`]: autoregressive evaluation with the paper's metrics, tables, JSON and plots.
-//! - [`bench`]: the step benchmark (µs per session-frame).
-//! - [`plot`]: small SVG plots.
-//! - [`rollout`]: samples from a model's own rollout, for training against drift.
-//! - [`dataset`]: `dataset build` — BVH clips to MotionNet training tensors plus a manifest.
-//! - [`safetensors`]: a minimal writer for the safetensors tensor format.
 //! - [`runtime`]: MotionNet over ort and the batched autoregressive step.
 //! - [`serve`]: `serve` — the motion server: WebSocket sessions, the batched 30 Hz stepper,
 //!   limits, resume, health and metrics.
+//! - [`tools`]: the offline tools on top of the runtime, bottom-up: `clips` (BVH files, clip
+//!   names, loading, a clip frame's UI input), `drive` (the runtime stepped over clips), `eval`
+//!   (the paper's metrics; the figures themselves are [`touchwalker_motion::quality`]),
+//!   `rollout` (samples from a model's own rollout), `dataset` (`dataset build` in stages, the
+//!   manifest typed by [`touchwalker_motion::contract`]), `bench`, and `plot` / `safetensors`
+//!   (writers).
 
-pub mod bench;
-pub mod dataset;
-pub mod eval;
-pub mod plot;
-pub mod rollout;
 pub mod runtime;
-pub mod safetensors;
 pub mod serve;
+pub mod tools;

@@ -1,11 +1,12 @@
 //! `touchwalker-server`: the motion server and its tools.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use touchwalker_server::runtime::{Engine, EngineOptions, Model};
-use touchwalker_server::{bench, dataset, eval, serve};
+use touchwalker_server::serve;
+use touchwalker_server::tools::{bench, dataset, eval};
 
 /// The model `serve`, `eval` and `bench` use unless told otherwise.
 const DEFAULT_MODEL: &str = "models/motionnet.onnx";
@@ -78,40 +79,44 @@ enum Command {
     ///
     /// Settings come from defaults, then --config, then TOUCHWALKER_* environment variables
     /// (e.g. TOUCHWALKER_STUDY_TOKEN, TOUCHWALKER_MAX_SESSIONS), then these flags.
-    Serve {
-        /// A TOML file of settings (flat keys; docs/serve.toml lists them all).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Address to listen on [default: 127.0.0.1:8620].
-        #[arg(long)]
-        listen: Option<String>,
-        /// The ONNX model [default: models/motionnet.onnx].
-        #[arg(long)]
-        model: Option<PathBuf>,
-        /// The ONNX Runtime library.
-        #[arg(long)]
-        ort_lib: Option<PathBuf>,
-        /// Threads for ONNX Runtime [default: 2].
-        #[arg(long)]
-        threads: Option<usize>,
-        /// Most sessions at once [default: 64].
-        #[arg(long)]
-        max_sessions: Option<usize>,
-        /// A browser origin allowed to connect (repeatable; `*` for any).
-        #[arg(long)]
-        allow_origin: Vec<String>,
-        /// error, warn, info, debug or trace [default: info].
-        #[arg(long)]
-        log_level: Option<String>,
-        /// The built web client served at / [default: build/web].
-        #[arg(long)]
-        web_dir: Option<PathBuf>,
-    },
+    Serve(ServeArgs),
     /// Training data from motion capture.
     Dataset {
         #[command(subcommand)]
         command: DatasetCommand,
     },
+}
+
+// `serve`'s flags; each one given overrides the config file and the environment.
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// A TOML file of settings (flat keys; docs/serve.toml lists them all).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Address to listen on [default: 127.0.0.1:8620].
+    #[arg(long)]
+    listen: Option<String>,
+    /// The ONNX model [default: models/motionnet.onnx].
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// The ONNX Runtime library.
+    #[arg(long)]
+    ort_lib: Option<PathBuf>,
+    /// Threads for ONNX Runtime [default: 2].
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Most sessions at once [default: 64].
+    #[arg(long)]
+    max_sessions: Option<usize>,
+    /// A browser origin allowed to connect (repeatable; `*` for any).
+    #[arg(long)]
+    allow_origin: Vec<String>,
+    /// error, warn, info, debug or trace [default: info].
+    #[arg(long)]
+    log_level: Option<String>,
+    /// The built web client served at / [default: build/web].
+    #[arg(long)]
+    web_dir: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -146,6 +151,26 @@ enum DatasetCommand {
     },
 }
 
+/// `serve`: the config file and the flags given, as settings keys and values.
+fn serve_flags(args: ServeArgs) -> (Option<PathBuf>, Vec<(&'static str, toml::Value)>) {
+    let ServeArgs { config, listen, model, ort_lib, threads, max_sessions, allow_origin, log_level, web_dir } = args;
+    let text = |v: String| toml::Value::String(v);
+    let path = |p: PathBuf| toml::Value::String(p.display().to_string());
+    let count = |n: usize| toml::Value::Integer(i64::try_from(n).unwrap_or(i64::MAX));
+    let mut flags: Vec<(&str, toml::Value)> = Vec::new();
+    flags.extend(listen.map(|v| ("listen", text(v))));
+    flags.extend(model.map(|v| ("model", path(v))));
+    flags.extend(ort_lib.map(|v| ("ort_lib", path(v))));
+    flags.extend(threads.map(|v| ("threads", count(v))));
+    flags.extend(max_sessions.map(|v| ("max_sessions", count(v))));
+    flags.extend(log_level.map(|v| ("log_level", text(v))));
+    flags.extend(web_dir.map(|v| ("web_dir", path(v))));
+    if !allow_origin.is_empty() {
+        flags.push(("allowed_origins", toml::Value::Array(allow_origin.into_iter().map(text).collect())));
+    }
+    (config, flags)
+}
+
 /// `serve`: merge the settings, start logging and the runtime, serve until a signal.
 fn serve(file: Option<PathBuf>, flags: Vec<(&str, toml::Value)>) -> anyhow::Result<()> {
     let config = serve::Config::load(file.as_deref(), std::env::vars(), flags)?;
@@ -159,105 +184,118 @@ fn serve(file: Option<PathBuf>, flags: Vec<(&str, toml::Value)>) -> anyhow::Resu
     tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(serve::serve(config))
 }
 
+/// `dataset build`: the tensors and manifest, then a summary for people.
+fn dataset_build(options: dataset::BuildOptions) -> anyhow::Result<()> {
+    let started = std::time::Instant::now();
+    let summary = dataset::build(&options)?;
+    print!("{}", summary.describe());
+    println!("wrote {} in {:.1} s", options.out_dir.display(), started.elapsed().as_secs_f32());
+    Ok(())
+}
+
+/// `dataset layout`: the feature layout for the skeleton of one BVH file.
+fn dataset_layout(bvh: &Path, profile: &str) -> anyhow::Result<()> {
+    let profile = touchwalker_motion::SkeletonProfile::resolve(profile)?;
+    let motion = profile.motion_from_bvh(&touchwalker_motion::read_bvh_file(bvh)?)?;
+    print!("{}", touchwalker_motion::FeatureLayout::new(&motion.skeleton.names).describe());
+    Ok(())
+}
+
+/// What `eval` was asked for, besides the model and the runtime library.
+struct EvalRequest {
+    bvh: Vec<PathBuf>,
+    profile: String,
+    split: String,
+    json: Option<PathBuf>,
+    plots: Option<PathBuf>,
+    beta: f32,
+    teacher_forced: bool,
+    record: bool,
+}
+
+/// `eval`: the model on the clips, the table, and the JSON, plots and sidecar record asked for.
+fn eval(model_path: &Path, ort_lib: Option<&Path>, request: EvalRequest) -> anyhow::Result<()> {
+    let model = Model::load(model_path, ort_lib, 2)?;
+    let only = match request.split.as_str() {
+        "validation" => Some(model.validation_files.clone()),
+        "all" => None,
+        other => anyhow::bail!("--split must be `validation` or `all`, not `{other}`"),
+    };
+    let mut engine = Engine::new(model, EngineOptions { smoothing_beta: request.beta });
+    let report = eval::evaluate(
+        &mut engine,
+        &request.bvh,
+        &request.profile,
+        only.as_deref(),
+        request.plots.as_deref(),
+        request.teacher_forced,
+    )?;
+    print!("{}", report.table());
+    if let Some(path) = request.json {
+        std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")?;
+        println!("wrote {}", path.display());
+    }
+    if let Some(dir) = request.plots {
+        println!("plots in {}", dir.display());
+    }
+    if request.record {
+        let sidecar_path = model_path.with_extension("json");
+        eval::record(&sidecar_path, &report, &request.split)?;
+        println!("recorded in {}", sidecar_path.display());
+    }
+    Ok(())
+}
+
+/// `bench`: the step benchmark per session count, as a table and optionally JSON.
+fn bench(
+    model: &Path,
+    ort_lib: Option<&Path>,
+    sessions: Vec<usize>,
+    frames: usize,
+    threads: usize,
+    json: Option<PathBuf>,
+) -> anyhow::Result<()> {
+    let mut engine = Engine::new(Model::load(model, ort_lib, threads)?, EngineOptions::default());
+    let mut rows = Vec::new();
+    for n in sessions {
+        let row = bench::bench(&mut engine, n, frames, n <= 256);
+        eprintln!("{n} sessions: {:.1} µs per session-frame (median)", row.total_us_median);
+        rows.push(row);
+    }
+    let machine = bench::machine_description();
+    print!("{}", bench::table(&rows, &machine));
+    if let Some(path) = json {
+        let doc = serde_json::json!({ "machine": machine, "threads": threads, "rows": rows });
+        std::fs::write(&path, serde_json::to_string_pretty(&doc)? + "\n")?;
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Serve { config, listen, model, ort_lib, threads, max_sessions, allow_origin, log_level, web_dir } => {
-            let text = |v: String| toml::Value::String(v);
-            let path = |p: PathBuf| toml::Value::String(p.display().to_string());
-            let count = |n: usize| toml::Value::Integer(i64::try_from(n).unwrap_or(i64::MAX));
-            let mut flags: Vec<(&str, toml::Value)> = Vec::new();
-            flags.extend(listen.map(|v| ("listen", text(v))));
-            flags.extend(model.map(|v| ("model", path(v))));
-            flags.extend(ort_lib.map(|v| ("ort_lib", path(v))));
-            flags.extend(threads.map(|v| ("threads", count(v))));
-            flags.extend(max_sessions.map(|v| ("max_sessions", count(v))));
-            flags.extend(log_level.map(|v| ("log_level", text(v))));
-            flags.extend(web_dir.map(|v| ("web_dir", path(v))));
-            if !allow_origin.is_empty() {
-                flags.push(("allowed_origins", toml::Value::Array(allow_origin.into_iter().map(text).collect())));
-            }
-            serve(config, flags)?;
+        Command::Serve(args) => {
+            let (config, flags) = serve_flags(args);
+            serve(config, flags)
         }
         Command::Dataset { command: DatasetCommand::Build { bvh, profile, out, mirror, rollout_model } } => {
-            let started = std::time::Instant::now();
-            let options = dataset::BuildOptions {
+            dataset_build(dataset::BuildOptions {
                 inputs: bvh,
                 profile,
-                out_dir: out.clone(),
+                out_dir: out,
                 mirror,
                 progress: true,
                 rollout_model,
-            };
-            let summary = dataset::build(&options)?;
-            print!("{}", summary.describe());
-            println!("wrote {} in {:.1} s", out.display(), started.elapsed().as_secs_f32());
+            })
         }
-        Command::Eval {
-            model: model_path,
-            bvh,
-            profile,
-            split,
-            json,
-            plots,
-            beta,
-            teacher_forced,
-            record,
-            ort_lib,
-        } => {
-            let model = Model::load(&model_path, ort_lib.as_deref(), 2)?;
-            let only = match split.as_str() {
-                "validation" => Some(model.validation_files.clone()),
-                "all" => None,
-                other => anyhow::bail!("--split must be `validation` or `all`, not `{other}`"),
-            };
-            let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta });
-            let report =
-                eval::evaluate(&mut engine, &bvh, &profile, only.as_deref(), plots.as_deref(), teacher_forced)?;
-            print!("{}", report.table());
-            if let Some(path) = json {
-                std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")?;
-                println!("wrote {}", path.display());
-            }
-            if let Some(dir) = plots {
-                println!("plots in {}", dir.display());
-            }
-            if record {
-                let sidecar_path = model_path.with_extension("json");
-                let mut sidecar: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&sidecar_path)?)?;
-                let key = if teacher_forced { "teacher_forced_runtime" } else { "autoregressive" };
-                sidecar["metrics"][key] = serde_json::json!({
-                    "split": split,
-                    "clips": report.clips.len(),
-                    "smoothing_beta": report.smoothing_beta,
-                    "overall": report.overall,
-                    "per_content": report.per_content,
-                });
-                std::fs::write(&sidecar_path, serde_json::to_string_pretty(&sidecar)? + "\n")?;
-                println!("recorded in {}", sidecar_path.display());
-            }
+        Command::Dataset { command: DatasetCommand::Layout { bvh, profile } } => dataset_layout(&bvh, &profile),
+        Command::Eval { model, bvh, profile, split, json, plots, beta, teacher_forced, record, ort_lib } => {
+            let request = EvalRequest { bvh, profile, split, json, plots, beta, teacher_forced, record };
+            eval(&model, ort_lib.as_deref(), request)
         }
         Command::Bench { model, sessions, frames, threads, json, ort_lib } => {
-            let mut engine = Engine::new(Model::load(&model, ort_lib.as_deref(), threads)?, EngineOptions::default());
-            let mut rows = Vec::new();
-            for n in sessions {
-                let row = bench::bench(&mut engine, n, frames, n <= 256);
-                eprintln!("{n} sessions: {:.1} µs per session-frame (median)", row.total_us_median);
-                rows.push(row);
-            }
-            let machine = bench::machine_description();
-            print!("{}", bench::table(&rows, &machine));
-            if let Some(path) = json {
-                let doc = serde_json::json!({ "machine": machine, "threads": threads, "rows": rows });
-                std::fs::write(&path, serde_json::to_string_pretty(&doc)? + "\n")?;
-            }
-        }
-        Command::Dataset { command: DatasetCommand::Layout { bvh, profile } } => {
-            let profile = touchwalker_motion::SkeletonProfile::resolve(&profile)?;
-            let motion = profile.motion_from_bvh(&touchwalker_motion::read_bvh_file(&bvh)?)?;
-            print!("{}", touchwalker_motion::FeatureLayout::new(&motion.skeleton.names).describe());
+            bench(&model, ort_lib.as_deref(), sessions, frames, threads, json)
         }
     }
-    Ok(())
 }
 
 fn main() -> ExitCode {

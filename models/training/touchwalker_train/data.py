@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 from safetensors.numpy import load_file
 
+from .contract import DATASET_FORMAT, DATASET_FORMAT_VERSION, check_format
+
 # Every VALIDATION_EVERY-th source file of each content, in sorted order, is held out (with its
 # mirrored copy), so validation covers every content and no clip leaks into training. A content
 # with fewer files gives one, except a content with a single file, which stays in training.
@@ -42,8 +44,7 @@ def load(directory: str | Path) -> Dataset:
     directory = Path(directory)
     manifest_bytes = (directory / "manifest.json").read_bytes()
     manifest = json.loads(manifest_bytes)
-    if manifest.get("format") != "touchwalker-dataset":
-        raise ValueError(f"{directory}/manifest.json is not a touchwalker dataset manifest")
+    check_format(manifest, DATASET_FORMAT, DATASET_FORMAT_VERSION, f"{directory}/manifest.json (rebuild it with `dataset build`)")
     tensors = load_file(str(directory / manifest["tensors"]["file"]))
     x, y, clip = tensors["x"], tensors["y"], tensors["clip"]
     if list(x.shape) != manifest["tensors"]["x"] or list(y.shape) != manifest["tensors"]["y"]:

@@ -1,5 +1,5 @@
 """ONNX export (normalisation inside, dynamic batch, input `x`, output `y`), the parity check
-against onnxruntime, and the JSON sidecar the runtime reads."""
+against onnxruntime, and re-exporting a checkpoint with its sidecar (`contract`)."""
 from __future__ import annotations
 
 import json
@@ -10,9 +10,6 @@ import numpy as np
 import torch
 
 from .model import NormalisedMotionNet
-
-SIDECAR_MANIFEST_KEYS = ["format", "format_version", "layout", "layout_hash", "fps", "k", "skeleton", "contact", "turn_rad_per_frame", "mirror", "seed"]
-
 
 def export_onnx(model: NormalisedMotionNet, path: str | Path, input_size: int) -> None:
     model = model.eval()
@@ -42,26 +39,6 @@ def parity(model: NormalisedMotionNet, path: str | Path, x: np.ndarray) -> float
     return float(np.abs(expected - got).max())
 
 
-def write_sidecar(path: str | Path, manifest: dict, manifest_sha256: str, training: dict, validation: dict) -> None:
-    sidecar = {
-        "model": "touchwalker-motionnet",
-        "layout_hash": manifest["layout_hash"],
-        "manifest_sha256": manifest_sha256,
-        "manifest": {k: manifest[k] for k in SIDECAR_MANIFEST_KEYS if k in manifest},
-        "training": training,
-        "data": {
-            "attribution": manifest["sources"]["attribution"],
-            "licence": manifest["sources"]["licence"],
-            "notice": "Trained on motion data licensed " + manifest["sources"]["licence"]
-            + "; attribution required, non-commercial use only.",
-            "source_files": len(manifest["sources"]["files"]),
-            "validation_files": validation["files"],
-        },
-        "metrics": {"validation_teacher_forced": validation["losses"]},
-    }
-    Path(path).write_text(json.dumps(sidecar, indent=2) + "\n")
-
-
 def main(argv=None) -> None:
     """Re-exports a checkpoint against a dataset's current manifest:
 
@@ -69,11 +46,11 @@ def main(argv=None) -> None:
     """
     import argparse
 
+    from . import contract
     from . import data as data_module
     from .fk import ForwardKinematics
-    from .losses import Layout
-    from .model import MotionNet, ModelConfig
-    from .train import evaluate
+    from .losses import Layout, evaluate
+    from .model import ModelConfig, MotionNet
 
     p = argparse.ArgumentParser(description=main.__doc__)
     p.add_argument("--data", required=True)
@@ -82,7 +59,7 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     state = torch.load(Path(args.run) / "checkpoint.pt", weights_only=False)
     ds = data_module.load(args.data)
-    _, val_rows, held = data_module.split(ds)
+    train_rows, val_rows, held = data_module.split(ds)
     config = ModelConfig(**state["config"])
     dx, dy = ds.x.shape[1], ds.y.shape[1]
     model = NormalisedMotionNet(MotionNet(config), np.zeros(dx), np.ones(dx), np.zeros(dy), np.ones(dy))
@@ -92,19 +69,11 @@ def main(argv=None) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     export_onnx(model, out, dx)
     worst = max(parity(model, out, ds.x[val_rows[:n]]) for n in (1, 32))
-    a = state["args"]
-    training = {
-        "config": state["config"],
-        "steps": state["step"],
-        "batch": a["batch"],
-        "optimiser": {"name": "AdamW", "lr": a["lr"], "lr_min": a.get("lr_min"), "schedule": "cosine", "weight_decay": a["weight_decay"]},
-        "loss_weights": {k: a[f"w_{k}"] for k in ("rec", "fk", "dir", "ct", "ct_trans")},
-        "input_noise": a["input_noise"],
-        "seed": a["seed"],
-        "duration_secs": round(state["elapsed_secs"], 1),
-        "onnx_parity_max_abs": worst,
-    }
-    write_sidecar(out.with_suffix(".json"), ds.manifest, ds.manifest_sha256, training, {"files": held, "losses": validation})
+    training = contract.training_record(
+        args=state["args"], config=state["config"], steps=state["step"], duration_secs=state["elapsed_secs"],
+        manifest=ds.manifest, train_samples=len(train_rows), validation_samples=len(val_rows), onnx_parity_max_abs=worst,
+    )
+    contract.write_sidecar(out.with_suffix(".json"), contract.sidecar(ds.manifest, ds.manifest_sha256, training, held, validation))
     print(f"exported {out} from step {state['step']} (parity {worst:.2e}); validation {json.dumps(validation)}")
 
 

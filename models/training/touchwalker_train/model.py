@@ -141,7 +141,7 @@ class NormalisedMotionNet(nn.Module):
 def config_for(manifest: dict, **overrides) -> ModelConfig:
     layout = manifest["layout"]
     sizes = {s["name"]: s["size"] for s in layout["input"]}
-    history = manifest["k"] + 1
+    history = next(s["frames"] for s in layout["input"] if s["name"] == "f")
     out = sum(s["size"] for s in layout["output"])
     return ModelConfig(
         history=history,

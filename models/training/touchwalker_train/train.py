@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -15,10 +14,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from . import contract
 from . import data as data_module
-from .export import export_onnx, parity, write_sidecar
+from .export import export_onnx, parity
 from .fk import ForwardKinematics
-from .losses import Layout, losses
+from .losses import Layout, evaluate, losses
 from .model import MotionNet, NormalisedMotionNet, config_for
 
 DEFAULT_WEIGHTS = {"rec": 1.0, "fk": 50.0, "dir": 10.0, "ct": 100.0, "ct_trans": 100.0}
@@ -52,20 +52,6 @@ def normalisation(values: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.
     mean, std = sample.mean(0), sample.std(0)
     std = np.where(std < 1e-3, 1.0, std)
     return mean.astype(np.float32), std.astype(np.float32)
-
-
-def evaluate(model, layout, fk, x, y, rows, y_std, batch=4096) -> dict[str, float]:
-    totals: dict[str, float] = {}
-    model.eval()
-    with torch.no_grad():
-        for start in range(0, len(rows), batch):
-            idx = rows[start : start + batch]
-            xb, yb = torch.from_numpy(x[idx]), torch.from_numpy(y[idx])
-            parts = losses(layout, fk, xb, model(xb), yb, y_std)
-            for k, v in parts.items():
-                totals[k] = totals.get(k, 0.0) + float(v) * len(idx)
-    model.train()
-    return {k: v / max(1, len(rows)) for k, v in totals.items()}
 
 
 def main(argv=None) -> None:
@@ -145,23 +131,12 @@ def main(argv=None) -> None:
         onnx_path.parent.mkdir(parents=True, exist_ok=True)
         export_onnx(model, onnx_path, ds.x.shape[1])
         worst = max(parity(model, onnx_path, ds.x[val_rows[:n]]) for n in (1, 32))
-        training = {
-            "config": config.to_dict(),
-            "steps": step,
-            "batch": args.batch,
-            "optimiser": {"name": "AdamW", "lr": args.lr, "lr_min": args.lr_min, "schedule": "cosine", "weight_decay": args.weight_decay},
-            "loss_weights": weights,
-            "input_noise": args.input_noise,
-            "seed": args.seed,
-            "initialised_from": args.init,
-            "rollout": ds.manifest.get("rollout"),
-            "train_samples": int(len(train_rows)),
-            "validation_samples": int(len(val_rows)),
-            "duration_secs": round(elapsed, 1),
-            "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}",
-            "onnx_parity_max_abs": worst,
-        }
-        write_sidecar(onnx_path.with_suffix(".json"), ds.manifest, ds.manifest_sha256, training, {"files": held_files, "losses": validation})
+        training = contract.training_record(
+            args=vars(args), config=config.to_dict(), steps=step, duration_secs=elapsed, manifest=ds.manifest,
+            train_samples=len(train_rows), validation_samples=len(val_rows), onnx_parity_max_abs=worst,
+        )
+        document = contract.sidecar(ds.manifest, ds.manifest_sha256, training, held_files, validation)
+        contract.write_sidecar(onnx_path.with_suffix(".json"), document)
         print(f"exported {onnx_path} (parity max abs diff {worst:.2e}) and {onnx_path.with_suffix('.json')}")
     print(f"done: {step} steps in {elapsed / 60:.1f} min")
 

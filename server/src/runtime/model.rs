@@ -6,10 +6,10 @@ use std::sync::OnceLock;
 
 use ort::session::Session;
 use ort::value::TensorRef;
-use serde::Deserialize;
 use touchwalker_motion::Skeleton;
 use touchwalker_motion::contact::ContactThresholds;
-use touchwalker_motion::features::{FeatureLayout, FrameState};
+use touchwalker_motion::contract::ModelSidecar;
+use touchwalker_motion::features::{FeatureLayout, FrameState, HISTORY};
 use touchwalker_motion::profile::JointRoles;
 
 /// The ONNX Runtime version the project's set-up extracts (`scripts/setup.sh`).
@@ -104,53 +104,6 @@ fn environment(explicit: Option<&Path>) -> Result<&'static ort::environment::Env
     })
 }
 
-#[derive(Deserialize)]
-struct SidecarSkeleton {
-    names: Vec<String>,
-    parents: Vec<i64>,
-    offsets_m: Vec<[f32; 3]>,
-    roles: JointRoles,
-}
-
-#[derive(Deserialize)]
-struct SidecarSeed {
-    frames: Vec<FrameState>,
-}
-
-#[derive(Deserialize)]
-struct TurnRange {
-    p99: f32,
-}
-
-#[derive(Deserialize)]
-struct SidecarContact {
-    thresholds: ContactThresholds,
-}
-
-#[derive(Deserialize)]
-struct SidecarManifest {
-    layout: FeatureLayout,
-    layout_hash: String,
-    fps: f32,
-    skeleton: SidecarSkeleton,
-    turn_rad_per_frame: TurnRange,
-    contact: SidecarContact,
-    seed: Option<SidecarSeed>,
-}
-
-#[derive(Deserialize)]
-struct Sidecar {
-    manifest_sha256: String,
-    manifest: SidecarManifest,
-    data: SidecarData,
-}
-
-#[derive(Deserialize)]
-struct SidecarData {
-    #[serde(default)]
-    validation_files: Vec<String>,
-}
-
 /// A loaded MotionNet: the ort session plus what its sidecar says about it.
 pub struct Model {
     session: Session,
@@ -176,6 +129,34 @@ pub struct Model {
     pub validation_files: Vec<String>,
 }
 
+/// Checks a sidecar's layout and hash against this build's feature code; `Err` says what differs.
+fn check_layout(theirs: &FeatureLayout, their_hash: &str) -> Result<(), String> {
+    let ours = FeatureLayout::new(&theirs.joints);
+    if their_hash != theirs.hash() {
+        return Err(format!(
+            "its sidecar's layout hash {their_hash} does not fit the layout it lists (hash {}): the sidecar was edited or is corrupt",
+            theirs.hash()
+        ));
+    }
+    if ours.hash() == their_hash && ours == *theirs {
+        return Ok(());
+    }
+    let differs: Vec<String> = ours
+        .input
+        .iter()
+        .chain(&ours.output)
+        .filter(|s| !theirs.input.iter().chain(&theirs.output).any(|t| t == *s))
+        .map(|s| format!("`{}` (here offset {} size {})", s.name, s.offset, s.size))
+        .collect();
+    Err(format!(
+        "the model was trained on layout v{} hash {their_hash}, this server builds v{} hash {}; segments that differ here: {}",
+        theirs.version,
+        ours.version,
+        ours.hash(),
+        if differs.is_empty() { "none (descriptions or joints differ)".into() } else { differs.join(", ") }
+    ))
+}
+
 impl Model {
     /// Loads `onnx_path` and `<same name>.json`, with ONNX Runtime from `ort_lib` or the defaults.
     pub fn load(onnx_path: &Path, ort_lib: Option<&Path>, threads: usize) -> Result<Self, ModelError> {
@@ -187,49 +168,14 @@ impl Model {
         let sidecar_path = onnx_path.with_extension("json");
         let text = std::fs::read_to_string(&sidecar_path)
             .map_err(|e| files(format!("cannot read its sidecar {}: {e}", sidecar_path.display())))?;
-        let sidecar: Sidecar = serde_json::from_str(&text)
+        let sidecar = ModelSidecar::from_json(&text)
             .map_err(|e| files(format!("sidecar {} is not valid: {e}", sidecar_path.display())))?;
         let m = sidecar.manifest;
-        let ours = FeatureLayout::new(&m.layout.joints);
-        let mismatch = |message: String| ModelError::LayoutMismatch { path: shown.clone(), message };
-        if m.layout_hash != m.layout.hash() {
-            return Err(mismatch(format!(
-                "its sidecar's layout hash {} does not fit the layout it lists (hash {}): the sidecar was edited or is corrupt",
-                m.layout_hash,
-                m.layout.hash()
-            )));
-        }
-        if ours.hash() != m.layout_hash {
-            let differs: Vec<String> = ours
-                .input
-                .iter()
-                .chain(&ours.output)
-                .filter(|s| !m.layout.input.iter().chain(&m.layout.output).any(|t| t == *s))
-                .map(|s| format!("`{}` (here offset {} size {})", s.name, s.offset, s.size))
-                .collect();
-            return Err(mismatch(format!(
-                "the model was trained on layout v{} hash {}, this server builds v{} hash {}; segments that differ here: {}",
-                m.layout.version,
-                m.layout_hash,
-                ours.version,
-                ours.hash(),
-                if differs.is_empty() { "none (descriptions or joints differ)".into() } else { differs.join(", ") }
-            )));
-        }
-        let s = m.skeleton;
-        let skeleton = Skeleton {
-            parents: s.parents.iter().map(|&p| usize::try_from(p).ok()).collect(),
-            offsets_m: s.offsets_m.iter().map(|o| glam::Vec3::from_array(*o)).collect(),
-            end_sites_m: vec![None; s.names.len()],
-            names: s.names,
-        };
-        let seed = m.seed.map(|s| s.frames).unwrap_or_default();
-        if seed.len() != touchwalker_motion::features::HISTORY {
-            return Err(files(format!(
-                "sidecar has {} seed frames, {} needed",
-                seed.len(),
-                touchwalker_motion::features::HISTORY
-            )));
+        check_layout(&m.layout, &m.layout_hash)
+            .map_err(|message| ModelError::LayoutMismatch { path: shown.clone(), message })?;
+        let skeleton = m.skeleton.skeleton();
+        if m.seed.frames.len() != HISTORY {
+            return Err(files(format!("sidecar has {} seed frames, {HISTORY} needed", m.seed.frames.len())));
         }
         let env = environment(ort_lib)?;
         let session = Session::builder(env)
@@ -242,11 +188,11 @@ impl Model {
             session,
             layout: m.layout,
             skeleton,
-            roles: s.roles,
+            roles: m.skeleton.roles,
             fps: m.fps,
             max_turn_rad: m.turn_rad_per_frame.p99,
             contact: m.contact.thresholds,
-            seed,
+            seed: m.seed.frames,
             name: onnx_path.file_name().and_then(|n| n.to_str()).unwrap_or("model").to_owned(),
             manifest_sha256: sidecar.manifest_sha256,
             validation_files: sidecar.data.validation_files,
