@@ -39,6 +39,10 @@ fn build_skips_a_broken_clip_reports_why_and_is_byte_identical() {
         assert_eq!(manifest["clips"].as_array().unwrap().len(), 4);
         assert_eq!(manifest["seed"]["frames"].as_array().unwrap().len(), 6);
         assert_eq!(manifest["sources"]["licence"], "CC BY-NC 4.0");
+        let text = std::fs::read_to_string(out_dir.join("manifest.json")).unwrap();
+        let typed =
+            touchwalker_motion::contract::DatasetManifest::from_json(&text).expect("the typed manifest reads back");
+        assert_eq!((typed.clips.len(), typed.layout_hash.as_str()), (4, typed.layout.hash().as_str()));
         outputs.push((
             std::fs::read(out_dir.join("dataset.safetensors")).unwrap(),
             std::fs::read(out_dir.join("manifest.json")).unwrap(),

@@ -182,3 +182,21 @@ fn a_model_trained_on_another_layout_is_refused_saying_which_side_differs() {
     std::fs::write(dir.join("motionnet.json"), serde_json::to_string(&sidecar).unwrap()).unwrap();
     assert!(Model::load(&onnx, None, 1).err().unwrap().to_string().contains("edited or is corrupt"));
 }
+
+#[test]
+fn a_sidecar_of_another_format_version_is_refused_saying_which() {
+    let dir = tempdir("format");
+    let onnx = dir.join("motionnet.onnx");
+    std::fs::copy(shipped_model(), &onnx).unwrap();
+    let mut sidecar: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(shipped_model().with_extension("json")).unwrap()).unwrap();
+    sidecar["format_version"] = serde_json::json!(7);
+    std::fs::write(dir.join("motionnet.json"), serde_json::to_string(&sidecar).unwrap()).unwrap();
+    let text = Model::load(&onnx, None, 1).err().expect("refused").to_string();
+    assert!(text.contains("`touchwalker-model` version 7, this build reads version 1"), "{text}");
+    // An unversioned sidecar (as written before formats had versions) is named as such.
+    sidecar.as_object_mut().unwrap().remove("format");
+    std::fs::write(dir.join("motionnet.json"), serde_json::to_string(&sidecar).unwrap()).unwrap();
+    let text = Model::load(&onnx, None, 1).err().expect("refused").to_string();
+    assert!(text.contains("format is missing, expected `touchwalker-model`"), "{text}");
+}

@@ -5,6 +5,7 @@ import hashlib
 import json
 import math
 import shutil
+import subprocess
 
 import numpy as np
 import onnx
@@ -99,6 +100,23 @@ def test_onnx_graph_has_named_io_and_a_dynamic_batch(trained, dataset):
     in_dims, out_dims = inp.type.tensor_type.shape.dim, out.type.tensor_type.shape.dim
     assert in_dims[0].dim_param and out_dims[0].dim_param, "batch dimension is not dynamic"
     assert in_dims[1].dim_value == dataset.x.shape[1] and out_dims[1].dim_value == dataset.y.shape[1]
+
+
+def test_the_runtime_loads_the_exported_model_and_eval_records_in_its_sidecar(trained, tmp_path):
+    """The sidecar written here is the one the Rust runtime reads (`touchwalker-model` v1)."""
+    from conftest import DATA_DIR, server_binary
+
+    model = tmp_path / "motionnet.onnx"
+    shutil.copy(trained["onnx"], model)
+    shutil.copy(trained["onnx"].with_suffix(".json"), model.with_suffix(".json"))
+    clip = DATA_DIR / "dataset-1_walk_normal_001.bvh.gz"
+    command = [str(server_binary()), "eval", "--model", str(model), "--split", "validation", "--bvh", str(clip), "--record"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stdout + result.stderr
+    recorded = json.loads(model.with_suffix(".json").read_text())
+    assert recorded["metrics"]["autoregressive"]["clips"] == 1
+    assert recorded["training"] == trained["sidecar"]["training"], "eval --record keeps the training record"
+    assert recorded["format"] == "touchwalker-model" and recorded["format_version"] == 1
 
 
 @pytest.mark.parametrize("batch", [1, 32])
