@@ -28,6 +28,7 @@ pub const SIDECAR_FORMAT: &str = "touchwalker-model";
 pub const SIDECAR_FORMAT_VERSION: u32 = 1;
 
 /// A manifest or sidecar that is not the format this build reads.
+#[allow(missing_docs)] // variant fields named for what they hold
 #[derive(Debug, thiserror::Error)]
 pub enum ContractError {
     /// Not JSON at all.
@@ -38,31 +39,14 @@ pub enum ContractError {
     WrongFormat {
         /// What the file says, quoted, or "missing".
         found: String,
-        /// What this build reads.
         expected: &'static str,
     },
     /// The right format in another version.
     #[error("`{format}` version {found}, this build reads version {expected}{hint}")]
-    WrongVersion {
-        /// The format name.
-        format: &'static str,
-        /// The file's version.
-        found: u64,
-        /// This build's version.
-        expected: u32,
-        /// What to do about it.
-        hint: &'static str,
-    },
+    WrongVersion { format: &'static str, found: u64, expected: u32, hint: &'static str },
     /// The right format and version, but a field is missing or of the wrong kind.
     #[error("not a valid `{format}` v{version}: {source}")]
-    Invalid {
-        /// The format name.
-        format: &'static str,
-        /// Its version.
-        version: u32,
-        /// The field serde stopped at.
-        source: serde_json::Error,
-    },
+    Invalid { format: &'static str, version: u32, source: serde_json::Error },
 }
 
 /// Parses `text` as `format` v`version`: the tag first, so a wrong file gets a clear error.
@@ -240,6 +224,7 @@ pub struct Sources {
 }
 
 /// Totals over the built clips.
+#[allow(missing_docs)] // fields named for what they hold go undocumented
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DatasetSummary {
@@ -247,9 +232,7 @@ pub struct DatasetSummary {
     pub clips: usize,
     /// Frames over the motion clips.
     pub frames: usize,
-    /// Those frames in minutes.
     pub minutes: f32,
-    /// Training samples.
     pub samples: usize,
     /// Share of frames in contact per foot.
     pub contact_ratio: [f32; 2],
@@ -257,6 +240,7 @@ pub struct DatasetSummary {
 
 /// `manifest.json`: what `dataset build` wrote and how, everything the trainer needs besides
 /// the tensors.
+#[allow(missing_docs)] // fields named for what they hold go undocumented
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DatasetManifest {
@@ -264,11 +248,8 @@ pub struct DatasetManifest {
     pub format: String,
     /// [`DATASET_FORMAT_VERSION`].
     pub format_version: u32,
-    /// The feature layout.
     pub layout: FeatureLayout,
-    /// Its hash.
     pub layout_hash: String,
-    /// Frames per second.
     pub fps: f32,
     /// The paper's k.
     pub k: usize,
@@ -276,17 +257,12 @@ pub struct DatasetManifest {
     pub profile: SkeletonProfile,
     /// The reference skeleton.
     pub skeleton: SkeletonRecord,
-    /// Mirroring.
     pub mirror: MirrorRecord,
-    /// How a new session starts.
     pub seed: Seed,
     /// The model whose rollout added samples, if any.
     pub rollout: Option<RolloutSource>,
-    /// Contact labelling.
     pub contact: ContactRecord,
-    /// Heading changes per frame.
     pub turn_rad_per_frame: TurnRange,
-    /// The tensor file.
     pub tensors: TensorsRecord,
     /// Every clip, in sample order.
     pub clips: Vec<ClipEntry>,
@@ -294,7 +270,6 @@ pub struct DatasetManifest {
     pub skipped: Vec<Skipped>,
     /// Attribution, licence and input files.
     pub sources: Sources,
-    /// Totals.
     pub summary: DatasetSummary,
 }
 
@@ -306,6 +281,7 @@ impl DatasetManifest {
 }
 
 /// The part of the dataset manifest a model carries (the same fields, the same meaning).
+#[allow(missing_docs)] // fields named for what they hold go undocumented
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelManifest {
@@ -313,69 +289,53 @@ pub struct ModelManifest {
     pub format: String,
     /// The dataset manifest's format version.
     pub format_version: u32,
-    /// The feature layout the model was trained on.
     pub layout: FeatureLayout,
-    /// Its hash.
     pub layout_hash: String,
-    /// Frames per second.
     pub fps: f32,
     /// The paper's k.
     pub k: usize,
-    /// The skeleton the model poses.
     pub skeleton: SkeletonRecord,
-    /// Contact labelling.
     pub contact: ContactRecord,
-    /// Heading changes per frame in the training data.
     pub turn_rad_per_frame: TurnRange,
-    /// Mirroring.
     pub mirror: MirrorRecord,
-    /// How a new session starts.
     pub seed: Seed,
 }
 
 /// The optimiser a model was trained with.
+#[allow(missing_docs)] // fields named for what they hold go undocumented
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Optimiser {
-    /// `AdamW`.
     pub name: String,
     /// Peak learning rate.
     pub lr: f64,
     /// Cosine decay floor.
     pub lr_min: Option<f64>,
-    /// `cosine`.
     pub schedule: String,
-    /// Weight decay.
     pub weight_decay: f64,
 }
 
 /// How a model was trained (written by the trainer).
+#[allow(missing_docs)] // fields named for what they hold go undocumented
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainingRecord {
     /// The network's configuration, as the trainer names it.
     pub config: serde_json::Map<String, serde_json::Value>,
-    /// Optimiser steps.
     pub steps: u64,
-    /// Samples per step.
     pub batch: u64,
-    /// Optimiser and schedule.
     pub optimiser: Optimiser,
     /// Weight per loss (0 drops it).
     pub loss_weights: BTreeMap<String, f64>,
     /// Std of the Gaussian noise on normalised r and c.
     pub input_noise: f64,
-    /// Random seed.
     pub seed: i64,
     /// The checkpoint fine-tuning started from.
     pub initialised_from: Option<String>,
     /// The dataset's rollout source, if it had one.
     pub rollout: Option<RolloutSource>,
-    /// Training rows.
     pub train_samples: u64,
-    /// Validation rows.
     pub validation_samples: u64,
-    /// Wall-clock training time.
     pub duration_secs: f64,
     /// CPU, threads and torch version.
     pub machine: String,
@@ -400,14 +360,13 @@ pub struct DataRecord {
 }
 
 /// One `eval` run recorded with `--record`.
+#[allow(missing_docs)] // fields named for what they hold go undocumented
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RecordedEval {
     /// `validation` or `all`.
     pub split: String,
-    /// Clips evaluated.
     pub clips: usize,
-    /// Smoothing weight used.
     pub smoothing_beta: f32,
     /// Frame-weighted over all clips.
     pub overall: ClipMetrics,

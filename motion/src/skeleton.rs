@@ -39,8 +39,8 @@ impl Skeleton {
     }
 }
 
-/// One frame: each joint's local translation (metres) and local rotation. The root's are in
-/// world space.
+/// One frame of a [`Motion`] (not the wire `Pose` a client renders): each joint's local
+/// translation (metres) and local rotation. The root's are in world space.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MotionFrame {
     /// Local translation of each joint from its parent (metres).
@@ -51,12 +51,12 @@ pub struct MotionFrame {
 
 /// A skeleton and a sequence of poses at a fixed rate.
 #[derive(Clone, Debug, PartialEq)]
+#[allow(missing_docs)] // fields named for what they hold go undocumented
 pub struct Motion {
     /// The hierarchy all frames share.
     pub skeleton: Skeleton,
     /// Seconds per frame.
     pub frame_time_secs: f32,
-    /// The frames.
     pub frames: Vec<MotionFrame>,
 }
 

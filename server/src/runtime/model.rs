@@ -17,6 +17,7 @@ pub const ORT_LIBRARY_NAME: &str = "libonnxruntime.so.1.31.1";
 
 /// Why a model could not be loaded or run.
 #[derive(Debug, thiserror::Error)]
+#[allow(missing_docs)] // variant fields named for what they hold
 pub enum ModelError {
     /// No ONNX Runtime library where we looked.
     #[error(
@@ -29,23 +30,16 @@ pub enum ModelError {
     /// The library exists but could not be loaded.
     #[error("cannot load ONNX Runtime from {path}: {message}")]
     LibraryBroken {
-        /// The library path.
         path: String,
         /// The loader's words.
         message: String,
     },
     /// The model files are missing or unreadable.
     #[error("model {path}: {message}")]
-    Files {
-        /// File.
-        path: String,
-        /// Why.
-        message: String,
-    },
+    Files { path: String, message: String },
     /// The model was trained with a different feature layout.
     #[error("model {path} does not match this server's feature code: {message}")]
     LayoutMismatch {
-        /// Model path.
         path: String,
         /// Which side differs.
         message: String,

@@ -27,8 +27,8 @@ use crate::runtime::Engine;
 
 /// One clip's result.
 #[derive(Clone, Debug, Serialize)]
+#[allow(missing_docs)] // fields named for what they hold go undocumented
 pub struct ClipResult {
-    /// Clip name.
     pub name: String,
     /// Content group (walk, run, turns, side steps, backwards, dash).
     pub content: String,

@@ -4,12 +4,12 @@
 use std::io::Write;
 
 /// A tensor to write: name, shape and little-endian bytes of the given dtype.
+#[allow(missing_docs)] // fields named for what they hold go undocumented
 pub struct TensorData<'a> {
     /// Name in the file.
     pub name: &'a str,
     /// `"F32"` or `"I32"`.
     pub dtype: &'static str,
-    /// Shape.
     pub shape: Vec<usize>,
     /// Values, 4 bytes each.
     pub values: TensorValues<'a>,
