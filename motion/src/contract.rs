@@ -239,30 +239,17 @@ pub struct DatasetSummary {
 }
 
 /// `manifest.json`: what `dataset build` wrote and how, everything the trainer needs besides
-/// the tensors.
-#[allow(missing_docs)] // fields named for what they hold go undocumented
+/// the tensors. (No `deny_unknown_fields`: serde does not support it beside `flatten`.)
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct DatasetManifest {
-    /// [`DATASET_FORMAT`].
-    pub format: String,
-    /// [`DATASET_FORMAT_VERSION`].
-    pub format_version: u32,
-    pub layout: FeatureLayout,
-    pub layout_hash: String,
-    pub fps: f32,
-    /// The paper's k.
-    pub k: usize,
+    /// The fields a model trained on this data carries in its sidecar (format and layout first).
+    #[serde(flatten)]
+    pub carried: ModelManifest,
     /// The skeleton profile the files were read with.
     pub profile: SkeletonProfile,
-    /// The reference skeleton.
-    pub skeleton: SkeletonRecord,
-    pub mirror: MirrorRecord,
-    pub seed: Seed,
     /// The model whose rollout added samples, if any.
     pub rollout: Option<RolloutSource>,
-    pub contact: ContactRecord,
-    pub turn_rad_per_frame: TurnRange,
+    /// The tensor file and its shapes.
     pub tensors: TensorsRecord,
     /// Every clip, in sample order.
     pub clips: Vec<ClipEntry>,
@@ -270,6 +257,7 @@ pub struct DatasetManifest {
     pub skipped: Vec<Skipped>,
     /// Attribution, licence and input files.
     pub sources: Sources,
+    /// Totals over the built clips.
     pub summary: DatasetSummary,
 }
 
@@ -280,20 +268,21 @@ impl DatasetManifest {
     }
 }
 
-/// The part of the dataset manifest a model carries (the same fields, the same meaning).
+/// The part of the dataset manifest a model carries in its sidecar: what the runtime needs to
+/// build its features and start sessions.
 #[allow(missing_docs)] // fields named for what they hold go undocumented
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct ModelManifest {
-    /// The dataset manifest's format name.
+    /// [`DATASET_FORMAT`].
     pub format: String,
-    /// The dataset manifest's format version.
+    /// [`DATASET_FORMAT_VERSION`].
     pub format_version: u32,
     pub layout: FeatureLayout,
     pub layout_hash: String,
     pub fps: f32,
     /// The paper's k.
     pub k: usize,
+    /// The reference skeleton (the one the model poses).
     pub skeleton: SkeletonRecord,
     pub contact: ContactRecord,
     pub turn_rad_per_frame: TurnRange,

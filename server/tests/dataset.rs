@@ -42,7 +42,7 @@ fn build_skips_a_broken_clip_reports_why_and_is_byte_identical() {
         let text = std::fs::read_to_string(out_dir.join("manifest.json")).unwrap();
         let typed =
             touchwalker_motion::contract::DatasetManifest::from_json(&text).expect("the typed manifest reads back");
-        assert_eq!((typed.clips.len(), typed.layout_hash.as_str()), (4, typed.layout.hash().as_str()));
+        assert_eq!((typed.clips.len(), typed.carried.layout_hash.as_str()), (4, typed.carried.layout.hash().as_str()));
         outputs.push((
             std::fs::read(out_dir.join("dataset.safetensors")).unwrap(),
             std::fs::read(out_dir.join("manifest.json")).unwrap(),

@@ -15,7 +15,7 @@ use touchwalker_motion::clip::{Clip, content_of};
 use touchwalker_motion::contact::ContactThresholds;
 use touchwalker_motion::contract::{
     ClipEntry, ContactRecord, DATASET_FORMAT, DATASET_FORMAT_VERSION, DatasetManifest, DatasetSummary, MirrorRecord,
-    RolloutSource, Seed, SkeletonRecord, Skipped, Sources, TensorsRecord, TurnRange,
+    ModelManifest, RolloutSource, Seed, SkeletonRecord, Skipped, Sources, TensorsRecord, TurnRange,
 };
 use touchwalker_motion::features::{self, FeatureLayout, K};
 use touchwalker_motion::mirror::{MirrorMap, mirror_motion};
@@ -306,31 +306,34 @@ fn manifest(
     let (seed, _) = set.seed.clone().ok_or_else(|| anyhow::anyhow!("no clip long enough to seed a session"))?;
     let mut turns = set.turns.clone();
     turns.sort_by(f32::total_cmp);
-    let profile = loaded.profile.clone();
     let fps = reference.fps;
+    let (input_size, output_size) = (layout.input_size(), layout.output_size());
     Ok(DatasetManifest {
-        format: DATASET_FORMAT.to_owned(),
-        format_version: DATASET_FORMAT_VERSION,
-        layout_hash: layout.hash(),
-        fps,
-        k: K,
-        skeleton: SkeletonRecord::new(&reference.skeleton, reference.roles),
-        mirror: MirrorRecord { enabled: options.mirror, map: reference.map.clone() },
-        seed,
+        carried: ModelManifest {
+            format: DATASET_FORMAT.to_owned(),
+            format_version: DATASET_FORMAT_VERSION,
+            layout_hash: layout.hash(),
+            layout,
+            fps,
+            k: K,
+            skeleton: SkeletonRecord::new(&reference.skeleton, reference.roles),
+            contact: ContactRecord {
+                thresholds: thresholds(),
+                foot_point: "midpoint of the ankle and toe joints".to_owned(),
+            },
+            turn_rad_per_frame: TurnRange {
+                p99: percentile(&turns, 0.99),
+                p999: percentile(&turns, 0.999),
+                max: percentile(&turns, 1.0),
+            },
+            mirror: MirrorRecord { enabled: options.mirror, map: reference.map.clone() },
+            seed,
+        },
         rollout,
-        contact: ContactRecord {
-            thresholds: thresholds(),
-            foot_point: "midpoint of the ankle and toe joints".to_owned(),
-        },
-        turn_rad_per_frame: TurnRange {
-            p99: percentile(&turns, 0.99),
-            p999: percentile(&turns, 0.999),
-            max: percentile(&turns, 1.0),
-        },
         tensors: TensorsRecord {
             file: "dataset.safetensors".to_owned(),
-            x: [samples, layout.input_size()],
-            y: [samples, layout.output_size()],
+            x: [samples, input_size],
+            y: [samples, output_size],
             clip: "index into `clips` per sample".to_owned(),
             frame: "frame t of each sample within its clip".to_owned(),
         },
@@ -348,12 +351,11 @@ fn manifest(
             .map(|(file, reason)| Skipped { file: file.clone(), reason: reason.clone() })
             .collect(),
         sources: Sources {
-            attribution: profile.attribution.clone(),
-            licence: profile.licence.clone(),
+            attribution: loaded.profile.attribution.clone(),
+            licence: loaded.profile.licence.clone(),
             files: loaded.files.iter().map(|f| file_name(f)).collect(),
         },
-        profile,
-        layout,
+        profile: loaded.profile.clone(),
     })
 }
 
@@ -377,7 +379,7 @@ pub fn build(options: &BuildOptions) -> Result<BuildSummary> {
     let manifest = manifest(options, &loaded, &set, &reference, rollout)?;
     std::fs::create_dir_all(&options.out_dir)
         .with_context(|| format!("cannot create {}", options.out_dir.display()))?;
-    write_tensors(&options.out_dir.join("dataset.safetensors"), &manifest.layout, &set)?;
+    write_tensors(&options.out_dir.join("dataset.safetensors"), &manifest.carried.layout, &set)?;
     write_manifest(&options.out_dir.join("manifest.json"), &manifest)?;
     Ok(set.summary(reference.fps))
 }
