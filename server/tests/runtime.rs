@@ -160,43 +160,49 @@ fn a_broken_library_is_a_clear_error_not_a_panic() {
     assert!(!stderr.contains("panicked"), "{stderr}");
 }
 
+/// A copy of the shipped model in a directory of its own, and its sidecar as JSON to edit.
+fn copied_model(name: &str) -> (PathBuf, serde_json::Value) {
+    let onnx = tempdir(name).join("motionnet.onnx");
+    std::fs::copy(shipped_model(), &onnx).expect("a copy of the shipped model");
+    let text = std::fs::read_to_string(shipped_model().with_extension("json")).expect("the shipped sidecar");
+    (onnx, serde_json::from_str(&text).expect("the sidecar is JSON"))
+}
+
+/// Writes `sidecar` beside the model `onnx`.
+fn write_sidecar(onnx: &Path, sidecar: &serde_json::Value) {
+    let text = serde_json::to_string(sidecar).expect("JSON");
+    std::fs::write(onnx.with_extension("json"), text).expect("the edited sidecar written");
+}
+
 #[test]
 fn a_model_trained_on_another_layout_is_refused_saying_which_side_differs() {
-    let dir = tempdir("layout");
-    let onnx = dir.join("motionnet.onnx");
-    std::fs::copy(shipped_model(), &onnx).unwrap();
-    let mut sidecar: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(shipped_model().with_extension("json")).unwrap()).unwrap();
+    let (onnx, mut sidecar) = copied_model("layout");
     // As if trained by a future feature code with a longer `f` segment.
     let layout = &mut sidecar["manifest"]["layout"];
     layout["input"][0]["size"] = serde_json::json!(72);
     let edited: touchwalker_motion::FeatureLayout = serde_json::from_value(layout.clone()).unwrap();
     sidecar["manifest"]["layout_hash"] = serde_json::json!(edited.hash());
-    std::fs::write(dir.join("motionnet.json"), serde_json::to_string(&sidecar).unwrap()).unwrap();
+    write_sidecar(&onnx, &sidecar);
     let err = Model::load(&onnx, None, 1).err().expect("refused");
     let text = err.to_string();
     assert!(matches!(err, ModelError::LayoutMismatch { .. }), "{text}");
     assert!(text.contains("trained on layout") && text.contains("`f`"), "{text}");
     // A sidecar whose hash does not fit its own layout is called corrupt.
     sidecar["manifest"]["layout_hash"] = serde_json::json!("0000000000000000");
-    std::fs::write(dir.join("motionnet.json"), serde_json::to_string(&sidecar).unwrap()).unwrap();
+    write_sidecar(&onnx, &sidecar);
     assert!(Model::load(&onnx, None, 1).err().unwrap().to_string().contains("edited or is corrupt"));
 }
 
 #[test]
 fn a_sidecar_of_another_format_version_is_refused_saying_which() {
-    let dir = tempdir("format");
-    let onnx = dir.join("motionnet.onnx");
-    std::fs::copy(shipped_model(), &onnx).unwrap();
-    let mut sidecar: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(shipped_model().with_extension("json")).unwrap()).unwrap();
+    let (onnx, mut sidecar) = copied_model("format");
     sidecar["format_version"] = serde_json::json!(7);
-    std::fs::write(dir.join("motionnet.json"), serde_json::to_string(&sidecar).unwrap()).unwrap();
+    write_sidecar(&onnx, &sidecar);
     let text = Model::load(&onnx, None, 1).err().expect("refused").to_string();
     assert!(text.contains("`touchwalker-model` version 7, this build reads version 1"), "{text}");
     // An unversioned sidecar (as written before formats had versions) is named as such.
     sidecar.as_object_mut().unwrap().remove("format");
-    std::fs::write(dir.join("motionnet.json"), serde_json::to_string(&sidecar).unwrap()).unwrap();
+    write_sidecar(&onnx, &sidecar);
     let text = Model::load(&onnx, None, 1).err().expect("refused").to_string();
     assert!(text.contains("format is missing, expected `touchwalker-model`"), "{text}");
 }
