@@ -41,7 +41,7 @@ mod tests {
     }
 
     #[test]
-    fn each_tool_uses_only_the_layers_below_it_and_never_serve() {
+    fn each_tool_uses_only_the_layers_below_it_never_serve_and_the_runtime_never_a_tool() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/tools");
         for (rank, module) in LAYERS.iter().enumerate() {
             let source = std::fs::read_to_string(dir.join(format!("{module}.rs"))).expect("a tool module");
@@ -51,6 +51,13 @@ mod tests {
                 assert!(used_rank < rank, "tools::{module} uses tools::{used}, which is not below it");
             }
             assert!(!code.contains("crate::serve"), "tools::{module} uses the server (crate::serve)");
+        }
+        // The runtime under the tools knows nothing of them.
+        let runtime = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/runtime");
+        for entry in std::fs::read_dir(runtime).expect("the runtime folder") {
+            let path = entry.expect("a runtime file").path();
+            let source = std::fs::read_to_string(&path).expect("a runtime module");
+            assert!(!source.contains("crate::tools"), "{} uses the tools", path.display());
         }
         // The layer check sees real references.
         assert_eq!(uses("use super::clips::clip_input;\nuse crate::tools::drive::History;"), ["clips", "drive"]);
