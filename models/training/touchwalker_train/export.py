@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import contract
 from .model import NormalisedMotionNet
 
 def export_onnx(model: NormalisedMotionNet, path: str | Path, input_size: int) -> None:
@@ -39,6 +40,23 @@ def parity(model: NormalisedMotionNet, path: str | Path, x: np.ndarray) -> float
     return float(np.abs(expected - got).max())
 
 
+def export_with_sidecar(model: NormalisedMotionNet, path: str | Path, ds, *, args: dict, config: dict, steps: int,
+                        duration_secs: float, train_rows, val_rows, held_files: list[str],
+                        validation: dict[str, float]) -> float:
+    """Writes the ONNX model at `path` and its sidecar beside it; returns the parity with PyTorch."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    export_onnx(model, path, ds.x.shape[1])
+    worst = max(parity(model, path, ds.x[val_rows[:n]]) for n in (1, 32))
+    training = contract.training_record(
+        args=args, config=config, steps=steps, duration_secs=duration_secs, manifest=ds.manifest,
+        train_samples=len(train_rows), validation_samples=len(val_rows), onnx_parity_max_abs=worst,
+    )
+    document = contract.sidecar(ds.manifest, ds.manifest_sha256, training, held_files, validation)
+    contract.write_sidecar(path.with_suffix(".json"), document)
+    return worst
+
+
 def main(argv=None) -> None:
     """Re-exports a checkpoint against a dataset's current manifest:
 
@@ -46,7 +64,6 @@ def main(argv=None) -> None:
     """
     import argparse
 
-    from . import contract
     from . import data as data_module
     from .fk import ForwardKinematics
     from .losses import Layout, evaluate
@@ -66,14 +83,11 @@ def main(argv=None) -> None:
     model.load_state_dict(state["model"])
     validation = evaluate(model, Layout.from_manifest(ds.manifest), ForwardKinematics(ds.manifest["skeleton"]), ds.x, ds.y, val_rows, model.y_std)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    export_onnx(model, out, dx)
-    worst = max(parity(model, out, ds.x[val_rows[:n]]) for n in (1, 32))
-    training = contract.training_record(
-        args=state["args"], config=state["config"], steps=state["step"], duration_secs=state["elapsed_secs"],
-        manifest=ds.manifest, train_samples=len(train_rows), validation_samples=len(val_rows), onnx_parity_max_abs=worst,
+    worst = export_with_sidecar(
+        model, out, ds, args=state["args"], config=state["config"], steps=state["step"],
+        duration_secs=state["elapsed_secs"], train_rows=train_rows, val_rows=val_rows, held_files=held,
+        validation=validation,
     )
-    contract.write_sidecar(out.with_suffix(".json"), contract.sidecar(ds.manifest, ds.manifest_sha256, training, held, validation))
     print(f"exported {out} from step {state['step']} (parity {worst:.2e}); validation {json.dumps(validation)}")
 
 

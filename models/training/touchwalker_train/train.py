@@ -14,9 +14,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import contract
 from . import data as data_module
-from .export import export_onnx, parity
+from .export import export_with_sidecar
 from .fk import ForwardKinematics
 from .losses import Layout, evaluate, losses
 from .model import MotionNet, NormalisedMotionNet, config_for
@@ -54,6 +53,22 @@ def normalisation(values: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.
     return mean.astype(np.float32), std.astype(np.float32)
 
 
+def restore(args, model, optimiser, checkpoint: Path) -> tuple[int, float]:
+    """Resumes from the run's checkpoint (`--resume`) or starts from `--init`'s weights; the
+    step and training time reached so far."""
+    if args.resume and checkpoint.exists():
+        state = torch.load(checkpoint, weights_only=False)
+        model.load_state_dict(state["model"])
+        optimiser.load_state_dict(state["optimiser"])
+        torch.set_rng_state(state["torch_rng"])
+        print(f"resumed {checkpoint} at step {state['step']}")
+        return state["step"], state["elapsed_secs"]
+    if args.init:
+        model.load_state_dict(torch.load(args.init, weights_only=False)["model"])
+        print(f"initialised from {args.init}")
+    return 0, 0.0
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -72,18 +87,8 @@ def main(argv=None) -> None:
     model = NormalisedMotionNet(MotionNet(config), x_mean, x_std, y_mean, y_std)
     optimiser = torch.optim.AdamW(model.net.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     weights = {k: getattr(args, f"w_{k}") for k in DEFAULT_WEIGHTS}
-    step, elapsed = 0, 0.0
     checkpoint = run / "checkpoint.pt"
-    if args.init and not (args.resume and checkpoint.exists()):
-        model.load_state_dict(torch.load(args.init, weights_only=False)["model"])
-        print(f"initialised from {args.init}")
-    if args.resume and checkpoint.exists():
-        state = torch.load(checkpoint, weights_only=False)
-        model.load_state_dict(state["model"])
-        optimiser.load_state_dict(state["optimiser"])
-        step, elapsed = state["step"], state["elapsed_secs"]
-        torch.set_rng_state(state["torch_rng"])
-        print(f"resumed {checkpoint} at step {step}")
+    step, elapsed = restore(args, model, optimiser, checkpoint)
     rng = np.random.default_rng(args.seed + step)
     noise_mask = torch.zeros(ds.x.shape[1])
     noise_mask[ds.segment("input", "r").start :] = 1.0  # r and c: what the model feeds itself
@@ -128,15 +133,10 @@ def main(argv=None) -> None:
     print("validation (teacher forced):", json.dumps(validation))
     if args.export:
         onnx_path = Path(args.export)
-        onnx_path.parent.mkdir(parents=True, exist_ok=True)
-        export_onnx(model, onnx_path, ds.x.shape[1])
-        worst = max(parity(model, onnx_path, ds.x[val_rows[:n]]) for n in (1, 32))
-        training = contract.training_record(
-            args=vars(args), config=config.to_dict(), steps=step, duration_secs=elapsed, manifest=ds.manifest,
-            train_samples=len(train_rows), validation_samples=len(val_rows), onnx_parity_max_abs=worst,
+        worst = export_with_sidecar(
+            model, onnx_path, ds, args=vars(args), config=config.to_dict(), steps=step, duration_secs=elapsed,
+            train_rows=train_rows, val_rows=val_rows, held_files=held_files, validation=validation,
         )
-        document = contract.sidecar(ds.manifest, ds.manifest_sha256, training, held_files, validation)
-        contract.write_sidecar(onnx_path.with_suffix(".json"), document)
         print(f"exported {onnx_path} (parity max abs diff {worst:.2e}) and {onnx_path.with_suffix('.json')}")
     print(f"done: {step} steps in {elapsed / 60:.1f} min")
 
