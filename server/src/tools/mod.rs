@@ -9,7 +9,7 @@
 //! - [`eval`]: autoregressive evaluation with the paper's metrics, tables, JSON, plots, `--record`.
 //! - [`rollout`]: samples from a model's own rollout, for training against drift.
 //! - [`dataset`]: `dataset build` — BVH clips to training tensors plus the typed manifest.
-//! - [`bench`]: the step benchmark (µs per session-frame).
+//! - [`bench`](mod@bench): the step benchmark (µs per session-frame).
 
 pub mod bench;
 pub mod clips;
