@@ -39,10 +39,10 @@ impl Skeleton {
     }
 }
 
-/// One frame: each joint's local translation (metres) and local rotation. The root's are in
-/// world space.
+/// One frame of a [`Motion`] (not the wire `Pose` a client renders): each joint's local
+/// translation (metres) and local rotation. The root's are in world space.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Pose {
+pub struct MotionFrame {
     /// Local translation of each joint from its parent (metres).
     pub translations_m: Vec<Vec3>,
     /// Local rotation of each joint relative to its parent.
@@ -51,13 +51,13 @@ pub struct Pose {
 
 /// A skeleton and a sequence of poses at a fixed rate.
 #[derive(Clone, Debug, PartialEq)]
+#[allow(missing_docs)] // fields named for what they hold go undocumented
 pub struct Motion {
     /// The hierarchy all frames share.
     pub skeleton: Skeleton,
     /// Seconds per frame.
     pub frame_time_secs: f32,
-    /// The frames.
-    pub frames: Vec<Pose>,
+    pub frames: Vec<MotionFrame>,
 }
 
 /// World-space joint transforms of one pose.

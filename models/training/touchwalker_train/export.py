@@ -1,5 +1,5 @@
 """ONNX export (normalisation inside, dynamic batch, input `x`, output `y`), the parity check
-against onnxruntime, and the JSON sidecar the runtime reads."""
+against onnxruntime, and re-exporting a checkpoint with its sidecar (`contract`)."""
 from __future__ import annotations
 
 import json
@@ -9,10 +9,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import contract
 from .model import NormalisedMotionNet
-
-SIDECAR_MANIFEST_KEYS = ["format", "format_version", "layout", "layout_hash", "fps", "k", "skeleton", "contact", "turn_rad_per_frame", "mirror", "seed"]
-
 
 def export_onnx(model: NormalisedMotionNet, path: str | Path, input_size: int) -> None:
     model = model.eval()
@@ -42,24 +40,21 @@ def parity(model: NormalisedMotionNet, path: str | Path, x: np.ndarray) -> float
     return float(np.abs(expected - got).max())
 
 
-def write_sidecar(path: str | Path, manifest: dict, manifest_sha256: str, training: dict, validation: dict) -> None:
-    sidecar = {
-        "model": "touchwalker-motionnet",
-        "layout_hash": manifest["layout_hash"],
-        "manifest_sha256": manifest_sha256,
-        "manifest": {k: manifest[k] for k in SIDECAR_MANIFEST_KEYS if k in manifest},
-        "training": training,
-        "data": {
-            "attribution": manifest["sources"]["attribution"],
-            "licence": manifest["sources"]["licence"],
-            "notice": "Trained on motion data licensed " + manifest["sources"]["licence"]
-            + "; attribution required, non-commercial use only.",
-            "source_files": len(manifest["sources"]["files"]),
-            "validation_files": validation["files"],
-        },
-        "metrics": {"validation_teacher_forced": validation["losses"]},
-    }
-    Path(path).write_text(json.dumps(sidecar, indent=2) + "\n")
+def export_with_sidecar(model: NormalisedMotionNet, path: str | Path, ds, *, args: dict, config: dict, steps: int,
+                        duration_secs: float, train_rows, val_rows, held_files: list[str],
+                        validation: dict[str, float]) -> float:
+    """Writes the ONNX model at `path` and its sidecar beside it; returns the parity with PyTorch."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    export_onnx(model, path, ds.x.shape[1])
+    worst = max(parity(model, path, ds.x[val_rows[:n]]) for n in (1, 32))
+    training = contract.training_record(
+        args=args, config=config, steps=steps, duration_secs=duration_secs, manifest=ds.manifest,
+        train_samples=len(train_rows), validation_samples=len(val_rows), onnx_parity_max_abs=worst,
+    )
+    document = contract.sidecar(ds.manifest, ds.manifest_sha256, training, held_files, validation)
+    contract.write_sidecar(path.with_suffix(".json"), document)
+    return worst
 
 
 def main(argv=None) -> None:
@@ -71,9 +66,8 @@ def main(argv=None) -> None:
 
     from . import data as data_module
     from .fk import ForwardKinematics
-    from .losses import Layout
-    from .model import MotionNet, ModelConfig
-    from .train import evaluate
+    from .losses import Layout, evaluate
+    from .model import ModelConfig, MotionNet
 
     p = argparse.ArgumentParser(description=main.__doc__)
     p.add_argument("--data", required=True)
@@ -82,29 +76,18 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     state = torch.load(Path(args.run) / "checkpoint.pt", weights_only=False)
     ds = data_module.load(args.data)
-    _, val_rows, held = data_module.split(ds)
+    train_rows, val_rows, held = data_module.split(ds)
     config = ModelConfig(**state["config"])
     dx, dy = ds.x.shape[1], ds.y.shape[1]
     model = NormalisedMotionNet(MotionNet(config), np.zeros(dx), np.ones(dx), np.zeros(dy), np.ones(dy))
     model.load_state_dict(state["model"])
     validation = evaluate(model, Layout.from_manifest(ds.manifest), ForwardKinematics(ds.manifest["skeleton"]), ds.x, ds.y, val_rows, model.y_std)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    export_onnx(model, out, dx)
-    worst = max(parity(model, out, ds.x[val_rows[:n]]) for n in (1, 32))
-    a = state["args"]
-    training = {
-        "config": state["config"],
-        "steps": state["step"],
-        "batch": a["batch"],
-        "optimiser": {"name": "AdamW", "lr": a["lr"], "lr_min": a.get("lr_min"), "schedule": "cosine", "weight_decay": a["weight_decay"]},
-        "loss_weights": {k: a[f"w_{k}"] for k in ("rec", "fk", "dir", "ct", "ct_trans")},
-        "input_noise": a["input_noise"],
-        "seed": a["seed"],
-        "duration_secs": round(state["elapsed_secs"], 1),
-        "onnx_parity_max_abs": worst,
-    }
-    write_sidecar(out.with_suffix(".json"), ds.manifest, ds.manifest_sha256, training, {"files": held, "losses": validation})
+    worst = export_with_sidecar(
+        model, out, ds, args=state["args"], config=state["config"], steps=state["step"],
+        duration_secs=state["elapsed_secs"], train_rows=train_rows, val_rows=val_rows, held_files=held,
+        validation=validation,
+    )
     print(f"exported {out} from step {state['step']} (parity {worst:.2e}); validation {json.dumps(validation)}")
 
 
