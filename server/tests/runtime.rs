@@ -66,9 +66,11 @@ fn a_nan_input_never_reaches_the_history() {
     let (results, _) = engine.step(&mut [&mut state], &[bad]);
     assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("left foot")), "{:?}", results[0]);
     assert_eq!(state.history().iter().cloned().collect::<Vec<_>>(), before);
-    let far = StepInput { feet: [None, Some(Vec2::new(0.0, 50.0))], turn_rad: Some(f32::INFINITY), frame_tick: None };
-    let (results, _) = engine.step(&mut [&mut state], &[far]);
-    assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("right foot")));
+    // Range limits are the server's (serve::adapter); the runtime refuses what would poison it.
+    let endless =
+        StepInput { feet: [None, Some(Vec2::new(0.0, 0.3))], turn_rad: Some(f32::INFINITY), frame_tick: None };
+    let (results, _) = engine.step(&mut [&mut state], &[endless]);
+    assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("turn")), "{:?}", results[0]);
     // The session still works afterwards.
     let (results, _) = engine.step(&mut [&mut state], &[StepInput::default()]);
     assert!(results[0].is_ok());
