@@ -147,6 +147,12 @@ mod tests {
                 resume_token: None,
             }),
             input(),
+            ClientMessage::Mark(Mark {
+                label: "questionnaire:sus".into(),
+                data: Some(serde_json::json!({"q1": 4, "q2": [1, 2.5, null], "note": "ok \"quoted\""})),
+                client_time_ms: Some(1520.25),
+            }),
+            ClientMessage::Mark(Mark { label: "task:start".into(), data: None, client_time_ms: None }),
             ClientMessage::Bye(Bye { reason: "done".into() }),
         ];
         let server = [

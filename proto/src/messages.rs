@@ -17,6 +17,9 @@ pub enum ClientMessage {
     Hello(ClientHello),
     /// One frame of finger input.
     Input(Input),
+    /// A labelled mark the server keeps in the session's recording (task and stage markers,
+    /// questionnaire answers); never answered unless refused.
+    Mark(Mark),
     /// The client ends its session for good (no resume).
     Bye(Bye),
 }
@@ -187,6 +190,58 @@ pub struct Input {
     pub facing_rad: Option<f32>,
 }
 
+/// A client's labelled mark for the recording.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Mark {
+    /// What it marks: 1 to [`MARK_LABEL_MAX`] characters from `A-Z a-z 0-9 _ - . : /`
+    /// (e.g. `"task:start"`, `"stage/2"`, `"sus.q3"`).
+    pub label: String,
+    /// Any JSON value (a number, a string, an object of answers), at most [`MARK_DATA_MAX`]
+    /// bytes as JSON; optional.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data: Option<serde_json::Value>,
+    /// The client's clock when it was made (ms, the same clock as inputs' `client_time_ms`);
+    /// optional, must be finite.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub client_time_ms: Option<f64>,
+}
+
+/// Longest mark label (characters).
+pub const MARK_LABEL_MAX: usize = 64;
+/// Largest mark data (bytes of its JSON text).
+pub const MARK_DATA_MAX: usize = 4096;
+
+impl Mark {
+    /// Checks the label, data and time; the error names the field and what is wrong with it.
+    pub fn validate(&self) -> Result<(), String> {
+        let label = &self.label;
+        if label.is_empty() || label.chars().count() > MARK_LABEL_MAX {
+            return Err(format!(
+                "mark label must have 1 to {MARK_LABEL_MAX} characters, it has {}",
+                label.chars().count()
+            ));
+        }
+        if let Some(bad) = label.chars().find(|c| !(c.is_ascii_alphanumeric() || "_-.:/".contains(*c))) {
+            return Err(format!(
+                "mark label {:?} has the character {bad:?}; use A-Z a-z 0-9 _ - . : /",
+                label.escape_debug().to_string()
+            ));
+        }
+        if let Some(data) = &self.data {
+            let size = serde_json::to_string(data).map(|t| t.len()).unwrap_or(usize::MAX);
+            if size > MARK_DATA_MAX {
+                return Err(format!("mark data is {size} bytes as JSON, the limit is {MARK_DATA_MAX}"));
+            }
+        }
+        if let Some(t) = self.client_time_ms
+            && !t.is_finite()
+        {
+            return Err(format!("mark client_time_ms is {t}, not a finite number"));
+        }
+        Ok(())
+    }
+}
+
 /// The avatar's pose after a step.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Pose {
@@ -355,6 +410,19 @@ mod tests {
         assert!(Secret::new("abc").matches(&Secret::new("abc")));
         assert!(!Secret::new("abc").matches(&Secret::new("abd")));
         assert!(!Secret::new("abc").matches(&Secret::new("abcd")));
+    }
+
+    #[test]
+    fn marks_name_the_bad_field() {
+        let mark = |label: &str| Mark { label: label.into(), data: None, client_time_ms: Some(1.0) };
+        assert!(mark("task:start").validate().is_ok());
+        assert!(mark("").validate().unwrap_err().contains("1 to 64"));
+        let err = mark("a\"b\n").validate().unwrap_err();
+        assert!(err.contains("label") && err.contains("'\"'"), "{err}");
+        let big = Mark { data: Some(serde_json::Value::String("x".repeat(5000))), ..mark("q") };
+        assert!(big.validate().unwrap_err().contains("data"));
+        let nan = Mark { client_time_ms: Some(f64::NAN), ..mark("q") };
+        assert!(nan.validate().unwrap_err().contains("client_time_ms"));
     }
 
     #[test]

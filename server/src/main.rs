@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use touchwalker_server::runtime::{Engine, EngineOptions, Model};
-use touchwalker_server::{bench, dataset, eval, serve};
+use touchwalker_server::{bench, dataset, eval, record, serve};
 
 /// The model `serve`, `eval` and `bench` use unless told otherwise.
 const DEFAULT_MODEL: &str = "models/motionnet.onnx";
@@ -106,7 +106,20 @@ enum Command {
         /// The built web client served at / [default: build/web].
         #[arg(long)]
         web_dir: Option<PathBuf>,
+        /// Record every session here: a SQLite file or a postgres:// URL [default: recording.db].
+        #[arg(long, conflicts_with = "no_record")]
+        record: Option<String>,
+        /// Do not record sessions.
+        #[arg(long)]
+        no_record: bool,
     },
+    /// Recorded sessions: list, export (BVH, CSV, touch trace), benchmark the recorder.
+    Recordings {
+        #[command(subcommand)]
+        command: record::cli::RecordingsCommand,
+    },
+    /// Re-run a recorded session's inputs through a model and report how far the poses differ.
+    Replay(record::cli::ReplayArgs),
     /// Training data from motion capture.
     Dataset {
         #[command(subcommand)]
@@ -161,7 +174,19 @@ fn serve(file: Option<PathBuf>, flags: Vec<(&str, toml::Value)>) -> anyhow::Resu
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Serve { config, listen, model, ort_lib, threads, max_sessions, allow_origin, log_level, web_dir } => {
+        Command::Serve {
+            config,
+            listen,
+            model,
+            ort_lib,
+            threads,
+            max_sessions,
+            allow_origin,
+            log_level,
+            web_dir,
+            record,
+            no_record,
+        } => {
             let text = |v: String| toml::Value::String(v);
             let path = |p: PathBuf| toml::Value::String(p.display().to_string());
             let count = |n: usize| toml::Value::Integer(i64::try_from(n).unwrap_or(i64::MAX));
@@ -173,6 +198,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             flags.extend(max_sessions.map(|v| ("max_sessions", count(v))));
             flags.extend(log_level.map(|v| ("log_level", text(v))));
             flags.extend(web_dir.map(|v| ("web_dir", path(v))));
+            flags.extend(record.map(|v| ("record", text(v))));
+            flags.extend(no_record.then(|| ("record", text("off".into()))));
             if !allow_origin.is_empty() {
                 flags.push(("allowed_origins", toml::Value::Array(allow_origin.into_iter().map(text).collect())));
             }
@@ -251,6 +278,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 std::fs::write(&path, serde_json::to_string_pretty(&doc)? + "\n")?;
             }
         }
+        Command::Recordings { command } => record::cli::recordings(command)?,
+        Command::Replay(args) => record::cli::replay(args)?,
         Command::Dataset { command: DatasetCommand::Layout { bvh, profile } } => {
             let profile = touchwalker_motion::SkeletonProfile::resolve(&profile)?;
             let motion = profile.motion_from_bvh(&touchwalker_motion::read_bvh_file(&bvh)?)?;

@@ -53,6 +53,13 @@ pub struct Config {
     pub log_level: String,
     /// The built web client served at `/` (made by `scripts/build-web.sh`).
     pub web_dir: PathBuf,
+    /// Where sessions are recorded: a SQLite file path, a `postgres://` URL, or `off`
+    /// (`docs/recording.md`).
+    pub record: String,
+    /// Longest a recorded frame waits before its transaction commits (ms): what a crash loses.
+    pub record_batch_ms: u64,
+    /// Events the recorder's queue holds before the tap drops (and counts) them.
+    pub record_queue: usize,
 }
 
 impl Default for Config {
@@ -76,6 +83,9 @@ impl Default for Config {
             shutdown_grace_secs: 5.0,
             log_level: "info".into(),
             web_dir: PathBuf::from("build/web"),
+            record: "recording.db".into(),
+            record_batch_ms: 200,
+            record_queue: 65_536,
         }
     }
 }
@@ -134,6 +144,9 @@ const KEYS: &[(&str, Kind)] = &[
     ("shutdown_grace_secs", Kind::Float),
     ("log_level", Kind::Text),
     ("web_dir", Kind::Text),
+    ("record", Kind::Text),
+    ("record_batch_ms", Kind::Integer),
+    ("record_queue", Kind::Integer),
 ];
 
 /// The environment variable for a key: `TOUCHWALKER_` and the key in capitals.
@@ -235,6 +248,15 @@ impl Config {
                 "idle_timeout_secs ({}) must exceed heartbeat_secs ({}), or every connection times out",
                 self.idle_timeout_secs, self.heartbeat_secs
             ));
+        }
+        if !(10..=1000).contains(&self.record_batch_ms) {
+            return invalid(format!(
+                "record_batch_ms is {}, it must be 10 to 1000 (a crash loses at most that much)",
+                self.record_batch_ms
+            ));
+        }
+        if self.record_queue == 0 {
+            return invalid("record_queue must be at least 1".into());
         }
         if tracing_level(&self.log_level).is_none() {
             return invalid(format!("log_level `{}` is not one of error, warn, info, debug, trace", self.log_level));

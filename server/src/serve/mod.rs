@@ -64,6 +64,8 @@ pub(crate) struct App {
     config: Config,
     limits: Limits,
     metrics: Arc<Metrics>,
+    /// The recorder's tap (session notices and marks go there; frames go from the stepper).
+    tap: Option<Tap>,
     stepper: StepperHandle,
     registry: Mutex<Registry>,
     shutdown: watch::Receiver<bool>,
@@ -87,18 +89,31 @@ fn router(app: Arc<App>) -> Router {
 async fn healthz(State(app): State<Arc<App>>) -> Response {
     let counts = lock(&app.registry).counts();
     let running = app.stepper.is_running();
-    let body = serde_json::json!({
-        "status": if running { "ok" } else { "stepper stopped" },
+    let recording = app.tap.as_ref().and_then(|t| t.shared().degraded());
+    let status = match (running, &recording) {
+        (false, _) => "stepper stopped",
+        (true, Some(_)) => "degraded",
+        (true, None) => "ok",
+    };
+    let mut body = serde_json::json!({
+        "status": status,
         "model": app.stepper.info.model.name,
         "sessions": counts.connected + counts.detached,
     });
+    if let Some(why) = recording {
+        body["recording"] = serde_json::Value::String(why);
+    }
     let status = if running { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
     (status, [(header::CONTENT_TYPE, "application/json")], body.to_string() + "\n").into_response()
 }
 
 async fn metrics_text(State(app): State<Arc<App>>) -> Response {
     let counts = lock(&app.registry).counts();
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], app.metrics.render(counts)).into_response()
+    let mut text = app.metrics.render(counts);
+    if let Some(tap) = &app.tap {
+        tap.shared().render_metrics(&mut text);
+    }
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
 }
 
 /// Whether a browser `Origin` may connect: no header (not a browser), same origin as `Host`,
@@ -211,8 +226,12 @@ pub async fn run_with_source<S: MotionSource>(
 ) -> anyhow::Result<()> {
     config.validate()?;
     let metrics = Arc::new(Metrics::default());
+    let tap = hooks.tap.clone();
     let stepper = StepperHandle::spawn(source, Arc::clone(&metrics), hooks.tap)?;
     let info = stepper.info.clone();
+    if let Some(tap) = &tap {
+        tap.set_source(&info);
+    }
     let (stopping, shutdown_rx) = watch::channel(false);
     let (done, mut all_done) = mpsc::channel::<()>(1);
     let app = Arc::new(App {
@@ -227,6 +246,7 @@ pub async fn run_with_source<S: MotionSource>(
         connections: Arc::new(Semaphore::new(config.max_connections())),
         config,
         metrics,
+        tap,
         stepper,
         registry: Mutex::new(Registry::default()),
         shutdown: shutdown_rx,
@@ -270,12 +290,21 @@ pub async fn run_with_source<S: MotionSource>(
     Ok(served?)
 }
 
-/// Binds the configured address and serves until SIGINT or SIGTERM.
+/// Binds the configured address and serves until SIGINT or SIGTERM, recording every session
+/// (`config.record`); after the last client's bye the recorder writes everything queued.
 pub async fn serve(config: Config) -> anyhow::Result<()> {
     let listener = TcpListener::bind(config.listen)
         .await
         .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.listen))?;
-    run(listener, config, Hooks::default(), shutdown_signal()).await
+    let for_recorder = config.clone();
+    let recorder = tokio::task::spawn_blocking(move || crate::record::start(&for_recorder)).await??;
+    let hooks = Hooks { tap: recorder.as_ref().map(crate::record::Recorder::tap) };
+    let served = run(listener, config, hooks, shutdown_signal()).await;
+    if let Some(recorder) = recorder {
+        let summary = tokio::task::spawn_blocking(move || recorder.finish()).await?;
+        info!(frames = summary.frames_written, lost = summary.frames_lost, "recording complete");
+    }
+    served
 }
 
 /// Completes on SIGINT (Ctrl-C) or SIGTERM.

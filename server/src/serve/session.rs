@@ -21,6 +21,7 @@ use super::config::Config;
 use super::connection::{Connection, Reader, Received, Writer};
 use super::registry::{ClaimError, Claimed};
 use super::stepper::{Command, SessionLabels, SessionLink, lock, step_error_event};
+use super::tap::TapEvent;
 use crate::runtime::StepInput;
 use glam::Vec2;
 
@@ -160,6 +161,7 @@ async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer) -> Opti
         Received::Message(other) => {
             let kind = match other {
                 ClientMessage::Input(_) => "input",
+                ClientMessage::Mark(_) => "mark",
                 _ => "bye",
             };
             let message = format!("the first message must be a hello, not {kind}");
@@ -233,6 +235,9 @@ async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer) -> Opti
         detach(app, &claimed);
         return None;
     }
+    if claimed.resumed {
+        app.record(TapEvent::happened(&claimed.id, "resumed", format!("client {}", hello.client)));
+    }
     info!(
         mode = ?claimed.mode,
         client = hello.client.as_str(),
@@ -305,6 +310,7 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
                     Received::Heartbeat => continue,
                     Received::Refused(e) => {
                         app.metrics.count_event(e.code);
+                        app.record(TapEvent::notice(&claimed.id, &e));
                         if out.send(Outgoing::Message(ServerMessage::Event(e))).await.is_err() {
                             break End::Dropped("send task ended".into());
                         }
@@ -320,6 +326,7 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
                     ClientMessage::Hello(_) => {
                         let e = event(EventCode::UnexpectedMessage, "the session has already started; send input or bye", None);
                         app.metrics.count_event(e.code);
+                        app.record(TapEvent::notice(&claimed.id, &e));
                         if out.send(Outgoing::Message(ServerMessage::Event(e))).await.is_err() {
                             break End::Dropped("send task ended".into());
                         }
@@ -329,6 +336,16 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
                             break End::Dropped(why);
                         }
                     }
+                    ClientMessage::Mark(mark) => match TapEvent::mark(&claimed.id, mark) {
+                        Ok(mark) => app.record(mark),
+                        Err(e) => {
+                            app.metrics.count_event(e.code);
+                            app.record(TapEvent::notice(&claimed.id, &e));
+                            if out.send(Outgoing::Message(ServerMessage::Event(e))).await.is_err() {
+                                break End::Dropped("send task ended".into());
+                            }
+                        }
+                    },
                 }
             }
             _ = sleep_until(deadline) => break End::Idle,
@@ -340,6 +357,15 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
             }
         }
     };
+    if let End::TakenOver | End::Idle | End::Dropped(_) = &end {
+        let why = match &end {
+            End::TakenOver => "another connection resumed the session".to_owned(),
+            End::Idle => "idle timeout".to_owned(),
+            End::Dropped(why) => why.clone(),
+            _ => String::new(),
+        };
+        app.record(TapEvent::happened(&claimed.id, "disconnected", why));
+    }
     let closing = match end {
         End::ClientBye => {
             if lock(&app.registry).remove(&claimed.id, claimed.epoch) {
@@ -427,6 +453,7 @@ async fn apply_input(app: &App, claimed: &Claimed, input: Input, out: &mpsc::Sen
     if let Some(message) = reply {
         if let ServerMessage::Event(e) = &message {
             app.metrics.count_event(e.code);
+            app.record(TapEvent::notice(&claimed.id, e));
         }
         out.send(Outgoing::Message(message)).await.map_err(|_| "send task ended".to_owned())?;
     }

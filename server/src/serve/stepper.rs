@@ -42,6 +42,8 @@ struct LatestInput {
     input: Option<(StepInput, Input)>,
     /// Whether it has not been applied yet.
     fresh: bool,
+    /// When it arrived (for the recorded input-to-pose latency).
+    received: Option<Instant>,
 }
 
 /// What the stepper has for a realtime session's connection: the newest pose (a slow reader
@@ -77,7 +79,7 @@ impl SessionLink {
 
     /// Sets the input the next realtime tick applies.
     pub fn set_latest(&self, step: StepInput, wire: Input) {
-        *lock(&self.latest) = LatestInput { input: Some((step, wire)), fresh: true };
+        *lock(&self.latest) = LatestInput { input: Some((step, wire)), fresh: true, received: Some(Instant::now()) };
     }
 
     /// Forgets the pending input (on disconnect: a resumed avatar waits for new input).
@@ -301,6 +303,7 @@ impl<S: MotionSource> Stepper<S> {
                 let _ = reply.send(pose);
             }
             Command::Lockstep { id, step, wire, reply } => {
+                let received = Instant::now();
                 let Some(entry) = self.sessions.get_mut(&id) else {
                     let _ = reply.send(Err(StepError::Inference(format!("session {id} is gone"))));
                     return;
@@ -315,7 +318,13 @@ impl<S: MotionSource> Stepper<S> {
                     let pose = wire_pose(&frame, entry.last_applied, 0);
                     if let Some(tap) = &self.tap {
                         tap.offer(
-                            TapEvent::Frame { session_id: id.clone(), input: Some(wire), pose: pose.clone() },
+                            TapEvent::Frame {
+                                session_id: id.clone(),
+                                input: Some(wire),
+                                step,
+                                latency_us: Some(received.elapsed().as_micros() as u64),
+                                pose: pose.clone(),
+                            },
                             &self.metrics,
                         );
                     }
@@ -342,6 +351,7 @@ impl<S: MotionSource> Stepper<S> {
         let mut links = Vec::new();
         let mut lasts = Vec::new();
         let mut steps = Vec::new();
+        let mut received = Vec::new();
         for (id, entry) in &mut self.sessions {
             if entry.mode != Mode::Realtime || !entry.link.attached.load(Ordering::Relaxed) {
                 continue;
@@ -351,6 +361,7 @@ impl<S: MotionSource> Stepper<S> {
                 continue;
             };
             let fresh = std::mem::replace(&mut latest.fresh, false);
+            received.push(latest.received.filter(|_| fresh));
             drop(latest);
             if fresh {
                 entry.latest_applied_at = Some(entry.steps);
@@ -383,7 +394,13 @@ impl<S: MotionSource> Stepper<S> {
                     let pose = wire_pose(&frame, *lasts[i], dropped);
                     if let Some(tap) = &self.tap {
                         tap.offer(
-                            TapEvent::Frame { session_id: ids[i].clone(), input: wires[i].clone(), pose: pose.clone() },
+                            TapEvent::Frame {
+                                session_id: ids[i].clone(),
+                                input: wires[i].clone(),
+                                step: inputs[i],
+                                latency_us: received[i].map(|r| r.elapsed().as_micros() as u64),
+                                pose: pose.clone(),
+                            },
                             &self.metrics,
                         );
                     }
@@ -397,7 +414,11 @@ impl<S: MotionSource> Stepper<S> {
                     link.clear_latest();
                     let seq = wires[i].as_ref().map(|w| w.seq);
                     self.metrics.count_event(EventCode::StepFailed);
-                    link.put_event(step_error_event(&error, seq));
+                    let event = step_error_event(&error, seq);
+                    if let Some(tap) = &self.tap {
+                        tap.offer(TapEvent::notice(ids[i], &event), &self.metrics);
+                    }
+                    link.put_event(event);
                 }
             }
         }

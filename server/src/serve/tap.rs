@@ -1,15 +1,25 @@
-//! The tap on the frame path: every session start, applied input with the pose it produced, and
-//! session end, as [`TapEvent`]s on a bounded channel. The SQLite recorder will consume it on its
-//! own thread; the stepper never waits for it (a full queue drops the event and counts it in
-//! `touchwalker_tap_dropped_total`).
+//! The tap on the frame path: every session start, applied input with the pose it produced,
+//! notice (refused input, resume, disconnect), client mark and session end, as [`TapEvent`]s on
+//! a bounded channel. The recorder (`crate::record`) consumes it on its own thread; the stepper
+//! and the sessions never wait for it: a full queue drops the event, counts it in
+//! `touchwalker_tap_dropped_total` and, per session, in [`TapShared::take_lost`], so the record
+//! says what it is missing.
+//!
+//! Beside the channel, [`TapShared`] carries what both ends share: the motion source's
+//! description (skeleton, rate: set once when the server starts), the per-session losses, and
+//! the recorder's health for `/healthz` and `/metrics`.
 
-use std::sync::Arc;
-use std::sync::atomic::Ordering;
+use std::collections::HashMap;
+use std::fmt::Write as _;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex, OnceLock};
 
-use touchwalker_proto::{Input, Mode, Pose};
+use touchwalker_proto::{Event, EventCode, Input, Mark, Mode, Pose};
 
 use super::metrics::Metrics;
+use super::source::SourceInfo;
+use crate::runtime::StepInput;
 
 /// Something the recorder may want to keep.
 #[derive(Clone, Debug, PartialEq)]
@@ -36,8 +46,41 @@ pub enum TapEvent {
         session_id: String,
         /// The input that produced this pose.
         input: Option<Input>,
+        /// The step input exactly as the runtime applied it (for a reused input: with the
+        /// `frame_tick` its feet are in). Replaying these reproduces the poses.
+        step: StepInput,
+        /// Microseconds from the input's arrival at the server to this pose (`None` when the
+        /// input was reused).
+        latency_us: Option<u64>,
         /// The pose.
         pose: Pose,
+    },
+    /// Something that happened to a session that is not a frame: a refused message, a resume,
+    /// a dropped connection.
+    Notice {
+        /// The session.
+        session_id: String,
+        /// Server clock (ms since the Unix epoch).
+        time_ms: u64,
+        /// What: an event code (`bad_input`, `out_of_order`, ...) or `resumed`, `disconnected`.
+        kind: String,
+        /// The detail (the event's message, the disconnect's cause).
+        message: String,
+        /// The input it concerns, if any.
+        seq: Option<u64>,
+    },
+    /// A client's labelled mark (task and stage markers, answers), validated.
+    Mark {
+        /// The session.
+        session_id: String,
+        /// Server clock when it arrived (ms since the Unix epoch).
+        time_ms: u64,
+        /// The client's clock, if it sent one.
+        client_time_ms: Option<f64>,
+        /// The label.
+        label: String,
+        /// Its data as JSON text, if any.
+        data: Option<String>,
     },
     /// A session ended (its state is gone).
     SessionEnded {
@@ -48,24 +91,206 @@ pub enum TapEvent {
     },
 }
 
-/// The sending end the stepper holds.
+/// The server's clock, ms since the Unix epoch.
+pub fn now_ms() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX))
+        .unwrap_or(0)
+}
+
+impl TapEvent {
+    /// A notice of an event sent to the session's client.
+    pub fn notice(session_id: &str, event: &Event) -> Self {
+        Self::Notice {
+            session_id: session_id.to_owned(),
+            time_ms: now_ms(),
+            kind: event.code.as_str().to_owned(),
+            message: event.message.clone(),
+            seq: event.seq,
+        }
+    }
+
+    /// A notice of something that is not an event sent to the client (`resumed`, `disconnected`).
+    pub fn happened(session_id: &str, kind: &str, message: impl Into<String>) -> Self {
+        Self::Notice {
+            session_id: session_id.to_owned(),
+            time_ms: now_ms(),
+            kind: kind.to_owned(),
+            message: message.into(),
+            seq: None,
+        }
+    }
+
+    /// A validated client mark; the refusal is a `bad_message` event naming the field.
+    pub fn mark(session_id: &str, mark: Mark) -> Result<Self, Event> {
+        mark.validate().map_err(|message| Event {
+            code: EventCode::BadMessage,
+            message: format!("{message}; the mark was not recorded"),
+            seq: None,
+        })?;
+        Ok(Self::Mark {
+            session_id: session_id.to_owned(),
+            time_ms: now_ms(),
+            client_time_ms: mark.client_time_ms,
+            label: mark.label,
+            data: mark.data.map(|d| d.to_string()),
+        })
+    }
+
+    /// The session the event belongs to.
+    pub fn session_id(&self) -> &str {
+        match self {
+            Self::SessionStarted { session_id, .. }
+            | Self::Frame { session_id, .. }
+            | Self::Notice { session_id, .. }
+            | Self::Mark { session_id, .. }
+            | Self::SessionEnded { session_id, .. } => session_id,
+        }
+    }
+}
+
+/// Events a session lost on the way to the recorder.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Lost {
+    /// Frames.
+    pub frames: u64,
+    /// Anything else (notices, marks, starts, ends).
+    pub events: u64,
+}
+
+/// What the recorder reports about itself.
+#[derive(Debug, Default)]
+pub struct RecorderHealth {
+    /// Why the recording is degraded (the last write error), `None` while healthy.
+    pub degraded: Mutex<Option<String>>,
+    /// Frames written to storage.
+    pub frames_written: AtomicU64,
+    /// Frames lost between the tap and storage (queue full or failed writes).
+    pub frames_lost: AtomicU64,
+    /// Failed batch writes.
+    pub write_errors: AtomicU64,
+    /// Batches committed.
+    pub batches: AtomicU64,
+}
+
+/// What the tap's two ends share.
+#[derive(Debug, Default)]
+pub struct TapShared {
+    source: OnceLock<SourceInfo>,
+    lost: Mutex<HashMap<String, Lost>>,
+    /// Set by a recorder that consumes this tap.
+    pub health: OnceLock<Arc<RecorderHealth>>,
+}
+
+impl TapShared {
+    /// The motion source's description, once the server has started.
+    pub fn source(&self) -> Option<&SourceInfo> {
+        self.source.get()
+    }
+
+    /// Takes the losses counted since the last call, per session.
+    pub fn take_lost(&self) -> HashMap<String, Lost> {
+        std::mem::take(&mut *self.lost.lock().unwrap_or_else(|e| e.into_inner()))
+    }
+
+    /// Counts a loss the recorder itself had (a failed write).
+    pub fn add_lost(&self, session_id: &str, lost: Lost) {
+        let mut map = self.lost.lock().unwrap_or_else(|e| e.into_inner());
+        let entry = map.entry(session_id.to_owned()).or_default();
+        entry.frames += lost.frames;
+        entry.events += lost.events;
+    }
+
+    /// `None` while the recording is healthy (or there is no recorder), else why not.
+    pub fn degraded(&self) -> Option<String> {
+        self.health.get().and_then(|h| h.degraded.lock().unwrap_or_else(|e| e.into_inner()).clone())
+    }
+
+    /// The recorder's Prometheus metrics (nothing without a recorder).
+    pub fn render_metrics(&self, out: &mut String) {
+        let Some(h) = self.health.get() else {
+            return;
+        };
+        let healthy = u64::from(self.degraded().is_none());
+        for (name, help, kind, value) in [
+            ("touchwalker_recorder_healthy", "1 while recording works, 0 after a failed write.", "gauge", healthy),
+            (
+                "touchwalker_recorder_frames_written_total",
+                "Frames written to the recording.",
+                "counter",
+                h.frames_written.load(Ordering::Relaxed),
+            ),
+            (
+                "touchwalker_recorder_frames_lost_total",
+                "Frames that did not reach the recording (queue full or write failed).",
+                "counter",
+                h.frames_lost.load(Ordering::Relaxed),
+            ),
+            (
+                "touchwalker_recorder_write_errors_total",
+                "Failed recording writes (disk full, read-only file, lost database).",
+                "counter",
+                h.write_errors.load(Ordering::Relaxed),
+            ),
+            (
+                "touchwalker_recorder_batches_total",
+                "Transactions committed to the recording.",
+                "counter",
+                h.batches.load(Ordering::Relaxed),
+            ),
+        ] {
+            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}");
+        }
+    }
+}
+
+/// The sending end the stepper and sessions hold.
 #[derive(Clone)]
 pub struct Tap {
     sender: SyncSender<TapEvent>,
+    shared: Arc<TapShared>,
 }
 
 impl Tap {
     /// A tap and its receiving end with room for `capacity` events.
     pub fn channel(capacity: usize) -> (Self, Receiver<TapEvent>) {
         let (sender, receiver) = sync_channel(capacity);
-        (Self { sender }, receiver)
+        (Self { sender, shared: Arc::default() }, receiver)
     }
 
-    /// Offers an event without waiting; counts it as dropped when the queue is full. A gone
-    /// receiver is not an error (the recorder may have stopped).
+    /// What both ends share.
+    pub fn shared(&self) -> Arc<TapShared> {
+        Arc::clone(&self.shared)
+    }
+
+    /// Tells the recorder what the motion source is (once; later calls are ignored).
+    pub(crate) fn set_source(&self, info: &SourceInfo) {
+        let _ = self.shared.source.set(info.clone());
+    }
+
+    /// Offers an event without waiting; counts it as dropped (overall and for its session) when
+    /// the queue is full. A gone receiver is not an error (the recorder may have stopped).
     pub(crate) fn offer(&self, event: TapEvent, metrics: &Arc<Metrics>) {
-        if let Err(TrySendError::Full(_)) = self.sender.try_send(event) {
+        if let Err(TrySendError::Full(event)) = self.sender.try_send(event) {
             metrics.tap_dropped.fetch_add(1, Ordering::Relaxed);
+            let frame = matches!(event, TapEvent::Frame { .. });
+            if let Some(health) = self.shared.health.get()
+                && frame
+            {
+                health.frames_lost.fetch_add(1, Ordering::Relaxed);
+            }
+            let lost = if frame { Lost { frames: 1, events: 0 } } else { Lost { frames: 0, events: 1 } };
+            self.shared.add_lost(event.session_id(), lost);
+        }
+    }
+}
+
+impl super::App {
+    /// Offers an event to the recorder, if there is one (never waits).
+    pub(crate) fn record(&self, event: TapEvent) {
+        if let Some(tap) = &self.tap {
+            tap.offer(event, &self.metrics);
         }
     }
 }

@@ -1,0 +1,155 @@
+//! The one storage trait both backends implement, and the choice between them from a target
+//! string (a file path or a `postgres://` URL).
+
+use std::path::PathBuf;
+
+use super::rows::{Batch, EventRow, FrameRow, ModelRow, RunRow, SessionSummary};
+use super::schema::{MIGRATIONS, Migration, SCHEMA_VERSION};
+
+/// A storage failure, with the backend's message.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The database said no (full disk, read-only file, lost connection, bad SQL).
+    #[error("{backend}: {message}")]
+    Backend {
+        /// `sqlite` or `postgres`.
+        backend: &'static str,
+        /// Its message.
+        message: String,
+    },
+    /// The recording's schema is newer than this code's.
+    #[error(
+        "the recording has schema version {found}, newer than this server's {SCHEMA_VERSION}; use a newer touchwalker-server"
+    )]
+    TooNew {
+        /// Its version.
+        found: i64,
+    },
+    /// A row that does not make sense.
+    #[error("bad recording: {0}")]
+    Corrupt(String),
+}
+
+/// Where recordings are stored.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Target {
+    /// A SQLite file.
+    Sqlite(PathBuf),
+    /// A PostgreSQL database (`postgres://` or `postgresql://` URL, or `host=... dbname=...`).
+    Postgres(String),
+}
+
+impl Target {
+    /// The target a `--record`/`--db` value names.
+    pub fn parse(value: &str) -> Self {
+        if value.starts_with("postgres://") || value.starts_with("postgresql://") {
+            Self::Postgres(value.to_owned())
+        } else {
+            Self::Sqlite(PathBuf::from(value))
+        }
+    }
+
+    /// For logs: the file, or the URL without its password.
+    pub fn describe(&self) -> String {
+        match self {
+            Self::Sqlite(path) => path.display().to_string(),
+            Self::Postgres(url) => redact(url),
+        }
+    }
+
+    /// Opens the store, creating and migrating it as needed.
+    pub fn open(&self) -> Result<Box<dyn Store>, StoreError> {
+        Ok(match self {
+            Self::Sqlite(path) => Box::new(super::sqlite::SqliteStore::open(path)?),
+            Self::Postgres(url) => Box::new(super::postgres::PostgresStore::open(url)?),
+        })
+    }
+}
+
+/// `postgres://user:secret@host/db` → `postgres://user:***@host/db`.
+pub fn redact(url: &str) -> String {
+    let Some((scheme, rest)) = url.split_once("://") else {
+        return url.to_owned();
+    };
+    match rest.split_once('@') {
+        Some((userinfo, host)) if userinfo.contains(':') => {
+            let user = userinfo.split(':').next().unwrap_or_default();
+            format!("{scheme}://{user}:***@{host}")
+        }
+        _ => url.to_owned(),
+    }
+}
+
+/// Filters for listing sessions.
+#[derive(Clone, Debug, Default)]
+pub struct SessionFilter {
+    /// Only this participant's.
+    pub participant: Option<String>,
+}
+
+/// A recording store. Writing happens on the recorder's thread only; the readers are the
+/// `recordings` and `replay` tools.
+pub trait Store: Send {
+    /// `sqlite` or `postgres`.
+    fn backend(&self) -> &'static str;
+
+    /// The schema version the store has.
+    fn schema_version(&mut self) -> Result<i64, StoreError>;
+
+    /// Applies `migration` (one transaction, recorded in `schema_version`).
+    fn apply(&mut self, migration: &Migration) -> Result<(), StoreError>;
+
+    /// Registers a run and marks the open sessions of runs that stopped heartbeating before
+    /// `stale_before_ms` as interrupted; returns how many it marked.
+    fn begin_run(&mut self, run: &RunRow, stale_before_ms: i64) -> Result<u64, StoreError>;
+
+    /// Writes a batch in one transaction (all or nothing).
+    fn write(&mut self, batch: &Batch) -> Result<(), StoreError>;
+
+    /// A run ended cleanly.
+    fn stop_run(&mut self, run_id: &str, now_ms: i64) -> Result<(), StoreError>;
+
+    /// Sessions, newest first.
+    fn sessions(&mut self, filter: &SessionFilter) -> Result<Vec<SessionSummary>, StoreError>;
+
+    /// A session's frames in tick order.
+    fn frames(&mut self, session_id: &str) -> Result<Vec<FrameRow>, StoreError>;
+
+    /// A session's events in time order.
+    fn events(&mut self, session_id: &str) -> Result<Vec<EventRow>, StoreError>;
+
+    /// A model's description.
+    fn model(&mut self, name: &str, hash: &str) -> Result<Option<ModelRow>, StoreError>;
+
+    /// A run's pose smoothing weight and settings (JSON).
+    fn run(&mut self, run_id: &str) -> Result<Option<(f32, String)>, StoreError>;
+
+    /// Bytes the store takes (file size; the database's tables for PostgreSQL).
+    fn size_bytes(&mut self) -> Result<u64, StoreError>;
+}
+
+/// Brings a store to this code's schema version (or refuses a newer one).
+pub fn migrate(store: &mut dyn Store) -> Result<(), StoreError> {
+    migrate_to(store, SCHEMA_VERSION)
+}
+
+/// Brings a store to `version` (for tests of the migrations themselves).
+pub fn migrate_to(store: &mut dyn Store, version: i64) -> Result<(), StoreError> {
+    let found = store.schema_version()?;
+    if found > SCHEMA_VERSION {
+        return Err(StoreError::TooNew { found });
+    }
+    for migration in MIGRATIONS.iter().filter(|m| m.version > found && m.version <= version) {
+        store.apply(migration)?;
+    }
+    Ok(())
+}
+
+/// One session by id (or an error naming it and the file).
+pub fn find_session(store: &mut dyn Store, session_id: &str) -> Result<SessionSummary, StoreError> {
+    store
+        .sessions(&SessionFilter::default())?
+        .into_iter()
+        .find(|s| s.session.session_id == session_id)
+        .ok_or_else(|| StoreError::Corrupt(format!("no session `{session_id}` in this recording")))
+}
