@@ -222,10 +222,7 @@ impl Mark {
             ));
         }
         if let Some(bad) = label.chars().find(|c| !(c.is_ascii_alphanumeric() || "_-.:/".contains(*c))) {
-            return Err(format!(
-                "mark label {:?} has the character {bad:?}; use A-Z a-z 0-9 _ - . : /",
-                label.escape_debug().to_string()
-            ));
+            return Err(format!("mark label {label:?} has the character {bad:?}; use A-Z a-z 0-9 _ - . : /"));
         }
         if let Some(data) = &self.data {
             let size = serde_json::to_string(data).map(|t| t.len()).unwrap_or(usize::MAX);
