@@ -190,7 +190,7 @@ async fn walk(address: SocketAddr, mode: Mode, participant: String, steps: Optio
     let synthetic = SyntheticWalk::default();
     let mut seq = 0u64;
     let mark = |ws_seq: u64, walked: &mut Walked| {
-        (ws_seq % 30 == 0).then(|| {
+        ws_seq.is_multiple_of(30).then(|| {
             walked.marks += 1;
             ClientMessage::Mark(Mark {
                 label: "task:step".into(),

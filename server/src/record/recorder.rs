@@ -354,3 +354,75 @@ impl Writer {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::rows::FrameRow;
+    use super::super::store::{SessionFilter, Target};
+    use super::*;
+    use crate::runtime::StepInput;
+    use crate::serve::metrics::Metrics;
+    use touchwalker_proto::{AvatarInfo, Mode, Pose};
+
+    fn pose(tick: u64) -> Pose {
+        Pose {
+            tick,
+            input_seq: None,
+            client_time_ms: None,
+            server_time_ms: 1_000 + tick,
+            root_position_m: [0.0, 0.9, tick as f32],
+            root_rotation: [0.0, 0.0, 0.0, 1.0],
+            local_rotations: vec![[0.0, 0.0, 0.0, 1.0]; 3],
+            avatar: AvatarInfo { origin_m: [0.0, tick as f32], heading_rad: 0.0 },
+            contacts: [true, false],
+            foot_heights_m: [0.0, 0.1],
+            dropped_poses: 0,
+        }
+    }
+
+    #[test]
+    fn a_recorder_that_falls_behind_counts_every_lost_frame_in_the_session_row() {
+        let path = std::env::temp_dir().join(format!("touchwalker-recorder-loss-{}.db", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let target = Target::Sqlite(path);
+        let run = super::super::run_row(&crate::serve::Config::default());
+        // A queue of 8 and a tight loop: the recorder cannot keep up and the tap drops frames.
+        let recorder = Recorder::start(target.open().unwrap(), run, Duration::from_millis(10), 8).unwrap();
+        let tap = recorder.tap();
+        let metrics = Arc::new(Metrics::default());
+        let start = TapEvent::SessionStarted {
+            session_id: "s1".into(),
+            mode: Mode::Realtime,
+            client: "test".into(),
+            participant: None,
+            session_label: None,
+            model: "m.onnx h".into(),
+        };
+        tap.offer(start, &metrics);
+        let offered = 20_000;
+        for tick in 1..=offered {
+            let event = TapEvent::Frame {
+                session_id: "s1".into(),
+                input: None,
+                step: StepInput::default(),
+                latency_us: None,
+                pose: pose(tick),
+            };
+            tap.offer(event, &metrics);
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        tap.offer(TapEvent::SessionEnded { session_id: "s1".into(), reason: "bye".into() }, &metrics);
+        let summary = recorder.finish();
+        let dropped = metrics.tap_dropped.load(Ordering::Relaxed);
+        assert!(dropped > 0, "the queue overflowed");
+        let mut store = target.open().unwrap();
+        let session = &store.sessions(&SessionFilter::default()).unwrap()[0];
+        assert_eq!(session.frames + session.frames_lost, offered as i64, "recorded + lost = offered: {session:?}");
+        assert_eq!(session.frames as u64, summary.frames_written);
+        let frames = store.frames("s1").unwrap();
+        assert_eq!(
+            FrameRow::poses(&frames).first().map(|p| p.root_position_m),
+            Some([0.0, 0.9, frames[0].tick as f32])
+        );
+    }
+}

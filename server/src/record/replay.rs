@@ -116,8 +116,7 @@ fn compare(frame: &FrameRow, replayed: &PoseFrame) -> (FrameDeviation, bool) {
 pub fn replay(engine: &mut Engine, frames: &[FrameRow]) -> ReplayReport {
     let mut report = ReplayReport { frames: frames.len(), ..ReplayReport::default() };
     let mut state = engine.new_state(AvatarFrame::IDENTITY);
-    let mut expected_tick = 1;
-    for frame in frames {
+    for (expected_tick, frame) in (1..).zip(frames) {
         if frame.tick != expected_tick {
             report.stopped = Some(format!(
                 "frame {} is missing from the recording (the next recorded is {}); the inputs after it cannot be replayed",
@@ -146,7 +145,6 @@ pub fn replay(engine: &mut Engine, frames: &[FrameRow]) -> ReplayReport {
         report.mean_rotation_rad += deviation.rotation_rad;
         report.per_frame.push(deviation);
         report.replayed += 1;
-        expected_tick += 1;
     }
     if report.replayed > 0 {
         report.mean_root_m /= report.replayed as f32;

@@ -47,6 +47,13 @@ impl SqliteStore {
         Ok(store)
     }
 
+    /// Opens the file without migrating it (for tests of the migrations).
+    #[cfg(test)]
+    pub(crate) fn open_unmigrated(path: &Path) -> Result<Self, StoreError> {
+        let connection = Connection::open(path).map_err(err)?;
+        Ok(Self { connection, path: path.to_owned() })
+    }
+
     /// Caps the file at `pages` pages (of 4 KiB): writes beyond it fail as on a full disk. For
     /// quotas and for testing what a full disk does.
     pub fn limit_pages(&mut self, pages: u64) -> Result<(), StoreError> {

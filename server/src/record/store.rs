@@ -153,3 +153,59 @@ pub fn find_session(store: &mut dyn Store, session_id: &str) -> Result<SessionSu
         .find(|s| s.session.session_id == session_id)
         .ok_or_else(|| StoreError::Corrupt(format!("no session `{session_id}` in this recording")))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::rows::SessionRow;
+    use super::super::sqlite::SqliteStore;
+    use super::*;
+
+    fn temp(name: &str) -> PathBuf {
+        let path = std::env::temp_dir().join(format!("touchwalker-store-{name}-{}.db", std::process::id()));
+        for suffix in ["", "-wal", "-shm"] {
+            let _ = std::fs::remove_file(format!("{}{suffix}", path.display()));
+        }
+        path
+    }
+
+    #[test]
+    fn an_older_recording_is_migrated_keeping_its_sessions_and_a_newer_one_is_refused() {
+        let path = temp("migrate");
+        {
+            // A recording made by a version-1 server.
+            let connection = rusqlite::Connection::open(&path).unwrap();
+            drop(connection);
+            let mut store = SqliteStore::open_unmigrated(&path).unwrap();
+            migrate_to(&mut store, 1).unwrap();
+            assert_eq!(store.schema_version().unwrap(), 1);
+            let session = SessionRow {
+                session_id: "0123456789abcdef".into(),
+                run_id: "r".into(),
+                participant: Some("P01".into()),
+                session_label: None,
+                client: "old".into(),
+                model_name: "m.onnx".into(),
+                model_hash: "h".into(),
+                mode: "lockstep".into(),
+                started_ms: 5,
+            };
+            let connection = rusqlite::Connection::open(&path).unwrap();
+            connection
+                .execute(
+                    "INSERT INTO sessions (session_id, run_id, participant, client, model_name, model_hash, mode, started_ms) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
+                    rusqlite::params![session.session_id, session.run_id, session.participant, session.client, session.model_name, session.model_hash, session.mode, session.started_ms],
+                )
+                .unwrap();
+        }
+        let mut store = Target::Sqlite(path.clone()).open().unwrap();
+        assert_eq!(store.schema_version().unwrap(), SCHEMA_VERSION);
+        let sessions = store.sessions(&SessionFilter { participant: Some("P01".into()) }).unwrap();
+        assert_eq!(sessions.len(), 1, "the old session survives the migration");
+        assert_eq!(sessions[0].marks, 0, "and the new events table answers for it");
+        drop(store);
+        let connection = rusqlite::Connection::open(&path).unwrap();
+        connection.execute("INSERT INTO schema_version VALUES (99, 0, 'from the future')", []).unwrap();
+        let err = Target::Sqlite(path).open().err().expect("refused");
+        assert!(err.to_string().contains("99") && err.to_string().contains("newer"), "{err}");
+    }
+}
