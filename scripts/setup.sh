@@ -141,6 +141,15 @@ else
     || fail "cannot install Debian's chromium"
 fi
 
+step "PostgreSQL for the recording tests (scripts/with-postgres.sh)"
+if ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then
+  info "present: $(ls -d /usr/lib/postgresql/*/bin | sort -V | tail -1)"
+else
+  info "apt-get install -y postgresql"
+  as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql \
+    || fail "cannot install Debian's postgresql"
+fi
+
 # --- 5. Build the workspace and the web client ----------------------------------------------------
 if [ "${TOUCHWALKER_SKIP_CARGO_BUILD:-0}" = 1 ]; then
   step "cargo build --release --workspace (skipped: TOUCHWALKER_SKIP_CARGO_BUILD=1)"
