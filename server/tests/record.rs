@@ -14,7 +14,7 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use futures_util::{SinkExt, StreamExt};
 use tokio::net::TcpStream;
@@ -340,7 +340,6 @@ fn sigkill_loses_at_most_a_second_and_the_next_start_marks_interrupted(record: &
         server.signal("KILL");
         (joined(handles).await, killed_ms)
     });
-    let killed = Instant::now();
     let (ok, _) = server.wait();
     assert!(!ok, "killed");
     if let Target::Sqlite(path) = Target::parse(record) {
@@ -373,8 +372,7 @@ fn sigkill_loses_at_most_a_second_and_the_next_start_marks_interrupted(record: &
         );
     }
     drop(store);
-    // The next start marks the cut sessions interrupted once the killed run's heartbeat is stale.
-    std::thread::sleep((killed + Duration::from_millis(3500)).saturating_duration_since(Instant::now()));
+    // The next start marks the cut sessions interrupted: the killed run's process is gone.
     let again = Server::start(record);
     // Serving (so its signal handler is in place) before the TERM.
     let (status, _) = runtime.block_on(get(again.address, "/healthz"));

@@ -12,7 +12,7 @@ use postgres::{Client, NoTls, Row};
 
 use super::rows::{Batch, EventRow, FrameRow, ModelRow, RunRow, SessionRow, SessionSummary};
 use super::schema::{self, Dialect, FRAME_COLUMNS, Migration};
-use super::store::{SessionFilter, Store, StoreError};
+use super::store::{OpenRun, SessionFilter, Store, StoreError};
 
 /// The advisory lock migrations hold.
 const MIGRATION_LOCK: i64 = 0x7475_6368_7761_6c6b;
@@ -20,6 +20,7 @@ const MIGRATION_LOCK: i64 = 0x7475_6368_7761_6c6b;
 /// A recording in a PostgreSQL database.
 pub struct PostgresStore {
     client: Client,
+    url: String,
 }
 
 fn err(e: postgres::Error) -> StoreError {
@@ -32,7 +33,7 @@ impl PostgresStore {
     /// Connects and migrates.
     pub fn open(url: &str) -> Result<Self, StoreError> {
         let client = Client::connect(url, NoTls).map_err(err)?;
-        let mut store = Self { client };
+        let mut store = Self { client, url: url.to_owned() };
         super::store::migrate(&mut store)?;
         Ok(store)
     }
@@ -152,7 +153,21 @@ impl Store for PostgresStore {
         tx.commit().map_err(err)
     }
 
-    fn begin_run(&mut self, run: &RunRow, stale_before_ms: i64) -> Result<u64, StoreError> {
+    fn open_runs(&mut self) -> Result<Vec<OpenRun>, StoreError> {
+        let rows = self.client.query(schema::OPEN_RUNS, &[]).map_err(err)?;
+        Ok(rows
+            .iter()
+            .map(|r| OpenRun {
+                run_id: r.get(0),
+                host: r.get(1),
+                pid: r.get(2),
+                heartbeat_ms: r.get(3),
+                stopped: r.get::<_, Option<i64>>(4).is_some(),
+            })
+            .collect())
+    }
+
+    fn begin_run(&mut self, run: &RunRow, gone: &[String]) -> Result<u64, StoreError> {
         let mut tx = self.client.transaction().map_err(err)?;
         tx.execute(
             schema::INSERT_RUN,
@@ -167,12 +182,20 @@ impl Store for PostgresStore {
             ],
         )
         .map_err(err)?;
-        let marked = tx.execute(schema::MARK_INTERRUPTED, &[&run.run_id, &stale_before_ms]).map_err(err)?;
+        let mut marked = 0;
+        for run_id in gone {
+            marked += tx.execute(schema::MARK_INTERRUPTED, &[run_id]).map_err(err)?;
+        }
         tx.commit().map_err(err)?;
         Ok(marked)
     }
 
     fn write(&mut self, batch: &Batch) -> Result<(), StoreError> {
+        if self.client.is_closed() {
+            // The server restarted or the network dropped: connect again (the batch that failed
+            // was counted lost; this one may make it).
+            self.client = Client::connect(&self.url, NoTls).map_err(err)?;
+        }
         let mut tx = self.client.transaction().map_err(err)?;
         for m in &batch.models {
             tx.execute(schema::INSERT_MODEL, &[&m.name, &m.hash, &m.fps, &m.max_turn_rad, &m.skeleton_json])

@@ -23,7 +23,8 @@ use crate::serve::{Tap, TapEvent};
 const MAX_BATCH_FRAMES: usize = 20_000;
 /// How often an idle recorder says its run is alive.
 const HEARTBEAT: Duration = Duration::from_secs(1);
-/// A run that has not said so for this long is gone (its open sessions were cut).
+/// A run that has not said so for this long is gone (its open sessions were cut); a run of this
+/// host whose process is gone is gone at once.
 pub const STALE_RUN: Duration = Duration::from_secs(3);
 
 /// What the recorder wrote, when it stops.
@@ -52,7 +53,9 @@ impl Recorder {
     /// starts the thread; `queue` events fit in the tap.
     pub fn start(mut store: Box<dyn Store>, run: RunRow, batch: Duration, queue: usize) -> Result<Self, StoreError> {
         let stale = super::now_ms() - i64::try_from(STALE_RUN.as_millis()).unwrap_or(i64::MAX);
-        let interrupted = store.begin_run(&run, stale)?;
+        let gone: Vec<String> =
+            store.open_runs()?.into_iter().filter(|r| r.is_gone(stale, &run.host)).map(|r| r.run_id).collect();
+        let interrupted = store.begin_run(&run, &gone)?;
         if interrupted > 0 {
             warn!(sessions = interrupted, "marked sessions cut by an earlier crash as interrupted");
         }

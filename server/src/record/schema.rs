@@ -196,11 +196,14 @@ pub const ADD_LOST: &str =
 /// Inserts an event.
 pub const INSERT_EVENT: &str = "INSERT INTO events (session_id, time_ms, kind, message, seq, label, data, client_time_ms) \
      VALUES ($1, $2, $3, $4, $5, $6, $7, $8)";
-/// Marks the open sessions of runs that stopped heartbeating (before `$2`) as interrupted, ended
-/// at their last recorded frame.
+/// Runs that have sessions without an end: `run_id, host, pid, heartbeat_ms, stopped_ms`.
+pub const OPEN_RUNS: &str = "SELECT r.run_id, r.host, r.pid, r.heartbeat_ms, r.stopped_ms FROM runs r \
+     WHERE r.run_id IN (SELECT s.run_id FROM sessions s WHERE s.ended_ms IS NULL)";
+/// Marks the open sessions of run `$1` (which is gone) as interrupted, ended at their last
+/// recorded frame.
 pub const MARK_INTERRUPTED: &str = "UPDATE sessions SET end_reason = 'interrupted', ended_ms = COALESCE(\
      (SELECT MAX(f.server_time_ms) FROM frames f WHERE f.session_id = sessions.session_id), started_ms) \
-     WHERE ended_ms IS NULL AND run_id IN (SELECT run_id FROM runs WHERE run_id <> $1 AND heartbeat_ms < $2)";
+     WHERE ended_ms IS NULL AND run_id = $1";
 /// Sessions with their frame counts and durations, newest first; `$1` a participant or NULL.
 pub const LIST_SESSIONS: &str = "SELECT s.session_id, s.run_id, s.participant, s.session_label, s.client, \
      s.model_name, s.model_hash, s.mode, s.started_ms, s.ended_ms, s.end_reason, s.frames_lost, s.events_lost, \

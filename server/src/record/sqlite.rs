@@ -8,7 +8,7 @@ use rusqlite::{Connection, OptionalExtension, params};
 
 use super::rows::{Batch, EventRow, FrameRow, ModelRow, RunRow, SessionRow, SessionSummary};
 use super::schema::{self, Dialect, Migration};
-use super::store::{SessionFilter, Store, StoreError};
+use super::store::{OpenRun, SessionFilter, Store, StoreError};
 
 /// A recording in a SQLite file.
 pub struct SqliteStore {
@@ -142,7 +142,23 @@ impl Store for SqliteStore {
         tx.commit().map_err(err)
     }
 
-    fn begin_run(&mut self, run: &RunRow, stale_before_ms: i64) -> Result<u64, StoreError> {
+    fn open_runs(&mut self) -> Result<Vec<OpenRun>, StoreError> {
+        let mut statement = self.connection.prepare(&q(schema::OPEN_RUNS)).map_err(err)?;
+        let rows = statement
+            .query_map([], |r| {
+                Ok(OpenRun {
+                    run_id: r.get(0)?,
+                    host: r.get(1)?,
+                    pid: r.get(2)?,
+                    heartbeat_ms: r.get(3)?,
+                    stopped: r.get::<_, Option<i64>>(4)?.is_some(),
+                })
+            })
+            .map_err(err)?;
+        rows.collect::<Result<_, _>>().map_err(err)
+    }
+
+    fn begin_run(&mut self, run: &RunRow, gone: &[String]) -> Result<u64, StoreError> {
         let tx = self.connection.transaction().map_err(err)?;
         tx.execute(
             &q(schema::INSERT_RUN),
@@ -157,7 +173,10 @@ impl Store for SqliteStore {
             ],
         )
         .map_err(err)?;
-        let marked = tx.execute(&q(schema::MARK_INTERRUPTED), params![run.run_id, stale_before_ms]).map_err(err)?;
+        let mut marked = 0;
+        for run_id in gone {
+            marked += tx.execute(&q(schema::MARK_INTERRUPTED), params![run_id]).map_err(err)?;
+        }
         tx.commit().map_err(err)?;
         Ok(marked as u64)
     }

@@ -80,6 +80,32 @@ pub fn redact(url: &str) -> String {
     }
 }
 
+/// A run with sessions that have no end.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct OpenRun {
+    /// Its id.
+    pub run_id: String,
+    /// Its host.
+    pub host: String,
+    /// Its process id.
+    pub pid: i64,
+    /// Its last heartbeat (ms since the Unix epoch).
+    pub heartbeat_ms: i64,
+    /// Whether it stopped cleanly.
+    pub stopped: bool,
+}
+
+impl OpenRun {
+    /// Whether the run is gone: stopped, silent since before `stale_before_ms`, or a process of
+    /// this host that no longer exists.
+    pub fn is_gone(&self, stale_before_ms: i64, host: &str) -> bool {
+        let dead_here = self.host == host
+            && self.pid != i64::from(std::process::id())
+            && !std::path::Path::new(&format!("/proc/{}", self.pid)).exists();
+        self.stopped || self.heartbeat_ms < stale_before_ms || dead_here
+    }
+}
+
 /// Filters for listing sessions.
 #[derive(Clone, Debug, Default)]
 pub struct SessionFilter {
@@ -99,9 +125,12 @@ pub trait Store: Send {
     /// Applies `migration` (one transaction, recorded in `schema_version`).
     fn apply(&mut self, migration: &Migration) -> Result<(), StoreError>;
 
-    /// Registers a run and marks the open sessions of runs that stopped heartbeating before
-    /// `stale_before_ms` as interrupted; returns how many it marked.
-    fn begin_run(&mut self, run: &RunRow, stale_before_ms: i64) -> Result<u64, StoreError>;
+    /// Runs that have sessions without an end.
+    fn open_runs(&mut self) -> Result<Vec<OpenRun>, StoreError>;
+
+    /// Registers a run and marks the open sessions of the `gone` runs as interrupted; returns
+    /// how many it marked.
+    fn begin_run(&mut self, run: &RunRow, gone: &[String]) -> Result<u64, StoreError>;
 
     /// Writes a batch in one transaction (all or nothing).
     fn write(&mut self, batch: &Batch) -> Result<(), StoreError>;
@@ -207,5 +236,22 @@ mod tests {
         connection.execute("INSERT INTO schema_version VALUES (99, 0, 'from the future')", []).unwrap();
         let err = Target::Sqlite(path).open().err().expect("refused");
         assert!(err.to_string().contains("99") && err.to_string().contains("newer"), "{err}");
+    }
+
+    #[test]
+    fn a_run_is_gone_when_stopped_silent_or_its_process_on_this_host_is_gone() {
+        let run = |host: &str, pid: i64, heartbeat_ms: i64, stopped: bool| OpenRun {
+            run_id: "r".into(),
+            host: host.into(),
+            pid,
+            heartbeat_ms,
+            stopped,
+        };
+        let me = i64::from(std::process::id());
+        assert!(!run("here", me, 1_000, false).is_gone(500, "here"), "alive: this very process, heartbeating");
+        assert!(run("here", me, 1_000, true).is_gone(500, "here"), "stopped");
+        assert!(run("there", me, 400, false).is_gone(500, "here"), "silent for too long");
+        assert!(!run("there", i64::from(u32::MAX), 1_000, false).is_gone(500, "here"), "another host's live run");
+        assert!(run("here", i64::from(u32::MAX), 1_000, false).is_gone(500, "here"), "no such process here");
     }
 }
