@@ -97,6 +97,9 @@ pub enum ProtocolError {
         /// The server's version.
         server: u32,
     },
+    /// A mark the server would refuse (it names the field).
+    #[error("mark not sent: {0}")]
+    BadMark(String),
     /// An input was asked for outside a session.
     #[error("cannot send input while {0:?}: wait for the server's hello")]
     NotReady(Phase),
@@ -202,6 +205,16 @@ impl ProtocolClient {
         }
         self.pending.push_back(seq);
         Ok(frame)
+    }
+
+    /// The frame carrying a labelled mark for the session's recording (task and stage markers,
+    /// questionnaire answers; `docs/recording.md`), checked as the server checks it.
+    pub fn mark_frame(&self, mark: &touchwalker_proto::Mark) -> Result<WireFrame, ProtocolError> {
+        if self.phase != Phase::Ready {
+            return Err(ProtocolError::NotReady(self.phase));
+        }
+        mark.validate().map_err(ProtocolError::BadMark)?;
+        Ok(codec::encode(&ClientMessage::Mark(mark.clone()), self.config.encoding)?)
     }
 
     /// The frame ending the session for good; the client is [`Phase::Ended`] afterwards.
@@ -353,6 +366,20 @@ mod tests {
         FeetInput { feet: [Some(Vec2::new(0.1, 0.2)), None], facing_rad: Some(0.1) }
     }
 
+    #[test]
+    fn marks_are_checked_before_they_are_sent() {
+        let client = ready_client();
+        let mark = touchwalker_proto::Mark {
+            label: "sus.q3".into(),
+            data: Some(serde_json::json!(4)),
+            client_time_ms: Some(12.5),
+        };
+        assert_eq!(sent(&client.mark_frame(&mark).unwrap()), ClientMessage::Mark(mark.clone()));
+        let bad = touchwalker_proto::Mark { label: "two words".into(), ..mark };
+        let Err(ProtocolError::BadMark(why)) = client.mark_frame(&bad) else { panic!("refused") };
+        assert!(why.contains("label"), "{why}");
+    }
+
     fn ready_client() -> ProtocolClient {
         let mut client = ProtocolClient::new(ClientConfig::new("test"));
         client.hello_frame().unwrap();
@@ -364,6 +391,8 @@ mod tests {
     fn inputs_wait_for_the_hello_and_carry_increasing_sequence_numbers() {
         let mut client = ProtocolClient::new(ClientConfig::new("test"));
         assert!(matches!(client.input_frame(&walk_input(), 0.0), Err(ProtocolError::NotReady(Phase::Disconnected))));
+        let mark = touchwalker_proto::Mark { label: "task:start".into(), data: None, client_time_ms: None };
+        assert!(matches!(client.mark_frame(&mark), Err(ProtocolError::NotReady(Phase::Disconnected))));
         let ClientMessage::Hello(hello) = sent(&client.hello_frame().unwrap()) else { panic!("not a hello") };
         assert_eq!((hello.protocol, hello.resume_token), (PROTOCOL_VERSION, None));
         assert_eq!(

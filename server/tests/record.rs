@@ -3,7 +3,8 @@
 //! SIGKILL loses at most the last second, leaves a recording that opens, and the next start marks
 //! the cut sessions interrupted; a full disk degrades /healthz while sessions go on; exported BVH
 //! parses back to the recorded poses, CSV and touch traces have a row per frame or input; replay
-//! of a lockstep recording is bit for bit. Every test runs on SQLite; the PostgreSQL twins run
+//! of a lockstep recording is bit for bit, across a dropped connection and its resume, both of
+//! which are recorded as events. Every test runs on SQLite; the PostgreSQL twins run
 //! where `TOUCHWALKER_TEST_POSTGRES` names a server (`scripts/with-postgres.sh` starts one).
 
 // Helpers outside `#[test]` functions: a panic there is a test failure too.
@@ -594,4 +595,81 @@ fn a_full_disk_degrades_health_and_counts_the_losses_while_sessions_go_on() {
         assert!(s.frames + s.frames_lost <= 400);
     }
     assert_eq!(summary.frames_written + summary.frames_lost, 400, "{summary:?}");
+}
+
+/// Sends a hello (resuming with `resume_token` if given); the server's hello.
+async fn hello_raw(ws: &mut Ws, resume_token: Option<touchwalker_proto::Secret>) -> touchwalker_proto::ServerHello {
+    let hello = ClientHello {
+        protocol: PROTOCOL_VERSION,
+        token: None,
+        client: "record-test".into(),
+        participant: Some("P09".into()),
+        session_label: None,
+        mode: Mode::Lockstep,
+        resume_token,
+    };
+    ws.send(&ClientMessage::Hello(hello)).await;
+    match ws.next().await {
+        Some(ServerMessage::Hello(h)) => *h,
+        other => panic!("expected a hello, got {other:?}"),
+    }
+}
+
+fn drops_and_resumes_are_recorded_and_replay_spans_the_resume(record: &str) {
+    let target = Target::parse(record);
+    let recorder = recorder_for(&target);
+    let session_id = runtime().block_on(async {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let address = listener.local_addr().unwrap();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(serve::run(listener, config(), Hooks { tap: Some(recorder.tap()) }, async {
+            let _ = stopped.await;
+        }));
+        let synthetic = SyntheticWalk::default();
+        let mut ws = Ws::connect(address).await;
+        let first = hello_raw(&mut ws, None).await;
+        for seq in 0..5 {
+            ws.send(&walk_input(&synthetic, seq, seq)).await;
+            assert!(matches!(ws.next().await, Some(ServerMessage::Pose(_))));
+        }
+        drop(ws); // the network drops: no bye
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let mut ws = Ws::connect(address).await;
+        let resumed = hello_raw(&mut ws, Some(first.resume_token.clone())).await;
+        assert!(resumed.resumed && resumed.session_id == first.session_id);
+        for seq in 5..10 {
+            ws.send(&walk_input(&synthetic, seq, seq)).await;
+            assert!(matches!(ws.next().await, Some(ServerMessage::Pose(_))));
+        }
+        ws.send(&ClientMessage::Bye(Bye { reason: "done".into() })).await;
+        while ws.next().await.is_some() {}
+        let _ = stop.send(());
+        server.await.unwrap().unwrap();
+        first.session_id
+    });
+    recorder.finish();
+    let mut store = target.open().unwrap();
+    let kinds: Vec<String> = store.events(&session_id).unwrap().into_iter().map(|e| e.kind).collect();
+    assert_eq!(kinds, ["disconnected", "resumed"], "the drop and the resume, in order");
+    let summary = find_session(store.as_mut(), &session_id).unwrap();
+    assert_eq!((summary.frames, summary.end_reason.as_deref()), (10, Some("bye")));
+    let frames = store.frames(&session_id).unwrap();
+    drop(store);
+    let mut engine =
+        Engine::new(Model::load(&repo().join("models/motionnet.onnx"), None, 1).unwrap(), EngineOptions::default());
+    let report = replay::replay(&mut engine, &frames);
+    assert!(report.bit_identical, "the resumed session replays in one go: {}", report.describe());
+}
+
+#[test]
+fn drops_and_resumes_are_recorded_and_replay_spans_the_resume_sqlite() {
+    let dir = temp_dir("resume");
+    drops_and_resumes_are_recorded_and_replay_spans_the_resume(dir.join("recording.db").to_str().unwrap());
+}
+
+#[test]
+fn drops_and_resumes_are_recorded_and_replay_spans_the_resume_postgres() {
+    if let Some(url) = postgres_target("resume") {
+        drops_and_resumes_are_recorded_and_replay_spans_the_resume(&url);
+    }
 }

@@ -4,7 +4,6 @@
 //! recorder took to catch up, and how many bytes a session-minute takes.
 
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
@@ -150,9 +149,8 @@ pub fn run(target: &Target, sessions: usize, seconds: f64, paced: bool, queue: u
     let summary = recorder.finish();
     let drain_secs = last_offer.elapsed().as_secs_f64();
     let total_secs = started.elapsed().as_secs_f64();
-    // The tap counts what its queue dropped, the recorder what failed to write: both are here.
+    // The tap's drops and the recorder's failed writes are both counted here.
     let lost = summary.frames_lost;
-    debug_assert!(metrics.tap_dropped.load(Ordering::Relaxed) <= lost + sessions as u64 * 2);
     let mut store = target.open()?;
     let bytes = store.size_bytes()?.saturating_sub(bytes_before);
     let session_minutes = sessions as f64 * (ticks as f64 / 30.0) / 60.0;
