@@ -21,6 +21,7 @@ use super::lifetime::{detach, stopping};
 use super::link::lock;
 use super::registry::{ClaimError, Claimed};
 use super::stepper::{Command, SessionLabels};
+use super::tap::TapEvent;
 
 /// How long a refused connection's last messages may take to flush.
 pub(crate) const FLUSH_TIMEOUT: Duration = Duration::from_secs(2);
@@ -79,6 +80,7 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
         Received::Message(other) => {
             let kind = match other {
                 ClientMessage::Input(_) => "input",
+                ClientMessage::Mark(_) => "mark",
                 _ => "bye",
             };
             let message = format!("the first message must be a hello, not {kind}");
@@ -159,6 +161,9 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
     if writer.send(&ServerMessage::Hello(Box::new(reply))).await.is_err() {
         detach(app, &claimed);
         return None;
+    }
+    if claimed.resumed {
+        app.record(TapEvent::happened(&claimed.id, "resumed", format!("client {}", hello.client)));
     }
     info!(
         mode = ?claimed.mode,

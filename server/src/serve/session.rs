@@ -12,7 +12,7 @@ use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::sync::{Notify, mpsc, watch};
+use tokio::sync::{Notify, mpsc, oneshot, watch};
 use tokio::time::{Instant, sleep_until, timeout};
 use touchwalker_proto::{Bye, ClientMessage, EventCode, Input, Mode, ServerMessage, close};
 use tracing::{Instrument, debug, info};
@@ -27,6 +27,7 @@ use super::link::{SessionLink, lock};
 use super::listener::AddressGuard;
 use super::registry::Claimed;
 use super::stepper::Command;
+use super::tap::TapEvent;
 
 /// What the send task sends.
 enum Outgoing {
@@ -115,6 +116,18 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
             break end;
         }
     };
+    if let End::Shutdown = end {
+        keep_marks_already_sent(app, &claimed.id, &mut reader).await;
+    }
+    let gone = match &end {
+        End::TakenOver => Some("another connection resumed the session".to_owned()),
+        End::Idle => Some("idle timeout".to_owned()),
+        End::Violation(_, why) | End::Dropped(why) => Some(why.clone()),
+        End::ClientBye | End::Shutdown => None,
+    };
+    if let Some(why) = gone {
+        app.record(TapEvent::happened(&claimed.id, "disconnected", why));
+    }
     let closing = closing(app, &claimed, end).await;
     let handshake = closing.is_some();
     if let Some(item) = closing {
@@ -128,6 +141,25 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
         sender.abort();
     } else if handshake {
         reader.finish(FLUSH_TIMEOUT).await;
+    }
+}
+
+/// Most messages read after shutdown began, for the marks among them.
+const SHUTDOWN_DRAIN: usize = 256;
+
+/// At shutdown: records the marks the client had already sent (read without waiting), so a
+/// study's last markers are in the recording; inputs are no longer applied.
+async fn keep_marks_already_sent(app: &App, id: &str, reader: &mut Reader) {
+    for _ in 0..SHUTDOWN_DRAIN {
+        match timeout(Duration::ZERO, reader.next()).await {
+            Ok(Received::Message(ClientMessage::Mark(mark))) => {
+                if let Ok(mark) = TapEvent::mark(id, mark) {
+                    app.record(mark);
+                }
+            }
+            Ok(Received::Closed(_) | Received::Violation { .. }) | Err(_) => return,
+            Ok(_) => {}
+        }
     }
 }
 
@@ -186,7 +218,7 @@ async fn handle(
     let message = match received {
         Received::Message(message) => message,
         Received::Heartbeat => return Ok(()),
-        Received::Refused(e) => return queue(app, out, watch, ServerMessage::Event(e)).await,
+        Received::Refused(e) => return queue(app, &claimed.id, out, watch, ServerMessage::Event(e)).await,
         Received::Closed(why) => return Err(End::Dropped(why)),
         Received::Violation { code, reason } => return Err(End::Violation(code, reason)),
     };
@@ -197,16 +229,31 @@ async fn handle(
         }
         ClientMessage::Hello(_) => {
             let e = event(EventCode::UnexpectedMessage, "the session has already started; send input or bye", None);
-            queue(app, out, watch, ServerMessage::Event(e)).await
+            queue(app, &claimed.id, out, watch, ServerMessage::Event(e)).await
         }
         ClientMessage::Input(input) => apply_input(app, claimed, input, out, watch).await,
+        ClientMessage::Mark(mark) => match TapEvent::mark(&claimed.id, mark) {
+            Ok(mark) => {
+                app.record(mark);
+                Ok(())
+            }
+            Err(e) => queue(app, &claimed.id, out, watch, ServerMessage::Event(e)).await,
+        },
     }
 }
 
-/// Queues a message for the send task (waiting while the queue is full); counts events.
-async fn queue(app: &App, out: &mpsc::Sender<Outgoing>, watch: &mut Watch, message: ServerMessage) -> Result<(), End> {
+/// Queues a message for session `id`'s send task (waiting while the queue is full); counts and
+/// records events.
+async fn queue(
+    app: &App,
+    id: &str,
+    out: &mpsc::Sender<Outgoing>,
+    watch: &mut Watch,
+    message: ServerMessage,
+) -> Result<(), End> {
     if let ServerMessage::Event(e) = &message {
         app.metrics.count_event(e.code);
+        app.record(TapEvent::notice(id, e));
     }
     watch.guard(out.send(Outgoing::Message(message))).await?.map_err(|_| End::Dropped("send task ended".into()))
 }
@@ -229,7 +276,7 @@ async fn apply_input(
         Ok(step) => step,
         Err(e) => {
             debug!(code = e.code.as_str(), "{}", e.message);
-            return queue(app, out, watch, ServerMessage::Event(e)).await;
+            return queue(app, &claimed.id, out, watch, ServerMessage::Event(e)).await;
         }
     };
     link.set_last_seq(input.seq);
@@ -240,13 +287,25 @@ async fn apply_input(
         }
         Mode::Lockstep => {
             let (id, seq) = (claimed.id.clone(), input.seq);
-            let request = app.stepper.request(|reply| Command::Lockstep { id, step, wire: input, reply });
-            let result = watch.guard(request).await?.map_err(|e| End::Dropped(e.to_string()))?;
+            let (reply, mut answer) = oneshot::channel();
+            let command = Command::Lockstep { id, step, wire: input, reply };
+            watch.guard(app.stepper.send(command)).await?.map_err(|e| End::Dropped(e.to_string()))?;
+            let result = match watch.guard(&mut answer).await {
+                Ok(result) => result.map_err(|_| End::Dropped("the stepper has stopped".into()))?,
+                Err(end) => {
+                    // The step may be taken (and recorded) already: the client gets its pose
+                    // before the session ends.
+                    if let Ok(Ok(Ok(pose))) = timeout(FLUSH_TIMEOUT, answer).await {
+                        let _ = out.try_send(Outgoing::Message(ServerMessage::Pose(pose)));
+                    }
+                    return Err(end);
+                }
+            };
             let message = match result {
                 Ok(pose) => ServerMessage::Pose(pose),
                 Err(error) => ServerMessage::Event(step_error_event(&error, Some(seq))),
             };
-            queue(app, out, watch, message).await
+            queue(app, &claimed.id, out, watch, message).await
         }
     }
 }

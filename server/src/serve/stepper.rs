@@ -134,12 +134,18 @@ struct Stepper<S: MotionSource> {
     model: String,
 }
 
-/// A realtime session due in this tick (its state goes into the batch beside it).
+/// A realtime session due in this tick (its state and input go into the batch beside it).
 struct Due<'a> {
     id: &'a str,
     link: &'a SessionLink,
     last_applied: &'a mut Option<(u64, f64)>,
-    fresh: Option<Input>,
+    /// The input's wire form and arrival, on its first application.
+    fresh: Option<(Input, Instant)>,
+}
+
+/// Microseconds since `then`.
+fn micros_since(then: Instant) -> u64 {
+    u64::try_from(then.elapsed().as_micros()).unwrap_or(u64::MAX)
 }
 
 impl<S: MotionSource> Stepper<S> {
@@ -199,7 +205,8 @@ impl<S: MotionSource> Stepper<S> {
                 let _ = reply.send(pose);
             }
             Command::Lockstep { id, step, wire, reply } => {
-                let _ = reply.send(self.lockstep(&id, step, wire));
+                let received = Instant::now();
+                let _ = reply.send(self.lockstep(&id, step, wire, received));
             }
             Command::Close { id, reason } => {
                 if self.sessions.remove(&id).is_some() {
@@ -211,7 +218,7 @@ impl<S: MotionSource> Stepper<S> {
     }
 
     /// One lockstep step, in a batch of its own.
-    fn lockstep(&mut self, id: &str, step: StepInput, wire: Input) -> Result<Pose, StepError> {
+    fn lockstep(&mut self, id: &str, step: StepInput, wire: Input, received: Instant) -> Result<Pose, StepError> {
         let Some(entry) = self.sessions.get_mut(id) else {
             return Err(StepError::Inference(format!("session {id} is gone")));
         };
@@ -223,7 +230,13 @@ impl<S: MotionSource> Stepper<S> {
         let pose = wire_pose(&frame, entry.last_applied, 0);
         entry.link.set_latest_tick(pose.tick);
         if let Some(tap) = &self.tap {
-            let event = TapEvent::Frame { session_id: id.to_owned(), input: Some(wire), pose: pose.clone() };
+            let event = TapEvent::Frame {
+                session_id: id.to_owned(),
+                input: Some(wire),
+                step,
+                latency_us: Some(micros_since(received)),
+                pose: pose.clone(),
+            };
             tap.offer(event, &self.metrics);
         }
         Ok(pose)
@@ -258,19 +271,22 @@ impl<S: MotionSource> Stepper<S> {
         }
         let (results, timings) = self.source.step(&mut states, &inputs);
         self.metrics.observe_batch(states.len(), timings.inference);
-        for (session, result) in due.into_iter().zip(results) {
+        for ((session, result), step) in due.into_iter().zip(results).zip(&inputs) {
             let link = session.link;
             match result {
                 Ok(frame) => {
                     self.metrics.realtime_steps.fetch_add(1, Ordering::Relaxed);
-                    if let Some(wire) = &session.fresh {
+                    if let Some((wire, _)) = &session.fresh {
                         *session.last_applied = Some((wire.seq, wire.client_time_ms));
                     }
                     let pose = wire_pose(&frame, *session.last_applied, link.dropped_poses.load(Ordering::Relaxed));
                     if let Some(tap) = &self.tap {
+                        let (input, received) = session.fresh.unzip();
                         let event = TapEvent::Frame {
                             session_id: session.id.to_owned(),
-                            input: session.fresh,
+                            input,
+                            step: *step,
+                            latency_us: received.map(micros_since),
                             pose: pose.clone(),
                         };
                         tap.offer(event, &self.metrics);
@@ -283,9 +299,13 @@ impl<S: MotionSource> Stepper<S> {
                 Err(error) => {
                     // Stop reusing an input the source refused; the next input restarts stepping.
                     link.clear_latest();
-                    let seq = session.fresh.as_ref().map(|w| w.seq);
+                    let seq = session.fresh.as_ref().map(|(w, _)| w.seq);
                     self.metrics.count_event(EventCode::StepFailed);
-                    link.put_event(step_error_event(&error, seq));
+                    let event = step_error_event(&error, seq);
+                    if let Some(tap) = &self.tap {
+                        tap.offer(TapEvent::notice(session.id, &event), &self.metrics);
+                    }
+                    link.put_event(event);
                 }
             }
         }
