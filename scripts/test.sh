@@ -32,18 +32,18 @@ CURRENT="cargo check (proto, motion, client) --target wasm32-unknown-unknown"
 step "$CURRENT"
 cargo check -p touchwalker-proto -p touchwalker-motion -p touchwalker-client --target wasm32-unknown-unknown
 
-CURRENT="cargo test --workspace --release"
+CURRENT="cargo test --workspace --release (beside a throwaway PostgreSQL: scripts/with-postgres.sh)"
 step "$CURRENT"
-cargo test --workspace --release
+bash scripts/with-postgres.sh cargo test --workspace --release
 
 export TOUCHWALKER_SERVER="${TOUCHWALKER_SERVER:-${CARGO_TARGET_DIR:-$ROOT/target}/release/touchwalker-server}"
 CURRENT="node --test client/web/tests/ (the web client in headless Chromium; screenshots in build/test-artifacts/web)"
 step "$CURRENT"
 (cd client/web && node --test tests/)
 
-CURRENT="$PYTHON -m pytest -q models/training/tests (TOUCHWALKER_SERVER=$TOUCHWALKER_SERVER)"
+CURRENT="$PYTHON -m pytest -q models/training/tests tests (TOUCHWALKER_SERVER=$TOUCHWALKER_SERVER)"
 step "$CURRENT"
-"$PYTHON" -m pytest -q models/training/tests
+"$PYTHON" -m pytest -q models/training/tests tests
 
 CURRENT=""
 step "all tests passed"

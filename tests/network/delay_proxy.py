@@ -60,6 +60,8 @@ class DelayProxy:
             await sender
         except (ConnectionError, OSError):
             pass
+        finally:
+            sender.cancel()
 
     async def handle(self, client_reader, client_writer):
         try:
@@ -89,7 +91,16 @@ class DelayProxy:
         ready.wait(10)
         return self.port
 
+    async def _close(self) -> None:
+        self.server.close()
+        tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+
     def stop(self) -> None:
         if self.loop is not None:
+            asyncio.run_coroutine_threadsafe(self._close(), self.loop).result(5)
             self.loop.call_soon_threadsafe(self.loop.stop)
             self.thread.join(5)
+            self.loop.close()

@@ -1,13 +1,14 @@
-"""An independent TouchWalker client written from docs/protocol.md: it walks by putting each foot
-down at a point of the WORLD and keeping it there through the stance (as a foot tracker or a
-replay of world positions does), sending the feet in the avatar frame of the newest pose it has
-received together with that pose's `frame_tick`. Standard library only; the WebSocket framing is
-the documented example client's.
+"""An independent TouchWalker client written from docs/protocol.md, for feet given in the WORLD
+(a foot tracker, a replay of world positions): it walks a lockstep finger walk once and notes
+where in the world each foot was put, then replays those world positions in realtime, each sent in
+the avatar frame of the newest pose it has received with that pose's `frame_tick` — what the
+document asks of such a client, however late its inputs arrive. Standard library only; the
+WebSocket framing is the documented example client's.
 
-    python3 tests/network/world_walker.py ws://127.0.0.1:8620/ws --mode realtime --seconds 8
+    python3 tests/network/world_walker.py ws://127.0.0.1:8620/ws --seconds 8 [--velocity 1 0]
 
-Prints one JSON line: distance along the start heading and sideways (m), turn (rad), poses,
-inputs, and errors.
+Prints one JSON line: for both runs, distance along the start heading and to its left (m), turn
+(rad), poses, inputs and errors.
 """
 
 import argparse
@@ -40,34 +41,6 @@ def world_from_local(avatar, local):
             avatar["origin_m"][1] - x * math.sin(h) + z * math.cos(h)]
 
 
-class Planner:
-    """Footfalls along a straight line in the world: the walk a body at `speed` would make from
-    the start pose. Each foot lands `ahead_m` in front of where that body is at the landing (and
-    `half_width_m` to its side), stays put through the stance, swings, and lands again."""
-
-    def __init__(self, start_avatar, speed=1.2, half_width_m=0.1):
-        self.start = start_avatar
-        self.speed = speed
-        self.ahead_m = speed / FPS * STANCE / 2.0
-        self.half_width_m = half_width_m
-        self.planted = [None, None]
-
-    def feet(self, frame):
-        out = []
-        for side in (0, 1):
-            phase = (frame + side * (CYCLE // 2)) % CYCLE
-            if phase >= STANCE:
-                self.planted[side] = None
-                out.append(None)
-                continue
-            if self.planted[side] is None:
-                x = self.half_width_m if side == 0 else -self.half_width_m
-                landed = frame - phase  # the frame this stance began (before the walk, for the first)
-                self.planted[side] = world_from_local(self.start, [x, self.speed * landed / FPS + self.ahead_m])
-            out.append(self.planted[side])
-        return out
-
-
 def summary(start, end, turned, poses, inputs, errors):
     h = start["heading_rad"]
     dx, dz = end["origin_m"][0] - start["origin_m"][0], end["origin_m"][1] - start["origin_m"][1]
@@ -75,81 +48,177 @@ def summary(start, end, turned, poses, inputs, errors):
             "turned_rad": turned, "poses": poses, "inputs": inputs, "errors": errors}
 
 
-def run(url, mode, seconds, token=None, send_frame_tick=True):
-    ws = WebSocket(url, "touchwalker.json")
-    send = lambda m: ws.send_text(json.dumps(m, separators=(",", ":")))  # noqa: E731
-    hello = {"type": "hello", "protocol": 1, "client": "world_walker.py", "mode": mode}
-    if token:
-        hello["token"] = token
-    send(hello)
-    kind, data = ws.recv()
-    reply = json.loads(data)
-    if reply.get("type") != "hello":
-        raise SystemExit(f"refused: {reply}")
-    start = reply["pose"]["avatar"]
-    state = {"pose": reply["pose"], "poses": 0, "errors": [], "turned": 0.0, "closed": False}
-    lock = threading.Lock()
-    got_pose = threading.Event()
+def sliding_walk(frame, velocity=(0.0, 1.2), half_width_m=0.1):
+    """TouchWalker-UI's finger walk at `velocity` (avatar-local m/s, x = left): each stance foot
+    lands half a stance ahead and slides back under the body; the other foot half a cycle later."""
+    feet = []
+    for side in (0, 1):
+        phase = (frame + side * (CYCLE // 2)) % CYCLE
+        if phase >= STANCE:
+            feet.append(None)
+            continue
+        x = half_width_m if side == 0 else -half_width_m
+        ahead = STANCE / 2.0 - phase
+        feet.append([x + velocity[0] / FPS * ahead, velocity[1] / FPS * ahead])
+    return feet
 
-    def reader():
+
+class WorldFeet:
+    """A walker whose feet stay put in the world: each foot lands half a stance ahead of the
+    avatar it sees (at `velocity`, avatar-local m/s) and stays where it landed until it lifts —
+    the body, not the finger, moves over it."""
+
+    def __init__(self, velocity=(0.0, 1.2), half_width_m=0.1):
+        self.velocity = velocity
+        self.half_width_m = half_width_m
+        self.planted = [None, None]
+
+    def feet(self, frame, avatar):
+        out = []
+        for side, local in enumerate(sliding_walk(frame, self.velocity, self.half_width_m)):
+            if local is None:
+                self.planted[side] = None
+            elif self.planted[side] is None:
+                # A landing (or the walk's first frame): where the finger walk would put it now.
+                self.planted[side] = world_from_local(avatar, local)
+            out.append(self.planted[side])
+        return out
+
+
+class Session:
+    """A session and a thread reading its poses."""
+
+    def __init__(self, url, mode, token=None):
+        self.ws = WebSocket(url, "touchwalker.json")
+        hello = {"type": "hello", "protocol": 1, "client": "world_walker.py", "mode": mode}
+        if token:
+            hello["token"] = token
+        self.send(hello)
+        _, data = self.ws.recv()
+        reply = json.loads(data)
+        if reply.get("type") != "hello":
+            raise SystemExit(f"refused: {reply}")
+        self.start = reply["pose"]["avatar"]
+        self.pose = reply["pose"]
+        self.poses, self.errors, self.turned = 0, [], 0.0
+        self.lock = threading.Lock()
+        self.answered = threading.Event()
+        threading.Thread(target=self.read, daemon=True).start()
+
+    def send(self, message):
+        self.ws.send_text(json.dumps(message, separators=(",", ":")))
+
+    def read(self):
         while True:
-            kind, data = ws.recv()
+            try:
+                kind, data = self.ws.recv()
+            except (ConnectionError, OSError):
+                kind = "close"
             if kind == "close":
-                state["closed"] = True
-                got_pose.set()
+                self.answered.set()
                 return
             message = json.loads(data)
-            with lock:
+            with self.lock:
                 if message["type"] == "pose":
-                    before = state["pose"]["avatar"]["heading_rad"]
-                    delta = message["avatar"]["heading_rad"] - before
-                    state["turned"] += math.atan2(math.sin(delta), math.cos(delta))
-                    state["pose"] = message
-                    state["poses"] += 1
-                    got_pose.set()
+                    delta = message["avatar"]["heading_rad"] - self.pose["avatar"]["heading_rad"]
+                    self.turned += math.atan2(math.sin(delta), math.cos(delta))
+                    self.pose = message
+                    self.poses += 1
                 elif message["type"] == "event":
-                    state["errors"].append(message["code"])
-                    got_pose.set()  # a refused lockstep input gets an event instead of a pose
+                    self.errors.append(f"{message['code']}: {message['message']}")
+            self.answered.set()  # a lockstep input gets a pose, or an event when refused
 
-    threading.Thread(target=reader, daemon=True).start()
-    planner = Planner(start)
-    steps = round(seconds * FPS)
+    def latest(self):
+        with self.lock:
+            return self.pose
+
+    def finish(self, inputs):
+        with self.lock:
+            result = summary(self.start, self.pose["avatar"], self.turned, self.poses, inputs, list(self.errors))
+        self.answered.clear()
+        self.send({"type": "bye", "reason": "walk finished"})
+        self.answered.wait(5)  # the server's close
+        self.ws.sock.close()
+        return result
+
+
+def record_lockstep(url, seconds, velocity, token=None):
+    """A lockstep finger walk; returns its summary and the world position of every foot it put
+    down, input by input (each local position taken through the frame it was sent in)."""
+    session = Session(url, "lockstep", token)
+    world_feet = []
+    for i in range(round(seconds * FPS)):
+        pose = session.latest()
+        local = sliding_walk(i, velocity)
+        world_feet.append([None if p is None else world_from_local(pose["avatar"], p) for p in local])
+        session.answered.clear()
+        session.send({"type": "input", "seq": i, "client_time_ms": i * 1e3 / FPS,
+                      "left": local[0], "right": local[1], "turn_rad": 0.0})
+        session.answered.wait(30)
+    return session.finish(len(world_feet)), world_feet
+
+
+def walk_world_feet(url, mode, seconds, velocity=(0.0, 1.2), send_frame_tick=True, token=None):
+    """Walks with feet that stay put in the world ([`WorldFeet`]), each input in the frame of the
+    newest pose received (with its `frame_tick` unless told not to). Realtime inputs follow the
+    client's own 30 Hz clock; lockstep inputs wait for their pose."""
+    session = Session(url, mode, token)
+    walker = WorldFeet(velocity)
     began = time.monotonic()
+    steps = round(seconds * FPS)
     for i in range(steps):
         if mode == "realtime":
-            # The client's own 30 Hz clock, as a tablet's timer.
             wait = began + i / FPS - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
-        with lock:
-            pose = state["pose"]
-        world = planner.feet(i)
-        feet = [None if p is None else local_from_world(pose["avatar"], p) for p in world]
+        pose = session.latest()
+        world = walker.feet(i, pose["avatar"])
+        local = [None if p is None else local_from_world(pose["avatar"], p) for p in world]
         message = {"type": "input", "seq": i, "client_time_ms": (time.monotonic() - began) * 1e3,
-                   "left": feet[0], "right": feet[1], "turn_rad": 0.0}
+                   "left": local[0], "right": local[1], "turn_rad": 0.0}
         if send_frame_tick:
             message["frame_tick"] = pose["tick"]
-        send(message)
+        session.answered.clear()
+        session.send(message)
         if mode == "lockstep":
-            got_pose.wait(30)
-            got_pose.clear()
+            session.answered.wait(30)
     if mode == "realtime":
-        time.sleep(0.5)  # the last inputs' poses
-    send({"type": "bye", "reason": "walk finished"})
-    with lock:
-        return summary(start, state["pose"]["avatar"], state["turned"], state["poses"], steps, state["errors"])
+        time.sleep(0.5)
+    return session.finish(steps)
+
+
+def replay_realtime(url, world_feet, send_frame_tick=True, token=None):
+    """Replays world foot positions in realtime on the client's own 30 Hz clock, each in the
+    frame of the newest pose received (with its `frame_tick`, unless told not to)."""
+    session = Session(url, "realtime", token)
+    began = time.monotonic()
+    for i, world in enumerate(world_feet):
+        wait = began + i / FPS - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        pose = session.latest()
+        local = [None if p is None else local_from_world(pose["avatar"], p) for p in world]
+        message = {"type": "input", "seq": i, "client_time_ms": (time.monotonic() - began) * 1e3,
+                   "left": local[0], "right": local[1], "turn_rad": 0.0}
+        if send_frame_tick:
+            message["frame_tick"] = pose["tick"]
+        session.send(message)
+    time.sleep(0.5)  # the last inputs' poses
+    return session.finish(len(world_feet))
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("url")
-    ap.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
     ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--velocity", type=float, nargs=2, default=[0.0, 1.2], metavar=("LEFT", "FORWARD"))
     ap.add_argument("--token")
     ap.add_argument("--no-frame-tick", action="store_true", help="leave frame_tick out (the server then "
                     "takes the feet in the frame of the tick that applies them)")
     args = ap.parse_args()
-    print(json.dumps(run(args.url, args.mode, args.seconds, args.token, not args.no_frame_tick)))
+    lockstep, world_feet = record_lockstep(args.url, args.seconds, args.velocity, args.token)
+    realtime = replay_realtime(args.url, world_feet, not args.no_frame_tick, args.token)
+    print(json.dumps({"lockstep": lockstep, "realtime": realtime}))
 
 
 if __name__ == "__main__":

@@ -1,9 +1,9 @@
 //! The realtime input playout buffer: inputs that cross a jittery network arrive bunched and
 //! gapped; this applies them at the cadence the client sampled them, a little later. Each input's
 //! `client_time_ms` and arrival time give a clock offset; the smallest recent offset is the
-//! network's fastest path, and how much later inputs tend to arrive than that is the jitter. An
-//! input is due once `client_time_ms + fastest offset + jitter allowance` has passed. On a quiet
-//! link the allowance is near zero and every input is due on arrival.
+//! network's fastest path, and the latest any of the last ~2 s of inputs arrived after it is the
+//! jitter allowance. An input is due once `client_time_ms + fastest offset + allowance` has
+//! passed. On a quiet link the allowance is near zero and every input is due on arrival.
 //!
 //! Without it, a tick that finds no fresh input reuses the last and the next tick skips one,
 //! which under ±30 ms of jitter cost a finger walk a quarter of its distance.
@@ -16,10 +16,10 @@ use std::time::Instant;
 pub const MAX_ALLOWANCE_MS: f64 = 120.0;
 /// Inputs held at most; a longer queue drops its oldest.
 pub const MAX_QUEUED: usize = 64;
-/// How fast the allowance follows a later arrival (fraction of the difference per input).
-const ATTACK: f64 = 0.25;
-/// How fast the allowance shrinks when arrivals are early again (ms per input).
-const RELEASE_MS: f64 = 0.3;
+/// Arrivals the allowance covers: the latest of the last this many (about 2 s at 30 Hz).
+const LATENESS_WINDOW: usize = 64;
+/// Added to the latest lateness seen, so an input exactly that late still makes its tick (ms).
+const MARGIN_MS: f64 = 2.0;
 /// How fast the fastest-path offset may rise, so a client clock that runs slow is followed
 /// (ms per input; 0.01 ms at 30 inputs/s is 300 ppm).
 const OFFSET_DRIFT_MS: f64 = 0.01;
@@ -37,12 +37,20 @@ pub struct Playout<T> {
     /// The input applied last (kept for ticks with nothing due).
     current: Option<T>,
     fastest_offset_ms: Option<f64>,
+    /// How late (ms after the fastest path) each recent input arrived.
+    lateness_ms: VecDeque<f64>,
     allowance_ms: f64,
 }
 
 impl<T> Default for Playout<T> {
     fn default() -> Self {
-        Self { queue: VecDeque::new(), current: None, fastest_offset_ms: None, allowance_ms: 0.0 }
+        Self {
+            queue: VecDeque::new(),
+            current: None,
+            fastest_offset_ms: None,
+            lateness_ms: VecDeque::new(),
+            allowance_ms: 0.0,
+        }
     }
 }
 
@@ -55,12 +63,12 @@ impl<T: Clone> Playout<T> {
             None => offset,
         };
         self.fastest_offset_ms = Some(fastest);
-        let late = (offset - fastest).min(MAX_ALLOWANCE_MS);
-        self.allowance_ms = if late > self.allowance_ms {
-            self.allowance_ms + ATTACK * (late - self.allowance_ms)
-        } else {
-            (self.allowance_ms - RELEASE_MS).max(late)
-        };
+        if self.lateness_ms.len() == LATENESS_WINDOW {
+            self.lateness_ms.pop_front();
+        }
+        self.lateness_ms.push_back(offset - fastest);
+        let latest = self.lateness_ms.iter().copied().fold(0.0, f64::max);
+        self.allowance_ms = if latest > 0.0 { (latest + MARGIN_MS).min(MAX_ALLOWANCE_MS) } else { 0.0 };
         if self.queue.len() == MAX_QUEUED {
             self.queue.pop_front();
         }
@@ -144,11 +152,15 @@ mod tests {
     }
 
     #[test]
-    fn a_client_clock_that_never_moves_still_gets_its_newest_input_at_once() {
+    fn a_client_clock_that_never_moves_gets_its_newest_input_once_the_allowance_is_spent() {
         let mut playout = Playout::default();
-        for i in 0..10 {
-            playout.arrive(f64::from(i) * 33.0, 0.0, i);
-            assert_eq!(playout.take(f64::from(i) * 33.0), Some((i, true)));
+        for i in 0..20 {
+            let now = f64::from(i) * 33.0;
+            playout.arrive(now, 0.0, i);
+            let taken = playout.take(now);
+            if now > MAX_ALLOWANCE_MS {
+                assert_eq!(taken, Some((i, true)), "at {now} ms");
+            }
         }
     }
 }

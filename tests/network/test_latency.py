@@ -1,0 +1,98 @@
+"""Realtime walking over a slow, jittery network (issue 12): the real server with the shipped
+model, clients behind an in-process delay proxy (0-100 ms one way, +-30 ms jitter), compared with
+the same walk in lockstep (which no network timing can touch). Two kinds of client:
+- the project's bot, whose fingers slide under the body as in TouchWalker-UI;
+- an independent Python client whose feet stay put in the world and are sent in the frame of the
+  newest pose it has received, with that pose's `frame_tick` (tests/network/world_walker.py).
+Each realtime walk must cover its lockstep distance within 10 % and keep its heading within 0.1 rad.
+"""
+
+import json
+import math
+import os
+import re
+import subprocess
+import threading
+from pathlib import Path
+
+import pytest
+
+from delay_proxy import DelayProxy
+import world_walker
+
+ROOT = Path(__file__).resolve().parents[2]
+TARGET = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release"
+SERVER = Path(os.environ.get("TOUCHWALKER_SERVER", TARGET / "touchwalker-server"))
+BOT = SERVER.parent / "touchwalker-client"
+NETWORKS = [(40, 30), (100, 30)]
+
+
+@pytest.fixture(scope="module")
+def server():
+    if not SERVER.exists() or not BOT.exists():
+        pytest.fail(f"{SERVER} or {BOT} missing: cargo build --release")
+    process = subprocess.Popen(
+        [str(SERVER), "serve", "--listen", "127.0.0.1:0", "--threads", "1", "--no-record"],
+        cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env={**os.environ, "NO_COLOR": "1"})
+    address = None
+    for line in process.stderr:
+        match = re.search(r"address=(\S+)", line)
+        if match:
+            address = match.group(1)
+            break
+    if address is None:
+        process.kill()
+        pytest.fail("the server exited before listening")
+    threading.Thread(target=lambda: [None for _ in process.stderr], daemon=True).start()
+    host, port = address.rsplit(":", 1)
+    yield host, int(port)
+    process.terminate()
+    process.wait(10)
+
+
+def behind(server, one_way_ms, jitter_ms, seed):
+    proxy = DelayProxy(server, one_way_ms, jitter_ms, seed=seed)
+    return proxy, proxy.start()
+
+
+def bot(url, gait, lockstep, seconds, tmp_path):
+    out = tmp_path / f"bot-{gait}-{'l' if lockstep else 'r'}.json"
+    command = [str(BOT), "bot", "--url", url, "--gait", gait, "--seconds", str(seconds), "--json", str(out)]
+    subprocess.run(command + (["--lockstep"] if lockstep else []), check=True, stdout=subprocess.DEVNULL)
+    session = json.loads(out.read_text())["per_session"][0]
+    assert session["errors"] == 0, session
+    # Distance per stepped tick: the walk's pace, whatever the network did to its first and last poses.
+    return [v / (session["poses"] / 30.0) for v in session["displacement_m"]], session["turned_rad"] / session["poses"]
+
+
+@pytest.mark.parametrize("gait", ["walk", "side"])
+def test_the_bots_finger_walk_keeps_its_lockstep_pace_over_a_jittery_network(server, gait, tmp_path):
+    host, port = server
+    (want_x, want_z), want_turn = bot(f"ws://{host}:{port}/ws", gait, True, 3, tmp_path)
+    want = math.hypot(want_x, want_z)
+    for i, (one_way, jitter) in enumerate(NETWORKS):
+        proxy, proxy_port = behind(server, one_way, jitter, seed=i)
+        try:
+            (x, z), turn = bot(f"ws://127.0.0.1:{proxy_port}/ws", gait, False, 8, tmp_path)
+        finally:
+            proxy.stop()
+        along = (x * want_x + z * want_z) / want  # progress in the lockstep walk's direction
+        assert abs(along / want - 1.0) <= 0.10, f"{gait} at {one_way}+-{jitter} ms: {along:.3f} vs {want:.3f} m/s"
+        assert abs(turn - want_turn) * 240 <= 0.1, f"{gait} at {one_way}+-{jitter} ms turned {turn * 240:.3f} rad"
+
+
+def test_feet_that_stay_put_in_the_world_walk_as_in_lockstep_over_a_jittery_network(server):
+    host, port = server
+    lockstep = world_walker.walk_world_feet(f"ws://{host}:{port}/ws", "lockstep", 8)
+    assert not lockstep["errors"], lockstep["errors"][:3]
+    want = lockstep["forward_m"]
+    assert want > 5.0, lockstep
+    for i, (one_way, jitter) in enumerate(NETWORKS):
+        proxy, proxy_port = behind(server, one_way, jitter, seed=10 + i)
+        try:
+            got = world_walker.walk_world_feet(f"ws://127.0.0.1:{proxy_port}/ws", "realtime", 8)
+        finally:
+            proxy.stop()
+        assert not got["errors"], got["errors"][:3]
+        assert abs(got["forward_m"] / want - 1.0) <= 0.10, f"{one_way}+-{jitter} ms: {got['forward_m']:.2f} vs {want:.2f} m"
+        assert abs(got["turned_rad"] - lockstep["turned_rad"]) <= 0.1, (got, lockstep)
