@@ -502,14 +502,45 @@ async fn refusals_have_clear_close_reasons_and_tokens_are_never_logged() {
     let err = tokio_tungstenite::connect_async(request).await.map(|_| ()).expect_err("refused");
     assert!(matches!(&err, tungstenite::Error::Http(r) if r.status() == 400), "{err}");
 
-    admitted.send(&ClientMessage::Bye(Bye { reason: "done".into() })).await;
+    admitted.send(&ClientMessage::Bye(Bye { reason: "done\n2026-12-16T00:00:00Z  INFO FORGED-BYE".into() })).await;
     admitted.until_close().await;
+    // Client text with line breaks cannot forge log lines.
+    let mut forger = server.connect(Encoding::Json).await;
+    let forged = ClientHello { client: "bot\nFORGED-CLIENT line".into(), ..with_token(Some(token)) };
+    forger.hello_with(forged).await.expect("admitted");
+    forger.send(&ClientMessage::Bye(Bye { reason: "x".into() })).await;
+    forger.until_close().await;
     server.shutdown().await.unwrap();
     let text = String::from_utf8_lossy(&logs.lock().unwrap()).into_owned();
     assert!(text.contains("refused"), "the refusals were logged");
     for secret in [token, "wrong-token-123", accepted.resume_token.expose()] {
         assert!(!text.contains(secret), "a token appeared in the logs");
     }
+    assert!(text.contains("FORGED-BYE") && text.contains("FORGED-CLIENT"), "the texts were logged");
+    for line in text.lines() {
+        let forged = line.starts_with("2026-12-16T00:00:00Z") || line.starts_with("FORGED");
+        assert!(!forged, "a forged log line: {line}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stance_foot_jumping_across_the_avatar_is_a_new_step_not_a_failure() {
+    let server = TestServer::start(config(), Hooks::default()).await;
+    let mut client = server.connect(Encoding::Json).await;
+    let hello = client.hello(Mode::Lockstep).await;
+    walk_session(&mut client, Mode::Lockstep, &hello.pose, 20, 0).await;
+    let mut seq = 20;
+    for _ in 0..5 {
+        for z in [1.5, -1.5] {
+            client.send(&input(seq, Some([0.0, z]), Some([-0.1, 0.0]))).await;
+            match client.recv().await {
+                ServerMessage::Pose(pose) => assert_eq!(pose.input_seq, Some(seq)),
+                other => panic!("a legal jump to z = {z} got {other:?}"),
+            }
+            seq += 1;
+        }
+    }
+    server.shutdown().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
