@@ -2,7 +2,9 @@
 """The load benchmark: the real server with the shipped model and the finger-walking bot on one
 machine. It measures input-to-pose latency at 1, 10 and 100 realtime sessions, then ramps the
 session count to find the most sessions the server holds at 30 Hz with p99 tick duration under
-one period (33.3 ms) and no missed ticks. Prints a table, writes JSON reports and plots.
+one period (33.3 ms) and no missed ticks. Every run also reports the server's own CPU time per
+session-tick (from /proc, over the run) and the bot's (its rusage), so the server's cost does not
+depend on the bot sharing the machine. Prints a table, writes JSON reports and plots.
 
     python3 scripts/bench-load.py [--seconds 10] [--out build/bench-load] [--plots docs/images]
 
@@ -18,6 +20,8 @@ import resource
 import subprocess
 import sys
 import threading
+import time
+import urllib.request
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -27,7 +31,7 @@ PERIOD_MS = 1000.0 / 30.0
 
 def launch_server(max_sessions: int):
     server = subprocess.Popen(
-        [str(TARGET / "touchwalker-server"), "serve", "--listen", "127.0.0.1:0",
+        [str(TARGET / "touchwalker-server"), "serve", "--listen", "127.0.0.1:0", "--no-record",
          "--max-sessions", str(max_sessions), "--log-level", "info"],
         cwd=ROOT, stderr=subprocess.PIPE, text=True, env={**os.environ, "NO_COLOR": "1"})
     for line in server.stderr:
@@ -39,7 +43,23 @@ def launch_server(max_sessions: int):
     raise SystemExit("bench-load: the server exited before listening (is .ort/lib set up?)")
 
 
-def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool) -> dict:
+def process_cpu_secs(pid: int) -> float:
+    """User + system CPU seconds of a running process, from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def realtime_steps(address: str) -> int:
+    text = urllib.request.urlopen(f"http://{address}/metrics", timeout=10).read().decode()
+    return int(re.search(r'touchwalker_steps_total\{mode="realtime"\} (\d+)', text).group(1))
+
+
+def children_cpu_secs() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool, server=None) -> dict:
     json_path = out / f"bot-{sessions}.json"
     command = [str(TARGET / "touchwalker-client"), "bot", "--url", url, "--gait", "mixed",
                "--sessions", str(sessions), "--seconds", str(seconds),
@@ -47,12 +67,21 @@ def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool) -
     if samples:
         command.append("--samples")
     print(f"\n--- {sessions} session(s), {seconds:g} s", flush=True)
+    address = url.split("//", 1)[1].split("/", 1)[0]
+    before = (process_cpu_secs(server.pid), realtime_steps(address), children_cpu_secs()) if server else None
     result = subprocess.run(command, cwd=ROOT, stdout=subprocess.PIPE, text=True)
     lines = result.stdout.splitlines()
     print("\n".join(line for line in lines if line.startswith(("overall", "server"))), flush=True)
     if result.returncode != 0:
         raise SystemExit(f"bench-load: the bot failed at {sessions} sessions")
-    return json.loads(json_path.read_text())
+    report = json.loads(json_path.read_text())
+    if before:
+        steps = max(1, realtime_steps(address) - before[1])
+        report["server_cpu_us_per_session_tick"] = 1e6 * (process_cpu_secs(server.pid) - before[0]) / steps
+        report["bot_cpu_us_per_session_tick"] = 1e6 * (children_cpu_secs() - before[2]) / steps
+        print(f"CPU per session-tick: server {report['server_cpu_us_per_session_tick']:.1f} µs, "
+              f"bot {report['bot_cpu_us_per_session_tick']:.1f} µs ({steps} steps)", flush=True)
+    return report
 
 
 def bound(ms) -> str:
@@ -119,7 +148,7 @@ def main() -> None:
     server, address = launch_server(args.max)
     url = f"ws://{address}/ws"
     try:
-        latency_runs = {n: run_bot(url, n, args.seconds, args.out, samples=True) for n in (1, 10, 100)}
+        latency_runs = {n: run_bot(url, n, args.seconds, args.out, samples=True, server=server) for n in (1, 10, 100)}
         label = latency_runs[1]["machine"]  # the bot's report names the machine it ran on
         ramp = [(100, latency_runs[100])]
         low, high = 100, None
@@ -127,7 +156,7 @@ def main() -> None:
             low, high = 0, 100
         n = 200
         while high is None and n <= args.max:
-            report = run_bot(url, n, args.seconds, args.out, samples=False)
+            report = run_bot(url, n, args.seconds, args.out, samples=False, server=server)
             ramp.append((n, report))
             ok, why = holds(report)
             print(f"{n} sessions: {why}")
@@ -138,7 +167,7 @@ def main() -> None:
         # Narrow the bracket to about 10 %.
         while high is not None and high - low > max(10, low // 10):
             n = (low + high) // 2
-            report = run_bot(url, n, args.seconds, args.out, samples=False)
+            report = run_bot(url, n, args.seconds, args.out, samples=False, server=server)
             ramp.append((n, report))
             ok, why = holds(report)
             print(f"{n} sessions: {why}")
@@ -148,14 +177,15 @@ def main() -> None:
         server.wait()
     ramp.sort(key=lambda r: r[0])
     print(f"\nLoad benchmark on {label} (bot and server sharing it), {args.seconds:g} s per run, gait `mixed`")
-    print("\n| sessions | latency p50 (ms) | p95 | p99 | poses received | server tick p50 / p99 (ms, bucket bound) | ticks skipped | clients missed |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("\n| sessions | latency p50 (ms) | p95 | p99 | poses received | server tick p50 / p99 (ms, bucket bound) | ticks skipped | clients missed | server CPU µs/session-tick | bot CPU µs/session-tick |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows = sorted({**{n: r for n, r in ramp}, **latency_runs}.items())
     for n, r in rows:
         s = r.get("server") or {}
         print(f"| {n} | {r['latency_ms']['p50']:.1f} | {r['latency_ms']['p95']:.1f} | {r['latency_ms']['p99']:.1f} "
               f"| {100 * r['pose_ratio']:.1f} % | {bound(s.get('tick_p50_ms_at_most'))} / {bound(s.get('tick_p99_ms_at_most'))} "
-              f"| {s.get('ticks_skipped')} | {r['missed_ticks']} |")
+              f"| {s.get('ticks_skipped')} | {r['missed_ticks']} "
+              f"| {r.get('server_cpu_us_per_session_tick', float('nan')):.1f} | {r.get('bot_cpu_us_per_session_tick', float('nan')):.1f} |")
     limit = f"at least {low}" if high is None else f"{low} (fails at {high}: {holds(dict(ramp)[high])[1]})"
     print(f"\nMost realtime sessions held at 30 Hz (p99 tick < 33.3 ms, no missed ticks): {limit}")
     summary = {"machine": label, "seconds": args.seconds, "max_sessions_held": low, "first_failing": high,

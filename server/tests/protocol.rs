@@ -127,7 +127,12 @@ async fn a_dns_rebinding_page_gets_no_session_without_a_token() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn silent_connections_are_closed_and_pending_hellos_are_capped_per_address() {
-    let config = Config { request_timeout_secs: 0.5, max_pending_per_address: 2, ..scripted() };
+    let config = Config {
+        request_timeout_secs: 0.5,
+        max_pending_per_address: 2,
+        address_limits_on_loopback: true,
+        ..scripted()
+    };
     let server = TestServer::start_scripted(config, Hooks::default()).await;
     let mut raw = TcpStream::connect(server.address).await.unwrap();
     let started = Instant::now();

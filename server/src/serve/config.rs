@@ -47,6 +47,9 @@ pub struct Config {
     pub request_timeout_secs: f32,
     /// Most WebSocket connections from one IP address that have not said hello yet.
     pub max_pending_per_address: usize,
+    /// Whether the per-address limits also hold for loopback peers (bots, load tests and a reverse
+    /// proxy on this machine are not limited by default).
+    pub address_limits_on_loopback: bool,
     /// Most sessions held at once (connected or awaiting resume).
     pub max_sessions: usize,
     /// Largest accepted client message (bytes).
@@ -92,6 +95,7 @@ impl Default for Config {
             max_connections_per_address: 256,
             request_timeout_secs: 5.0,
             max_pending_per_address: 8,
+            address_limits_on_loopback: false,
             max_sessions: 64,
             max_message_bytes: 16 * 1024,
             max_foot_distance_m: 1.5,
@@ -142,6 +146,8 @@ enum Kind {
     Float,
     /// Comma-separated strings.
     List,
+    /// `true` or `false`.
+    Bool,
 }
 
 /// Every key, its type for environment values.
@@ -157,6 +163,7 @@ const KEYS: &[(&str, Kind)] = &[
     ("max_connections_per_address", Kind::Integer),
     ("request_timeout_secs", Kind::Float),
     ("max_pending_per_address", Kind::Integer),
+    ("address_limits_on_loopback", Kind::Bool),
     ("max_sessions", Kind::Integer),
     ("max_message_bytes", Kind::Integer),
     ("max_foot_distance_m", Kind::Float),
@@ -184,6 +191,7 @@ fn env_value(name: &str, raw: &str, kind: Kind) -> Result<toml::Value, ConfigErr
         Kind::Text => toml::Value::String(raw.into()),
         Kind::Integer => toml::Value::Integer(raw.trim().parse().map_err(|_| bad("an integer"))?),
         Kind::Float => toml::Value::Float(raw.trim().parse().map_err(|_| bad("a number"))?),
+        Kind::Bool => toml::Value::Boolean(raw.trim().parse().map_err(|_| bad("true or false"))?),
         Kind::List => toml::Value::Array(
             raw.split(',').map(str::trim).filter(|s| !s.is_empty()).map(|s| toml::Value::String(s.into())).collect(),
         ),

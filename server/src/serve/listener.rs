@@ -1,5 +1,6 @@
 //! The server's TCP listener, which owns what happens to a connection before HTTP sees it: at most
-//! `max_connections_per_address` connections per IP address (more are closed at accept), a first
+//! `max_connections_per_address` connections per IP address (more are closed at accept; loopback
+//! peers are not limited unless `address_limits_on_loopback`), a first
 //! request head within `request_timeout_secs` (a connection that sends none is closed), no Nagle
 //! delay on small pose messages, and a small kernel send buffer so that what a slow reader has in
 //! flight stays bounded (the newest pose is what it gets, not a backlog).
@@ -73,13 +74,20 @@ pub(crate) struct GuardedListener {
     inner: TcpListener,
     book: Arc<AddressBook>,
     per_address: usize,
+    limit_loopback: bool,
     request_timeout: Duration,
 }
 
 impl GuardedListener {
-    pub fn new(inner: TcpListener, per_address: usize, request_timeout: Duration) -> Self {
-        Self { inner, book: Arc::default(), per_address, request_timeout }
+    /// `per_address` connections at most per IP address (loopback ones only if `limit_loopback`).
+    pub fn new(inner: TcpListener, per_address: usize, limit_loopback: bool, request_timeout: Duration) -> Self {
+        Self { inner, book: Arc::default(), per_address, limit_loopback, request_timeout }
     }
+}
+
+/// The per-address limit for `ip`: `limit`, or none for a loopback peer unless `limit_loopback`.
+pub(crate) fn address_limit(ip: IpAddr, limit: usize, limit_loopback: bool) -> usize {
+    if ip.is_loopback() && !limit_loopback { usize::MAX } else { limit }
 }
 
 /// The peer's address, for handlers (`ConnectInfo<PeerAddr>`).
@@ -107,7 +115,8 @@ impl Listener for GuardedListener {
                     continue;
                 }
             };
-            let Some(guard) = self.book.admit(peer.ip(), self.per_address) else {
+            let limit = address_limit(peer.ip(), self.per_address, self.limit_loopback);
+            let Some(guard) = self.book.admit(peer.ip(), limit) else {
                 debug!(%peer, "closed at accept: {} connections from this address already", self.per_address);
                 continue;
             };

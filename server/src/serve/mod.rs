@@ -62,7 +62,7 @@ pub use tap::{Tap, TapEvent};
 
 use connection::Connection;
 use link::lock;
-use listener::{AddressBook, GuardedListener, PeerAddr};
+use listener::{AddressBook, GuardedListener, PeerAddr, address_limit};
 use metrics::Metrics;
 use registry::Registry;
 use stepper::StepperHandle;
@@ -217,7 +217,8 @@ async fn upgrade(
         Ok(chosen) => chosen,
         Err(message) => return refuse(StatusCode::BAD_REQUEST, message),
     };
-    let Some(pending) = app.pending.admit(peer.0.ip(), app.config.max_pending_per_address) else {
+    let limit = address_limit(peer.0.ip(), app.config.max_pending_per_address, app.config.address_limits_on_loopback);
+    let Some(pending) = app.pending.admit(peer.0.ip(), limit) else {
         let message = format!(
             "{} connections from {} have not sent their hello yet; try again later",
             app.config.max_pending_per_address,
@@ -336,6 +337,7 @@ pub async fn run_with_source<S: MotionSource>(
     let listener = GuardedListener::new(
         listener,
         app.config.max_connections_per_address,
+        app.config.address_limits_on_loopback,
         Config::secs(app.config.request_timeout_secs),
     );
     let service = router(Arc::clone(&app)).into_make_service_with_connect_info::<PeerAddr>();
