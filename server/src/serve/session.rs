@@ -116,9 +116,6 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
             break end;
         }
     };
-    if let End::Shutdown = end {
-        keep_marks_already_sent(app, &claimed.id, &mut reader).await;
-    }
     let gone = match &end {
         End::TakenOver => Some("another connection resumed the session".to_owned()),
         End::Idle => Some("idle timeout".to_owned()),
@@ -140,27 +137,28 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
     if timeout(FLUSH_TIMEOUT, &mut sender).await.is_err() {
         sender.abort();
     } else if handshake {
-        reader.finish(FLUSH_TIMEOUT).await;
+        finish_keeping_marks(app, &claimed.id, &mut reader).await;
     }
 }
 
-/// Most messages read after shutdown began, for the marks among them.
-const SHUTDOWN_DRAIN: usize = 256;
-
-/// At shutdown: records the marks the client had already sent (read without waiting), so a
-/// study's last markers are in the recording; inputs are no longer applied.
-async fn keep_marks_already_sent(app: &App, id: &str, reader: &mut Reader) {
-    for _ in 0..SHUTDOWN_DRAIN {
-        match timeout(Duration::ZERO, reader.next()).await {
-            Ok(Received::Message(ClientMessage::Mark(mark))) => {
-                if let Ok(mark) = TapEvent::mark(id, mark) {
-                    app.record(mark);
+/// After our close frame: reads until the client's close (or [`FLUSH_TIMEOUT`]), recording the
+/// marks it sent before it saw ours, so a study's last markers are kept; inputs are no longer
+/// applied.
+async fn finish_keeping_marks(app: &App, id: &str, reader: &mut Reader) {
+    let _ = timeout(FLUSH_TIMEOUT, async {
+        loop {
+            match reader.next().await {
+                Received::Message(ClientMessage::Mark(mark)) => {
+                    if let Ok(mark) = TapEvent::mark(id, mark) {
+                        app.record(mark);
+                    }
                 }
+                Received::Closed(_) | Received::Violation { .. } => return,
+                _ => {}
             }
-            Ok(Received::Closed(_) | Received::Violation { .. }) | Err(_) => return,
-            Ok(_) => {}
         }
-    }
+    })
+    .await;
 }
 
 /// Ends the session as `end` asks; the last item for the send task, if any.
