@@ -7,8 +7,8 @@
 use std::collections::VecDeque;
 
 use touchwalker_proto::{
-    ClientHello, ClientMessage, CodecError, Encoding, Event, EventCode, Input, Mode, PROTOCOL_VERSION, Pose, Secret,
-    ServerHello, ServerMessage, WireFrame, codec,
+    ClientHello, ClientMessage, CodecError, Condition, Encoding, Event, EventCode, Input, Mode, PROTOCOL_VERSION, Pose,
+    Secret, ServerHello, ServerMessage, WireFrame, codec,
 };
 
 use crate::input::FeetInput;
@@ -28,6 +28,9 @@ pub struct ClientConfig {
     pub session_label: Option<String>,
     /// Realtime (server clock) or lockstep (one pose per input).
     pub mode: Mode,
+    /// The study condition asked for in the hello: TouchWalker (feet, [`ProtocolClient::input_frame`])
+    /// or the joystick baseline (a movement stick, [`ProtocolClient::stick_frame`]).
+    pub condition: Condition,
 }
 
 impl ClientConfig {
@@ -40,6 +43,7 @@ impl ClientConfig {
             participant: None,
             session_label: None,
             mode: Mode::Realtime,
+            condition: Condition::Touchwalker,
         }
     }
 }
@@ -103,6 +107,19 @@ pub enum ProtocolError {
     /// An input held a non-finite number.
     #[error("input not sent: {0} is not a finite number")]
     NotFinite(&'static str),
+    /// The server opened a session of another condition than the hello asked for (a server from
+    /// before conditions existed ignores the field).
+    #[error("the hello asked for the {asked} condition, the server opened a {got} session")]
+    Condition {
+        /// What the hello asked for.
+        asked: Condition,
+        /// What the server said it opened.
+        got: Condition,
+    },
+    /// An input of the other condition's kind (feet in a joystick session, a stick in a
+    /// TouchWalker one), or a stick outside the unit disk.
+    #[error("input not sent: {0}")]
+    WrongInput(String),
 }
 
 /// How many sent inputs are remembered for latency (older ones are forgotten unmeasured).
@@ -170,6 +187,7 @@ impl ProtocolClient {
             session_label: self.config.session_label.clone(),
             mode: self.config.mode,
             resume_token: self.resume_token.clone(),
+            condition: (self.config.condition != Condition::Touchwalker).then_some(self.config.condition),
         };
         self.phase = Phase::AwaitingHello;
         codec::encode(&ClientMessage::Hello(hello), self.config.encoding)
@@ -185,23 +203,59 @@ impl ProtocolClient {
             Some(p) if !p.is_finite() => Err(ProtocolError::NotFinite(name)),
             _ => Ok(v.map(|p| [p.x, p.y])),
         };
+        if self.config.condition != Condition::Touchwalker {
+            return Err(ProtocolError::WrongInput(
+                "a joystick session moves by its stick (stick_frame), not feet".into(),
+            ));
+        }
         let left = finite(input.feet[0], "the left foot position")?;
         let right = finite(input.feet[1], "the right foot position")?;
-        if input.turn_rad.is_some_and(|f| !f.is_finite()) {
+        self.input_message(left, right, None, input.turn_rad, client_time_ms)
+    }
+
+    /// The frame carrying one input of a joystick session: the movement stick's deflection
+    /// (unit disk; x toward the avatar's right, y toward its front, as on screen) and the facing
+    /// turn, stamped like [`Self::input_frame`].
+    pub fn stick_frame(
+        &mut self,
+        stick: glam::Vec2,
+        turn_rad: Option<f32>,
+        client_time_ms: f64,
+    ) -> Result<WireFrame, ProtocolError> {
+        if self.phase != Phase::Ready {
+            return Err(ProtocolError::NotReady(self.phase));
+        }
+        if self.config.condition != Condition::Joystick {
+            return Err(ProtocolError::WrongInput(
+                "a touchwalker session moves by its feet (input_frame), not a stick".into(),
+            ));
+        }
+        if !stick.is_finite() {
+            return Err(ProtocolError::NotFinite("the movement stick"));
+        }
+        if stick.length() > 1.0 + 1e-3 {
+            return Err(ProtocolError::WrongInput(format!("the stick {stick} is outside the unit disk")));
+        }
+        self.input_message(None, None, Some([stick.x, stick.y]), turn_rad, client_time_ms)
+    }
+
+    fn input_message(
+        &mut self,
+        left: Option<[f32; 2]>,
+        right: Option<[f32; 2]>,
+        stick: Option<[f32; 2]>,
+        turn_rad: Option<f32>,
+        client_time_ms: f64,
+    ) -> Result<WireFrame, ProtocolError> {
+        if turn_rad.is_some_and(|f| !f.is_finite()) {
             return Err(ProtocolError::NotFinite("the facing target"));
         }
         if !client_time_ms.is_finite() {
             return Err(ProtocolError::NotFinite("client_time_ms"));
         }
         let seq = self.next_seq;
-        let message = ClientMessage::Input(Input {
-            seq,
-            client_time_ms,
-            left,
-            right,
-            turn_rad: input.turn_rad,
-            frame_tick: None,
-        });
+        let message =
+            ClientMessage::Input(Input { seq, client_time_ms, left, right, turn_rad, frame_tick: None, stick });
         let frame = codec::encode(&message, self.config.encoding)?;
         self.next_seq += 1;
         if self.pending.len() == PENDING_INPUTS {
@@ -235,6 +289,10 @@ impl ProtocolClient {
                 if hello.protocol != PROTOCOL_VERSION {
                     self.end();
                     return Err(ProtocolError::Version { server: hello.protocol });
+                }
+                if hello.condition != self.config.condition {
+                    self.end();
+                    return Err(ProtocolError::Condition { asked: self.config.condition, got: hello.condition });
                 }
                 if let Some(seq) = hello.last_input_seq {
                     self.next_seq = self.next_seq.max(seq + 1);
@@ -325,6 +383,7 @@ mod tests {
             resume_token: Secret::new(token),
             resumed,
             mode: Mode::Realtime,
+            condition: Condition::Touchwalker,
             tick_hz: 30.0,
             model: ModelInfo { name: "m".into(), hash: "h".into() },
             skeleton: SkeletonInfo {
@@ -387,6 +446,30 @@ mod tests {
             })
             .collect();
         assert_eq!(seqs, [1, 2, 3]);
+    }
+
+    #[test]
+    fn a_joystick_client_asks_for_its_condition_and_sends_sticks_not_feet() {
+        let config = ClientConfig { condition: Condition::Joystick, ..ClientConfig::new("test") };
+        let mut client = ProtocolClient::new(config.clone());
+        let ClientMessage::Hello(hello) = sent(&client.hello_frame().unwrap()) else { panic!("not a hello") };
+        assert_eq!(hello.condition, Some(Condition::Joystick));
+        let err = client.receive(frame(&server_hello(false, None, "t1")), 0.0).unwrap_err();
+        assert!(matches!(err, ProtocolError::Condition { asked: Condition::Joystick, got: Condition::Touchwalker }));
+        let mut client = ProtocolClient::new(config);
+        client.hello_frame().unwrap();
+        let ServerMessage::Hello(mut hello) = server_hello(false, None, "t1") else { unreachable!() };
+        hello.condition = Condition::Joystick;
+        client.receive(frame(&ServerMessage::Hello(hello)), 0.0).unwrap();
+        let ClientMessage::Input(input) = sent(&client.stick_frame(Vec2::new(0.0, 0.5), Some(0.1), 0.0).unwrap())
+        else {
+            panic!("not an input")
+        };
+        assert_eq!((input.left, input.right, input.stick, input.turn_rad), (None, None, Some([0.0, 0.5]), Some(0.1)));
+        assert!(matches!(client.input_frame(&walk_input(), 0.0), Err(ProtocolError::WrongInput(_))));
+        assert!(matches!(client.stick_frame(Vec2::new(1.0, 1.0), None, 0.0), Err(ProtocolError::WrongInput(_))));
+        let ClientMessage::Hello(plain) = sent(&ready_client().hello_frame().unwrap()) else { panic!("not a hello") };
+        assert_eq!(plain.condition, None, "a touchwalker hello leaves the field out, as old clients do");
     }
 
     #[test]

@@ -132,6 +132,7 @@ mod tests {
             right: None,
             turn_rad: Some(-0.25),
             frame_tick: None,
+            stick: None,
         })
     }
 
@@ -146,6 +147,7 @@ mod tests {
                 session_label: None,
                 mode: Mode::Realtime,
                 resume_token: None,
+                condition: None,
             }),
             input(),
             ClientMessage::Bye(Bye { reason: "done".into() }),
@@ -198,6 +200,36 @@ mod tests {
         .unwrap_err();
         assert!(err.to_string().contains("seq"), "{err}");
         assert_eq!(Encoding::from_subprotocol("touchwalker.msgpack"), Some(Encoding::MessagePack));
+    }
+
+    #[test]
+    fn the_condition_and_the_stick_are_optional_and_named_when_wrong() {
+        let text = |t: &str| decode::<ClientMessage>(&WireFrame::Text(t.into()), Encoding::Json);
+        let Ok(ClientMessage::Hello(hello)) = text(r#"{"type":"hello","protocol":1,"client":"x","mode":"lockstep"}"#)
+        else {
+            panic!("an old hello still parses")
+        };
+        assert_eq!(hello.condition, None);
+        let Ok(ClientMessage::Hello(hello)) =
+            text(r#"{"type":"hello","protocol":1,"client":"x","mode":"lockstep","condition":"joystick"}"#)
+        else {
+            panic!("a joystick hello parses")
+        };
+        assert_eq!(hello.condition, Some(Condition::Joystick));
+        let err = text(r#"{"type":"hello","protocol":1,"client":"x","mode":"lockstep","condition":"vr"}"#)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("vr") && err.contains("joystick"), "{err}");
+        let Ok(ClientMessage::Input(input)) =
+            text(r#"{"type":"input","seq":1,"client_time_ms":0,"left":null,"right":null,"stick":[0.0,0.5]}"#)
+        else {
+            panic!("a stick input parses")
+        };
+        assert_eq!(input.stick, Some([0.0, 0.5]));
+        let encoded = encode(&ClientMessage::Input(input.clone()), Encoding::MessagePack).unwrap();
+        assert_eq!(decode::<ClientMessage>(&encoded, Encoding::MessagePack).unwrap(), ClientMessage::Input(input));
+        assert_eq!("joystick".parse::<Condition>(), Ok(Condition::Joystick));
+        assert!("x".parse::<Condition>().unwrap_err().contains("`x`"));
     }
 
     #[test]

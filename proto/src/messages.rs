@@ -45,6 +45,46 @@ pub enum Mode {
     Lockstep,
 }
 
+/// The study condition a session runs in: which motion source moves its avatar and what its
+/// inputs carry.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Condition {
+    /// TouchWalker: finger-walking stance feet drive MotionNet.
+    #[default]
+    Touchwalker,
+    /// The virtual-joystick baseline: a movement stick drives a clip-playing blend tree.
+    Joystick,
+}
+
+impl Condition {
+    /// The condition as on the wire (`"joystick"`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Touchwalker => "touchwalker",
+            Self::Joystick => "joystick",
+        }
+    }
+}
+
+impl fmt::Display for Condition {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for Condition {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "touchwalker" => Ok(Self::Touchwalker),
+            "joystick" => Ok(Self::Joystick),
+            other => Err(format!("unknown condition `{other}`; expected `touchwalker` or `joystick`")),
+        }
+    }
+}
+
 /// A secret string (study token, resume token). Its `Debug` never shows the value, so it cannot
 /// leak into logs by accident.
 #[derive(Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -156,6 +196,10 @@ pub struct ClientHello {
     /// A resume token from an earlier server hello: continue that session instead of starting one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub resume_token: Option<Secret>,
+    /// The study condition of a new session; absent: [`Condition::Touchwalker`]. A resuming hello's
+    /// is ignored (the session keeps its own).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub condition: Option<Condition>,
 }
 
 /// The server's answer to an accepted hello.
@@ -172,6 +216,10 @@ pub struct ServerHello {
     pub resumed: bool,
     /// The session's mode (after a resume: the original session's).
     pub mode: Mode,
+    /// The session's study condition (after a resume: the original session's). Absent from
+    /// servers before conditions existed, which read as [`Condition::Touchwalker`].
+    #[serde(default)]
+    pub condition: Condition,
     /// Steps per second of realtime sessions (the model's frame rate).
     pub tick_hz: f32,
     /// The motion source.
@@ -256,6 +304,12 @@ pub struct Input {
     /// that applies the input (a finger sliding under the body, as in TouchWalker-UI).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub frame_tick: Option<u64>,
+    /// The movement stick of a [`Condition::Joystick`] session: its deflection `[x, y]` in the
+    /// unit disk, x toward the avatar's right and y toward its front (a stick's own axes, as the
+    /// facing stick's). Absent or `null`: centred (released). A joystick session's `left` and
+    /// `right` must be `null`; a TouchWalker session's `stick` must be absent or `null`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stick: Option<[f32; 2]>,
 }
 
 /// A field that must be present but may be `null` (serde's `Option` alone makes it optional).
@@ -427,6 +481,7 @@ mod tests {
             session_label: None,
             mode: Mode::Lockstep,
             resume_token: Some(Secret::new("resume-me")),
+            condition: None,
         };
         let shown = format!("{hello:?}");
         assert!(!shown.contains("hunter2") && !shown.contains("resume-me"), "{shown}");

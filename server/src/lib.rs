@@ -2,6 +2,8 @@
 //!
 //! # Layout
 //! - [`runtime`]: MotionNet over ort and the batched autoregressive step.
+//! - [`baseline`]: the virtual-joystick comparison condition: its clip file (`baseline build`)
+//!   and the clip-playing blend space that steps joystick sessions.
 //! - [`serve`]: `serve` — the motion server: WebSocket sessions, the batched 30 Hz stepper,
 //!   limits, resume, health and metrics.
 //! - [`tools`]: the offline tools on top of the runtime, bottom-up: `clips` (BVH files, clip
@@ -11,6 +13,7 @@
 //!   manifest typed by [`touchwalker_motion::contract`]), `bench`, and `plot` / `safetensors`
 //!   (writers).
 
+pub mod baseline;
 pub mod runtime;
 pub mod serve;
 pub mod tools;

@@ -85,6 +85,35 @@ enum Command {
         #[command(subcommand)]
         command: DatasetCommand,
     },
+    /// The virtual-joystick baseline (the study's comparison condition).
+    Baseline {
+        #[command(subcommand)]
+        command: BaselineCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BaselineCommand {
+    /// Cut one looped gait cycle per clip kind (walk, walk-back, walk-left, walk-right, run, dash)
+    /// out of BVH files, posed on the model's skeleton, into the clip file `serve` plays.
+    Build {
+        /// One BVH file per kind (its content is read from the Bandai-Namco file name).
+        #[arg(long, required = true, num_args = 1..)]
+        bvh: Vec<PathBuf>,
+        /// A BVH file whose stillest frame with both feet down is the standing pose [default:
+        /// the walk clip].
+        #[arg(long)]
+        idle: Option<PathBuf>,
+        /// Skeleton profile.
+        #[arg(long, default_value = "bandai")]
+        profile: String,
+        /// The model whose sidecar gives the skeleton and contact thresholds.
+        #[arg(long, default_value = DEFAULT_MODEL)]
+        model: PathBuf,
+        /// The clip file to write (gzip-compressed JSON).
+        #[arg(long, default_value = touchwalker_server::baseline::DEFAULT_CLIPS)]
+        out: PathBuf,
+    },
 }
 
 // `serve`'s flags; each one given overrides the config file and the environment.
@@ -201,6 +230,32 @@ fn dataset_layout(bvh: &Path, profile: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `baseline build`: the clip file, then one line per clip.
+fn baseline_build(
+    bvh: Vec<PathBuf>,
+    idle: Option<PathBuf>,
+    profile: String,
+    model: &Path,
+    out: &Path,
+) -> anyhow::Result<()> {
+    use touchwalker_server::baseline::clips;
+    let name = |p: &PathBuf| p.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_owned();
+    let sources: Vec<String> = bvh.iter().map(name).collect();
+    let built_by = format!(
+        "touchwalker-server baseline build --profile {profile} --model {}{} --bvh {}",
+        model.display(),
+        idle.as_ref().map(|p| format!(" --idle {}", name(p))).unwrap_or_default(),
+        sources.join(" ")
+    );
+    let options = clips::BuildOptions { inputs: bvh, idle, profile, sidecar: model.with_extension("json"), built_by };
+    let set = clips::build(&options)?;
+    set.save(out)?;
+    print!("{}", clips::describe(&set));
+    let bytes = std::fs::metadata(out).map(|m| m.len()).unwrap_or(0);
+    println!("wrote {} ({} clips, {:.0} KB)", out.display(), set.clips.len() + 1, bytes as f64 / 1024.0);
+    Ok(())
+}
+
 /// What `eval` was asked for, besides the model and the runtime library.
 struct EvalRequest {
     bvh: Vec<PathBuf>,
@@ -288,6 +343,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             })
         }
         Command::Dataset { command: DatasetCommand::Layout { bvh, profile } } => dataset_layout(&bvh, &profile),
+        Command::Baseline { command: BaselineCommand::Build { bvh, idle, profile, model, out } } => {
+            baseline_build(bvh, idle, profile, &model, &out)
+        }
         Command::Eval { model, bvh, profile, split, json, plots, beta, teacher_forced, record, ort_lib } => {
             let request = EvalRequest { bvh, profile, split, json, plots, beta, teacher_forced, record };
             eval(&model, ort_lib.as_deref(), request)

@@ -31,6 +31,7 @@ fn input(seq: u64) -> ClientMessage {
         right: None,
         turn_rad: None,
         frame_tick: None,
+        stick: None,
     })
 }
 

@@ -62,13 +62,17 @@ fn a_nan_input_never_reaches_the_history() {
     let mut engine = engine();
     let mut state = engine.new_state(AvatarFrame::IDENTITY);
     let before: Vec<_> = state.history().iter().cloned().collect();
-    let bad = StepInput { feet: [Some(Vec2::new(f32::NAN, 0.0)), None], turn_rad: None, frame_tick: None };
+    let bad = StepInput { feet: [Some(Vec2::new(f32::NAN, 0.0)), None], turn_rad: None, frame_tick: None, stick: None };
     let (results, _) = engine.step(&mut [&mut state], &[bad]);
     assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("left foot")), "{:?}", results[0]);
     assert_eq!(state.history().iter().cloned().collect::<Vec<_>>(), before);
     // Range limits are the server's (serve::adapter); the runtime refuses what would poison it.
-    let endless =
-        StepInput { feet: [None, Some(Vec2::new(0.0, 0.3))], turn_rad: Some(f32::INFINITY), frame_tick: None };
+    let endless = StepInput {
+        feet: [None, Some(Vec2::new(0.0, 0.3))],
+        turn_rad: Some(f32::INFINITY),
+        frame_tick: None,
+        stick: None,
+    };
     let (results, _) = engine.step(&mut [&mut state], &[endless]);
     assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("turn")), "{:?}", results[0]);
     // The session still works afterwards.
@@ -91,8 +95,8 @@ fn feet_given_in_an_earlier_frame_are_moved_into_the_current_one_through_the_gro
     // The same ground positions, once in frame t-2 and once converted by hand into frame t.
     let in_current = feet.map(|f| f.map(|p| current.local_from_world_ground(earlier.world_from_local_ground(p))));
     let mut by_hand = state.clone();
-    let given = StepInput { feet, turn_rad: None, frame_tick: Some(state.frame - 2) };
-    let converted = StepInput { feet: in_current, turn_rad: None, frame_tick: None };
+    let given = StepInput { feet, turn_rad: None, frame_tick: Some(state.frame - 2), stick: None };
+    let converted = StepInput { feet: in_current, turn_rad: None, frame_tick: None, stick: None };
     let (a, _) = engine.step(&mut [&mut state], &[given]);
     let (b, _) = engine.step(&mut [&mut by_hand], &[converted]);
     let (a, b) = (a[0].as_ref().expect("steps"), b[0].as_ref().expect("steps"));

@@ -37,11 +37,12 @@ fn walk_input(walk: &SyntheticWalk, tick: u64, seq: u64) -> ClientMessage {
         right: at(1),
         turn_rad: step.turn_rad,
         frame_tick: None,
+        stick: None,
     })
 }
 
 fn input(seq: u64, left: Option<[f32; 2]>, right: Option<[f32; 2]>) -> ClientMessage {
-    ClientMessage::Input(Input { seq, client_time_ms: 0.0, left, right, turn_rad: None, frame_tick: None })
+    ClientMessage::Input(Input { seq, client_time_ms: 0.0, left, right, turn_rad: None, frame_tick: None, stick: None })
 }
 
 /// Walks `ticks` steps from `start`, with sequence numbers from `first_seq`; returns the poses.
@@ -223,6 +224,7 @@ async fn each_bad_input_gets_its_error_and_the_session_keeps_working() {
                                 right: None,
                                 turn_rad: Some(f32::INFINITY),
                                 frame_tick: None,
+                                stick: None,
                             }),
                             e,
                         )
@@ -240,6 +242,7 @@ async fn each_bad_input_gets_its_error_and_the_session_keeps_working() {
                                 right: None,
                                 turn_rad: None,
                                 frame_tick: None,
+                                stick: None,
                             }),
                             e,
                         )

@@ -337,6 +337,7 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
         participant: Some(format!("bot-{index}")),
         session_label: None,
         mode: if options.lockstep { Mode::Lockstep } else { Mode::Realtime },
+        ..ClientConfig::new(format!("touchwalker-bot {}", env!("CARGO_PKG_VERSION")))
     });
     let mut connection = match Connection::open(&options.url, &mut client, now_ms).await {
         Ok((connection, _)) => connection,

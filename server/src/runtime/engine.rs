@@ -39,6 +39,9 @@ pub struct StepInput {
     /// given in an earlier frame are moved into the current one through the ground: the stepper
     /// uses it when a tick reuses an input, so a planted foot stays in place.
     pub frame_tick: Option<u64>,
+    /// The movement stick of a joystick session (avatar frame: x = left, z = front; length =
+    /// deflection, at most 1); `None` for TouchWalker sessions, which MotionNet steps by `feet`.
+    pub stick: Option<Vec2>,
 }
 
 impl StepInput {
@@ -52,6 +55,9 @@ impl StepInput {
         }
         if self.turn_rad.is_some_and(|turn| !turn.is_finite()) {
             return Err(StepError::BadInput("facing turn is not finite".into()));
+        }
+        if self.stick.is_some_and(|stick| !stick.is_finite()) {
+            return Err(StepError::BadInput("stick is not finite".into()));
         }
         Ok(())
     }

@@ -9,7 +9,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use glam::Vec2;
 use touchwalker_motion::Skeleton;
 use touchwalker_motion::profile::JointRoles;
-use touchwalker_proto::{AvatarInfo, Event, EventCode, Input, Pose, SkeletonInfo};
+use touchwalker_proto::{AvatarInfo, Condition, Event, EventCode, Input, Pose, SkeletonInfo};
 
 use crate::runtime::{PoseFrame, StepError, StepInput};
 
@@ -18,10 +18,14 @@ pub(crate) fn event(code: EventCode, message: impl Into<String>, seq: Option<u64
     Event { code, message: message.into(), seq }
 }
 
-/// What an input is checked against: the session's last accepted `seq`, the tick of its newest
-/// pose, and the configured foot distance.
+/// The longest movement stick accepted: the unit disk, and a little for rounding.
+pub const MAX_STICK_LENGTH: f32 = 1.0 + 1e-3;
+
+/// What an input is checked against: the session's condition (what the input must carry), its
+/// last accepted `seq`, the tick of its newest pose, and the configured foot distance.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct InputCheck {
+    pub condition: Condition,
     pub last_seq: Option<u64>,
     pub latest_tick: u64,
     pub max_foot_distance_m: f32,
@@ -30,7 +34,7 @@ pub(crate) struct InputCheck {
 /// Checks an input (see [`InputCheck`]) and turns it into the runtime's input. The error names
 /// the field and what was wrong.
 pub(crate) fn input_from_wire(input: &Input, check: InputCheck) -> Result<StepInput, Event> {
-    let InputCheck { last_seq, latest_tick, max_foot_distance_m } = check;
+    let InputCheck { condition, last_seq, latest_tick, max_foot_distance_m } = check;
     let seq = Some(input.seq);
     if let Some(last) = last_seq
         && input.seq <= last
@@ -47,6 +51,27 @@ pub(crate) fn input_from_wire(input: &Input, check: InputCheck) -> Result<StepIn
     if !input.client_time_ms.is_finite() {
         return bad(format!("client_time_ms is {}, not a finite number", input.client_time_ms));
     }
+    let stick = match (condition, input.stick) {
+        (Condition::Touchwalker, Some(_)) => {
+            return bad("stick is for joystick sessions; a touchwalker session sends `left` and `right`".into());
+        }
+        (Condition::Touchwalker, None) => None,
+        (Condition::Joystick, stick) => {
+            if input.left.is_some() || input.right.is_some() {
+                return bad("left and right must be null in a joystick session; it moves by `stick`".into());
+            }
+            let [x, y] = stick.unwrap_or([0.0, 0.0]);
+            if !(x.is_finite() && y.is_finite()) {
+                return bad(format!("stick [{x}, {y}] is not finite"));
+            }
+            let length = x.hypot(y);
+            if length > MAX_STICK_LENGTH {
+                return bad(format!("stick [{x}, {y}] is {length:.3} long, outside the unit disk"));
+            }
+            // The wire's stick axes (x right, y front) to the avatar frame (x left, z front).
+            Some(Vec2::new(-x, y))
+        }
+    };
     let mut feet = [None; 2];
     for (i, (side, foot)) in [("left", input.left), ("right", input.right)].into_iter().enumerate() {
         if let Some([x, z]) = foot {
@@ -73,7 +98,7 @@ pub(crate) fn input_from_wire(input: &Input, check: InputCheck) -> Result<StepIn
     {
         return bad(format!("frame_tick {tick} is ahead of the session's newest pose (tick {latest_tick})"));
     }
-    Ok(StepInput { feet, turn_rad: input.turn_rad, frame_tick: input.frame_tick })
+    Ok(StepInput { feet, turn_rad: input.turn_rad, frame_tick: input.frame_tick, stick })
 }
 
 fn now_ms() -> u64 {
@@ -134,11 +159,29 @@ mod tests {
     use super::*;
 
     fn input(seq: u64, left: Option<[f32; 2]>) -> Input {
-        Input { seq, client_time_ms: 0.0, left, right: None, turn_rad: None, frame_tick: None }
+        Input { seq, client_time_ms: 0.0, left, right: None, turn_rad: None, frame_tick: None, stick: None }
     }
 
     fn after(last_seq: Option<u64>) -> InputCheck {
-        InputCheck { last_seq, latest_tick: 10, max_foot_distance_m: 1.5 }
+        InputCheck { condition: Condition::Touchwalker, last_seq, latest_tick: 10, max_foot_distance_m: 1.5 }
+    }
+
+    #[test]
+    fn a_joystick_input_carries_a_stick_in_the_unit_disk_and_no_feet() {
+        let joystick = InputCheck { condition: Condition::Joystick, ..after(Some(2)) };
+        let stick = |s: [f32; 2]| Input { stick: Some(s), ..input(3, None) };
+        let ok = input_from_wire(&stick([0.6, 0.8]), joystick).unwrap();
+        assert_eq!(ok.stick, Some(Vec2::new(-0.6, 0.8)), "stick right is the avatar's -x");
+        assert_eq!(input_from_wire(&input(3, None), joystick).unwrap().stick, Some(Vec2::ZERO), "absent: centred");
+        for (bad, says) in [([0.9, 0.9], "outside the unit disk"), ([f32::NAN, 0.0], "not finite")] {
+            let e = input_from_wire(&stick(bad), joystick).unwrap_err();
+            assert_eq!(e.code, EventCode::BadInput);
+            assert!(e.message.contains("stick") && e.message.contains(says), "{}", e.message);
+        }
+        let e = input_from_wire(&input(3, Some([0.1, 0.2])), joystick).unwrap_err();
+        assert!(e.message.contains("left and right must be null"), "{}", e.message);
+        let e = input_from_wire(&stick([0.0, 0.5]), after(Some(2))).unwrap_err();
+        assert!(e.message.contains("stick is for joystick sessions"), "{}", e.message);
     }
 
     #[test]

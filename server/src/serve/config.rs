@@ -26,6 +26,9 @@ pub struct Config {
     pub model: PathBuf,
     /// The ONNX Runtime library (default: `ORT_DYLIB_PATH`, then `.ort/lib/`).
     pub ort_lib: Option<PathBuf>,
+    /// The virtual-joystick baseline's clips (`baseline build`); `None`: `joystick-clips.json.gz`
+    /// beside the model, and without that file the server offers only the TouchWalker condition.
+    pub joystick_clips: Option<PathBuf>,
     /// Threads for ONNX Runtime.
     pub threads: usize,
     /// Weight of the new prediction in pose smoothing (1 = none).
@@ -77,6 +80,7 @@ impl Default for Config {
             listen: SocketAddr::from(([127, 0, 0, 1], 8620)),
             model: PathBuf::from("models/motionnet.onnx"),
             ort_lib: None,
+            joystick_clips: None,
             threads: 2,
             smoothing_beta: 0.7,
             study_token: None,
@@ -139,6 +143,7 @@ const KEYS: &[(&str, Kind)] = &[
     ("listen", Kind::Text),
     ("model", Kind::Text),
     ("ort_lib", Kind::Text),
+    ("joystick_clips", Kind::Text),
     ("threads", Kind::Integer),
     ("smoothing_beta", Kind::Float),
     ("study_token", Kind::Text),

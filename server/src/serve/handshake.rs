@@ -96,11 +96,20 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
         refuse(app, reader, writer, refusal).await;
         return None;
     }
+    let asked = hello.condition.unwrap_or_default();
+    if hello.resume_token.is_none() && app.stepper.offer(asked).is_none() {
+        let message = format!(
+            "this server does not offer the `{asked}` condition (its joystick clips are not installed); it offers {}",
+            app.stepper.offers.iter().map(|(c, _)| format!("`{c}`")).collect::<Vec<_>>().join(", ")
+        );
+        refuse(app, reader, writer, event(EventCode::BadHello, message, None)).await;
+        return None;
+    }
     let claim = {
         let mut registry = lock(&app.registry);
         match &hello.resume_token {
             Some(token) => registry.resume(token),
-            None => registry.open(hello.mode, app.config.max_sessions),
+            None => registry.open(hello.mode, asked, app.config.max_sessions),
         }
     };
     let claimed = match claim {
@@ -130,8 +139,9 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
             participant: hello.participant.clone(),
             session_label: hello.session_label.clone(),
         };
-        let (id, link, mode) = (claimed.id.clone(), Arc::clone(&claimed.link), claimed.mode);
-        let open = app.stepper.request(|reply| Command::Open { id, mode, labels, link, reply });
+        let (id, link, mode, condition) =
+            (claimed.id.clone(), Arc::clone(&claimed.link), claimed.mode, claimed.condition);
+        let open = app.stepper.request(|reply| Command::Open { id, mode, condition, labels, link, reply });
         tokio::select! {
             pose = open => pose.ok(),
             () = stopping(&mut shutdown) => None,
@@ -143,15 +153,17 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
         let _ = writer.close(1011, "the server cannot step sessions now").await;
         return None;
     };
+    let info = app.stepper.offer(claimed.condition).unwrap_or(&app.stepper.info);
     let reply = ServerHello {
         protocol: PROTOCOL_VERSION,
         session_id: claimed.id.clone(),
         resume_token: claimed.resume_token.clone(),
         resumed: claimed.resumed,
         mode: claimed.mode,
-        tick_hz: app.stepper.info.fps,
-        model: app.stepper.info.model.clone(),
-        skeleton: app.stepper.info.skeleton.clone(),
+        condition: claimed.condition,
+        tick_hz: info.fps,
+        model: info.model.clone(),
+        skeleton: info.skeleton.clone(),
         limits: app.limits.clone(),
         last_input_seq: claimed.link.last_seq(),
         pose,
@@ -162,6 +174,7 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
     }
     info!(
         mode = ?claimed.mode,
+        condition = claimed.condition.as_str(),
         client = loggable(&hello.client),
         participant = loggable(hello.participant.as_deref().unwrap_or("-")),
         label = loggable(hello.session_label.as_deref().unwrap_or("-")),

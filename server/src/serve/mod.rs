@@ -16,7 +16,9 @@
 //! - [`stepper`]: the thread owning the motion source; the 30 Hz batched realtime tick and
 //!   lockstep steps.
 //! - [`source`]: the [`MotionSource`] trait and its MotionNet implementation;
-//!   [`scripted`]: a model-free source for tests.
+//!   [`conditions`]: one source per study condition (MotionNet, the joystick baseline's
+//!   [`ClipSource`](crate::baseline::ClipSource)) behind one; [`scripted`]: a model-free source
+//!   for tests.
 //! - [`tap`]: the frame-path tap a recorder consumes.
 //! - [`metrics`]: counters, histograms and their Prometheus rendering.
 //! - [`web`]: the built browser client as static files at `/`.
@@ -24,7 +26,8 @@
 //! [`run`] takes an already-bound listener and a shutdown future, so tests bind `127.0.0.1:0`
 //! and talk to the real server.
 
-mod adapter;
+pub(crate) mod adapter;
+pub mod conditions;
 pub mod config;
 mod connection;
 mod handshake;
@@ -55,6 +58,7 @@ use tokio::sync::{Semaphore, mpsc, watch};
 use touchwalker_proto::{Encoding, Limits};
 use tracing::{info, warn};
 
+pub use conditions::Conditions;
 pub use config::Config;
 pub use scripted::ScriptedSource;
 pub use source::{MotionSource, SourceInfo};
@@ -67,6 +71,7 @@ use metrics::Metrics;
 use registry::Registry;
 use stepper::StepperHandle;
 
+use crate::baseline::{ClipSet, ClipSource};
 use crate::runtime::{Engine, EngineOptions, Model};
 
 /// Optional attachments to a running server.
@@ -230,6 +235,25 @@ async fn upgrade(
     })
 }
 
+/// The joystick baseline's clips: the configured file (an error if it cannot be read), or
+/// `joystick-clips.json.gz` beside the model (`None`, with a warning, if there is none).
+fn joystick_source(config: &Config, max_turn_rad: f32) -> anyhow::Result<Option<ClipSource>> {
+    let (path, explicit) = match &config.joystick_clips {
+        Some(path) => (path.clone(), true),
+        None => (config.model.with_file_name("joystick-clips.json.gz"), false),
+    };
+    if !explicit && !path.is_file() {
+        warn!(
+            clips = %path.display(),
+            "no joystick clips beside the model (touchwalker-server baseline build): only the touchwalker condition is offered"
+        );
+        return Ok(None);
+    }
+    let set = ClipSet::load(&path)?;
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("joystick-clips").to_owned();
+    Ok(Some(ClipSource::new(&set, &name, max_turn_rad)))
+}
+
 /// Loads the configured model and serves on `listener` until `shutdown` completes; then every
 /// client gets a bye and the function returns once they are closed (or the shutdown grace
 /// passed).
@@ -247,13 +271,23 @@ pub async fn run(
             let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta });
             // ONNX Runtime's first run sets itself up (tens of ms): do it now, not in the first
             // participant's tick.
-            let mut state = engine.new_state(touchwalker_motion::AvatarFrame::IDENTITY);
+            let mut state = Engine::new_state(&engine, touchwalker_motion::AvatarFrame::IDENTITY);
             let _ = engine.step(&mut [&mut state], &[crate::runtime::StepInput::default()]);
             engine
         })
     })
     .await??;
-    run_with_source(listener, config, engine, hooks, shutdown).await
+    let joystick = joystick_source(&config, engine.model.max_turn_rad)?;
+    if let Some(clips) = &joystick
+        && clips.skeleton() != &engine.model.skeleton
+    {
+        anyhow::bail!(
+            "the joystick clips are posed on another skeleton than the model {}; rebuild them from its sidecar (touchwalker-server baseline build)",
+            config.model.display()
+        );
+    }
+    let conditions = Conditions::new(engine, joystick)?;
+    run_with_source(listener, config, conditions, hooks, shutdown).await
 }
 
 /// [`run`] with any motion source.

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
 use tokio::sync::Notify;
-use touchwalker_proto::{Mode, Secret};
+use touchwalker_proto::{Condition, Mode, Secret};
 
 use super::link::SessionLink;
 use super::metrics::SessionCounts;
@@ -25,6 +25,7 @@ fn random_hex(bytes: usize) -> String {
 
 struct Record {
     mode: Mode,
+    condition: Condition,
     link: Arc<SessionLink>,
     resume_token: Secret,
     attached: bool,
@@ -41,6 +42,8 @@ pub(crate) struct Claimed {
     pub id: String,
     pub resume_token: Secret,
     pub mode: Mode,
+    /// The session's study condition (chosen when it was opened).
+    pub condition: Condition,
     pub link: Arc<SessionLink>,
     pub resumed: bool,
     /// The attach this claim is.
@@ -66,7 +69,7 @@ pub(crate) struct Registry {
 
 impl Registry {
     /// A new session, if there is room.
-    pub fn open(&mut self, mode: Mode, max_sessions: usize) -> Result<Claimed, ClaimError> {
+    pub fn open(&mut self, mode: Mode, condition: Condition, max_sessions: usize) -> Result<Claimed, ClaimError> {
         if self.sessions.len() >= max_sessions {
             return Err(ClaimError::Full(max_sessions));
         }
@@ -82,6 +85,7 @@ impl Registry {
             id.clone(),
             Record {
                 mode,
+                condition,
                 link: Arc::clone(&link),
                 resume_token: resume_token.clone(),
                 attached: true,
@@ -89,7 +93,7 @@ impl Registry {
                 taken_over: Arc::clone(&taken_over),
             },
         );
-        Ok(Claimed { id, resume_token, mode, link, resumed: false, epoch: 0, taken_over })
+        Ok(Claimed { id, resume_token, mode, condition, link, resumed: false, epoch: 0, taken_over })
     }
 
     /// The session `token` names, attached to a new connection with a fresh token. A session
@@ -118,6 +122,7 @@ impl Registry {
             id,
             resume_token: record.resume_token.clone(),
             mode: record.mode,
+            condition: record.condition,
             link: Arc::clone(&record.link),
             resumed: true,
             epoch: record.epoch,
@@ -169,7 +174,7 @@ mod tests {
     #[test]
     fn a_session_resumes_once_with_a_fresh_token_and_expires_only_if_still_detached() {
         let mut registry = Registry::default();
-        let first = registry.open(Mode::Lockstep, 2).unwrap();
+        let first = registry.open(Mode::Lockstep, Condition::Touchwalker, 2).unwrap();
         assert_eq!(first.resume_token.expose().len(), 32);
         assert!(registry.detach(&first.id, first.epoch));
         let again = registry.resume(&first.resume_token).unwrap();
@@ -190,8 +195,8 @@ mod tests {
     #[test]
     fn the_session_limit_counts_detached_sessions() {
         let mut registry = Registry::default();
-        let a = registry.open(Mode::Realtime, 1).unwrap();
+        let a = registry.open(Mode::Realtime, Condition::Joystick, 1).unwrap();
         registry.detach(&a.id, a.epoch);
-        assert_eq!(registry.open(Mode::Realtime, 1).unwrap_err(), ClaimError::Full(1));
+        assert_eq!(registry.open(Mode::Realtime, Condition::Joystick, 1).unwrap_err(), ClaimError::Full(1));
     }
 }

@@ -11,7 +11,7 @@ use touchwalker_motion::profile::JointRoles;
 use touchwalker_motion::rotation::wrap_angle;
 use touchwalker_motion::skeleton::fk_rigid;
 use touchwalker_motion::{AvatarFrame, Skeleton};
-use touchwalker_proto::ModelInfo;
+use touchwalker_proto::{Condition, ModelInfo};
 
 use super::adapter::skeleton_info;
 use super::source::{MotionSource, SourceInfo};
@@ -96,7 +96,7 @@ impl MotionSource for ScriptedSource {
         }
     }
 
-    fn new_state(&self, start: AvatarFrame) -> ScriptedState {
+    fn new_state(&self, start: AvatarFrame, _condition: Condition) -> ScriptedState {
         ScriptedState { frames: VecDeque::from([start]), steps: 0, planted_world_m: [None; 2] }
     }
 
@@ -174,7 +174,7 @@ mod tests {
     #[test]
     fn a_sliding_stance_foot_moves_the_body_forward_and_refusals_keep_the_state() {
         let mut source = ScriptedSource { fails_on: |input| input.turn_rad == Some(0.5) };
-        let mut state = source.new_state(AvatarFrame::IDENTITY);
+        let mut state = source.new_state(AvatarFrame::IDENTITY, Condition::Touchwalker);
         for i in 0..10 {
             let foot = Vec2::new(0.1, 0.3 - 0.04 * i as f32);
             let input = StepInput { feet: [Some(foot), None], ..StepInput::default() };

@@ -221,6 +221,7 @@ async fn apply_input(
 ) -> Result<(), End> {
     let link: &SessionLink = &claimed.link;
     let check = InputCheck {
+        condition: claimed.condition,
         last_seq: link.last_seq(),
         latest_tick: link.latest_tick(),
         max_foot_distance_m: app.config.max_foot_distance_m,

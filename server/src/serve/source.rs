@@ -1,10 +1,12 @@
 //! What moves a session's avatar: the [`MotionSource`] trait the stepper drives, and its
-//! MotionNet implementation over the runtime's [`Engine`]. A clip-playing virtual-joystick
-//! baseline (the paper's comparison condition) plugs in here by implementing the same trait, as
-//! the model-free [`ScriptedSource`](super::scripted::ScriptedSource) for tests does.
+//! MotionNet implementation over the runtime's [`Engine`]. A source offers one or more study
+//! conditions ([`MotionSource::offers`]); the clip-playing virtual-joystick baseline
+//! ([`ClipSource`](crate::baseline::ClipSource)) implements the same trait, as the model-free
+//! [`ScriptedSource`](super::scripted::ScriptedSource) for tests does, and
+//! [`Conditions`](super::conditions::Conditions) puts one source per condition behind one.
 
 use touchwalker_motion::AvatarFrame;
-use touchwalker_proto::{ModelInfo, SkeletonInfo};
+use touchwalker_proto::{Condition, ModelInfo, SkeletonInfo};
 
 use super::adapter::skeleton_info;
 use crate::runtime::{Engine, PoseFrame, StepError, StepInput, StepTimings};
@@ -28,11 +30,19 @@ pub trait MotionSource: Send + 'static {
     /// One session's motion state.
     type State: Send;
 
-    /// Name, skeleton and rates.
+    /// Name, skeleton and rates (of its first condition).
     fn info(&self) -> SourceInfo;
 
-    /// A new session standing at `start`.
-    fn new_state(&self, start: AvatarFrame) -> Self::State;
+    /// The conditions it steps, each with what the hello says about it; by default only
+    /// [`Condition::Touchwalker`]. Every condition of one source has the same frame rate and turn
+    /// limit (one stepper ticks them all).
+    fn offers(&self) -> Vec<(Condition, SourceInfo)> {
+        vec![(Condition::Touchwalker, self.info())]
+    }
+
+    /// A new session of `condition` standing at `start`. A source offering one condition may
+    /// ignore it: the handshake only asks for conditions [`Self::offers`] lists.
+    fn new_state(&self, start: AvatarFrame, condition: Condition) -> Self::State;
 
     /// The pose a state shows now.
     fn pose(&self, state: &Self::State) -> PoseFrame;
@@ -62,7 +72,7 @@ impl MotionSource for Engine {
         }
     }
 
-    fn new_state(&self, start: AvatarFrame) -> Self::State {
+    fn new_state(&self, start: AvatarFrame, _condition: Condition) -> Self::State {
         Engine::new_state(self, start)
     }
 

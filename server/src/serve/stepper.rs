@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
 use touchwalker_motion::AvatarFrame;
-use touchwalker_proto::{EventCode, Input, Mode, Pose};
+use touchwalker_proto::{Condition, EventCode, Input, Mode, Pose};
 
 use super::adapter::{step_error_event, wire_pose};
 use super::link::{SessionLink, lock};
@@ -39,8 +39,15 @@ pub(crate) struct SessionLabels {
 
 /// A request to the stepper thread.
 pub(crate) enum Command {
-    /// Create a session standing at the origin; replies with its first pose.
-    Open { id: String, mode: Mode, labels: SessionLabels, link: Arc<SessionLink>, reply: oneshot::Sender<Pose> },
+    /// Create a session of a condition standing at the origin; replies with its first pose.
+    Open {
+        id: String,
+        mode: Mode,
+        condition: Condition,
+        labels: SessionLabels,
+        link: Arc<SessionLink>,
+        reply: oneshot::Sender<Pose>,
+    },
     /// The pose a session shows now (`None` if it is gone).
     Current { id: String, reply: oneshot::Sender<Option<Pose>> },
     /// Step a lockstep session once.
@@ -64,6 +71,8 @@ pub(crate) struct StepperHandle {
     thread: Mutex<Option<JoinHandle<()>>>,
     /// What the source says about itself.
     pub info: SourceInfo,
+    /// The conditions the source steps and what the hello says about each.
+    pub offers: Vec<(Condition, SourceInfo)>,
 }
 
 /// The stepper thread has stopped (shutdown, or it panicked).
@@ -75,6 +84,7 @@ impl StepperHandle {
     /// Starts the stepper thread with `source`.
     pub fn spawn<S: MotionSource>(source: S, metrics: Arc<Metrics>, tap: Option<Tap>) -> std::io::Result<Self> {
         let info = source.info();
+        let offers = source.offers();
         // One slot beyond the permits, for `Stop`.
         let (commands, receiver) = sync_channel(COMMAND_QUEUE + 1);
         let period = Duration::from_secs_f64(1.0 / f64::from(info.fps.max(1.0)));
@@ -83,7 +93,7 @@ impl StepperHandle {
             Stepper { source, sessions: HashMap::new(), metrics, tap, model }.run(&receiver, period);
         })?;
         let slots = Arc::new(Semaphore::new(COMMAND_QUEUE));
-        Ok(Self { commands, slots, thread: Mutex::new(Some(thread)), info })
+        Ok(Self { commands, slots, thread: Mutex::new(Some(thread)), info, offers })
     }
 
     /// Queues a command that needs no answer, waiting for a free slot.
@@ -98,6 +108,11 @@ impl StepperHandle {
         let (reply, answer) = oneshot::channel();
         self.send(make(reply)).await?;
         answer.await.map_err(|_| StepperGone)
+    }
+
+    /// What the hello says about `condition`, if the source offers it.
+    pub fn offer(&self, condition: Condition) -> Option<&SourceInfo> {
+        self.offers.iter().find(|(c, _)| *c == condition).map(|(_, info)| info)
     }
 
     /// Whether the thread is still running.
@@ -178,12 +193,13 @@ impl<S: MotionSource> Stepper<S> {
 
     fn handle(&mut self, command: Command) {
         match command {
-            Command::Open { id, mode, labels, link, reply } => {
-                let state = self.source.new_state(AvatarFrame::IDENTITY);
+            Command::Open { id, mode, condition, labels, link, reply } => {
+                let state = self.source.new_state(AvatarFrame::IDENTITY, condition);
                 let pose = wire_pose(&self.source.pose(&state), None, 0);
                 self.offer(TapEvent::SessionStarted {
                     session_id: id.clone(),
                     mode,
+                    condition,
                     client: labels.client,
                     participant: labels.participant,
                     session_label: labels.session_label,
@@ -299,7 +315,15 @@ mod tests {
     use crate::serve::scripted::ScriptedSource;
 
     fn input(seq: u64, left: [f32; 2]) -> Input {
-        Input { seq, client_time_ms: seq as f64, left: Some(left), right: None, turn_rad: None, frame_tick: None }
+        Input {
+            seq,
+            client_time_ms: seq as f64,
+            left: Some(left),
+            right: None,
+            turn_rad: None,
+            frame_tick: None,
+            stick: None,
+        }
     }
 
     fn runtime() -> tokio::runtime::Runtime {
@@ -314,7 +338,14 @@ mod tests {
             let lockstep = Arc::new(SessionLink::new());
             let (id, link) = ("a".to_string(), Arc::clone(&lockstep));
             let first = stepper
-                .request(|reply| Command::Open { id, mode: Mode::Lockstep, labels: labels.clone(), link, reply })
+                .request(|reply| Command::Open {
+                    id,
+                    mode: Mode::Lockstep,
+                    condition: Condition::Touchwalker,
+                    labels: labels.clone(),
+                    link,
+                    reply,
+                })
                 .await
                 .unwrap();
             assert_eq!(first.tick, 0);
@@ -331,7 +362,17 @@ mod tests {
             let realtime = Arc::new(SessionLink::new());
             realtime.attached.store(true, Ordering::Relaxed);
             let (id, link) = ("b".to_string(), Arc::clone(&realtime));
-            stepper.request(|reply| Command::Open { id, mode: Mode::Realtime, labels, link, reply }).await.unwrap();
+            stepper
+                .request(|reply| Command::Open {
+                    id,
+                    mode: Mode::Realtime,
+                    condition: Condition::Touchwalker,
+                    labels,
+                    link,
+                    reply,
+                })
+                .await
+                .unwrap();
             realtime.set_latest(StepInput::default(), input(9, [0.0, 0.0]));
             tokio::time::timeout(Duration::from_secs(2), realtime.ready.notified()).await.unwrap();
             let pose = realtime.take_outbox().pose.unwrap();

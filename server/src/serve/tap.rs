@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 
-use touchwalker_proto::{Input, Mode, Pose};
+use touchwalker_proto::{Condition, Input, Mode, Pose};
 
 use super::metrics::Metrics;
 
@@ -20,6 +20,8 @@ pub enum TapEvent {
         session_id: String,
         /// How it is stepped.
         mode: Mode,
+        /// Its study condition (what moves it; a joystick session's inputs carry `stick`).
+        condition: Condition,
         /// The client's name.
         client: String,
         /// Participant label from the hello.

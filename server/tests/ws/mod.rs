@@ -236,5 +236,6 @@ pub fn hello(mode: Mode) -> ClientHello {
         session_label: Some("walk".into()),
         mode,
         resume_token: None,
+        condition: None,
     }
 }
