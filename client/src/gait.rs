@@ -243,8 +243,9 @@ impl GaitSynth {
         self.segments.iter().map(|s| s.duration_secs).sum()
     }
 
-    /// The touch snapshot at `time_secs` (from 0; a finite script loops, negative times read 0).
-    pub fn frame_at(&self, time_secs: f64) -> TouchFrame {
+    /// The lap, the segment's index and the time into it at `time_secs` (a finite script loops,
+    /// negative times read 0).
+    fn locate(&self, time_secs: f64) -> (f64, usize, f64) {
         let t = if time_secs.is_finite() { time_secs.max(0.0) } else { 0.0 };
         let total = self.duration_secs();
         let (lap, mut local) =
@@ -254,6 +255,23 @@ impl GaitSynth {
             local -= self.segments[index].duration_secs;
             index += 1;
         }
+        (lap, index, local)
+    }
+
+    /// What the fingers ask for at `time_secs`, as a movement stick would: the body's velocity in
+    /// the avatar frame (x = left, z = front, m/s; zero while standing) and the facing joystick's
+    /// deflection. The joystick condition's bot follows the same paths with it.
+    pub fn intent_at(&self, time_secs: f64) -> (Vec2, Vec2) {
+        let (_, index, _) = self.locate(time_secs);
+        match self.segments.get(index).map(|s| s.motion) {
+            Some(Motion::Step(stride)) => (stride.travel.normalize_or(Vec2::Y) * stride.speed_m_per_s, stride.joystick),
+            Some(Motion::Stand { .. }) | None => (Vec2::ZERO, Vec2::ZERO),
+        }
+    }
+
+    /// The touch snapshot at `time_secs` (from 0; a finite script loops, negative times read 0).
+    pub fn frame_at(&self, time_secs: f64) -> TouchFrame {
+        let (lap, index, local) = self.locate(time_secs);
         let Some(segment) = self.segments.get(index) else {
             return TouchFrame { time_secs, ..TouchFrame::default() };
         };

@@ -11,6 +11,7 @@
 //! - [`legs`]: the pose fitted to the terrain: root offset from the contacting foot, two-joint leg IK.
 //! - [`trace`]: recorded touch traces (JSON Lines, `docs/touch-trace.md`): parse, sample, write.
 //! - [`protocol`]: the protocol client without I/O (hello, inputs, resume, latency).
+//! - [`stick`]: the joystick condition's movement stick: deflection <-> asked velocity.
 //! - [`native`] (not on wasm): the WebSocket transport, the bot and its report.
 
 pub mod gait;
@@ -20,6 +21,7 @@ pub mod legs;
 pub mod native;
 pub mod pose;
 pub mod protocol;
+pub mod stick;
 pub mod terrain;
 pub mod trace;
 pub mod ui;

@@ -21,7 +21,7 @@ mod cli {
     use clap::{Parser, Subcommand, ValueEnum};
     use touchwalker_client::gait::{Gait, GaitSynth};
     use touchwalker_client::native::bot::{self, BotOptions, BotReport, TouchSource};
-    use touchwalker_client::proto::Encoding;
+    use touchwalker_client::proto::{Condition, Encoding};
     use touchwalker_client::trace::{TouchTrace, TraceHeader};
     use touchwalker_client::ui::TouchRegion;
 
@@ -84,6 +84,14 @@ mod cli {
         /// Put every latency measurement in the JSON report (for plots).
         #[arg(long, requires = "json")]
         samples: bool,
+        /// The study condition: `touchwalker` (the gait's fingers through TouchWalker-UI) or
+        /// `joystick` (the movement stick along the gait's path).
+        #[arg(long, default_value = "touchwalker")]
+        condition: Condition,
+        /// Put every input and pose (with world foot points) of each session in the JSON report,
+        /// for scripts/compare-conditions.py.
+        #[arg(long, requires = "json")]
+        tracks: bool,
     }
 
     #[derive(clap::Args)]
@@ -144,6 +152,8 @@ mod cli {
             },
             ramp_secs: args.ramp_secs,
             keep_samples: args.samples,
+            condition: args.condition,
+            keep_tracks: args.tracks,
         };
         let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         let report = runtime.block_on(bot::run(options, |line| {

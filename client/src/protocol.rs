@@ -172,6 +172,11 @@ impl ProtocolClient {
         self.pose.as_ref()
     }
 
+    /// The sequence number the next input gets.
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq
+    }
+
     /// Whether the next hello resumes a session.
     pub fn can_resume(&self) -> bool {
         self.resume_token.is_some()
@@ -404,6 +409,7 @@ mod tests {
             },
             last_input_seq,
             pose: pose(0, None),
+            stick_speeds_m_per_s: None,
         }))
     }
 

@@ -1,6 +1,7 @@
 //! The bot and the native protocol client against a real server (the release binary, the
 //! shipped model): realtime tick delivery, every gait walking the model the way it should, both
-//! encodings, and resuming after a dropped connection.
+//! encodings, resuming after a dropped connection, and the joystick condition's stick following
+//! the gaits' paths.
 
 mod common;
 
@@ -85,6 +86,39 @@ fn every_gait_moves_the_model_the_way_it_should() {
     assert!(side.x.abs() > 1.0 && side.y.abs() < side.x.abs(), "side steps go sideways: {side}");
     let (_, turned) = run("turn", "msgpack");
     assert!(turned.abs() > 1.0, "turning with the joystick turns the avatar: {turned} rad");
+}
+
+/// The joystick condition follows each gait's path at its speed: the gaits ask for 1.2 m/s
+/// forward, 3 m/s running, 0.6 m/s backwards and 0.4 m/s to the left.
+#[test]
+fn the_joystick_bot_follows_every_gaits_path_with_the_stick() {
+    let _turn = common::one_at_a_time();
+    let server = Server::start(&["--max-sessions", "16"]);
+    let run = |gait: &str| {
+        let args = ["--condition", "joystick", "--gait", gait, "--lockstep", "--seconds", "4", "--tracks"];
+        let report = bot(&server, &format!("joystick-{gait}"), &args);
+        assert_eq!(report["condition"], "joystick", "{report}");
+        assert_eq!(number(&report, &["errors"]), 0.0, "{gait}: {report}");
+        let session = &report["per_session"][0];
+        let track = &session["track"];
+        assert_eq!(track["poses"].as_array().map(Vec::len), track["inputs"].as_array().map(Vec::len));
+        assert!(track["inputs"][10]["stick"].is_array(), "inputs carry the stick: {}", track["inputs"][10]);
+        let moved = Vec2::new(
+            number(session, &["displacement_m", "0"]) as f32,
+            number(session, &["displacement_m", "1"]) as f32,
+        );
+        (moved, number(session, &["turned_rad"]) as f32)
+    };
+    let (walk, _) = run("walk");
+    assert!((walk.y - 1.2 * 4.0).abs() < 0.8 && walk.x.abs() < 0.1, "walk: {walk}");
+    let (run_, _) = run("run");
+    assert!(run_.y > 1.8 * walk.y, "run: {run_} vs walk {walk}");
+    let (back, _) = run("back");
+    assert!((back.y + 0.6 * 4.0).abs() < 0.5 && back.x.abs() < 0.1, "back: {back}");
+    let (side, _) = run("side");
+    assert!((side.x - 0.4 * 4.0).abs() < 0.4 && side.y.abs() < 0.1, "side steps left: {side}");
+    let (_, turned) = run("turn");
+    assert!(turned.abs() > 1.0, "the facing stick turns it: {turned} rad");
 }
 
 #[test]

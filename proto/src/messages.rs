@@ -233,6 +233,25 @@ pub struct ServerHello {
     pub last_input_seq: Option<u64>,
     /// The pose the session shows now.
     pub pose: Pose,
+    /// Joystick sessions: the speeds the movement stick asks for, so a client can aim for a
+    /// speed. Absent in TouchWalker sessions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stick_speeds_m_per_s: Option<StickSpeeds>,
+}
+
+/// The speeds (m/s) a joystick session's movement stick asks for at half and full deflection
+/// `[half, full]`, pushed straight along each axis; in between the speed grows linearly with the
+/// deflection from 0 at the centre to `half` at 0.5 and `full` at 1.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StickSpeeds {
+    /// Pushed forward.
+    pub forward: [f32; 2],
+    /// Pulled back.
+    pub backward: [f32; 2],
+    /// Pushed to the avatar's left.
+    pub left: [f32; 2],
+    /// Pushed to the avatar's right.
+    pub right: [f32; 2],
 }
 
 /// What moves the avatar.

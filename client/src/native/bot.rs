@@ -3,6 +3,13 @@
 //! way a room of tablets would. It measures input-to-pose latency, pose rate, missed, late and
 //! dropped poses, and errors, per session and overall, plus the server's tick figures from
 //! `/metrics`.
+//!
+//! In the joystick condition (`--condition joystick`) each session asks for a joystick session
+//! and follows the same gait's path with the movement stick instead: the gait's body velocity,
+//! turned into a deflection by the speeds the server hello announces ([`crate::stick`]), and the
+//! gait's facing stick as it is. With `keep_tracks` every input and pose goes into the report
+//! (world foot points by forward kinematics), for the comparison of the conditions
+//! (`scripts/compare-conditions.py`).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -12,12 +19,14 @@ use glam::Vec2;
 use serde::Serialize;
 use touchwalker_motion::avatar::AvatarFrame;
 use touchwalker_motion::rotation::wrap_angle;
-use touchwalker_proto::{AvatarInfo, Encoding, Mode};
+use touchwalker_proto::{AvatarInfo, Condition, Encoding, Mode};
 
 use super::connection::{Connection, ConnectionError};
 use super::server_metrics::{self, ServerFigures};
 use crate::gait::{Gait, GaitSynth};
+use crate::pose::{AvatarSkeleton, LocalPose};
 use crate::protocol::{ClientConfig, Phase, ProtocolClient, Received};
+use crate::stick::stick_for_velocity;
 use crate::trace::TouchTrace;
 use crate::ui::{TouchFrame, TouchRegion, TouchWalkerUi};
 
@@ -44,6 +53,57 @@ pub struct BotOptions {
     pub ramp_secs: f64,
     /// Keep every latency measurement in the report (for plots).
     pub keep_samples: bool,
+    /// The study condition: TouchWalker (fingers through TouchWalker-UI) or the joystick
+    /// baseline (the movement stick along the gait's path; gaits only, not traces).
+    pub condition: Condition,
+    /// Keep every input and pose of each session in the report ([`SessionTrack`]).
+    pub keep_tracks: bool,
+}
+
+/// One input a session sent, as the comparison reads it.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct InputSample {
+    /// Its sequence number.
+    pub seq: u64,
+    /// The gait clock when it was made (s).
+    pub gait_secs: f64,
+    /// The body velocity the gait asks for (avatar frame: x = left, z = front; m/s).
+    pub asked_velocity_m_per_s: [f32; 2],
+    /// TouchWalker: the stance feet it asked for, on the ground in world `[x, z]` (through the
+    /// avatar frame of the latest pose when it was sent); `None` in swing.
+    pub feet_world_m: [Option<[f32; 2]>; 2],
+    /// Joystick: the stick deflection sent (x right, y front).
+    pub stick: Option<[f32; 2]>,
+    /// The facing turn sent (rad).
+    pub turn_rad: Option<f32>,
+}
+
+/// One pose a session received, with its foot points in the world.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct PoseSample {
+    /// Its tick.
+    pub tick: u64,
+    /// The input it applied.
+    pub input_seq: Option<u64>,
+    /// Root world position (m).
+    pub root_m: [f32; 3],
+    /// The avatar frame's origin `[x, z]` (m) and heading (rad).
+    pub avatar_origin_m: [f32; 2],
+    /// The avatar frame's heading (rad).
+    pub avatar_heading_rad: f32,
+    /// Contacts `[left, right]`.
+    pub contacts: [bool; 2],
+    /// Foot points (ankle-toe midpoints) in the world `[left, right]` (m).
+    pub foot_points_m: [[f32; 3]; 2],
+}
+
+/// A session's inputs and poses.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct SessionTrack {
+    /// Every input sent, in order.
+    pub inputs: Vec<InputSample>,
+    /// Every pose received, in order.
+    pub poses: Vec<PoseSample>,
 }
 
 /// Where a session's touches come from.
@@ -115,6 +175,9 @@ pub struct SessionReport {
     pub errors: u64,
     /// The first few error messages.
     pub error_messages: Vec<String>,
+    /// Every input and pose, when asked for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub track: Option<SessionTrack>,
 }
 
 /// The whole run's figures.
@@ -126,6 +189,8 @@ pub struct BotReport {
     pub touches: String,
     /// `realtime` or `lockstep`.
     pub mode: &'static str,
+    /// `touchwalker` or `joystick`.
+    pub condition: &'static str,
     /// Sessions asked for.
     pub sessions: usize,
     /// Seconds each walked.
@@ -222,6 +287,7 @@ fn summarize(options: &BotOptions, runs: Vec<SessionRun>, server: Option<ServerF
             TouchSource::Trace(t) => format!("trace ({} frames, {:.1} s)", t.frames.len(), t.duration_secs()),
         },
         mode: if options.lockstep { "lockstep" } else { "realtime" },
+        condition: options.condition.as_str(),
         sessions: options.sessions,
         seconds: options.seconds,
         machine: machine(),
@@ -337,7 +403,7 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
         participant: Some(format!("bot-{index}")),
         session_label: None,
         mode: if options.lockstep { Mode::Lockstep } else { Mode::Realtime },
-        ..ClientConfig::new(format!("touchwalker-bot {}", env!("CARGO_PKG_VERSION")))
+        condition: options.condition,
     });
     let mut connection = match Connection::open(&options.url, &mut client, now_ms).await {
         Ok((connection, _)) => connection,
@@ -354,6 +420,19 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
     };
     run.report.session_id = server.session_id.clone();
     let start_avatar = server.pose.avatar;
+    let stick_speeds = server.stick_speeds_m_per_s;
+    let skeleton = if options.keep_tracks {
+        match AvatarSkeleton::from_info(&server.skeleton) {
+            Ok(skeleton) => Some(skeleton),
+            Err(e) => {
+                run.error(e.to_string());
+                return run;
+            }
+        }
+    } else {
+        None
+    };
+    let mut track = options.keep_tracks.then(SessionTrack::default);
     let tick_hz = f64::from(server.tick_hz);
     let period_ms = 1e3 / tick_hz;
     let (touches, region) = match &options.touches {
@@ -362,6 +441,10 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
         }
         TouchSource::Trace(trace) => (Touches::Trace(Arc::clone(trace)), trace.region()),
     };
+    if options.condition == Condition::Joystick && !matches!(touches, Touches::Gait(_)) {
+        run.error("the joystick condition follows gaits, not touch traces".into());
+        return run;
+    }
     let mut ui = TouchWalkerUi::new(region);
     let started = Instant::now();
     run.started = Some(started);
@@ -379,8 +462,38 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
                 } else {
                     started.elapsed().as_secs_f64()
                 };
-                ui.apply_frame(&touches.frame(gait_secs));
-                match client.input_frame(&ui.input(), now_ms()) {
+                let frame = touches.frame(gait_secs);
+                ui.apply_frame(&frame);
+                let asked = match &touches {
+                    Touches::Gait(synth) => synth.intent_at(gait_secs).0,
+                    Touches::Trace(_) => Vec2::ZERO,
+                };
+                let feet = ui.input();
+                let stick = match (options.condition, &stick_speeds) {
+                    (Condition::Joystick, Some(speeds)) => Some(stick_for_velocity(asked, speeds)),
+                    (Condition::Joystick, None) => Some(Vec2::ZERO),
+                    (Condition::Touchwalker, _) => None,
+                };
+                let sent = match stick {
+                    Some(stick) => client.stick_frame(stick, ui.joystick.turn_rad(frame.joystick), now_ms()),
+                    None => client.input_frame(&feet, now_ms()),
+                };
+                if let (Some(track), Some(pose), true) = (track.as_mut(), client.pose(), sent.is_ok()) {
+                    let avatar = AvatarFrame { origin_m: Vec2::from(pose.avatar.origin_m), heading_rad: pose.avatar.heading_rad };
+                    track.inputs.push(InputSample {
+                        seq: client.next_seq() - 1,
+                        gait_secs,
+                        asked_velocity_m_per_s: asked.to_array(),
+                        feet_world_m: if stick.is_some() {
+                            [None, None]
+                        } else {
+                            feet.feet.map(|f| f.map(|p| avatar.world_from_local_ground(p).to_array()))
+                        },
+                        stick: stick.map(|s| s.to_array()),
+                        turn_rad: if stick.is_some() { ui.joystick.turn_rad(frame.joystick) } else { feet.turn_rad },
+                    });
+                }
+                match sent {
                     Ok(frame) => match connection.send(frame).await {
                         Ok(()) => {
                             run.report.inputs += 1;
@@ -401,6 +514,27 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
                 };
                 match received {
                     Ok(Received::Pose { latency_ms }) => {
+                        if let (Some(track), Some(skeleton), Some(pose)) = (track.as_mut(), &skeleton, client.pose()) {
+                            match LocalPose::from_wire(pose, skeleton) {
+                                Ok(local) => {
+                                    let world = skeleton.world_pose(&local);
+                                    let point = |s: usize| {
+                                        let leg = skeleton.legs[s];
+                                        ((world.positions_m[leg.ankle] + world.positions_m[leg.toe]) * 0.5).to_array()
+                                    };
+                                    track.poses.push(PoseSample {
+                                        tick: pose.tick,
+                                        input_seq: pose.input_seq,
+                                        root_m: pose.root_position_m,
+                                        avatar_origin_m: pose.avatar.origin_m,
+                                        avatar_heading_rad: pose.avatar.heading_rad,
+                                        contacts: pose.contacts,
+                                        foot_points_m: [point(0), point(1)],
+                                    });
+                                }
+                                Err(e) => run.error(e.to_string()),
+                            }
+                        }
                         if let Some(pose) = client.pose() {
                             let (tick, dropped, avatar) = (pose.tick, pose.dropped_poses, pose.avatar);
                             run.pose(tick, dropped, latency_ms, period_ms);
@@ -444,6 +578,7 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
         connection.close().await;
     }
     progress.connected.fetch_sub(1, Ordering::Relaxed);
+    run.report.track = track;
     run
 }
 

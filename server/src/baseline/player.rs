@@ -34,7 +34,7 @@ use touchwalker_motion::profile::JointRoles;
 use touchwalker_motion::rotation::wrap_angle;
 use touchwalker_motion::skeleton::fk_rigid;
 use touchwalker_motion::{AvatarFrame, Skeleton};
-use touchwalker_proto::{Condition, ModelInfo};
+use touchwalker_proto::{Condition, ModelInfo, StickSpeeds};
 
 use super::clips::{ClipKind, ClipSet, LoopClip};
 use crate::runtime::{PoseFrame, StepError, StepInput, StepTimings};
@@ -238,6 +238,17 @@ impl ClipSource {
         c.travel_m / c.duration_secs
     }
 
+    /// What the stick asks for along each axis at half and full deflection (for the hello).
+    pub fn stick_speeds(&self) -> StickSpeeds {
+        let speeds = |axis: Vec2| [0.5, 1.0].map(|d| self.asked_velocity(axis * d).length());
+        StickSpeeds {
+            forward: speeds(Vec2::Y),
+            backward: speeds(Vec2::NEG_Y),
+            left: speeds(Vec2::X),
+            right: speeds(Vec2::NEG_X),
+        }
+    }
+
     /// The velocity a stick asks for (avatar frame, m/s; see the module documentation).
     pub fn asked_velocity(&self, stick: Vec2) -> Vec2 {
         let deflection = stick.length().min(1.0);
@@ -437,6 +448,7 @@ impl MotionSource for ClipSource {
             skeleton: skeleton_info(&self.skeleton, self.roles),
             fps: self.fps,
             max_turn_rad: self.max_turn_rad,
+            stick_speeds: Some(self.stick_speeds()),
         }
     }
 

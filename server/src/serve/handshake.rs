@@ -167,6 +167,7 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
         limits: app.limits.clone(),
         last_input_seq: claimed.link.last_seq(),
         pose,
+        stick_speeds_m_per_s: info.stick_speeds,
     };
     if writer.send(&ServerMessage::Hello(Box::new(reply))).await.is_err() {
         detach(app, &claimed);

@@ -93,6 +93,7 @@ impl MotionSource for ScriptedSource {
             skeleton: skeleton_info(&skeleton, roles),
             fps: FPS,
             max_turn_rad: MAX_TURN_RAD,
+            stick_speeds: None,
         }
     }
 

@@ -6,7 +6,7 @@
 //! [`Conditions`](super::conditions::Conditions) puts one source per condition behind one.
 
 use touchwalker_motion::AvatarFrame;
-use touchwalker_proto::{Condition, ModelInfo, SkeletonInfo};
+use touchwalker_proto::{Condition, ModelInfo, SkeletonInfo, StickSpeeds};
 
 use super::adapter::skeleton_info;
 use crate::runtime::{Engine, PoseFrame, StepError, StepInput, StepTimings};
@@ -22,6 +22,8 @@ pub struct SourceInfo {
     pub fps: f32,
     /// The most it turns per step (rad).
     pub max_turn_rad: f32,
+    /// What its movement stick asks for, if it is moved by one (the joystick baseline).
+    pub stick_speeds: Option<StickSpeeds>,
 }
 
 /// A motion source: makes per-session states and steps many of them at once. The stepper owns
@@ -69,6 +71,7 @@ impl MotionSource for Engine {
             skeleton: skeleton_info(&m.skeleton, m.roles),
             fps: m.fps,
             max_turn_rad: m.max_turn_rad,
+            stick_speeds: None,
         }
     }
 
