@@ -1,7 +1,8 @@
 //! The TouchWalker browser client's logic, compiled to WebAssembly: [`WebClient`] holds one
-//! tablet's TouchWalker-UI, protocol client, pose playback, terrain and leg IK, and hands the JS
-//! layer (`client/web/www/`) only bytes, numbers, typed arrays and JSON strings. The JS layer owns
-//! the WebSocket, the touch events and three.js.
+//! tablet's TouchWalker-UI (or, in the joystick condition, the movement stick beside the same
+//! facing stick), protocol client, pose playback, terrain and leg IK, and hands the JS layer
+//! (`client/web/www/`) only bytes, numbers, typed arrays and JSON strings. The JS layer owns the
+//! WebSocket, the touch events and three.js.
 //!
 //! # Layout
 //! - [`display`]: display-rate playback of the 30 Hz poses.
@@ -17,7 +18,7 @@ use touchwalker_client::FeetInput;
 use touchwalker_client::legs::LegAdjuster;
 use touchwalker_client::motion::avatar::AvatarFrame;
 use touchwalker_client::pose::{AvatarSkeleton, LocalPose};
-use touchwalker_client::proto::{Encoding, Pose, WireFrame};
+use touchwalker_client::proto::{Condition, Encoding, Pose, WireFrame};
 use touchwalker_client::protocol::{ClientConfig, Phase, ProtocolClient, Received};
 use touchwalker_client::terrain::Terrain;
 use touchwalker_client::ui::{TouchRegion, TouchWalkerUi};
@@ -47,6 +48,10 @@ pub struct WebClient {
     touched: bool,
     /// The last input sent.
     sent: Option<FeetInput>,
+    /// The joystick condition's movement stick (unit disk, x right, y up); zero when released.
+    move_stick: Vec2,
+    /// The last stick sent (joystick condition).
+    sent_stick: Option<Vec2>,
 }
 
 /// `None` for an empty setting.
@@ -64,7 +69,8 @@ fn binary(frame: WireFrame) -> Vec<u8> {
 #[wasm_bindgen]
 impl WebClient {
     /// A client that has not connected; empty strings mean "not set". `region_scale` is the
-    /// on-screen region size as a multiple of the paper's 6 cm.
+    /// on-screen region size as a multiple of the paper's 6 cm; `condition` is `touchwalker` or
+    /// `joystick` (anything else reads as `touchwalker`).
     #[wasm_bindgen(constructor)]
     pub fn new(
         client_name: String,
@@ -72,12 +78,14 @@ impl WebClient {
         participant: String,
         session_label: String,
         region_scale: f32,
+        condition: String,
     ) -> WebClient {
         let config = ClientConfig {
             encoding: Encoding::MessagePack,
             token: setting(token),
             participant: setting(participant),
             session_label: setting(session_label),
+            condition: condition.parse().unwrap_or(Condition::Touchwalker),
             ..ClientConfig::new(client_name)
         };
         let terrain = Terrain::demo();
@@ -95,7 +103,14 @@ impl WebClient {
             avatar: AvatarFrame::IDENTITY,
             touched: false,
             sent: None,
+            move_stick: Vec2::ZERO,
+            sent_stick: None,
         }
+    }
+
+    /// `touchwalker` or `joystick`: the condition this client asks for.
+    pub fn condition(&self) -> String {
+        self.protocol.config().condition.as_str().into()
     }
 
     /// The terrain mesh's grid lines along x (m); see [`mesh::TerrainMesh`].
@@ -223,6 +238,13 @@ impl WebClient {
         if !self.touched || self.protocol.phase() != Phase::Ready {
             return None;
         }
+        if self.protocol.config().condition == Condition::Joystick {
+            let turn_rad = self.ui.input().turn_rad;
+            let frame = self.protocol.stick_frame(self.move_stick, turn_rad, now_ms).ok().map(binary);
+            self.sent = Some(FeetInput { feet: [None, None], turn_rad });
+            self.sent_stick = Some(self.move_stick);
+            return frame;
+        }
         let input = self.idle.apply(self.ui.input(), now_ms);
         let frame = self.protocol.input_frame(&input, now_ms).ok().map(binary);
         self.sent = Some(input);
@@ -257,6 +279,17 @@ impl WebClient {
         let deflection = Vec2::new(x, y);
         self.touched |= deflection != Vec2::ZERO;
         self.ui.set_joystick(deflection);
+    }
+
+    /// The joystick condition's movement stick deflection in the unit disk (x right, y up = the
+    /// avatar's front); longer ones are shortened to the rim.
+    pub fn set_move_stick(&mut self, x: f32, y: f32) {
+        let deflection = Vec2::new(x, y);
+        if !deflection.is_finite() {
+            return;
+        }
+        self.touched |= deflection != Vec2::ZERO;
+        self.move_stick = deflection.clamp_length_max(1.0);
     }
 
     /// Finger markers for the region: `[x, y, foot]` per touch down, region coordinates, foot 0
@@ -314,7 +347,8 @@ impl WebClient {
 
     /// The test hook's view as JSON: `{phase, tick, root, heading, feet: [{contact, position}; 2],
     /// input}` (root and heading from the newest pose, foot positions as drawn on the terrain,
-    /// `input` the last one sent: `{left, right, turn_rad}`, avatar-local).
+    /// `input` the last one sent: `{left, right, turn_rad, stick}`, avatar-local; `stick` in the
+    /// joystick condition, `condition` the one asked for).
     pub fn state_json(&self) -> String {
         let pose: Option<&Pose> = self.protocol.pose();
         let feet: Vec<serde_json::Value> = (0..2)
@@ -334,7 +368,9 @@ impl WebClient {
                 "left": i.feet[0].map(|p| p.to_array()),
                 "right": i.feet[1].map(|p| p.to_array()),
                 "turn_rad": i.turn_rad,
+                "stick": self.sent_stick.map(|s| s.to_array()),
             })),
+            "condition": self.condition(),
         })
         .to_string()
     }
@@ -346,7 +382,8 @@ mod tests {
 
     #[test]
     fn nothing_is_sent_before_a_session_or_a_first_touch() {
-        let mut client = WebClient::new("test".into(), "t".into(), "p1".into(), String::new(), 1.0);
+        let mut client = WebClient::new("test".into(), "t".into(), "p1".into(), String::new(), 1.0, String::new());
+        assert_eq!(client.condition(), "touchwalker");
         assert_eq!(client.phase(), "disconnected");
         assert!(client.input_frame(0.0).is_none());
         client.touch_down(1, 0.45, 0.6);
@@ -354,5 +391,17 @@ mod tests {
         assert_eq!(client.finger_markers(), vec![0.45, 0.6, 0.0]);
         assert!(!client.hello_frame().is_empty());
         assert_eq!(client.phase(), "awaiting_hello");
+    }
+
+    #[test]
+    fn a_joystick_client_keeps_its_stick_in_the_unit_disk() {
+        let mut client =
+            WebClient::new("test".into(), String::new(), String::new(), String::new(), 1.0, "joystick".into());
+        assert_eq!(client.condition(), "joystick");
+        client.set_move_stick(2.0, 0.0);
+        assert_eq!(client.move_stick, Vec2::new(1.0, 0.0));
+        client.set_move_stick(f32::NAN, 0.0);
+        assert_eq!(client.move_stick, Vec2::new(1.0, 0.0), "a non-finite deflection is ignored");
+        assert!(client.input_frame(0.0).is_none(), "no session yet");
     }
 }

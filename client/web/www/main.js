@@ -1,5 +1,5 @@
 // The page's glue: loads the wasm client core, owns the WebSocket (connect, drop, resume), feeds
-// touches on the region and the joystick to it, runs the display-rate loop (interpolated pose ->
+// touches on the region (or, in the joystick condition, the movement stick) and the joystick to it, runs the display-rate loop (interpolated pose ->
 // three.js), the HUD, and the test hook `window.touchwalker`.
 import init, { WebClient } from './pkg/touchwalker_web.js';
 import { View } from './view.js';
@@ -18,6 +18,8 @@ const dom = {
   region: document.getElementById('region'),
   joystick: document.getElementById('joystick'),
   knob: document.querySelector('#joystick .knob'),
+  moveStick: document.getElementById('move-stick'),
+  moveKnob: document.querySelector('#move-stick .knob'),
   connection: document.getElementById('hud-connection'),
   fps: document.getElementById('hud-fps'),
   latency: document.getElementById('hud-latency'),
@@ -45,7 +47,7 @@ const link = {
 };
 
 function newClient() {
-  return new WebClient(CLIENT_NAME, settings.token, settings.participant, settings.session, settings.scale);
+  return new WebClient(CLIENT_NAME, settings.token, settings.participant, settings.session, settings.scale, settings.condition);
 }
 
 function setState(state, message = '') {
@@ -147,6 +149,10 @@ function restartSession() {
 
 // --- layout ---------------------------------------------------------------------------------
 function applyLayout() {
+  const joystickCondition = settings.condition === 'joystick';
+  document.body.classList.toggle('condition-joystick', joystickCondition);
+  dom.moveStick.hidden = !joystickCondition;
+  dom.region.setAttribute('aria-hidden', String(joystickCondition));
   document.body.classList.toggle('left-handed', settings.hand === 'left');
   document.body.classList.toggle('right-handed', settings.hand !== 'left');
   dom.region.style.setProperty('--region-px', `${regionSidePx(settings)}px`);
@@ -201,9 +207,39 @@ function onJoystickTouch(event) {
   sendInput();
 }
 
+// The joystick condition's movement stick, in the region's place: its deflection (unit disk, x
+// right, y up = the avatar's front) is the velocity asked for.
+const moveStick = { id: null };
+function moveStickAt(clientX, clientY) {
+  const rect = dom.moveStick.getBoundingClientRect();
+  const radius = rect.width / 2;
+  let dx = (clientX - rect.left - radius) / radius;
+  let dy = -(clientY - rect.top - radius) / radius;
+  const length = Math.hypot(dx, dy);
+  if (length > 1) { dx /= length; dy /= length; }
+  client.set_move_stick(dx, dy);
+  dom.moveKnob.style.transform = `translate(${dx * radius * 0.7}px, ${-dy * radius * 0.7}px)`;
+}
+function moveStickRelease() {
+  moveStick.id = null;
+  client.set_move_stick(0, 0);
+  dom.moveKnob.style.transform = '';
+}
+function onMoveStickTouch(event) {
+  event.preventDefault();
+  for (const touch of event.changedTouches) {
+    if (event.type === 'touchstart' && moveStick.id === null) moveStick.id = touch.identifier;
+    if (touch.identifier !== moveStick.id) continue;
+    if (event.type === 'touchend' || event.type === 'touchcancel') moveStickRelease();
+    else moveStickAt(touch.clientX, touch.clientY);
+  }
+  sendInput();
+}
+
 for (const type of ['touchstart', 'touchmove', 'touchend', 'touchcancel']) {
   dom.region.addEventListener(type, onRegionTouch, { passive: false });
   dom.joystick.addEventListener(type, onJoystickTouch, { passive: false });
+  dom.moveStick.addEventListener(type, onMoveStickTouch, { passive: false });
 }
 // No page scroll, pinch zoom or Safari's gesture zoom anywhere outside the settings.
 document.addEventListener('touchmove', (e) => { if (!e.target.closest('#settings, #calibration')) e.preventDefault(); }, { passive: false });
@@ -227,9 +263,10 @@ bindMouse(dom.region,
   (e) => client.touch_move(MOUSE_ID, ...regionPos(dom.region.getBoundingClientRect(), e.clientX, e.clientY)),
   () => client.touch_up(MOUSE_ID));
 bindMouse(dom.joystick, (e) => joystickAt(e.clientX, e.clientY), (e) => joystickAt(e.clientX, e.clientY), joystickRelease);
+bindMouse(dom.moveStick, (e) => moveStickAt(e.clientX, e.clientY), (e) => moveStickAt(e.clientX, e.clientY), moveStickRelease);
 
 // Leaving the page lifts every finger.
-addEventListener('blur', () => { client.cancel_touches(); joystickRelease(); });
+addEventListener('blur', () => { client.cancel_touches(); joystickRelease(); moveStickRelease(); });
 
 document.getElementById('fullscreen').addEventListener('click', async () => {
   const root = document.documentElement;
@@ -297,7 +334,8 @@ function frame(now) {
   if (client.has_pose()) {
     view.update(client.joint_positions(), client.avatar_frame(), client.contacts());
   }
-  view.render(dom.region.getBoundingClientRect());
+  // The top-down view is drawn into the region, which the joystick condition hides.
+  view.render(settings.condition === 'joystick' ? null : dom.region.getBoundingClientRect());
   drawMarkers();
 
   fps.frames += 1;

@@ -1,7 +1,8 @@
-// The study settings: handedness, touch-region size, the screen's physical scale (calibration),
-// server address, study token, participant and session labels. Stored in localStorage; query
-// parameters (?token=, ?participant=, ?session=, ?server=, ?hand=, ?scale=) override them, so a lab
-// can hand out tablets with a prepared link.
+// The study settings: the condition (TouchWalker or the virtual-joystick baseline), handedness,
+// touch-region size, the screen's physical scale (calibration), server address, study token,
+// participant and session labels. Stored in localStorage; query parameters (?condition=, ?token=,
+// ?participant=, ?session=, ?server=, ?hand=, ?scale=) override them, so a lab can hand out
+// tablets with a prepared link.
 
 const STORAGE_KEY = 'touchwalker.settings';
 /** The paper's touch region: a 6 cm square, offered from x0.5 to x1.5. */
@@ -24,7 +25,11 @@ function estimatedCssPxPerCm() {
   return perInch / 2.54;
 }
 
+/** The study conditions a session may run in (docs/protocol.md, "The joystick condition"). */
+export const CONDITIONS = ['touchwalker', 'joystick'];
+
 const DEFAULTS = {
+  condition: 'touchwalker',
   hand: 'right',
   scale: 1,
   server: '',
@@ -46,11 +51,12 @@ export function loadSettings() {
   }
   const settings = { ...DEFAULTS, ...stored };
   const query = new URLSearchParams(location.search);
-  for (const key of ['token', 'participant', 'session', 'server', 'hand']) {
+  for (const key of ['token', 'participant', 'session', 'server', 'hand', 'condition']) {
     if (query.has(key)) settings[key] = query.get(key);
   }
   if (query.has('scale')) settings.scale = Number(query.get('scale'));
   settings.hand = settings.hand === 'left' ? 'left' : 'right';
+  settings.condition = CONDITIONS.includes(settings.condition) ? settings.condition : 'touchwalker';
   settings.scale = clampScale(settings.scale);
   saveSettings(settings);
   return settings;
@@ -100,6 +106,7 @@ export function bindSettingsPanel(settings, { onLayout, onSession }) {
   const form = document.getElementById('settings');
   const fields = form.elements;
   const show = () => {
+    fields.condition.value = settings.condition;
     fields.hand.value = settings.hand;
     fields.scale.value = String(settings.scale);
     fields['scale-out'].value = `×${settings.scale.toFixed(1)}`;
@@ -116,7 +123,11 @@ export function bindSettingsPanel(settings, { onLayout, onSession }) {
   });
   form.addEventListener('submit', (event) => {
     event.preventDefault();
-    const before = { server: settings.server, token: settings.token, participant: settings.participant, session: settings.session };
+    const before = {
+      server: settings.server, token: settings.token, participant: settings.participant, session: settings.session,
+      condition: settings.condition,
+    };
+    settings.condition = CONDITIONS.includes(fields.condition.value) ? fields.condition.value : 'touchwalker';
     settings.hand = fields.hand.value === 'left' ? 'left' : 'right';
     settings.scale = clampScale(Number(fields.scale.value));
     settings.server = fields.server.value.trim();

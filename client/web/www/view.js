@@ -232,7 +232,8 @@ export class View {
     if (Math.abs(next - ratio) > 0.01) this.renderer.setPixelRatio(next);
   }
 
-  /** Draws the 3D view, then the top-down view into `regionRect` (a DOMRect of the region). */
+  /** Draws the 3D view, then the top-down view into `regionRect` (a DOMRect of the region; `null`
+   * when no region is shown). */
   render(regionRect) {
     const width = this.canvas.clientWidth;
     const height = this.canvas.clientHeight;
@@ -246,6 +247,7 @@ export class View {
     this.renderer.setViewport(0, 0, width, height);
     this.renderer.shadowMap.needsUpdate = true;
     this.renderer.render(this.scene, this.camera);
+    if (!regionRect) return;
     const side = regionRect.width;
     const bottom = height - regionRect.bottom;
     this.renderer.setScissorTest(true);
