@@ -328,6 +328,19 @@ mod tests {
     use crate::input::FeetInput;
     use crate::ui::TouchWalkerUi;
 
+    #[test]
+    fn the_intent_is_the_gaits_body_velocity_and_standing_asks_for_none() {
+        let synth = GaitSynth::new(Gait::Side, TouchRegion::default());
+        let (velocity, joystick) = synth.intent_at(3.0);
+        assert!((velocity - Vec2::new(0.4, 0.0)).length() < 1e-6, "side steps go left: {velocity}");
+        assert_eq!(joystick, Vec2::ZERO);
+        let mixed = GaitSynth::new(Gait::Mixed, TouchRegion::default());
+        assert_eq!(mixed.intent_at(0.5).0, Vec2::ZERO, "the mixed script starts standing");
+        assert!((mixed.intent_at(2.0).0 - Vec2::new(0.0, 1.2)).length() < 1e-6, "then walks");
+        let (_, turning) = GaitSynth::new(Gait::Turn, TouchRegion::default()).intent_at(1.0);
+        assert!(turning.x < 0.0, "the turn gait holds the facing stick left: {turning}");
+    }
+
     /// The feet input and foot touch ids per frame of `gait` through TouchWalker-UI.
     fn through_ui(synth: &GaitSynth, rate_hz: f64, secs: f64) -> Vec<(FeetInput, [Option<u32>; 2])> {
         let mut ui = TouchWalkerUi::new(synth.region);
