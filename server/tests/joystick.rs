@@ -3,7 +3,7 @@
 //! faster at full deflection, sideways and backwards with alternating contacts; releasing it
 //! stops within a second; abrupt stick changes never jump more per frame than the clips do; bad
 //! sticks are refused naming the field; a realtime session walks; the tap records the
-//! condition and the stick.
+//! condition and the stick; and `baseline build` rebuilds the shipped clip file from the data.
 
 #![allow(clippy::unwrap_used)]
 
@@ -15,6 +15,7 @@ use touchwalker_proto::{
     ClientHello, ClientMessage, Condition, Encoding, EventCode, Input, Mode, Pose, ServerHello, ServerMessage,
 };
 use touchwalker_server::baseline::ClipSet;
+use touchwalker_server::baseline::clips::{BuildOptions, build};
 use touchwalker_server::serve::{Hooks, Tap, TapEvent};
 use ws::{Client, TestServer, config, hello, repo};
 
@@ -266,4 +267,24 @@ async fn a_realtime_joystick_session_walks_and_the_tap_records_condition_and_sti
         .filter(|e| matches!(e, TapEvent::Frame { input: Some(Input { stick: Some([x, y]), .. }), .. } if *x == 0.0 && *y == 0.5))
         .count();
     assert!(sticks > 0, "the frames keep the wire input with its stick");
+}
+
+#[test]
+fn the_documented_build_command_rebuilds_the_shipped_clips_exactly() {
+    let data = repo().join("../shared/data/bandai-namco-locomotion");
+    let shipped = ClipSet::load(&repo().join("models/joystick-clips.json.gz")).unwrap();
+    let kinds = ["walk", "walk-back", "walk-left", "walk-right", "run", "dash"];
+    let options = BuildOptions {
+        inputs: kinds.iter().map(|k| data.join(format!("dataset-1_{k}_active_001.bvh.gz"))).collect(),
+        idle: Some(data.join("dataset-2_walk_normal_001.bvh.gz")),
+        profile: "bandai".into(),
+        sidecar: repo().join("models/motionnet.json"),
+        built_by: shipped.built_by.clone(),
+    };
+    let built = build(&options).unwrap();
+    assert_eq!(built, shipped, "models/README.md's command makes models/joystick-clips.json.gz");
+    assert!(shipped.licence.contains("CC BY-NC 4.0") && shipped.attribution.contains("Bandai Namco"));
+    let without_dash = BuildOptions { inputs: options.inputs[..5].to_vec(), ..options };
+    let err = build(&without_dash).unwrap_err().to_string();
+    assert!(err.contains("Dash"), "{err}");
 }
