@@ -3,7 +3,8 @@
 //! faster at full deflection, sideways and backwards with alternating contacts; releasing it
 //! stops within a second; abrupt stick changes never jump more per frame than the clips do; bad
 //! sticks are refused naming the field; a realtime session walks; the tap records the
-//! condition and the stick; and `baseline build` rebuilds the shipped clip file from the data.
+//! condition and the stick; a resumed joystick session keeps its condition; and `baseline
+//! build` rebuilds the shipped clip file from the data.
 
 #![allow(clippy::unwrap_used)]
 
@@ -287,4 +288,26 @@ fn the_documented_build_command_rebuilds_the_shipped_clips_exactly() {
     let without_dash = BuildOptions { inputs: options.inputs[..5].to_vec(), ..options };
     let err = build(&without_dash).unwrap_err().to_string();
     assert!(err.contains("Dash"), "{err}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_resumed_joystick_session_keeps_its_condition_and_continues_bit_for_bit() {
+    let server = TestServer::start(config(), Hooks::default()).await;
+    let mut reference = Session::open(&server).await;
+    reference.hold([0.3, 0.6], Some(0.02), 60).await;
+    let mut first = Session::open(&server).await;
+    first.hold([0.3, 0.6], Some(0.02), 30).await;
+    let (token, tick) = (first.hello.resume_token.clone(), first.last().tick);
+    drop(first.client); // the network goes away without a close
+    let mut client = server.connect(Encoding::Json).await;
+    // A resuming hello need not repeat the condition: the session keeps its own.
+    let resumed = client.hello_with(ClientHello { resume_token: Some(token), ..hello(Mode::Lockstep) }).await.unwrap();
+    assert!(resumed.resumed);
+    assert_eq!(resumed.condition, Condition::Joystick);
+    assert_eq!(resumed.pose.tick, tick);
+    let mut second = Session { client, hello: resumed, seq: 30, poses: Vec::new() };
+    second.hold([0.3, 0.6], Some(0.02), 30).await;
+    let timeless = |p: &Pose| Pose { server_time_ms: 0, client_time_ms: None, ..p.clone() };
+    assert_eq!(timeless(second.last()), timeless(reference.last()), "the resumed walk equals the uninterrupted one");
+    server.shutdown().await.unwrap();
 }
