@@ -262,7 +262,12 @@ async fn a_realtime_joystick_session_walks_and_the_tap_records_condition_and_sti
     joystick.until_close().await;
     server.shutdown().await.unwrap();
     let events: Vec<TapEvent> = events.try_iter().collect();
-    assert!(matches!(&events[0], TapEvent::SessionStarted { condition: Condition::Joystick, .. }), "{:?}", events[0]);
+    assert!(
+        matches!(&events[0], TapEvent::SessionStarted { condition: Condition::Joystick, model, .. }
+            if model.starts_with("joystick-clips.json.gz")),
+        "the tap records the condition and its motion source: {:?}",
+        events[0]
+    );
     let sticks = events
         .iter()
         .filter(|e| matches!(e, TapEvent::Frame { input: Some(Input { stick: Some([x, y]), .. }), .. } if *x == 0.0 && *y == 0.5))

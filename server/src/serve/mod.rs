@@ -271,7 +271,7 @@ pub async fn run(
             let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta });
             // ONNX Runtime's first run sets itself up (tens of ms): do it now, not in the first
             // participant's tick.
-            let mut state = Engine::new_state(&engine, touchwalker_motion::AvatarFrame::IDENTITY);
+            let mut state = engine.new_state(touchwalker_motion::AvatarFrame::IDENTITY);
             let _ = engine.step(&mut [&mut state], &[crate::runtime::StepInput::default()]);
             engine
         })

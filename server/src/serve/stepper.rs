@@ -88,9 +88,10 @@ impl StepperHandle {
         // One slot beyond the permits, for `Stop`.
         let (commands, receiver) = sync_channel(COMMAND_QUEUE + 1);
         let period = Duration::from_secs_f64(1.0 / f64::from(info.fps.max(1.0)));
-        let model = format!("{} {}", info.model.name, info.model.hash);
+        // What the tap records as each condition's motion source.
+        let models = offers.iter().map(|(c, i)| (*c, format!("{} {}", i.model.name, i.model.hash))).collect();
         let thread = std::thread::Builder::new().name("touchwalker-stepper".into()).spawn(move || {
-            Stepper { source, sessions: HashMap::new(), metrics, tap, model }.run(&receiver, period);
+            Stepper { source, sessions: HashMap::new(), metrics, tap, models }.run(&receiver, period);
         })?;
         let slots = Arc::new(Semaphore::new(COMMAND_QUEUE));
         Ok(Self { commands, slots, thread: Mutex::new(Some(thread)), info, offers })
@@ -146,7 +147,7 @@ struct Stepper<S: MotionSource> {
     sessions: HashMap<String, Entry<S::State>>,
     metrics: Arc<Metrics>,
     tap: Option<Tap>,
-    model: String,
+    models: Vec<(Condition, String)>,
 }
 
 /// A realtime session due in this tick (its state goes into the batch beside it).
@@ -203,7 +204,12 @@ impl<S: MotionSource> Stepper<S> {
                     client: labels.client,
                     participant: labels.participant,
                     session_label: labels.session_label,
-                    model: self.model.clone(),
+                    model: self
+                        .models
+                        .iter()
+                        .find(|(c, _)| *c == condition)
+                        .map(|(_, m)| m.clone())
+                        .unwrap_or_default(),
                 });
                 self.sessions.insert(id, Entry { state, mode, link, last_applied: None, latest_applied_at: None });
                 let _ = reply.send(pose);
