@@ -475,3 +475,24 @@ pub fn describe(set: &ClipSet) -> String {
     }
     text
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn another_format_or_version_is_refused_saying_which() {
+        let err = ClipSet::from_json(r#"{"format":"touchwalker-joystick-clips","format_version":2}"#).unwrap_err();
+        let text = err.to_string();
+        assert!(text.contains("v2") && text.contains("v1") && text.contains("baseline build"), "{text}");
+        let err = ClipSet::from_json(r#"{"format":"touchwalker-model"}"#).unwrap_err().to_string();
+        assert!(err.contains("touchwalker-model"), "{err}");
+    }
+
+    #[test]
+    fn kinds_come_from_bandai_content_names() {
+        assert_eq!(ClipKind::from_content("walk-left"), Some(ClipKind::WalkLeft));
+        assert_eq!(ClipKind::from_content("walk-turn-left"), None);
+        assert_eq!(ClipKind::WalkLeft.direction(), Vec2::X, "the avatar's left is +x");
+    }
+}

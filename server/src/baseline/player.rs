@@ -538,6 +538,19 @@ mod tests {
     }
 
     #[test]
+    fn the_facing_turn_is_clamped_like_motionnets_and_a_stick_outside_the_disk_is_refused() {
+        let mut s = source();
+        let mut state = s.new_state(AvatarFrame::IDENTITY, Condition::Joystick);
+        let poses = run(&mut s, &mut state, Vec2::ZERO, 1.0, 10);
+        let heading = poses.last().unwrap().avatar.heading_rad;
+        assert!((heading - 10.0 * 0.0888).abs() < 1e-4, "ten clamped turns: {heading}");
+        let outside = StepInput { stick: Some(Vec2::new(1.0, 1.0)), ..StepInput::default() };
+        let (results, _) = s.step(&mut [&mut state], &[outside]);
+        assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("unit disk")), "{results:?}");
+        assert_eq!(s.steps(&state), 10, "a refused step leaves the state as it was");
+    }
+
+    #[test]
     fn walking_forward_moves_forward_with_alternating_contacts_and_release_stops() {
         let mut s = source();
         let mut state = s.new_state(AvatarFrame::IDENTITY, Condition::Joystick);
