@@ -101,7 +101,10 @@ fn the_joystick_bot_follows_every_gaits_path_with_the_stick() {
         assert_eq!(number(&report, &["errors"]), 0.0, "{gait}: {report}");
         let session = &report["per_session"][0];
         let track = &session["track"];
-        assert_eq!(track["poses"].as_array().map(Vec::len), track["inputs"].as_array().map(Vec::len));
+        let (poses, inputs) =
+            (track["poses"].as_array().map_or(0, Vec::len), track["inputs"].as_array().map_or(0, Vec::len));
+        // One pose per lockstep input; the last input's may still be in flight at the deadline.
+        assert!(inputs > 100 && (poses == inputs || poses + 1 == inputs), "{poses} poses for {inputs} inputs");
         assert!(track["inputs"][10]["stick"].is_array(), "inputs carry the stick: {}", track["inputs"][10]);
         let moved = Vec2::new(
             number(session, &["displacement_m", "0"]) as f32,

@@ -2,6 +2,8 @@
 //!
 //! # Layout
 //! - [`runtime`]: MotionNet over ort and the batched autoregressive step.
+//! - [`record`]: study recording — the recorder thread, its SQLite and PostgreSQL stores, and
+//!   the `recordings` (list, export, bench) and `replay` tools.
 //! - [`baseline`]: the virtual-joystick comparison condition: its clip file (`baseline build`)
 //!   and the clip-playing blend space that steps joystick sessions.
 //! - [`serve`]: `serve` — the motion server: WebSocket sessions, the batched 30 Hz stepper,
@@ -14,6 +16,7 @@
 //!   (writers).
 
 pub mod baseline;
+pub mod record;
 pub mod runtime;
 pub mod serve;
 pub mod tools;

@@ -5,8 +5,8 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use touchwalker_server::runtime::{Engine, EngineOptions, Model};
-use touchwalker_server::serve;
 use touchwalker_server::tools::{bench, dataset, eval};
+use touchwalker_server::{record, serve};
 
 /// The model `serve`, `eval` and `bench` use unless told otherwise.
 const DEFAULT_MODEL: &str = "models/motionnet.onnx";
@@ -80,6 +80,13 @@ enum Command {
     /// Settings come from defaults, then --config, then TOUCHWALKER_* environment variables
     /// (e.g. TOUCHWALKER_STUDY_TOKEN, TOUCHWALKER_MAX_SESSIONS), then these flags.
     Serve(ServeArgs),
+    /// Recorded sessions: list, export (BVH, CSV, touch trace), benchmark the recorder.
+    Recordings {
+        #[command(subcommand)]
+        command: record::cli::RecordingsCommand,
+    },
+    /// Re-run a recorded session's inputs through a model and report how far the poses differ.
+    Replay(record::cli::ReplayArgs),
     /// Training data from motion capture.
     Dataset {
         #[command(subcommand)]
@@ -146,6 +153,12 @@ struct ServeArgs {
     /// The built web client served at / [default: build/web].
     #[arg(long)]
     web_dir: Option<PathBuf>,
+    /// Record every session here: a SQLite file or a postgres:// URL [default: recording.db].
+    #[arg(long, conflicts_with = "no_record")]
+    record: Option<String>,
+    /// Do not record sessions.
+    #[arg(long)]
+    no_record: bool,
 }
 
 #[derive(Subcommand)]
@@ -182,7 +195,19 @@ enum DatasetCommand {
 
 /// `serve`: the config file and the flags given, as settings keys and values.
 fn serve_flags(args: ServeArgs) -> (Option<PathBuf>, Vec<(&'static str, toml::Value)>) {
-    let ServeArgs { config, listen, model, ort_lib, threads, max_sessions, allow_origin, log_level, web_dir } = args;
+    let ServeArgs {
+        config,
+        listen,
+        model,
+        ort_lib,
+        threads,
+        max_sessions,
+        allow_origin,
+        log_level,
+        web_dir,
+        record,
+        no_record,
+    } = args;
     let text = |v: String| toml::Value::String(v);
     let path = |p: PathBuf| toml::Value::String(p.display().to_string());
     let count = |n: usize| toml::Value::Integer(i64::try_from(n).unwrap_or(i64::MAX));
@@ -194,6 +219,8 @@ fn serve_flags(args: ServeArgs) -> (Option<PathBuf>, Vec<(&'static str, toml::Va
     flags.extend(max_sessions.map(|v| ("max_sessions", count(v))));
     flags.extend(log_level.map(|v| ("log_level", text(v))));
     flags.extend(web_dir.map(|v| ("web_dir", path(v))));
+    flags.extend(record.map(|v| ("record", text(v))));
+    flags.extend(no_record.then(|| ("record", text("off".into()))));
     if !allow_origin.is_empty() {
         flags.push(("allowed_origins", toml::Value::Array(allow_origin.into_iter().map(text).collect())));
     }
@@ -353,6 +380,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench { model, sessions, frames, threads, json, ort_lib } => {
             bench(&model, ort_lib.as_deref(), sessions, frames, threads, json)
         }
+        Command::Recordings { command } => record::cli::recordings(command),
+        Command::Replay(args) => record::cli::replay(args),
     }
 }
 

@@ -316,3 +316,38 @@ async fn a_resumed_joystick_session_keeps_its_condition_and_continues_bit_for_bi
     assert_eq!(timeless(second.last()), timeless(reference.last()), "the resumed walk equals the uninterrupted one");
     server.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_recorded_joystick_session_keeps_its_condition_and_sticks_and_replays_bit_for_bit() {
+    use touchwalker_server::baseline::ClipSource;
+    use touchwalker_server::record::{Target, replay, store};
+
+    let path = std::env::temp_dir().join(format!("touchwalker-joystick-record-{}.db", std::process::id()));
+    let _ = std::fs::remove_file(&path);
+    let config = touchwalker_server::serve::Config { record: path.display().to_string(), ..config() };
+    let recorder = touchwalker_server::record::start(&config).unwrap().expect("recording is on");
+    let server = TestServer::start(config, Hooks { tap: Some(recorder.tap()) }).await;
+    let mut session = Session::open(&server).await;
+    let sticks = [[0.0, 0.5], [-0.7, 0.2], [0.0, -0.6], [0.0, 0.0]];
+    for stick in sticks {
+        session.hold(stick, Some(0.03), 20).await;
+    }
+    let id = session.hello.session_id.clone();
+    session.client.send(&ClientMessage::Bye(touchwalker_proto::Bye { reason: "done".into() })).await;
+    session.client.until_close().await;
+    server.shutdown().await.unwrap();
+    tokio::task::spawn_blocking(move || recorder.finish()).await.unwrap();
+
+    let mut store = Target::Sqlite(path.clone()).open().unwrap();
+    let summary = store::find_session(store.as_mut(), &id).unwrap();
+    assert_eq!(summary.session.condition, "joystick");
+    assert!(summary.session.model_name.starts_with("joystick-clips"), "{:?}", summary.session);
+    let frames = store.frames(&id).unwrap();
+    assert_eq!(frames.len(), 80);
+    assert_eq!(frames[25].stick, Some([0.7, 0.2]), "the stick as the source applied it (avatar frame: x left)");
+    let set = ClipSet::load(&repo().join("models/joystick-clips.json.gz")).unwrap();
+    let mut clips = ClipSource::new(&set, "joystick-clips.json.gz", session.hello.limits.max_turn_rad_per_tick);
+    let report = replay::replay_with(&mut clips, Condition::Joystick, &frames);
+    assert!(report.bit_identical, "{}", report.describe());
+    let _ = std::fs::remove_file(&path);
+}

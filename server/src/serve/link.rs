@@ -7,6 +7,7 @@
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Mutex, MutexGuard};
+use std::time::Instant;
 
 use tokio::sync::Notify;
 use touchwalker_proto::{Event, Input, Pose};
@@ -28,8 +29,8 @@ pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 pub(crate) struct TakenInput {
     /// The runtime's form.
     pub step: StepInput,
-    /// The wire form, when this is its first application (`None`: a reuse).
-    pub fresh: Option<Input>,
+    /// The wire form and when it arrived, when this is its first application (`None`: a reuse).
+    pub fresh: Option<(Input, Instant)>,
 }
 
 /// What the stepper has for a session's connection: the newest pose (a slow reader only ever gets
@@ -45,7 +46,7 @@ pub(crate) struct Outbox {
 /// What a session's connection and the stepper share.
 #[derive(Debug, Default)]
 pub(crate) struct SessionLink {
-    latest: Mutex<Playout<(StepInput, Input)>>,
+    latest: Mutex<Playout<(StepInput, Input, Instant)>>,
     outbox: Mutex<Outbox>,
     /// Signalled whenever the outbox gains something.
     pub ready: Notify,
@@ -69,7 +70,7 @@ impl SessionLink {
     /// Queues a realtime input for the tick its playout time falls in.
     pub fn set_latest(&self, step: StepInput, wire: Input) {
         let client_ms = wire.client_time_ms;
-        lock(&self.latest).arrive(monotonic_ms(), client_ms, (step, wire));
+        lock(&self.latest).arrive(monotonic_ms(), client_ms, (step, wire, Instant::now()));
     }
 
     /// Forgets the pending inputs (on disconnect: a resumed avatar waits for new input).
@@ -79,8 +80,8 @@ impl SessionLink {
 
     /// The input for this tick, if any: the newest due, marked fresh the first time it is taken.
     pub fn take_latest(&self) -> Option<TakenInput> {
-        let ((step, wire), fresh) = lock(&self.latest).take(monotonic_ms())?;
-        Some(TakenInput { step, fresh: fresh.then_some(wire) })
+        let ((step, wire, received), fresh) = lock(&self.latest).take(monotonic_ms())?;
+        Some(TakenInput { step, fresh: fresh.then_some((wire, received)) })
     }
 
     /// Takes what is waiting to be sent.
