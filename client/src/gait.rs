@@ -243,8 +243,9 @@ impl GaitSynth {
         self.segments.iter().map(|s| s.duration_secs).sum()
     }
 
-    /// The touch snapshot at `time_secs` (from 0; a finite script loops, negative times read 0).
-    pub fn frame_at(&self, time_secs: f64) -> TouchFrame {
+    /// The lap, the segment's index and the time into it at `time_secs` (a finite script loops,
+    /// negative times read 0).
+    fn locate(&self, time_secs: f64) -> (f64, usize, f64) {
         let t = if time_secs.is_finite() { time_secs.max(0.0) } else { 0.0 };
         let total = self.duration_secs();
         let (lap, mut local) =
@@ -254,6 +255,23 @@ impl GaitSynth {
             local -= self.segments[index].duration_secs;
             index += 1;
         }
+        (lap, index, local)
+    }
+
+    /// What the fingers ask for at `time_secs`, as a movement stick would: the body's velocity in
+    /// the avatar frame (x = left, z = front, m/s; zero while standing) and the facing joystick's
+    /// deflection. The joystick condition's bot follows the same paths with it.
+    pub fn intent_at(&self, time_secs: f64) -> (Vec2, Vec2) {
+        let (_, index, _) = self.locate(time_secs);
+        match self.segments.get(index).map(|s| s.motion) {
+            Some(Motion::Step(stride)) => (stride.travel.normalize_or(Vec2::Y) * stride.speed_m_per_s, stride.joystick),
+            Some(Motion::Stand { .. }) | None => (Vec2::ZERO, Vec2::ZERO),
+        }
+    }
+
+    /// The touch snapshot at `time_secs` (from 0; a finite script loops, negative times read 0).
+    pub fn frame_at(&self, time_secs: f64) -> TouchFrame {
+        let (lap, index, local) = self.locate(time_secs);
         let Some(segment) = self.segments.get(index) else {
             return TouchFrame { time_secs, ..TouchFrame::default() };
         };
@@ -309,6 +327,19 @@ mod tests {
     use super::*;
     use crate::input::FeetInput;
     use crate::ui::TouchWalkerUi;
+
+    #[test]
+    fn the_intent_is_the_gaits_body_velocity_and_standing_asks_for_none() {
+        let synth = GaitSynth::new(Gait::Side, TouchRegion::default());
+        let (velocity, joystick) = synth.intent_at(3.0);
+        assert!((velocity - Vec2::new(0.4, 0.0)).length() < 1e-6, "side steps go left: {velocity}");
+        assert_eq!(joystick, Vec2::ZERO);
+        let mixed = GaitSynth::new(Gait::Mixed, TouchRegion::default());
+        assert_eq!(mixed.intent_at(0.5).0, Vec2::ZERO, "the mixed script starts standing");
+        assert!((mixed.intent_at(2.0).0 - Vec2::new(0.0, 1.2)).length() < 1e-6, "then walks");
+        let (_, turning) = GaitSynth::new(Gait::Turn, TouchRegion::default()).intent_at(1.0);
+        assert!(turning.x < 0.0, "the turn gait holds the facing stick left: {turning}");
+    }
 
     /// The feet input and foot touch ids per frame of `gait` through TouchWalker-UI.
     fn through_ui(synth: &GaitSynth, rate_hz: f64, secs: f64) -> Vec<(FeetInput, [Option<u32>; 2])> {

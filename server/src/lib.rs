@@ -4,6 +4,8 @@
 //! - [`runtime`]: MotionNet over ort and the batched autoregressive step.
 //! - [`record`]: study recording — the recorder thread, its SQLite and PostgreSQL stores, and
 //!   the `recordings` (list, export, bench) and `replay` tools.
+//! - [`baseline`]: the virtual-joystick comparison condition: its clip file (`baseline build`)
+//!   and the clip-playing blend space that steps joystick sessions.
 //! - [`serve`]: `serve` — the motion server: WebSocket sessions, the batched 30 Hz stepper,
 //!   limits, resume, health and metrics.
 //! - [`tools`]: the offline tools on top of the runtime, bottom-up: `clips` (BVH files, clip
@@ -13,6 +15,7 @@
 //!   manifest typed by [`touchwalker_motion::contract`]), `bench`, and `plot` / `safetensors`
 //!   (writers).
 
+pub mod baseline;
 pub mod record;
 pub mod runtime;
 pub mod serve;

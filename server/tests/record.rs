@@ -150,6 +150,7 @@ impl Ws {
             session_label: Some(format!("{mode:?}")),
             mode,
             resume_token: None,
+            condition: None,
         };
         self.send(&ClientMessage::Hello(hello)).await;
         match self.next().await {
@@ -169,6 +170,7 @@ fn walk_input(walk: &SyntheticWalk, tick: u64, seq: u64) -> ClientMessage {
         right: at(1),
         turn_rad: step.turn_rad,
         frame_tick: None,
+        stick: None,
     })
 }
 
@@ -608,6 +610,7 @@ async fn hello_raw(ws: &mut Ws, resume_token: Option<touchwalker_proto::Secret>)
         session_label: None,
         mode: Mode::Lockstep,
         resume_token,
+        condition: None,
     };
     ws.send(&ClientMessage::Hello(hello)).await;
     match ws.next().await {

@@ -104,6 +104,7 @@ pub fn run(target: &Target, sessions: usize, seconds: f64, paced: bool, queue: u
             TapEvent::SessionStarted {
                 session_id: id.clone(),
                 mode: Mode::Realtime,
+                condition: touchwalker_proto::Condition::Touchwalker,
                 client: "recordings bench".into(),
                 participant: Some("bench".into()),
                 session_label: None,
@@ -126,8 +127,14 @@ pub fn run(target: &Target, sessions: usize, seconds: f64, paced: bool, queue: u
                 right: None,
                 turn_rad: None,
                 frame_tick: None,
+                stick: None,
             };
-            let step = StepInput { feet: [Some(glam::Vec2::new(0.1, 0.3)), None], turn_rad: None, frame_tick: None };
+            let step = StepInput {
+                feet: [Some(glam::Vec2::new(0.1, 0.3)), None],
+                turn_rad: None,
+                frame_tick: None,
+                stick: None,
+            };
             tap.offer(
                 TapEvent::Frame { session_id: id.clone(), input: Some(input), step, latency_us: Some(900), pose },
                 &metrics,

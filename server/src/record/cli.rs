@@ -4,11 +4,14 @@
 use std::path::{Path, PathBuf};
 
 use clap::{Args, Subcommand};
+use touchwalker_proto::Condition;
 
 use super::export::{self, Format};
 use super::rows::SessionSummary;
 use super::store::{self, SessionFilter, Store, Target};
+use crate::baseline::{ClipSet, ClipSource};
 use crate::runtime::{Engine, EngineOptions, Model};
+use crate::serve::MotionSource;
 
 /// `touchwalker-server recordings ...`.
 #[derive(Debug, Subcommand)]
@@ -81,6 +84,10 @@ pub struct ReplayArgs {
     /// The ONNX Runtime library.
     #[arg(long)]
     ort_lib: Option<PathBuf>,
+    /// The joystick clips a joystick session is replayed with [default: joystick-clips.json.gz
+    /// beside the model].
+    #[arg(long)]
+    clips: Option<PathBuf>,
     /// Print the report (with every frame's deviation) as JSON.
     #[arg(long)]
     json: bool,
@@ -234,9 +241,18 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     let beta = store.run(&session.session.run_id)?.map_or(0.7, |(beta, _)| beta);
     drop(store);
     let model = Model::load(&args.model, args.ort_lib.as_deref(), 1)?;
-    let replay_model = format!("{} {}", model.name, model.manifest_sha256);
-    let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta });
-    let mut report = super::replay::replay(&mut engine, &frames);
+    let (replay_model, mut report) = if session.session.condition == Condition::Joystick.as_str() {
+        let path = args.clips.clone().unwrap_or_else(|| args.model.with_file_name("joystick-clips.json.gz"));
+        let set = ClipSet::load(&path)?;
+        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("joystick-clips").to_owned();
+        let mut clips = ClipSource::new(&set, &name, model.max_turn_rad);
+        let replay_model = format!("{} {}", clips.info().model.name, clips.info().model.hash);
+        (replay_model, super::replay::replay_with(&mut clips, Condition::Joystick, &frames))
+    } else {
+        let replay_model = format!("{} {}", model.name, model.manifest_sha256);
+        let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta });
+        (replay_model, super::replay::replay(&mut engine, &frames))
+    };
     report.session_id = args.session.clone();
     report.mode = session.session.mode.clone();
     report.recorded_model = format!("{} {}", session.session.model_name, session.session.model_hash);

@@ -111,6 +111,8 @@ pub const CSV_COLUMNS: &[&str] = &[
     "foot_height_left",
     "foot_height_right",
     "dropped_poses",
+    "stick_x",
+    "stick_y",
 ];
 
 fn opt<T: std::fmt::Display>(v: Option<T>) -> String {
@@ -154,6 +156,8 @@ pub fn to_csv(joint_names: &[String], frames: &[FrameRow]) -> String {
             f.foot_heights_m[0].to_string(),
             f.foot_heights_m[1].to_string(),
             f.dropped_poses.to_string(),
+            part(f.stick, 0),
+            part(f.stick, 1),
         ];
         out.push_str(&fields.join(","));
         for q in &f.rotations {
@@ -244,6 +248,7 @@ mod tests {
             foot_heights_m: [0.01, 0.2],
             dropped_poses: 0,
             rotations: vec![[0.0, 0.0, 0.0, 1.0]; 2],
+            stick: None,
         }
     }
 

@@ -56,6 +56,7 @@ fn summary(row: &Row) -> SessionSummary {
             model_hash: row.get(6),
             mode: row.get(7),
             started_ms: row.get(8),
+            condition: row.get(16),
         },
         ended_ms: row.get(9),
         end_reason: row.get(10),
@@ -92,11 +93,12 @@ fn frame_from(row: &Row) -> FrameRow {
         foot_heights_m: [row.get(21), row.get(22)],
         dropped_poses: row.get(23),
         rotations: FrameRow::rotations_from_bytes(&rotations),
+        stick: foot(row.get(25), row.get(26)),
     }
 }
 
 /// Column types in [`FRAME_COLUMNS`] order, for binary COPY.
-const FRAME_TYPES: [Type; 25] = [
+const FRAME_TYPES: [Type; 27] = [
     Type::TEXT,
     Type::INT8,
     Type::INT8,
@@ -122,6 +124,8 @@ const FRAME_TYPES: [Type; 25] = [
     Type::FLOAT4,
     Type::INT8,
     Type::BYTEA,
+    Type::FLOAT4,
+    Type::FLOAT4,
 ];
 
 impl Store for PostgresStore {
@@ -214,6 +218,7 @@ impl Store for PostgresStore {
                     &s.model_hash,
                     &s.mode,
                     &s.started_ms,
+                    &s.condition,
                 ],
             )
             .map_err(err)?;
@@ -226,7 +231,8 @@ impl Store for PostgresStore {
                 let part = |v: Option<[f32; 2]>, i: usize| v.map(|p| p[i]);
                 let (lx, lz, rx, rz) = (part(f.left, 0), part(f.left, 1), part(f.right, 0), part(f.right, 1));
                 let rotations = f.rotation_bytes();
-                let values: [&(dyn ToSql + Sync); 25] = [
+                let (sx, sy) = (part(f.stick, 0), part(f.stick, 1));
+                let values: [&(dyn ToSql + Sync); 27] = [
                     &f.session_id,
                     &f.tick,
                     &f.server_time_ms,
@@ -252,6 +258,8 @@ impl Store for PostgresStore {
                     &f.foot_heights_m[1],
                     &f.dropped_poses,
                     &rotations,
+                    &sx,
+                    &sy,
                 ];
                 writer.write(&values).map_err(err)?;
             }

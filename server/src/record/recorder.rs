@@ -202,6 +202,7 @@ impl Writer {
             model_hash,
             mode: "unknown".into(),
             started_ms: time_ms,
+            condition: touchwalker_proto::Condition::Touchwalker.as_str().into(),
         });
         self.known.insert(session_id.to_owned());
         self.open.insert(session_id.to_owned());
@@ -230,7 +231,7 @@ impl Writer {
     fn add(&mut self, event: TapEvent, batch: &mut Batch) {
         let now = super::now_ms();
         match event {
-            TapEvent::SessionStarted { session_id, mode, client, participant, session_label, model } => {
+            TapEvent::SessionStarted { session_id, mode, condition, client, participant, session_label, model } => {
                 let (model_name, model_hash) = split_model(&model);
                 self.ensure_model(&model_name, &model_hash, batch);
                 if self.known.insert(session_id.clone()) {
@@ -249,6 +250,7 @@ impl Writer {
                         model_hash,
                         mode: mode.into(),
                         started_ms: now,
+                        condition: condition.as_str().into(),
                     });
                 }
             }
@@ -396,6 +398,7 @@ mod tests {
         let start = TapEvent::SessionStarted {
             session_id: "s1".into(),
             mode: Mode::Realtime,
+            condition: touchwalker_proto::Condition::Touchwalker,
             client: "test".into(),
             participant: None,
             session_label: None,

@@ -2,13 +2,16 @@
 //! through a model in lockstep (one session, batch of one) and says how far the replayed poses
 //! are from the recorded ones. A lockstep session replayed with its own model gives them back
 //! bit for bit; a realtime one (stepped in batches with other sessions) or another model gives
-//! a per-frame deviation.
+//! a per-frame deviation. A joystick session is replayed through the clip player
+//! ([`replay_with`] and the baseline's `ClipSource`), the same way.
 
 use serde::Serialize;
 use touchwalker_motion::AvatarFrame;
+use touchwalker_proto::Condition;
 
 use super::rows::FrameRow;
 use crate::runtime::{Engine, PoseFrame};
+use crate::serve::MotionSource;
 
 /// How one replayed frame differs from the recorded one.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
@@ -114,8 +117,13 @@ fn compare(frame: &FrameRow, replayed: &PoseFrame) -> (FrameDeviation, bool) {
 
 /// Replays `frames` (one session's, in tick order) through `engine` from the start pose.
 pub fn replay(engine: &mut Engine, frames: &[FrameRow]) -> ReplayReport {
+    replay_with(engine, Condition::Touchwalker, frames)
+}
+
+/// Replays `frames` of a `condition` session through any motion source from the start pose.
+pub fn replay_with<S: MotionSource>(engine: &mut S, condition: Condition, frames: &[FrameRow]) -> ReplayReport {
     let mut report = ReplayReport { frames: frames.len(), ..ReplayReport::default() };
-    let mut state = engine.new_state(AvatarFrame::IDENTITY);
+    let mut state = engine.new_state(AvatarFrame::IDENTITY, condition);
     for (expected_tick, frame) in (1..).zip(frames) {
         if frame.tick != expected_tick {
             report.stopped = Some(format!(

@@ -70,6 +70,9 @@ pub struct SessionRow {
     pub mode: String,
     /// When it started (ms since the Unix epoch).
     pub started_ms: i64,
+    /// The study condition: `touchwalker` or `joystick` (`touchwalker` for recordings from before
+    /// conditions, and when its start was lost).
+    pub condition: String,
 }
 
 /// A session as listed: its start, end and what the recording has of it.
@@ -127,6 +130,8 @@ pub struct FrameRow {
     pub turn_rad: Option<f32>,
     /// Step input: the step whose avatar frame the feet are in (`None`: the current one).
     pub frame_tick: Option<i64>,
+    /// The movement stick of a joystick session's step (avatar frame: x = left, z = front).
+    pub stick: Option<[f32; 2]>,
     /// Root world position (m).
     pub root_m: [f32; 3],
     /// Avatar frame origin `[x, z]` (m).
@@ -168,6 +173,7 @@ impl FrameRow {
             right: step.feet[1].map(|p| p.to_array()),
             turn_rad: step.turn_rad,
             frame_tick: step.frame_tick.map(int),
+            stick: step.stick.map(|s| s.to_array()),
             root_m: pose.root_position_m,
             avatar_m: pose.avatar.origin_m,
             heading_rad: pose.avatar.heading_rad,
@@ -184,6 +190,7 @@ impl FrameRow {
             feet: [self.left.map(Vec2::from_array), self.right.map(Vec2::from_array)],
             turn_rad: self.turn_rad,
             frame_tick: self.frame_tick.and_then(|t| u64::try_from(t).ok()),
+            stick: self.stick.map(Vec2::from_array),
         }
     }
 

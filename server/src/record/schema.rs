@@ -5,7 +5,7 @@
 //! than this code's.
 
 /// The schema version this code writes.
-pub const SCHEMA_VERSION: i64 = 2;
+pub const SCHEMA_VERSION: i64 = 3;
 
 /// One step of the schema.
 pub struct Migration {
@@ -104,6 +104,14 @@ CREATE TABLE events (
 CREATE INDEX events_by_session ON events (session_id, time_ms);
 CREATE INDEX sessions_by_participant ON sessions (participant, started_ms)",
     },
+    Migration {
+        version: 3,
+        description: "study conditions: each session's condition, each frame's movement stick",
+        sql: "
+ALTER TABLE sessions ADD COLUMN condition TEXT NOT NULL DEFAULT 'touchwalker';
+ALTER TABLE frames ADD COLUMN stick_x REAL;
+ALTER TABLE frames ADD COLUMN stick_y REAL",
+    },
 ];
 
 /// The SQL dialect of a backend.
@@ -161,6 +169,8 @@ pub const FRAME_COLUMNS: &[&str] = &[
     "foot_height_right",
     "dropped_poses",
     "rotations",
+    "stick_x",
+    "stick_y",
 ];
 
 /// `INSERT INTO frames (...) VALUES ($1, ...)`.
@@ -176,7 +186,8 @@ pub fn select_frames_sql() -> String {
 
 /// Inserts a session (a second start of the same id is ignored).
 pub const INSERT_SESSION: &str = "INSERT INTO sessions (session_id, run_id, participant, session_label, client, \
-     model_name, model_hash, mode, started_ms) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) ON CONFLICT (session_id) DO NOTHING";
+     model_name, model_hash, mode, started_ms, condition) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) \
+     ON CONFLICT (session_id) DO NOTHING";
 /// Inserts a model description (known ones are kept).
 pub const INSERT_MODEL: &str = "INSERT INTO models (name, hash, fps, max_turn_rad, skeleton_json) VALUES ($1, $2, $3, $4, $5) \
      ON CONFLICT (name, hash) DO NOTHING";
@@ -209,7 +220,7 @@ pub const LIST_SESSIONS: &str = "SELECT s.session_id, s.run_id, s.participant, s
      s.model_name, s.model_hash, s.mode, s.started_ms, s.ended_ms, s.end_reason, s.frames_lost, s.events_lost, \
      (SELECT COUNT(*) FROM frames f WHERE f.session_id = s.session_id), \
      (SELECT MAX(f.server_time_ms) FROM frames f WHERE f.session_id = s.session_id), \
-     (SELECT COUNT(*) FROM events e WHERE e.session_id = s.session_id AND e.kind = 'mark') \
+     (SELECT COUNT(*) FROM events e WHERE e.session_id = s.session_id AND e.kind = 'mark'), s.condition \
      FROM sessions s WHERE (CAST($1 AS TEXT) IS NULL OR s.participant = $1) ORDER BY s.started_ms DESC, s.session_id";
 /// The events of a session in order.
 pub const SELECT_EVENTS: &str = "SELECT time_ms, kind, message, seq, label, data, client_time_ms FROM events \

@@ -74,6 +74,7 @@ impl SqliteStore {
                 model_hash: row.get(6)?,
                 mode: row.get(7)?,
                 started_ms: row.get(8)?,
+                condition: row.get(16)?,
             },
             ended_ms: row.get(9)?,
             end_reason: row.get(10)?,
@@ -116,6 +117,7 @@ fn frame_from(row: &rusqlite::Row<'_>) -> rusqlite::Result<FrameRow> {
         foot_heights_m: [row.get(21)?, row.get(22)?],
         dropped_poses: row.get(23)?,
         rotations: FrameRow::rotations_from_bytes(&rotations),
+        stick: foot(row.get(25)?, row.get(26)?),
     })
 }
 
@@ -200,7 +202,8 @@ impl Store for SqliteStore {
                         s.model_name,
                         s.model_hash,
                         s.mode,
-                        s.started_ms
+                        s.started_ms,
+                        s.condition
                     ])
                 })
                 .map_err(err)?;
@@ -235,6 +238,8 @@ impl Store for SqliteStore {
                         f.foot_heights_m[1],
                         f.dropped_poses,
                         f.rotation_bytes(),
+                        pair(f.stick, 0),
+                        pair(f.stick, 1),
                     ])
                     .map_err(err)?;
             }

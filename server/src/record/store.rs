@@ -217,6 +217,7 @@ mod tests {
                 model_hash: "h".into(),
                 mode: "lockstep".into(),
                 started_ms: 5,
+                condition: "touchwalker".into(),
             };
             let connection = rusqlite::Connection::open(&path).unwrap();
             connection

@@ -15,7 +15,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Mutex, OnceLock};
 
-use touchwalker_proto::{Event, EventCode, Input, Mark, Mode, Pose};
+use touchwalker_proto::{Condition, Event, EventCode, Input, Mark, Mode, Pose};
 
 use super::metrics::Metrics;
 use super::source::SourceInfo;
@@ -30,6 +30,8 @@ pub enum TapEvent {
         session_id: String,
         /// How it is stepped.
         mode: Mode,
+        /// Its study condition (what moves it; a joystick session's inputs carry `stick`).
+        condition: Condition,
         /// The client's name.
         client: String,
         /// Participant label from the hello.
