@@ -4,10 +4,10 @@
 //! - [`runtime`]: MotionNet over ort and the batched autoregressive step.
 //! - [`record`]: study recording — the recorder thread, its SQLite and PostgreSQL stores, and
 //!   the `recordings` (list, export, bench) and `replay` tools.
-//! - [`baseline`]: the virtual-joystick comparison condition: its clip file (`baseline build`)
-//!   and the clip-playing blend space that steps joystick sessions.
 //! - [`serve`]: `serve` — the motion server: WebSocket sessions, the batched 30 Hz stepper,
-//!   limits, resume, health and metrics.
+//!   limits, resume, health and metrics, and the study conditions' motion sources (MotionNet and
+//!   the virtual-joystick `baseline`).
+//! - [`service`]: the whole service the `serve` command runs: the server with its recorder.
 //! - [`tools`]: the offline tools on top of the runtime, bottom-up: `clips` (BVH files, clip
 //!   names, loading, a clip frame's UI input), `drive` (the runtime stepped over clips), `eval`
 //!   (the paper's metrics; the figures themselves are [`touchwalker_motion::quality`]),
@@ -15,8 +15,56 @@
 //!   manifest typed by [`touchwalker_motion::contract`]), `bench`, and `plot` / `safetensors`
 //!   (writers).
 
-pub mod baseline;
 pub mod record;
 pub mod runtime;
 pub mod serve;
+pub mod service;
 pub mod tools;
+
+#[cfg(test)]
+mod layers {
+    //! The top-level modules form layers, bottom-up: `runtime`, `tools`, `serve`, `record`,
+    //! `service`; a module uses only those below it.
+
+    use std::path::Path;
+
+    const LAYERS: &[&str] = &["runtime", "tools", "serve", "record", "service"];
+
+    fn sources(dir: &Path, out: &mut Vec<(String, String)>) {
+        for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+            let path = entry.path();
+            if path.is_dir() {
+                sources(&path, out);
+            } else if path.extension().is_some_and(|e| e == "rs") {
+                out.push((path.display().to_string(), std::fs::read_to_string(&path).unwrap_or_default()));
+            }
+        }
+    }
+
+    #[test]
+    fn no_top_level_module_uses_one_above_it() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+        for (level, layer) in LAYERS.iter().enumerate() {
+            let mut files = Vec::new();
+            let dir = root.join(layer);
+            if dir.is_dir() {
+                sources(&dir, &mut files);
+            } else {
+                let file = root.join(format!("{layer}.rs"));
+                files.push((file.display().to_string(), std::fs::read_to_string(&file).unwrap_or_default()));
+            }
+            for (path, text) in files {
+                // Code only: not comments, not inside string literals.
+                let code = text.lines().map(str::trim).filter(|l| !l.starts_with("//"));
+                for line in code {
+                    for above in &LAYERS[level + 1..] {
+                        let needle = format!("crate::{above}");
+                        let Some(at) = line.find(&needle) else { continue };
+                        let in_string = line[..at].matches('"').count() % 2 == 1;
+                        assert!(in_string, "{path} ({layer}) uses `{needle}`, a layer above it: {line}");
+                    }
+                }
+            }
+        }
+    }
+}

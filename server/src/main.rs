@@ -118,7 +118,7 @@ enum BaselineCommand {
         #[arg(long, default_value = DEFAULT_MODEL)]
         model: PathBuf,
         /// The clip file to write (gzip-compressed JSON).
-        #[arg(long, default_value = touchwalker_server::baseline::DEFAULT_CLIPS)]
+        #[arg(long, default_value = touchwalker_server::serve::baseline::DEFAULT_CLIPS)]
         out: PathBuf,
     },
 }
@@ -237,7 +237,10 @@ fn serve(file: Option<PathBuf>, flags: Vec<(&str, toml::Value)>) -> anyhow::Resu
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(serve::serve(config))
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?
+        .block_on(touchwalker_server::service::serve_recorded(config))
 }
 
 /// `dataset build`: the tensors and manifest, then a summary for people.
@@ -265,7 +268,7 @@ fn baseline_build(
     model: &Path,
     out: &Path,
 ) -> anyhow::Result<()> {
-    use touchwalker_server::baseline::clips;
+    use touchwalker_server::serve::baseline::clips;
     let name = |p: &PathBuf| p.file_name().and_then(|n| n.to_str()).unwrap_or_default().to_owned();
     let sources: Vec<String> = bvh.iter().map(name).collect();
     let built_by = format!(

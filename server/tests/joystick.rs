@@ -15,8 +15,8 @@ use touchwalker_motion::AvatarFrame;
 use touchwalker_proto::{
     ClientHello, ClientMessage, Condition, Encoding, EventCode, Input, Mode, Pose, ServerHello, ServerMessage,
 };
-use touchwalker_server::baseline::ClipSet;
-use touchwalker_server::baseline::clips::{BuildOptions, build};
+use touchwalker_server::serve::baseline::ClipSet;
+use touchwalker_server::serve::baseline::clips::{BuildOptions, build};
 use touchwalker_server::serve::{Hooks, Tap, TapEvent};
 use ws::{Client, TestServer, config, hello, repo};
 
@@ -183,7 +183,7 @@ async fn abrupt_stick_changes_and_turns_never_jump_more_than_the_clips_do() {
     }
     let (clip_travel, clip_turn) = clip_steps();
     // Clips play at most 1.3 times as fast as captured (`player::RATE_RANGE`).
-    let rate = touchwalker_server::baseline::player::RATE_RANGE.1;
+    let rate = touchwalker_server::serve::baseline::player::RATE_RANGE.1;
     let (mut travel, mut joint) = (0.0f32, 0.0f32);
     for pair in session.poses.windows(2) {
         travel = travel.max((root(&pair[1]) - root(&pair[0])).length());
@@ -319,8 +319,8 @@ async fn a_resumed_joystick_session_keeps_its_condition_and_continues_bit_for_bi
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_recorded_joystick_session_keeps_its_condition_and_sticks_and_replays_bit_for_bit() {
-    use touchwalker_server::baseline::ClipSource;
     use touchwalker_server::record::{Target, replay, store};
+    use touchwalker_server::serve::baseline::ClipSource;
 
     let path = std::env::temp_dir().join(format!("touchwalker-joystick-record-{}.db", std::process::id()));
     let _ = std::fs::remove_file(&path);

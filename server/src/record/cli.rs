@@ -9,9 +9,9 @@ use touchwalker_proto::Condition;
 use super::export::{self, Format};
 use super::rows::SessionSummary;
 use super::store::{self, SessionFilter, Store, Target};
-use crate::baseline::{ClipSet, ClipSource};
 use crate::runtime::{Engine, EngineOptions, Model};
 use crate::serve::MotionSource;
+use crate::serve::baseline::{ClipSet, ClipSource};
 
 /// `touchwalker-server recordings ...`.
 #[derive(Debug, Subcommand)]

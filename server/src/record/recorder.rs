@@ -327,7 +327,9 @@ impl Writer {
                 }
                 self.health.frames_written.fetch_add(batch.frames.len() as u64, Ordering::Relaxed);
                 self.health.batches.fetch_add(1, Ordering::Relaxed);
-                if self.degraded {
+                // Only a batch that carried frames or events proves the store takes them again
+                // (a heartbeat or an ended session fits where a frame no longer does).
+                if self.degraded && !(batch.frames.is_empty() && batch.events.is_empty()) {
                     self.degraded = false;
                     *self.health.degraded.lock().unwrap_or_else(|e| e.into_inner()) = None;
                     info!("recording works again");

@@ -17,16 +17,19 @@
 //!   lockstep steps.
 //! - [`source`]: the [`MotionSource`] trait and its MotionNet implementation;
 //!   [`conditions`]: one source per study condition (MotionNet, the joystick baseline's
-//!   [`ClipSource`](crate::baseline::ClipSource)) behind one; [`scripted`]: a model-free source
+//!   [`ClipSource`](crate::serve::baseline::ClipSource)) behind one; [`scripted`]: a model-free source
 //!   for tests.
 //! - [`tap`]: the frame-path tap a recorder consumes.
 //! - [`metrics`]: counters, histograms and their Prometheus rendering.
 //! - [`web`]: the built browser client as static files at `/`.
+//! - [`baseline`]: the virtual-joystick condition: its clip file (`baseline build`) and the
+//!   clip-playing blend space that steps joystick sessions.
 //!
 //! [`run`] takes an already-bound listener and a shutdown future, so tests bind `127.0.0.1:0`
 //! and talk to the real server.
 
 pub(crate) mod adapter;
+pub mod baseline;
 pub mod conditions;
 pub mod config;
 mod connection;
@@ -71,8 +74,8 @@ use metrics::Metrics;
 use registry::Registry;
 use stepper::StepperHandle;
 
-use crate::baseline::{ClipSet, ClipSource};
 use crate::runtime::{Engine, EngineOptions, Model};
+use crate::serve::baseline::{ClipSet, ClipSource};
 
 /// Optional attachments to a running server.
 #[derive(Clone, Default)]
@@ -386,23 +389,6 @@ pub async fn run_with_source<S: MotionSource>(
     tokio::task::spawn_blocking(move || stopper.stepper.stop()).await?;
     info!("stopped");
     Ok(served?)
-}
-
-/// Binds the configured address and serves until SIGINT or SIGTERM, recording every session
-/// (`config.record`); after the last client's bye the recorder writes everything queued.
-pub async fn serve(config: Config) -> anyhow::Result<()> {
-    let listener = TcpListener::bind(config.listen)
-        .await
-        .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.listen))?;
-    let for_recorder = config.clone();
-    let recorder = tokio::task::spawn_blocking(move || crate::record::start(&for_recorder)).await??;
-    let hooks = Hooks { tap: recorder.as_ref().map(crate::record::Recorder::tap) };
-    let served = run(listener, config, hooks, shutdown_signal()).await;
-    if let Some(recorder) = recorder {
-        let summary = tokio::task::spawn_blocking(move || recorder.finish()).await?;
-        info!(frames = summary.frames_written, lost = summary.frames_lost, "recording complete");
-    }
-    served
 }
 
 /// Completes on SIGINT (Ctrl-C) or SIGTERM.

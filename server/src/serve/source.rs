@@ -1,7 +1,7 @@
 //! What moves a session's avatar: the [`MotionSource`] trait the stepper drives, and its
 //! MotionNet implementation over the runtime's [`Engine`]. A source offers one or more study
 //! conditions ([`MotionSource::offers`]); the clip-playing virtual-joystick baseline
-//! ([`ClipSource`](crate::baseline::ClipSource)) implements the same trait, as the model-free
+//! ([`ClipSource`](crate::serve::baseline::ClipSource)) implements the same trait, as the model-free
 //! [`ScriptedSource`](super::scripted::ScriptedSource) for tests does, and
 //! [`Conditions`](super::conditions::Conditions) puts one source per condition behind one.
 
