@@ -19,7 +19,7 @@ pub const MAX_QUEUED: usize = 64;
 /// Arrivals the allowance covers: the latest of the last this many (about 2 s at 30 Hz).
 const LATENESS_WINDOW: usize = 64;
 /// Added to the latest lateness seen, so an input exactly that late still makes its tick (ms).
-const MARGIN_MS: f64 = 2.0;
+const MARGIN_MS: f64 = 8.0;
 /// How fast the fastest-path offset may rise, so a client clock that runs slow is followed
 /// (ms per input; 0.01 ms at 30 inputs/s is 300 ppm).
 const OFFSET_DRIFT_MS: f64 = 0.01;
