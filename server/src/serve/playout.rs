@@ -3,7 +3,8 @@
 //! `client_time_ms` and arrival time give a clock offset; the smallest recent offset is the
 //! network's fastest path, and the latest any of the last ~2 s of inputs arrived after it is the
 //! jitter allowance. An input is due once `client_time_ms + fastest offset + allowance` has
-//! passed. On a quiet link the allowance is near zero and every input is due on arrival.
+//! passed. On a quiet link the allowance is the margin (a few ms) and inputs are due about when
+//! they arrive.
 //!
 //! Without it, a tick that finds no fresh input reuses the last and the next tick skips one,
 //! which under ±30 ms of jitter cost a finger walk a quarter of its distance.
