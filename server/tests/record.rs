@@ -10,6 +10,8 @@
 // Helpers outside `#[test]` functions: a panic there is a test failure too.
 #![allow(clippy::unwrap_used)]
 
+mod ws;
+
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -22,8 +24,8 @@ use tokio::net::TcpStream;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
 use touchwalker_proto::{
-    Bye, ClientHello, ClientMessage, Encoding, Event, EventCode, Input, Mark, Mode, PROTOCOL_VERSION, Pose,
-    ServerMessage, WireFrame,
+    Bye, ClientHello, ClientMessage, Encoding, Event, EventCode, Mark, Mode, PROTOCOL_VERSION, Pose, ServerMessage,
+    WireFrame,
 };
 use touchwalker_server::record::rows::FrameRow;
 use touchwalker_server::record::store::find_session;
@@ -31,6 +33,7 @@ use touchwalker_server::record::{Recorder, SessionFilter, Target, export, replay
 use touchwalker_server::runtime::synthetic::SyntheticWalk;
 use touchwalker_server::runtime::{Engine, EngineOptions, Model};
 use touchwalker_server::serve::{self, Config, Hooks};
+use ws::walk_input;
 
 /// Guards every wait so a broken server fails the test instead of hanging it.
 const HANG_GUARD: Duration = Duration::from_secs(60);
@@ -158,20 +161,6 @@ impl Ws {
             other => panic!("expected a hello, got {other:?}"),
         }
     }
-}
-
-fn walk_input(walk: &SyntheticWalk, tick: u64, seq: u64) -> ClientMessage {
-    let step = walk.input(tick);
-    let at = |i: usize| step.feet[i].map(|p| [p.x, p.y]);
-    ClientMessage::Input(Input {
-        seq,
-        client_time_ms: seq as f64 * 1000.0 / 30.0,
-        left: at(0),
-        right: at(1),
-        turn_rad: step.turn_rad,
-        frame_tick: None,
-        stick: None,
-    })
 }
 
 /// What one client saw.

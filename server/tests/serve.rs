@@ -20,25 +20,10 @@ use touchwalker_proto::{
 };
 use touchwalker_server::runtime::synthetic::SyntheticWalk;
 use touchwalker_server::serve::{Config, Hooks, Tap, TapEvent};
-use ws::{Client, TestServer, config, hello, repo};
+use ws::{Client, TestServer, config, hello, repo, walk_input};
 
 fn walk() -> SyntheticWalk {
     SyntheticWalk::default()
-}
-
-/// The synthetic walk's input for `tick` with sequence number `seq`.
-fn walk_input(walk: &SyntheticWalk, tick: u64, seq: u64) -> ClientMessage {
-    let step = walk.input(tick);
-    let at = |i: usize| step.feet[i].map(|p| [p.x, p.y]);
-    ClientMessage::Input(Input {
-        seq,
-        client_time_ms: seq as f64 * 1000.0 / 30.0,
-        left: at(0),
-        right: at(1),
-        turn_rad: step.turn_rad,
-        frame_tick: None,
-        stick: None,
-    })
 }
 
 fn input(seq: u64, left: Option<[f32; 2]>, right: Option<[f32; 2]>) -> ClientMessage {

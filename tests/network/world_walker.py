@@ -1,14 +1,14 @@
-"""An independent TouchWalker client written from docs/protocol.md, for feet given in the WORLD
-(a foot tracker, a replay of world positions): it walks a lockstep finger walk once and notes
-where in the world each foot was put, then replays those world positions in realtime, each sent in
-the avatar frame of the newest pose it has received with that pose's `frame_tick` — what the
-document asks of such a client, however late its inputs arrive. Standard library only; the
-WebSocket framing is the documented example client's.
+"""An independent TouchWalker client written from docs/protocol.md, for feet that stay put in the
+WORLD (a foot tracker, a replay of world positions): each foot lands half a stance ahead of the
+avatar it sees and stays where it landed, and every input is sent in the avatar frame of the newest
+pose received with that pose's `frame_tick` — what the document asks of such a client, however
+late its inputs arrive. Standard library only; the WebSocket framing is the documented example
+client's.
 
-    python3 tests/network/world_walker.py ws://127.0.0.1:8620/ws --seconds 8 [--velocity 1 0]
+    python3 tests/network/world_walker.py ws://127.0.0.1:8620/ws --seconds 8 [--velocity 0 1.2]
 
-Prints one JSON line: for both runs, distance along the start heading and to its left (m), turn
-(rad), poses, inputs and errors.
+Walks once in lockstep and once in realtime and prints one JSON line: for both, distance along the
+start heading and to its left (m), turn (rad), poses, inputs and errors.
 """
 
 import argparse
@@ -142,22 +142,6 @@ class Session:
         return result
 
 
-def record_lockstep(url, seconds, velocity, token=None):
-    """A lockstep finger walk; returns its summary and the world position of every foot it put
-    down, input by input (each local position taken through the frame it was sent in)."""
-    session = Session(url, "lockstep", token)
-    world_feet = []
-    for i in range(round(seconds * FPS)):
-        pose = session.latest()
-        local = sliding_walk(i, velocity)
-        world_feet.append([None if p is None else world_from_local(pose["avatar"], p) for p in local])
-        session.answered.clear()
-        session.send({"type": "input", "seq": i, "client_time_ms": i * 1e3 / FPS,
-                      "left": local[0], "right": local[1], "turn_rad": 0.0})
-        session.answered.wait(30)
-    return session.finish(len(world_feet)), world_feet
-
-
 def walk_world_feet(url, mode, seconds, velocity=(0.0, 1.2), send_frame_tick=True, token=None):
     """Walks with feet that stay put in the world ([`WorldFeet`]), each input in the frame of the
     newest pose received (with its `frame_tick` unless told not to). Realtime inputs follow the
@@ -187,26 +171,6 @@ def walk_world_feet(url, mode, seconds, velocity=(0.0, 1.2), send_frame_tick=Tru
     return session.finish(steps)
 
 
-def replay_realtime(url, world_feet, send_frame_tick=True, token=None):
-    """Replays world foot positions in realtime on the client's own 30 Hz clock, each in the
-    frame of the newest pose received (with its `frame_tick`, unless told not to)."""
-    session = Session(url, "realtime", token)
-    began = time.monotonic()
-    for i, world in enumerate(world_feet):
-        wait = began + i / FPS - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
-        pose = session.latest()
-        local = [None if p is None else local_from_world(pose["avatar"], p) for p in world]
-        message = {"type": "input", "seq": i, "client_time_ms": (time.monotonic() - began) * 1e3,
-                   "left": local[0], "right": local[1], "turn_rad": 0.0}
-        if send_frame_tick:
-            message["frame_tick"] = pose["tick"]
-        session.send(message)
-    time.sleep(0.5)  # the last inputs' poses
-    return session.finish(len(world_feet))
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("url")
@@ -216,8 +180,9 @@ def main():
     ap.add_argument("--no-frame-tick", action="store_true", help="leave frame_tick out (the server then "
                     "takes the feet in the frame of the tick that applies them)")
     args = ap.parse_args()
-    lockstep, world_feet = record_lockstep(args.url, args.seconds, args.velocity, args.token)
-    realtime = replay_realtime(args.url, world_feet, not args.no_frame_tick, args.token)
+    velocity = tuple(args.velocity)
+    lockstep = walk_world_feet(args.url, "lockstep", args.seconds, velocity, token=args.token)
+    realtime = walk_world_feet(args.url, "realtime", args.seconds, velocity, not args.no_frame_tick, args.token)
     print(json.dumps({"lockstep": lockstep, "realtime": realtime}))
 
 

@@ -1,6 +1,6 @@
 //! What the server tests share: a server on 127.0.0.1:0 (the shipped model, or the model-free
-//! scripted source), a WebSocket test client that speaks the protocol in either encoding, and
-//! hellos.
+//! scripted source), a WebSocket test client that speaks the protocol in either encoding, hellos,
+//! and the synthetic walk's inputs.
 
 #![allow(dead_code, clippy::unwrap_used)]
 
@@ -17,8 +17,10 @@ use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::{self, Message};
 use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
 use touchwalker_proto::{
-    ClientHello, ClientMessage, Encoding, Event, Mode, PROTOCOL_VERSION, Pose, ServerHello, ServerMessage, WireFrame,
+    ClientHello, ClientMessage, Encoding, Event, Input, Mode, PROTOCOL_VERSION, Pose, ServerHello, ServerMessage,
+    WireFrame,
 };
+use touchwalker_server::runtime::synthetic::SyntheticWalk;
 use touchwalker_server::serve::{self, Config, Hooks, ScriptedSource};
 
 /// Guards every wait on the network so a broken server fails the test instead of hanging it.
@@ -238,4 +240,19 @@ pub fn hello(mode: Mode) -> ClientHello {
         resume_token: None,
         condition: None,
     }
+}
+
+/// The synthetic walk's input for `tick` with sequence number `seq`.
+pub fn walk_input(walk: &SyntheticWalk, tick: u64, seq: u64) -> ClientMessage {
+    let step = walk.input(tick);
+    let at = |i: usize| step.feet[i].map(|p| [p.x, p.y]);
+    ClientMessage::Input(Input {
+        seq,
+        client_time_ms: seq as f64 * 1000.0 / 30.0,
+        left: at(0),
+        right: at(1),
+        turn_rad: step.turn_rad,
+        frame_tick: None,
+        stick: None,
+    })
 }
