@@ -400,6 +400,25 @@ pub struct ModelSidecar {
     pub data: DataRecord,
     /// Its figures.
     pub metrics: ModelMetrics,
+    /// Present when the graph is a quantized copy of a float model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quantization: Option<QuantizationRecord>,
+}
+
+/// How a quantized graph was made from its float original (`touchwalker_train.quantize`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QuantizationRecord {
+    /// What was quantized, and how.
+    pub method: String,
+    /// SHA-256 of the float ONNX file it was made from.
+    pub from_onnx_sha256: String,
+    /// Matrix products replaced.
+    pub matmuls: usize,
+    /// Largest difference from the float graph's outputs on the check rows.
+    pub max_abs_vs_float: f64,
+    /// Mean absolute difference on the same rows.
+    pub mean_abs_vs_float: f64,
 }
 
 impl ModelSidecar {

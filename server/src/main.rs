@@ -138,9 +138,12 @@ struct ServeArgs {
     /// The ONNX Runtime library.
     #[arg(long)]
     ort_lib: Option<PathBuf>,
-    /// Threads for ONNX Runtime [default: 2].
+    /// Inference threads (a large batch is split across them) [default: 2].
     #[arg(long)]
     threads: Option<usize>,
+    /// Network threads [default: 1].
+    #[arg(long)]
+    network_threads: Option<usize>,
     /// Most sessions at once [default: 64].
     #[arg(long)]
     max_sessions: Option<usize>,
@@ -201,6 +204,7 @@ fn serve_flags(args: ServeArgs) -> (Option<PathBuf>, Vec<(&'static str, toml::Va
         model,
         ort_lib,
         threads,
+        network_threads,
         max_sessions,
         allow_origin,
         log_level,
@@ -216,6 +220,7 @@ fn serve_flags(args: ServeArgs) -> (Option<PathBuf>, Vec<(&'static str, toml::Va
     flags.extend(model.map(|v| ("model", path(v))));
     flags.extend(ort_lib.map(|v| ("ort_lib", path(v))));
     flags.extend(threads.map(|v| ("threads", count(v))));
+    flags.extend(network_threads.map(|v| ("network_threads", count(v))));
     flags.extend(max_sessions.map(|v| ("max_sessions", count(v))));
     flags.extend(log_level.map(|v| ("log_level", text(v))));
     flags.extend(web_dir.map(|v| ("web_dir", path(v))));
@@ -238,6 +243,7 @@ fn serve(file: Option<PathBuf>, flags: Vec<(&str, toml::Value)>) -> anyhow::Resu
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(config.network_threads)
         .enable_all()
         .build()?
         .block_on(touchwalker_server::service::serve_recorded(config))

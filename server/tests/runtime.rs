@@ -212,3 +212,54 @@ fn a_sidecar_of_another_format_version_is_refused_saying_which() {
     let text = Model::load(&onnx, None, 1).err().expect("refused").to_string();
     assert!(text.contains("format is missing, expected `touchwalker-model`"), "{text}");
 }
+
+/// x rows around the model's seed pose: the same walk for many sessions at different phases.
+fn walking_rows(engine: &mut Engine, sessions: u64) -> Vec<MotionState> {
+    let walk = SyntheticWalk { fps: engine.model.fps, ..SyntheticWalk::default() };
+    let mut states: Vec<MotionState> = (0..sessions).map(|_| engine.new_state(AvatarFrame::IDENTITY)).collect();
+    for frame in 0..5u64 {
+        let inputs: Vec<StepInput> = (0..sessions).map(|i| walk.input(frame + i)).collect();
+        let mut refs: Vec<&mut MotionState> = states.iter_mut().collect();
+        engine.step(&mut refs, &inputs);
+    }
+    states
+}
+
+#[test]
+fn a_large_batch_split_across_inference_threads_equals_one_thread() {
+    let mut one = engine();
+    let mut two = Engine::new(Model::load(&shipped_model(), None, 2).expect("loads"), EngineOptions::default());
+    assert_eq!(two.model.threads(), 2);
+    // 130 rows: over the split threshold, and not an even split.
+    let mut a = walking_rows(&mut one, 130);
+    let mut b = a.clone();
+    let walk = SyntheticWalk { fps: one.model.fps, ..SyntheticWalk::default() };
+    let inputs: Vec<StepInput> = (0..130u64).map(|i| walk.input(7 + i)).collect();
+    let (ra, _) = one.step(&mut a.iter_mut().collect::<Vec<_>>(), &inputs);
+    let (rb, _) = two.step(&mut b.iter_mut().collect::<Vec<_>>(), &inputs);
+    assert!(ra.iter().chain(&rb).all(Result::is_ok));
+    for (p, q) in a.iter().zip(&b) {
+        assert_eq!(p.current().joint_positions_m, q.current().joint_positions_m, "rows moved between threads");
+    }
+}
+
+#[test]
+fn the_shipped_int8_model_loads_as_int8_and_walks_like_the_float_one() {
+    let model = Model::load(&repo().join("models/motionnet-int8.onnx"), None, 1).expect("the int8 model loads");
+    assert_eq!(model.precision, "int8");
+    assert_eq!(engine().model.precision, "fp32");
+    let mut int8 = Engine::new(model, EngineOptions::default());
+    let mut float = engine();
+    let walk = SyntheticWalk { fps: float.model.fps, ..SyntheticWalk::default() };
+    let (mut qs, mut fs) = (int8.new_state(AvatarFrame::IDENTITY), float.new_state(AvatarFrame::IDENTITY));
+    for frame in 0..90u64 {
+        int8.step(&mut [&mut qs], &[walk.input(frame)]).0.remove(0).expect("int8 steps");
+        float.step(&mut [&mut fs], &[walk.input(frame)]).0.remove(0).expect("float steps");
+    }
+    let (q, f) = (qs.current().avatar.origin_m, fs.current().avatar.origin_m);
+    assert!(f.length() > 1.0, "the float avatar walked ({f})");
+    assert!(
+        (q - f).length() < 0.1 * f.length(),
+        "after 3 s of walking the int8 avatar is at {q}, the float one at {f}"
+    );
+}

@@ -8,6 +8,7 @@ use futures_util::{SinkExt, StreamExt};
 use tokio::net::TcpStream;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::tungstenite::protocol::WebSocketConfig;
 use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
 use touchwalker_proto::WireFrame;
 
@@ -53,6 +54,8 @@ pub enum ConnectionError {
 
 /// How long [`Connection::open`] waits for the server's hello.
 const HELLO_TIMEOUT: Duration = Duration::from_secs(10);
+/// The WebSocket read buffer (a larger frame still arrives whole).
+const READ_BUFFER_BYTES: usize = 4 * 1024;
 
 /// An open WebSocket in a session.
 pub struct Connection {
@@ -75,7 +78,9 @@ impl Connection {
             url.into_client_request().map_err(|e| ConnectionError::BadUrl { url: url.into(), why: e.to_string() })?;
         let subprotocol = client.config().encoding.subprotocol();
         request.headers_mut().insert("Sec-WebSocket-Protocol", http_value(subprotocol));
-        let (ws, _) = tokio_tungstenite::connect_async(request)
+        // A small read buffer: tungstenite zeroes all of it (128 KiB by default) on every read.
+        let config = WebSocketConfig::default().read_buffer_size(READ_BUFFER_BYTES);
+        let (ws, _) = tokio_tungstenite::connect_async_with_config(request, Some(config), true)
             .await
             .map_err(|e| ConnectionError::Socket { url: url.into(), source: Box::new(e) })?;
         let mut connection = Self { url: url.into(), ws };

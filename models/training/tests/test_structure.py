@@ -8,7 +8,7 @@ from pathlib import Path
 import touchwalker_train
 
 PACKAGE = Path(touchwalker_train.__file__).parent
-LAYERS = ["contract", "data", "fk", "losses", "model", "export", "train"]
+LAYERS = ["contract", "data", "fk", "losses", "model", "export", "train", "quantize"]
 
 
 def imported_modules(path: Path) -> set[str]:

@@ -5,5 +5,5 @@ Layout, bottom-up (a module imports only those before it; tests/test_structure.p
 (manifest, tensors, validation split), `fk` (differentiable forward kinematics), `losses` (the
 paper's five losses and their mean over rows), `model` (TransNet + MoE-GRU PoseNet and ablation
 variants), `export` (ONNX with normalisation inside, parity, re-export with a sidecar), `train`
-(the training loop, CLI).
+(the training loop, CLI), `quantize` (an int8 copy of an exported model for serving).
 """

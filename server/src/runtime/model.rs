@@ -1,5 +1,8 @@
 //! Loading MotionNet: ONNX Runtime found and loaded dynamically (never a panic when it is missing
 //! or wrong), the ONNX graph, and its JSON sidecar checked against this build's feature layout.
+//! Running it: a large batch is split across the inference threads, each with a single-threaded
+//! ort session of its own (no thread pool that wakes per graph node, nothing running between
+//! steps); a small one runs on the caller's thread alone.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -98,9 +101,17 @@ fn environment(explicit: Option<&Path>) -> Result<&'static ort::environment::Env
     })
 }
 
-/// A loaded MotionNet: the ort session plus what its sidecar says about it.
+/// Rows each inference thread takes at least: below twice this a batch runs on one thread (a
+/// thread's hand-off costs more than it saves on a few rows).
+pub const MIN_ROWS_PER_THREAD: usize = 48;
+
+/// A loaded MotionNet: one ort session per inference thread plus what its sidecar says about it.
 pub struct Model {
-    session: Session,
+    sessions: Vec<Session>,
+    /// Each extra thread's output rows (reused between steps).
+    chunk_outputs: Vec<Vec<f32>>,
+    /// `int8` when the sidecar records a quantization, else `fp32`.
+    pub precision: &'static str,
     /// The feature layout (checked equal to this build's).
     pub layout: FeatureLayout,
     /// The skeleton the model poses.
@@ -152,7 +163,8 @@ fn check_layout(theirs: &FeatureLayout, their_hash: &str) -> Result<(), String> 
 }
 
 impl Model {
-    /// Loads `onnx_path` and `<same name>.json`, with ONNX Runtime from `ort_lib` or the defaults.
+    /// Loads `onnx_path` and `<same name>.json`, with ONNX Runtime from `ort_lib` or the defaults,
+    /// for `threads` inference threads.
     pub fn load(onnx_path: &Path, ort_lib: Option<&Path>, threads: usize) -> Result<Self, ModelError> {
         let shown = onnx_path.display().to_string();
         let files = |message: String| ModelError::Files { path: shown.clone(), message };
@@ -172,18 +184,15 @@ impl Model {
             return Err(files(format!("sidecar has {} seed frames, {HISTORY} needed", m.seed.frames.len())));
         }
         let env = environment(ort_lib)?;
-        let session = Session::builder(env)
-            .map_err(|e| ModelError::Inference(e.to_string()))?
-            .with_intra_threads(threads.max(1))
-            .map_err(|e| ModelError::Inference(e.to_string()))?
-            // Worker threads sleep between steps instead of spinning: a 30 Hz tick leaves them
-            // idle most of the time, and a spinning pool burns a core for it.
-            .with_intra_op_spinning(false)
-            .map_err(|e| ModelError::Inference(e.to_string()))?
-            .commit_from_file(onnx_path)
-            .map_err(|e| files(format!("ONNX Runtime cannot open it: {e}")))?;
+        let sessions = (0..threads.max(1))
+            .map(|_| {
+                single_threaded_session(env, onnx_path).map_err(|e| files(format!("ONNX Runtime cannot open it: {e}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
-            session,
+            chunk_outputs: vec![Vec::new(); sessions.len() - 1],
+            sessions,
+            precision: if sidecar.quantization.is_some() { "int8" } else { "fp32" },
             layout: m.layout,
             skeleton,
             roles: m.skeleton.roles,
@@ -197,20 +206,84 @@ impl Model {
         })
     }
 
-    /// Runs y = MotionNet(x) for `batch` rows of x (row-major) into `y`.
-    pub fn infer(&mut self, x: &[f32], batch: usize, y: &mut Vec<f32>) -> Result<(), ModelError> {
-        let input_size = self.layout.input_size();
-        debug_assert_eq!(x.len(), batch * input_size);
-        let tensor =
-            TensorRef::from_array_view(([batch, input_size], x)).map_err(|e| ModelError::Inference(e.to_string()))?;
-        let outputs =
-            self.session.run(ort::inputs!["x" => tensor]).map_err(|e| ModelError::Inference(e.to_string()))?;
-        let (_, values) = outputs["y"].try_extract_tensor::<f32>().map_err(|e| ModelError::Inference(e.to_string()))?;
-        if values.len() != batch * self.layout.output_size() {
-            return Err(ModelError::Inference(format!("model returned {} values for {batch} rows", values.len())));
+    /// Inference threads (ort sessions).
+    pub fn threads(&self) -> usize {
+        self.sessions.len()
+    }
+
+    /// Runs one row through every session: ONNX Runtime's first run sets itself up (tens of ms),
+    /// better before the first participant's tick than in it.
+    pub fn warm_up(&mut self) -> Result<(), ModelError> {
+        let (input_size, output_size) = (self.layout.input_size(), self.layout.output_size());
+        let (x, mut y) = (vec![0.0; input_size], Vec::new());
+        for session in &mut self.sessions {
+            run_rows(session, &x, 1, input_size, output_size, &mut y)?;
         }
-        y.clear();
-        y.extend_from_slice(values);
         Ok(())
     }
+
+    /// Runs y = MotionNet(x) for `batch` rows of x (row-major) into `y`, split across the
+    /// inference threads when the batch is large enough.
+    pub fn infer(&mut self, x: &[f32], batch: usize, y: &mut Vec<f32>) -> Result<(), ModelError> {
+        let (input_size, output_size) = (self.layout.input_size(), self.layout.output_size());
+        debug_assert_eq!(x.len(), batch * input_size);
+        let threads = self.sessions.len().min(batch / MIN_ROWS_PER_THREAD).max(1);
+        y.clear();
+        if threads == 1 {
+            return run_rows(&mut self.sessions[0], x, batch, input_size, output_size, y);
+        }
+        let rows_per_thread = batch.div_ceil(threads);
+        let (first, rest) = self.sessions.split_at_mut(1);
+        std::thread::scope(|scope| {
+            let mut chunks = x.chunks(rows_per_thread * input_size);
+            let first_rows = chunks.next().unwrap_or_default();
+            let others: Vec<_> = rest
+                .iter_mut()
+                .zip(self.chunk_outputs.iter_mut())
+                .zip(chunks)
+                .map(|((session, out), rows)| {
+                    scope.spawn(move || {
+                        out.clear();
+                        run_rows(session, rows, rows.len() / input_size, input_size, output_size, out)
+                    })
+                })
+                .collect();
+            let mine = run_rows(&mut first[0], first_rows, first_rows.len() / input_size, input_size, output_size, y);
+            let theirs = others.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(panicked()))).collect::<Vec<_>>();
+            mine.and(theirs.into_iter().collect::<Result<(), _>>())
+        })?;
+        for out in &self.chunk_outputs[..threads - 1] {
+            y.extend_from_slice(out);
+        }
+        Ok(())
+    }
+}
+
+fn panicked() -> ModelError {
+    ModelError::Inference("an inference thread panicked".into())
+}
+
+/// One ort session running on its caller's thread only.
+fn single_threaded_session(env: &ort::environment::Environment, onnx_path: &Path) -> ort::Result<Session> {
+    Session::builder(env)?.with_intra_threads(1)?.with_inter_threads(1)?.commit_from_file(onnx_path)
+}
+
+/// Runs `batch` rows of `x` through `session`, appending the outputs to `y`.
+fn run_rows(
+    session: &mut Session,
+    x: &[f32],
+    batch: usize,
+    input_size: usize,
+    output_size: usize,
+    y: &mut Vec<f32>,
+) -> Result<(), ModelError> {
+    let tensor =
+        TensorRef::from_array_view(([batch, input_size], x)).map_err(|e| ModelError::Inference(e.to_string()))?;
+    let outputs = session.run(ort::inputs!["x" => tensor]).map_err(|e| ModelError::Inference(e.to_string()))?;
+    let (_, values) = outputs["y"].try_extract_tensor::<f32>().map_err(|e| ModelError::Inference(e.to_string()))?;
+    if values.len() != batch * output_size {
+        return Err(ModelError::Inference(format!("model returned {} values for {batch} rows", values.len())));
+    }
+    y.extend_from_slice(values);
+    Ok(())
 }

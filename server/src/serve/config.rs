@@ -29,8 +29,11 @@ pub struct Config {
     /// The virtual-joystick baseline's clips (`baseline build`); `None`: `joystick-clips.json.gz`
     /// beside the model, and without that file the server offers only the TouchWalker condition.
     pub joystick_clips: Option<PathBuf>,
-    /// Threads for ONNX Runtime.
+    /// Inference threads: a large batch is split across them, each running a single-threaded
+    /// ONNX Runtime session of its own.
     pub threads: usize,
+    /// Threads for the network (WebSocket reading, writing, the web client and metrics).
+    pub network_threads: usize,
     /// Weight of the new prediction in pose smoothing (1 = none).
     pub smoothing_beta: f32,
     /// The study token every hello must carry; `None` admits any client (loopback only).
@@ -92,6 +95,7 @@ impl Default for Config {
             ort_lib: None,
             joystick_clips: None,
             threads: 2,
+            network_threads: 1,
             smoothing_beta: 0.7,
             study_token: None,
             allowed_origins: Vec::new(),
@@ -161,6 +165,7 @@ const KEYS: &[(&str, Kind)] = &[
     ("ort_lib", Kind::Text),
     ("joystick_clips", Kind::Text),
     ("threads", Kind::Integer),
+    ("network_threads", Kind::Integer),
     ("smoothing_beta", Kind::Float),
     ("study_token", Kind::Text),
     ("allowed_origins", Kind::List),
@@ -250,6 +255,9 @@ impl Config {
         }
         if self.threads == 0 {
             return invalid("threads must be at least 1".into());
+        }
+        if self.network_threads == 0 {
+            return invalid("network_threads must be at least 1".into());
         }
         if self.outgoing_queue == 0 {
             return invalid("outgoing_queue must be at least 1".into());

@@ -77,6 +77,9 @@ use stepper::StepperHandle;
 use crate::runtime::{Engine, EngineOptions, Model};
 use crate::serve::baseline::{ClipSet, ClipSource};
 
+/// Each connection's WebSocket read buffer (a frame larger than it still arrives whole).
+const READ_BUFFER_BYTES: usize = 4 * 1024;
+
 /// Optional attachments to a running server.
 #[derive(Clone, Default)]
 pub struct Hooks {
@@ -243,7 +246,9 @@ async fn upgrade(
         return refuse(StatusCode::SERVICE_UNAVAILABLE, "the server is shutting down".into());
     };
     let limit = app.config.transport_message_limit();
-    let mut ws = ws.max_message_size(limit).max_frame_size(limit);
+    // tungstenite zeroes its whole read buffer (128 KiB by default) on every read: a small one
+    // keeps that cheap; a larger frame still reserves what it needs.
+    let mut ws = ws.max_message_size(limit).max_frame_size(limit).read_buffer_size(READ_BUFFER_BYTES);
     if echo {
         ws = ws.protocols([encoding.subprotocol()]);
     }
@@ -286,16 +291,18 @@ pub async fn run(
     let (path, ort_lib, threads, beta) =
         (config.model.clone(), config.ort_lib.clone(), config.threads, config.smoothing_beta);
     let engine = tokio::task::spawn_blocking(move || {
-        Model::load(&path, ort_lib.as_deref(), threads).map(|model| {
-            let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta });
-            // ONNX Runtime's first run sets itself up (tens of ms): do it now, not in the first
-            // participant's tick.
-            let mut state = engine.new_state(touchwalker_motion::AvatarFrame::IDENTITY);
-            let _ = engine.step(&mut [&mut state], &[crate::runtime::StepInput::default()]);
-            engine
-        })
+        let mut model = Model::load(&path, ort_lib.as_deref(), threads)?;
+        model.warm_up()?;
+        anyhow::Ok(Engine::new(model, EngineOptions { smoothing_beta: beta }))
     })
     .await??;
+    info!(
+        model = %config.model.display(),
+        precision = engine.model.precision,
+        inference_threads = engine.model.threads(),
+        network_threads = config.network_threads,
+        "model loaded"
+    );
     let joystick = joystick_source(&config, engine.model.max_turn_rad)?;
     if let Some(clips) = &joystick
         && clips.skeleton() != &engine.model.skeleton

@@ -9,7 +9,9 @@
 //! beside shutdown, the idle timeout and takeover ([`Watch::guard`]).
 
 use std::future::Future;
+use std::pin::Pin;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 use tokio::sync::{Notify, mpsc, oneshot, watch};
@@ -51,21 +53,57 @@ enum End {
     Dropped(String),
 }
 
-/// What ends a session while it waits: shutdown, takeover, the idle deadline.
+/// What ends a session while it waits: shutdown, takeover, the idle deadline. One long-lived
+/// future watches all three (no timer or waiter registered anew per message); the loop only
+/// notes when it last heard from the client.
 struct Watch {
-    shutdown: watch::Receiver<bool>,
-    taken_over: Arc<Notify>,
-    deadline: Instant,
+    ends: Pin<Box<dyn Future<Output = End> + Send>>,
+    heard: Arc<Heard>,
+}
+
+/// When the client was last heard from, in milliseconds after `since`.
+struct Heard {
+    since: Instant,
+    ms: AtomicU64,
+}
+
+impl Heard {
+    fn at(&self) -> Instant {
+        self.since + Duration::from_millis(self.ms.load(Ordering::Relaxed))
+    }
 }
 
 impl Watch {
+    fn new(mut shutdown: watch::Receiver<bool>, taken_over: Arc<Notify>, idle: Duration) -> Self {
+        let heard = Arc::new(Heard { since: Instant::now(), ms: AtomicU64::new(0) });
+        let last = Arc::clone(&heard);
+        let ends = Box::pin(async move {
+            tokio::select! {
+                biased;
+                () = stopping(&mut shutdown) => End::Shutdown,
+                () = taken_over.notified() => End::TakenOver,
+                () = async {
+                    // Sleeps to the deadline of the last message seen, and again while newer ones came.
+                    while Instant::now() < last.at() + idle {
+                        sleep_until(last.at() + idle).await;
+                    }
+                } => End::Idle,
+            }
+        });
+        Self { ends, heard }
+    }
+
+    /// The client was heard from now (the idle deadline moves).
+    fn heard(&self) {
+        let ms = self.heard.since.elapsed().as_millis();
+        self.heard.ms.store(u64::try_from(ms).unwrap_or(u64::MAX), Ordering::Relaxed);
+    }
+
     /// `work`, unless the session must end first.
     async fn guard<T>(&mut self, work: impl Future<Output = T>) -> Result<T, End> {
         tokio::select! {
             biased;
-            () = stopping(&mut self.shutdown) => Err(End::Shutdown),
-            () = self.taken_over.notified() => Err(End::TakenOver),
-            () = sleep_until(self.deadline) => Err(End::Idle),
+            end = &mut self.ends => Err(end),
             value = work => Ok(value),
         }
     }
@@ -93,25 +131,19 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
     let heartbeat = Config::secs(app.config.heartbeat_secs);
     let mut sender = tokio::spawn(send_loop(writer, queue, Arc::clone(&claimed.link), heartbeat).in_current_span());
     let idle = Config::secs(app.config.idle_timeout_secs);
-    let mut watch = Watch {
-        shutdown: app.shutdown.clone(),
-        taken_over: Arc::clone(&claimed.taken_over),
-        deadline: Instant::now() + idle,
-    };
+    let mut watch = Watch::new(app.shutdown.clone(), Arc::clone(&claimed.taken_over), idle);
     let mut sender_finished = false;
     let end = loop {
         let received = tokio::select! {
             biased;
-            () = stopping(&mut watch.shutdown) => break End::Shutdown,
-            () = watch.taken_over.notified() => break End::TakenOver,
-            () = sleep_until(watch.deadline) => break End::Idle,
+            end = &mut watch.ends => break end,
             _ = &mut sender => {
                 sender_finished = true;
                 break End::Dropped("send task ended".into());
             }
             received = reader.next() => received,
         };
-        watch.deadline = Instant::now() + idle;
+        watch.heard();
         if let Err(end) = handle(app, &claimed, received, &out, &mut watch).await {
             break end;
         }
@@ -318,6 +350,8 @@ async fn send_loop(
     heartbeat: Duration,
 ) {
     let mut ping = tokio::time::interval_at(Instant::now() + heartbeat, heartbeat);
+    // One waiter on the outbox, kept registered across loop turns (renewed once it fires).
+    let mut ready = std::pin::pin!(link.ready.notified());
     loop {
         let result = tokio::select! {
             biased;
@@ -334,7 +368,8 @@ async fn send_loop(
                     return;
                 }
             },
-            () = link.ready.notified() => {
+            () = &mut ready => {
+                ready.set(link.ready.notified());
                 let outbox = link.take_outbox();
                 let mut result = Ok(());
                 for e in outbox.events {

@@ -1,0 +1,65 @@
+"""The int8 copy of the shipped model: it runs in onnxruntime, stays close to the float graph,
+and quantizes each row on its own (a session's output does not depend on its batch)."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import onnxruntime
+import pytest
+
+from conftest import REPO
+from touchwalker_train import quantize
+
+SHIPPED = REPO / "models" / "motionnet.onnx"
+
+
+@pytest.fixture(scope="module")
+def int8(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("int8")
+    src = folder / "motionnet.onnx"
+    shutil.copy(SHIPPED, src)
+    shutil.copy(SHIPPED.with_suffix(".json"), src.with_suffix(".json"))
+    dst = folder / "motionnet-int8.onnx"
+    record = quantize.quantize(src, dst, rows=64)
+    return src, dst, record
+
+
+def run(path, x):
+    return onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(["y"], {"x": x})[0]
+
+
+def test_the_experts_products_are_int8_and_the_sidecar_says_so(int8):
+    src, dst, record = int8
+    assert record["matmuls"] == 3
+    sidecar = json.loads(dst.with_suffix(".json").read_text())
+    assert sidecar["quantization"] == record
+    assert "autoregressive" not in sidecar["metrics"], "the float model's eval figures must not carry over"
+    assert dst.stat().st_size < 0.4 * src.stat().st_size
+
+
+def test_outputs_stay_close_to_the_float_graph(int8):
+    src, dst, record = int8
+    x = quantize.check_rows(__import__("onnx").load(str(src)), 32, seed=5)
+    difference = np.abs(run(src, x) - run(dst, x))
+    assert difference.mean() < 0.01 and record["mean_abs_vs_float"] < 0.01
+    assert difference.max() < 0.2
+
+
+def test_a_row_does_not_depend_on_the_others_in_its_batch(int8):
+    src, dst, _ = int8
+    x = quantize.check_rows(__import__("onnx").load(str(src)), 8, seed=9)
+    alone = run(dst, x[:1])
+    loud = x.copy()
+    loud[1:] *= 50.0  # other sessions with far larger inputs
+    together = run(dst, loud)[:1]
+    np.testing.assert_allclose(together, alone, rtol=0, atol=1e-5)
+
+
+def test_a_quantized_model_is_not_quantized_again_and_the_float_one_is_not_overwritten(int8):
+    src, dst, _ = int8
+    with pytest.raises(SystemExit, match="already quantized"):
+        quantize.quantize(dst, dst.with_name("twice.onnx"))
+    with pytest.raises(SystemExit, match="overwrite"):
+        quantize.quantize(src, src)
