@@ -7,6 +7,13 @@ session-tick (from /proc, over the run) and the bot's (its rusage), so the serve
 depend on the bot sharing the machine. Prints a table, writes JSON reports and plots.
 
     python3 scripts/bench-load.py [--seconds 10] [--out build/bench-load] [--plots docs/images]
+        [--model models/motionnet-int8.onnx] [--threads 2] [--network-threads 1]
+        [--bot-nice 10] [--bot-cpus 1] [--counts 1 10 100 1000]
+
+Before the ramp it measures the server's CPU with one connected session that sends nothing (as
+a share of one core). `--bot-nice` runs the bot at a lower priority and `--bot-cpus` pins it to
+those CPUs (taskset), to keep it from taking the server's time when both share the machine;
+`--counts` runs exactly those session counts instead of the ramp.
 
 Needs the release binaries (`cargo build --release -p touchwalker-server -p touchwalker-client`)
 and ONNX Runtime in .ort/lib (scripts/setup.sh).
@@ -29,10 +36,14 @@ TARGET = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release"
 PERIOD_MS = 1000.0 / 30.0
 
 
-def launch_server(max_sessions: int):
+# What the bot runs under (set from --bot-nice / --bot-cpus).
+BOT_PREFIX: list[str] = []
+
+
+def launch_server(max_sessions: int, extra: list[str] = ()):
     server = subprocess.Popen(
         [str(TARGET / "touchwalker-server"), "serve", "--listen", "127.0.0.1:0", "--no-record",
-         "--max-sessions", str(max_sessions), "--log-level", "info"],
+         "--max-sessions", str(max_sessions), "--log-level", "info", *extra],
         cwd=ROOT, stderr=subprocess.PIPE, text=True, env={**os.environ, "NO_COLOR": "1"})
     for line in server.stderr:
         match = re.search(r"address=(\S+)", line)
@@ -61,7 +72,7 @@ def children_cpu_secs() -> float:
 
 def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool, server=None) -> dict:
     json_path = out / f"bot-{sessions}.json"
-    command = [str(TARGET / "touchwalker-client"), "bot", "--url", url, "--gait", "mixed",
+    command = [*BOT_PREFIX, str(TARGET / "touchwalker-client"), "bot", "--url", url, "--gait", "mixed",
                "--sessions", str(sessions), "--seconds", str(seconds),
                "--ramp-secs", str(min(3.0, sessions / 100.0)), "--json", str(json_path)]
     if samples:
@@ -82,6 +93,25 @@ def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool, s
         print(f"CPU per session-tick: server {report['server_cpu_us_per_session_tick']:.1f} µs, "
               f"bot {report['bot_cpu_us_per_session_tick']:.1f} µs ({steps} steps)", flush=True)
     return report
+
+
+def idle_session_cpu(address: str, server, seconds: float) -> float:
+    """The server's CPU, in % of one core, while one session is connected and sends nothing."""
+    sys.path.insert(0, str(ROOT / "docs" / "examples"))
+    from walk_client import WebSocket
+
+    ws = WebSocket(f"ws://{address}/ws", "touchwalker.json")
+    ws.send_text(json.dumps({"type": "hello", "protocol": 1, "client": "bench-load idle", "mode": "realtime"}))
+    kind, reply = ws.recv()
+    if kind == "close" or json.loads(reply)["type"] != "hello":
+        raise SystemExit(f"bench-load: the idle session was refused: {reply}")
+    time.sleep(1.0)
+    before, started = process_cpu_secs(server.pid), time.monotonic()
+    time.sleep(seconds)
+    share = 100 * (process_cpu_secs(server.pid) - before) / (time.monotonic() - started)
+    ws.send_text(json.dumps({"type": "bye", "reason": "bench-load idle done"}))
+    print(f"\n--- one idle connected session, {seconds:g} s: server CPU {share:.2f} % of a core", flush=True)
+    return share
 
 
 def bound(ms) -> str:
@@ -137,7 +167,20 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "build/bench-load", help="JSON reports")
     parser.add_argument("--plots", type=Path, default=None, help="where to write the plot (default: --out)")
     parser.add_argument("--max", type=int, default=2000, help="largest session count tried")
+    parser.add_argument("--counts", type=int, nargs="+", help="run exactly these session counts (no ramp)")
+    parser.add_argument("--model", help="the server's model (default: its own, models/motionnet.onnx)")
+    parser.add_argument("--threads", type=int, help="the server's inference threads")
+    parser.add_argument("--network-threads", type=int, help="the server's network threads")
+    parser.add_argument("--bot-nice", type=int, default=0, help="run the bot at this niceness")
+    parser.add_argument("--bot-cpus", help="pin the bot to these CPUs (taskset list, e.g. 1)")
     args = parser.parse_args()
+    if args.bot_nice:
+        BOT_PREFIX.extend(["nice", "-n", str(args.bot_nice)])
+    if args.bot_cpus:
+        BOT_PREFIX.extend(["taskset", "-c", args.bot_cpus])
+    extra = [*(["--model", args.model] if args.model else []),
+             *(["--threads", str(args.threads)] if args.threads else []),
+             *(["--network-threads", str(args.network_threads)] if args.network_threads else [])]
     args.out.mkdir(parents=True, exist_ok=True)
     for binary in ("touchwalker-server", "touchwalker-client"):
         if not (TARGET / binary).exists():
@@ -145,17 +188,19 @@ def main() -> None:
     # Each session is a socket on both sides: let the children open enough files.
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
-    server, address = launch_server(args.max)
+    server, address = launch_server(max(args.max, *(args.counts or [0])), extra)
     url = f"ws://{address}/ws"
     try:
-        latency_runs = {n: run_bot(url, n, args.seconds, args.out, samples=True, server=server) for n in (1, 10, 100)}
-        label = latency_runs[1]["machine"]  # the bot's report names the machine it ran on
-        ramp = [(100, latency_runs[100])]
-        low, high = 100, None
-        if not holds(latency_runs[100])[0]:
-            low, high = 0, 100
+        idle_share = idle_session_cpu(address, server, args.seconds)
+        first = args.counts or [1, 10, 100]
+        latency_runs = {n: run_bot(url, n, args.seconds, args.out, samples=n <= 100, server=server) for n in first}
+        label = latency_runs[first[0]]["machine"]  # the bot's report names the machine it ran on
+        ramp = [(n, r) for n, r in latency_runs.items() if n >= 100]
+        ok_counts = [n for n, r in latency_runs.items() if holds(r)[0]]
+        low = max(ok_counts, default=0)
+        high = min((n for n in latency_runs if n > low), default=None)
         n = 200
-        while high is None and n <= args.max:
+        while not args.counts and high is None and n <= args.max:
             report = run_bot(url, n, args.seconds, args.out, samples=False, server=server)
             ramp.append((n, report))
             ok, why = holds(report)
@@ -165,7 +210,7 @@ def main() -> None:
             else:
                 high = n
         # Narrow the bracket to about 10 %.
-        while high is not None and high - low > max(10, low // 10):
+        while not args.counts and high is not None and high - low > max(10, low // 10):
             n = (low + high) // 2
             report = run_bot(url, n, args.seconds, args.out, samples=False, server=server)
             ramp.append((n, report))
@@ -176,7 +221,11 @@ def main() -> None:
         server.terminate()
         server.wait()
     ramp.sort(key=lambda r: r[0])
-    print(f"\nLoad benchmark on {label} (bot and server sharing it), {args.seconds:g} s per run, gait `mixed`")
+    setting = " ".join(extra) or "default settings"
+    bot = " ".join(BOT_PREFIX) or "the bot at normal priority"
+    print(f"\nLoad benchmark on {label} (bot and server sharing it), {args.seconds:g} s per run, gait `mixed`;"
+          f" server: {setting}; {bot}")
+    print(f"One idle connected session: server CPU {idle_share:.2f} % of a core")
     print("\n| sessions | latency p50 (ms) | p95 | p99 | poses received | server tick p50 / p99 (ms, bucket bound) | ticks skipped | clients missed | server CPU µs/session-tick | bot CPU µs/session-tick |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows = sorted({**{n: r for n, r in ramp}, **latency_runs}.items())
@@ -186,13 +235,15 @@ def main() -> None:
               f"| {100 * r['pose_ratio']:.1f} % | {bound(s.get('tick_p50_ms_at_most'))} / {bound(s.get('tick_p99_ms_at_most'))} "
               f"| {s.get('ticks_skipped')} | {r['missed_ticks']} "
               f"| {r.get('server_cpu_us_per_session_tick', float('nan')):.1f} | {r.get('bot_cpu_us_per_session_tick', float('nan')):.1f} |")
-    limit = f"at least {low}" if high is None else f"{low} (fails at {high}: {holds(dict(ramp)[high])[1]})"
+    runs = {**dict(ramp), **latency_runs}
+    limit = f"at least {low}" if high is None else f"{low} (fails at {high}: {holds(runs[high])[1]})"
     print(f"\nMost realtime sessions held at 30 Hz (p99 tick < 33.3 ms, no missed ticks): {limit}")
-    summary = {"machine": label, "seconds": args.seconds, "max_sessions_held": low, "first_failing": high,
+    summary = {"machine": label, "seconds": args.seconds, "server_settings": setting, "bot": bot,
+               "idle_session_cpu_percent": idle_share, "max_sessions_held": low, "first_failing": high,
                "runs": {str(n): {k: v for k, v in r.items() if k not in ("per_session", "latency_samples_ms")}
                         for n, r in rows}}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    plot(latency_runs, ramp, args.plots or args.out, label)
+    plot({n: r for n, r in latency_runs.items() if n <= 100}, ramp, args.plots or args.out, label)
 
 
 if __name__ == "__main__":

@@ -3,8 +3,10 @@
 //! UTF-8 JSON text frame, [`Encoding::MessagePack`] as one binary frame holding a MessagePack map
 //! with the same field names (structs as maps, never arrays).
 
-use serde::Serialize;
 use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::messages::{ClientMessage, ServerMessage};
 
 /// A message encoding.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -90,16 +92,86 @@ pub fn encode<T: Serialize>(message: &T, encoding: Encoding) -> Result<WireFrame
 }
 
 /// Decodes a frame of a session using `encoding`.
-pub fn decode<T: DeserializeOwned>(frame: &WireFrame, encoding: Encoding) -> Result<T, CodecError> {
-    match (encoding, frame) {
-        (Encoding::Json, WireFrame::Text(text)) => Ok(serde_json::from_str(text)?),
-        (Encoding::MessagePack, WireFrame::Binary(bytes)) => Ok(rmp_serde::from_slice(bytes)?),
+pub fn decode<T: Tagged>(frame: &WireFrame, encoding: Encoding) -> Result<T, CodecError> {
+    let body = match (encoding, frame) {
+        (Encoding::Json, WireFrame::Text(text)) => Body::Json(text),
+        (Encoding::MessagePack, WireFrame::Binary(bytes)) => Body::MessagePack(bytes),
         (Encoding::Json, WireFrame::Binary(_)) => {
-            Err(CodecError::WrongFrameType { encoding: "JSON", expected: "text", got: "binary" })
+            return Err(CodecError::WrongFrameType { encoding: "JSON", expected: "text", got: "binary" });
         }
         (Encoding::MessagePack, WireFrame::Text(_)) => {
-            Err(CodecError::WrongFrameType { encoding: "MessagePack", expected: "binary", got: "text" })
+            return Err(CodecError::WrongFrameType { encoding: "MessagePack", expected: "binary", got: "text" });
         }
+    };
+    let tag: Tag = body.parse()?;
+    T::from_tagged(&tag.kind, &body)
+}
+
+/// The `type` field alone (the others are skipped, not buffered).
+#[derive(Deserialize)]
+struct Tag {
+    #[serde(rename = "type")]
+    kind: String,
+}
+
+/// A frame's payload in its encoding.
+pub enum Body<'a> {
+    /// A JSON text.
+    Json(&'a str),
+    /// A MessagePack map.
+    MessagePack(&'a [u8]),
+}
+
+impl Body<'_> {
+    /// The whole body as `T` (fields it does not have, `type` among them, are skipped).
+    pub fn parse<T: DeserializeOwned>(&self) -> Result<T, CodecError> {
+        Ok(match self {
+            Self::Json(text) => serde_json::from_str(text)?,
+            Self::MessagePack(bytes) => rmp_serde::from_slice(bytes)?,
+        })
+    }
+
+    /// The error for a `type` that names no message.
+    fn unknown(&self, tag: &str, expected: &'static [&'static str]) -> CodecError {
+        use serde::de::Error;
+        match self {
+            Self::Json(_) => CodecError::Json(serde_json::Error::unknown_variant(tag, expected)),
+            Self::MessagePack(_) => {
+                CodecError::MessagePackDecode(rmp_serde::decode::Error::unknown_variant(tag, expected))
+            }
+        }
+    }
+}
+
+/// A message family tagged by its `type` field, decoded tag first and then straight into the
+/// variant's struct (serde's derive for tagged enums buffers the whole message first, which
+/// costs a pose's 84 rotation numbers an allocation each).
+pub trait Tagged: Sized {
+    /// The message named `tag`, from `body`.
+    fn from_tagged(tag: &str, body: &Body<'_>) -> Result<Self, CodecError>;
+}
+
+impl Tagged for ClientMessage {
+    fn from_tagged(tag: &str, body: &Body<'_>) -> Result<Self, CodecError> {
+        Ok(match tag {
+            "hello" => Self::Hello(body.parse()?),
+            "input" => Self::Input(body.parse()?),
+            "mark" => Self::Mark(body.parse()?),
+            "bye" => Self::Bye(body.parse()?),
+            _ => return Err(body.unknown(tag, &["hello", "input", "mark", "bye"])),
+        })
+    }
+}
+
+impl Tagged for ServerMessage {
+    fn from_tagged(tag: &str, body: &Body<'_>) -> Result<Self, CodecError> {
+        Ok(match tag {
+            "hello" => Self::Hello(Box::new(body.parse()?)),
+            "pose" => Self::Pose(body.parse()?),
+            "event" => Self::Event(body.parse()?),
+            "bye" => Self::Bye(body.parse()?),
+            _ => return Err(body.unknown(tag, &["hello", "pose", "event", "bye"])),
+        })
     }
 }
 
@@ -193,6 +265,42 @@ mod tests {
         let generic: serde_json::Value = rmp_serde::from_slice(&bytes).unwrap();
         assert_eq!(generic["type"], "input");
         assert_eq!(generic["left"][1].as_f64().map(|v| v as f32), Some(0.3));
+    }
+
+    #[test]
+    fn tag_first_decoding_equals_serdes_own_for_every_message_and_names_an_unknown_type() {
+        let server = [
+            ServerMessage::Pose(pose()),
+            ServerMessage::Event(Event { code: EventCode::BadMessage, message: "x".into(), seq: Some(3) }),
+            ServerMessage::Bye(Bye { reason: "shutdown".into() }),
+        ];
+        let client = [
+            ClientMessage::Bye(Bye { reason: "done".into() }),
+            ClientMessage::Mark(Mark { label: "task:start".into(), data: None, client_time_ms: Some(5.0) }),
+        ];
+        for encoding in Encoding::ALL {
+            for message in &server {
+                let frame = encode(message, encoding).unwrap();
+                assert_eq!(&decode::<ServerMessage>(&frame, encoding).unwrap(), message);
+                let derived: ServerMessage = match &frame {
+                    WireFrame::Text(t) => serde_json::from_str(t).unwrap(),
+                    WireFrame::Binary(b) => rmp_serde::from_slice(b).unwrap(),
+                };
+                assert_eq!(&derived, message);
+            }
+            for message in &client {
+                let frame = encode(message, encoding).unwrap();
+                assert_eq!(&decode::<ClientMessage>(&frame, encoding).unwrap(), message);
+            }
+        }
+        let err = decode::<ClientMessage>(&WireFrame::Text(r#"{"type":"jump","seq":1}"#.into()), Encoding::Json);
+        let err = err.unwrap_err().to_string();
+        assert!(err.contains("unknown variant `jump`") && err.contains("`input`"), "{err}");
+        let err = decode::<ClientMessage>(&WireFrame::Text(r#"{"seq":1}"#.into()), Encoding::Json).unwrap_err();
+        assert!(err.to_string().contains("missing field `type`"), "{err}");
+        let bytes = rmp_serde::to_vec_named(&serde_json::json!({"type": "warp"})).unwrap();
+        let err = decode::<ServerMessage>(&WireFrame::Binary(bytes), Encoding::MessagePack).unwrap_err();
+        assert!(err.to_string().contains("unknown variant `warp`"), "{err}");
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! `bench`: steps n sessions through the real runtime and model and reports microseconds per
-//! session-frame (median and p99 over ticks), split into features / inference / decode, beside a
-//! batch-1 loop over the same sessions.
+//! session-frame (median and p99 over ticks), split into features / inference / decode, the
+//! process's CPU time per session-frame (every inference thread's), beside a batch-1 loop over
+//! the same sessions.
 
 use std::time::{Duration, Instant};
 
@@ -27,6 +28,9 @@ pub struct BenchRow {
     pub inference_us_median: f64,
     /// Decoding, FK, smoothing, µs per session-frame (median).
     pub decode_us_median: f64,
+    /// The process's CPU time (all threads), µs per session-frame, over the measured ticks;
+    /// `None` where `/proc` is not there to read.
+    pub cpu_us: Option<f64>,
     /// The same sessions stepped one call each, µs per session-frame (median over ticks).
     pub batch1_us_median: Option<f64>,
 }
@@ -49,7 +53,11 @@ pub fn bench(engine: &mut Engine, sessions: usize, frames: usize, batch1: bool) 
     let warmup = 5.min(frames);
     let mut totals = Vec::with_capacity(frames);
     let mut parts: Vec<StepTimings> = Vec::with_capacity(frames);
+    let mut cpu_from = None;
     for tick in 0..warmup + frames {
+        if tick == warmup {
+            cpu_from = process_cpu_secs();
+        }
         let inputs: Vec<_> = (0..sessions).map(|i| walk.input(tick as u64 + i as u64 * 7)).collect();
         let mut refs: Vec<&mut MotionState> = states.iter_mut().collect();
         let started = Instant::now();
@@ -60,6 +68,8 @@ pub fn bench(engine: &mut Engine, sessions: usize, frames: usize, batch1: bool) 
             parts.push(timings);
         }
     }
+    let cpu_us =
+        cpu_from.zip(process_cpu_secs()).map(|(from, to)| (to - from) * 1e6 / (frames.max(1) * sessions.max(1)) as f64);
     let median = |f: &dyn Fn(&StepTimings) -> Duration| {
         let mut v: Vec<f64> = parts.iter().map(|t| per_session_us(f(t), sessions)).collect();
         percentile(&mut v, 0.5)
@@ -85,6 +95,7 @@ pub fn bench(engine: &mut Engine, sessions: usize, frames: usize, batch1: bool) 
         features_us_median: median(&|t| t.features),
         inference_us_median: median(&|t| t.inference),
         decode_us_median: median(&|t| t.decode),
+        cpu_us,
         batch1_us_median,
     }
 }
@@ -93,12 +104,12 @@ pub fn bench(engine: &mut Engine, sessions: usize, frames: usize, batch1: bool) 
 pub fn table(rows: &[BenchRow], machine: &str) -> String {
     let mut out = format!("MotionNet step benchmark on {machine}\n");
     out += &format!(
-        "{:>8} {:>6} {:>11} {:>9} {:>10} {:>11} {:>9} {:>12}\n",
-        "sessions", "ticks", "median µs", "p99 µs", "features", "inference", "decode", "batch-1 µs"
+        "{:>8} {:>6} {:>11} {:>9} {:>10} {:>11} {:>9} {:>8} {:>12}\n",
+        "sessions", "ticks", "median µs", "p99 µs", "features", "inference", "decode", "CPU µs", "batch-1 µs"
     );
     for r in rows {
         out += &format!(
-            "{:>8} {:>6} {:>11.1} {:>9.1} {:>10.1} {:>11.1} {:>9.1} {:>12}\n",
+            "{:>8} {:>6} {:>11.1} {:>9.1} {:>10.1} {:>11.1} {:>9.1} {:>8} {:>12}\n",
             r.sessions,
             r.ticks,
             r.total_us_median,
@@ -106,12 +117,26 @@ pub fn table(rows: &[BenchRow], machine: &str) -> String {
             r.features_us_median,
             r.inference_us_median,
             r.decode_us_median,
+            r.cpu_us.map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into()),
             r.batch1_us_median.map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into())
         );
     }
-    out += "(µs per session-frame; features/inference/decode are medians of each part)\n";
+    out += "(µs per session-frame; features/inference/decode are medians of each part; CPU: the whole process's\n";
+    out += " CPU time over the batched ticks, every inference thread included)\n";
     out
 }
+
+/// This process's user + system CPU seconds so far, every thread's (dead ones included).
+fn process_cpu_secs() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which may hold spaces) in parentheses.
+    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let ticks = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / CLOCK_TICKS_PER_SEC)
+}
+
+/// Linux's `USER_HZ` (what `/proc` counts CPU time in) on every platform it runs on.
+const CLOCK_TICKS_PER_SEC: f64 = 100.0;
 
 /// A one-line description of this machine (CPU model, cores).
 pub fn machine_description() -> String {
