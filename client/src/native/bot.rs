@@ -452,9 +452,11 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
     let mut inputs = tokio::time::interval(Duration::from_secs_f64(1.0 / options.input_hz));
     inputs.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut awaiting_pose = false;
+    // One timer for the whole run (not one registered anew per message).
+    let mut ends = std::pin::pin!(tokio::time::sleep_until(deadline));
     loop {
         tokio::select! {
-            () = tokio::time::sleep_until(deadline) => break,
+            () = &mut ends => break,
             _ = inputs.tick(), if !(options.lockstep && awaiting_pose) => {
                 // Lockstep steps the model once per input, so its gait clock is the step count.
                 let gait_secs = if options.lockstep {
