@@ -139,9 +139,9 @@ impl Stride {
         }
     }
 
-    /// Walking at 1 m/s while holding the joystick up-left (a gentle left turn).
+    /// Walking at 1 m/s while holding the joystick a little over half left (≈ 40°/s to the left).
     pub fn turn_left() -> Self {
-        Self { speed_m_per_s: 1.0, joystick: Vec2::new(-0.45, 0.45), ..Self::walk() }
+        Self { speed_m_per_s: 1.0, joystick: Vec2::new(-0.6, 0.3), ..Self::walk() }
     }
 
     /// The same pattern `tempo` times as fast (speed and cadence both; stride lengths kept).

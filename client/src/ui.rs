@@ -167,48 +167,86 @@ impl FootAssigner {
     }
 }
 
-/// The facing joystick: a deflection in the unit disc (x right, y up on screen) gives the heading
-/// change to ask for this step.
+/// The facing joystick: its sideways deflection turns the avatar, at a rate a person can steer.
 ///
-/// Mapping: `max_turn_rad × strength × angle / 90°`, capped at `±max_turn_rad`, where `angle` is
-/// the deflection's angle from "up" (positive when pushed left, so pushing left turns left;
-/// straight down counts as left) and `strength` rises from 0 at the dead zone's edge to 1 at the
-/// rim. So a full push sideways (or anywhere in the lower half) asks for `max_turn_rad`, a half
-/// push or a push halfway between up and sideways for about half of it, and straight up for none.
-/// Inside the dead zone there is no target and the heading is kept.
+/// Response: only the horizontal deflection `x` counts (pushing up or down neither turns nor
+/// hinders a turn). Within the dead zone (`|x| ≤ dead_zone`) there is no target and the heading is
+/// kept. Beyond it `u = (|x| − dead_zone) / (1 − dead_zone)` rises from 0 to 1 and the turn asked
+/// for is `max_turn_rad × u × (LINEAR_SHARE + (1 − LINEAR_SHARE) × u)`: gentle near the centre for
+/// fine corrections, [`MAX_TURN_RATE_RAD_PER_S`] (90°/s) at the rim. With the defaults at 30 Hz a
+/// half push (`|x| = 0.5`) asks for ≈ 26°/s, a full push for 90°/s. Pushed left turns left.
 ///
 /// The server takes the target relative to the current heading and turns toward it by at most its
-/// `max_turn_rad_per_tick` each step, so the value is in effect a turn per step (held, it keeps
-/// turning). `max_turn_rad` defaults to 0.09 rad, about that limit for the shipped model
-/// (≈ 2.7 rad/s at 30 Hz); set it from the server's hello to use the whole range.
+/// `max_turn_rad_per_tick` each step, so the value is a turn per step (held, it keeps turning);
+/// released, the server stops the turn where the heading is (`server/src/runtime/engine.rs`).
+/// [`FacingJoystick::for_server`] sets `max_turn_rad` from a server hello's tick rate and limit.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FacingJoystick {
-    /// Deflections shorter than this (fraction of the radius) give no target.
+    /// Sideways deflections up to this (fraction of the radius) give no target.
     pub dead_zone: f32,
     /// Heading change asked for at full deflection (rad per step).
     pub max_turn_rad: f32,
 }
 
+/// The fastest turn the facing joystick asks for (rad/s): 90°/s, a brisk turn on the spot.
+pub const MAX_TURN_RATE_RAD_PER_S: f32 = std::f32::consts::FRAC_PI_2;
+/// The linear part of the joystick's response curve (the rest is quadratic).
+pub const LINEAR_SHARE: f32 = 0.5;
+/// The tick rate the default joystick assumes (Hz), the shipped server's.
+const DEFAULT_TICK_HZ: f32 = 30.0;
+
 impl Default for FacingJoystick {
     fn default() -> Self {
-        Self { dead_zone: 0.2, max_turn_rad: 0.09 }
+        Self { dead_zone: 0.15, max_turn_rad: MAX_TURN_RATE_RAD_PER_S / DEFAULT_TICK_HZ }
     }
 }
 
 impl FacingJoystick {
+    /// The default joystick for a server stepping `tick_hz` times a second that turns at most
+    /// `limit_rad_per_tick` a step: [`MAX_TURN_RATE_RAD_PER_S`] at full deflection, or the
+    /// server's limit if that is lower. Unusable values keep the default.
+    pub fn for_server(tick_hz: f32, limit_rad_per_tick: f32) -> Self {
+        let mut stick = Self::default();
+        if tick_hz.is_finite() && tick_hz > 0.0 {
+            stick.max_turn_rad = MAX_TURN_RATE_RAD_PER_S / tick_hz;
+        }
+        if limit_rad_per_tick.is_finite() && limit_rad_per_tick > 0.0 {
+            stick.max_turn_rad = stick.max_turn_rad.min(limit_rad_per_tick);
+        }
+        stick
+    }
+
+    /// Share of the full turn (0..=1) at `u`, the deflection beyond the dead zone (0..=1).
+    fn curve(u: f32) -> f32 {
+        u * (LINEAR_SHARE + (1.0 - LINEAR_SHARE) * u)
+    }
+
     /// Target heading change for a deflection (rad, positive = left); `None` in the dead zone.
     pub fn turn_rad(&self, deflection: Vec2) -> Option<f32> {
-        let magnitude = deflection.length();
-        if !magnitude.is_finite() || magnitude <= self.dead_zone {
+        let sideways = deflection.x.clamp(-1.0, 1.0);
+        if !sideways.is_finite() || sideways.abs() <= self.dead_zone {
             return None;
         }
-        let strength = ((magnitude - self.dead_zone) / (1.0 - self.dead_zone).max(f32::EPSILON)).min(1.0);
-        let mut angle_from_up_rad = (-deflection.x).atan2(deflection.y);
-        if angle_from_up_rad <= -std::f32::consts::PI + f32::EPSILON {
-            angle_from_up_rad = std::f32::consts::PI;
+        let u = ((sideways.abs() - self.dead_zone) / (1.0 - self.dead_zone).max(f32::EPSILON)).min(1.0);
+        // Screen left (-x) is a left turn (positive).
+        Some(-sideways.signum() * Self::curve(u) * self.max_turn_rad)
+    }
+
+    /// The deflection (straight sideways) that asks for `turn_rad`, capped at the rim: the
+    /// inverse of [`Self::turn_rad`], for writing recorded turns as touch traces. Zero for none.
+    pub fn deflection_for_turn(&self, turn_rad: Option<f32>) -> Vec2 {
+        let Some(turn) = turn_rad.filter(|t| t.is_finite() && *t != 0.0) else {
+            return Vec2::ZERO;
+        };
+        if self.max_turn_rad <= 0.0 {
+            return Vec2::ZERO;
         }
-        let share = (angle_from_up_rad / std::f32::consts::FRAC_PI_2 * strength).clamp(-1.0, 1.0);
-        Some(share * self.max_turn_rad)
+        let share = (turn.abs() / self.max_turn_rad).min(1.0);
+        // Solve (1 - L) u² + L u = share for u ≥ 0.
+        let l = LINEAR_SHARE;
+        let u = if l >= 1.0 { share } else { (-l + (l * l + 4.0 * (1.0 - l) * share).sqrt()) / (2.0 * (1.0 - l)) };
+        let x = self.dead_zone + u * (1.0 - self.dead_zone);
+        Vec2::new(-turn.signum() * x.min(1.0), 0.0)
     }
 }
 
@@ -470,17 +508,44 @@ mod tests {
         let right = stick.turn_rad(Vec2::new(1.0, 0.0)).unwrap();
         assert!((left - stick.max_turn_rad).abs() < 1e-6, "{left}");
         assert!((right + stick.max_turn_rad).abs() < 1e-6, "{right}");
-        let diagonal = stick.turn_rad(Vec2::new(-1.0, 1.0).normalize()).unwrap();
-        assert!((diagonal - stick.max_turn_rad / 2.0).abs() < 1e-6, "up-left asks for half: {diagonal}");
         let half_left = stick.turn_rad(Vec2::new(-0.6, 0.0)).unwrap();
         assert!(half_left > 0.0 && half_left < left, "a smaller push turns less: {half_left}");
-        let up = stick.turn_rad(Vec2::new(0.0, 1.0)).unwrap();
-        assert!(up.abs() < 1e-6, "straight up keeps the heading: {up}");
-        let down = stick.turn_rad(Vec2::new(0.0, -1.0)).unwrap();
-        assert!((down - stick.max_turn_rad).abs() < 1e-6, "straight down is capped: {down}");
+        assert_eq!(stick.turn_rad(Vec2::new(0.0, 1.0)), None, "straight up keeps the heading");
+        assert_eq!(stick.turn_rad(Vec2::new(0.05, -1.0)), None, "straight down too");
+        let up_left = stick.turn_rad(Vec2::new(-0.6, 0.6)).unwrap();
+        assert!((up_left - half_left).abs() < 1e-6, "only the sideways push counts: {up_left}");
         let mut ui = TouchWalkerUi::default();
-        ui.set_joystick(Vec2::new(-0.8, 0.8));
+        ui.set_joystick(Vec2::new(-0.8, 0.5));
         assert!(ui.input().turn_rad.unwrap() > 0.0);
+    }
+
+    #[test]
+    fn joystick_rates_follow_the_documented_curve() {
+        let stick = FacingJoystick::default();
+        let rate_deg = |x: f32| stick.turn_rad(Vec2::new(-x, 0.0)).unwrap_or(0.0) * 30.0 * 180.0 / std::f32::consts::PI;
+        assert!((rate_deg(1.0) - 90.0).abs() < 1e-3, "full push: {} deg/s", rate_deg(1.0));
+        assert!((20.0..32.0).contains(&rate_deg(0.5)), "half push: {} deg/s", rate_deg(0.5));
+        assert_eq!(rate_deg(0.15), 0.0, "the dead zone's edge");
+        // Rising all the way, and gently at first: the curve is below the straight line.
+        let rates: Vec<f32> = (16..=100).map(|i| rate_deg(i as f32 / 100.0)).collect();
+        assert!(rates.windows(2).all(|w| w[1] > w[0]));
+        assert!(rate_deg(0.3) < 90.0 * (0.3 - 0.15) / 0.85);
+        // The server's hello: a lower server limit wins, a faster tick asks for less per step.
+        assert_eq!(FacingJoystick::for_server(30.0, 0.02).max_turn_rad, 0.02);
+        assert!((FacingJoystick::for_server(60.0, 0.09).max_turn_rad - MAX_TURN_RATE_RAD_PER_S / 60.0).abs() < 1e-7);
+        assert_eq!(FacingJoystick::for_server(f32::NAN, f32::NAN), FacingJoystick::default());
+    }
+
+    #[test]
+    fn deflection_for_turn_inverts_the_curve() {
+        let stick = FacingJoystick::default();
+        for turn in [0.001_f32, 0.01, 0.03, -0.02, stick.max_turn_rad, -stick.max_turn_rad] {
+            let deflection = stick.deflection_for_turn(Some(turn));
+            let back = stick.turn_rad(deflection).unwrap();
+            assert!((back - turn).abs() < 1e-5, "{turn} -> {deflection} -> {back}");
+        }
+        assert_eq!(stick.deflection_for_turn(Some(1.0)), Vec2::new(-1.0, 0.0), "capped at the rim");
+        assert_eq!(stick.deflection_for_turn(None), Vec2::ZERO);
     }
 
     #[test]

@@ -9,6 +9,7 @@ use common::{repo, tempdir};
 
 use glam::Vec2;
 use touchwalker_motion::AvatarFrame;
+use touchwalker_motion::rotation::wrap_angle;
 use touchwalker_server::runtime::synthetic::SyntheticWalk;
 use touchwalker_server::runtime::{Engine, EngineOptions, Model, ModelError, MotionState, StepError, StepInput};
 
@@ -211,4 +212,32 @@ fn a_sidecar_of_another_format_version_is_refused_saying_which() {
     write_sidecar(&onnx, &sidecar);
     let text = Model::load(&onnx, None, 1).err().expect("refused").to_string();
     assert!(text.contains("format is missing, expected `touchwalker-model`"), "{text}");
+}
+
+/// Releasing the facing joystick ends the turn: the heading after the release stays within a
+/// small overshoot of where it was when the stick came back (walking, at the web client's full
+/// rate, a gentle turn and the model's limit). Before the held target was dropped on release the
+/// avatar went on turning 0.012-0.053 rad here; now under 0.01.
+#[test]
+fn releasing_the_joystick_stops_the_turn_where_the_heading_is() {
+    let mut engine = engine();
+    for turn_rad in [0.0524_f32, 0.0153, 0.0888] {
+        let mut state = engine.new_state(AvatarFrame::IDENTITY);
+        let turning = SyntheticWalk { fps: engine.model.fps, turn_rad, ..SyntheticWalk::default() };
+        for frame in 0..90 {
+            engine.step(&mut [&mut state], &[turning.input(frame)]).0.remove(0).expect("a step");
+        }
+        let released_at = state.current().avatar.heading_rad;
+        let mut after = Vec::new();
+        for frame in 90..180 {
+            let input = StepInput { turn_rad: None, ..turning.input(frame) };
+            engine.step(&mut [&mut state], &[input]).0.remove(0).expect("a step");
+            after.push(wrap_angle(state.current().avatar.heading_rad - released_at));
+        }
+        let most = after.iter().fold(0.0_f32, |m, a| m.max(a.abs()));
+        let end = *after.last().unwrap();
+        eprintln!("turn {turn_rad} rad/step: after the release at most {most:.3} rad, at 3 s {end:.3} rad");
+        assert!(most < 0.02, "turn {turn_rad}: kept turning {most:.3} rad after the release ({after:?})");
+        assert!(end.abs() < 0.02, "turn {turn_rad}: settled {end:.3} rad from the release heading");
+    }
 }

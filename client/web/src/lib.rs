@@ -21,7 +21,7 @@ use touchwalker_client::pose::{AvatarSkeleton, LocalPose};
 use touchwalker_client::proto::{Condition, Encoding, Pose, WireFrame};
 use touchwalker_client::protocol::{ClientConfig, Phase, ProtocolClient, Received};
 use touchwalker_client::terrain::Terrain;
-use touchwalker_client::ui::{TouchRegion, TouchWalkerUi};
+use touchwalker_client::ui::{FacingJoystick, TouchRegion, TouchWalkerUi};
 use wasm_bindgen::prelude::wasm_bindgen;
 
 use display::{DisplayTrack, Shown};
@@ -197,8 +197,8 @@ impl WebClient {
         };
         let info = hello.skeleton.clone();
         let (session_id, tick_hz) = (hello.session_id.clone(), hello.tick_hz);
-        // Full deflection asks for the most the server turns in a step.
-        self.ui.joystick.max_turn_rad = hello.limits.max_turn_rad_per_tick;
+        // Full deflection asks for the documented maximum rate, within the server's limit.
+        self.ui.joystick = FacingJoystick::for_server(tick_hz, hello.limits.max_turn_rad_per_tick);
         match AvatarSkeleton::from_info(&info) {
             Ok(skeleton) => self.skeleton = Some(skeleton),
             Err(e) => return serde_json::json!({ "kind": "error", "message": e.to_string() }),

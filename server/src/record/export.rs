@@ -168,13 +168,19 @@ pub fn to_csv(joint_names: &[String], frames: &[FrameRow]) -> String {
     out
 }
 
-/// The turn a joystick deflection asks for at full strength is `angle / 90° × max_turn_rad`;
-/// this is the deflection that asks for `turn_rad` (`[0, 0]` for none).
+/// The facing-joystick deflection that asks for `turn_rad` when full deflection asks for
+/// `max_turn_rad`: the web client's response curve (`FacingJoystick` in `client/src/ui.rs`: dead
+/// zone 0.15 of the radius, then `u × (0.5 + 0.5 u)` of the full turn) inverted, straight
+/// sideways; `[0, 0]` for none. The unit test checks it against the client's curve.
 fn joystick_for(turn_rad: Option<f32>, max_turn_rad: f32) -> [f32; 2] {
+    const DEAD_ZONE: f32 = 0.15;
+    const LINEAR_SHARE: f32 = 0.5;
     match turn_rad {
-        Some(t) if t != 0.0 && max_turn_rad > 0.0 => {
-            let angle = (t / max_turn_rad).clamp(-1.0, 1.0) * std::f32::consts::FRAC_PI_2;
-            [-angle.sin(), angle.cos()]
+        Some(t) if t.is_finite() && t != 0.0 && max_turn_rad > 0.0 => {
+            let share = (t.abs() / max_turn_rad).min(1.0);
+            let l = LINEAR_SHARE;
+            let u = (-l + (l * l + 4.0 * (1.0 - l) * share).sqrt()) / (2.0 * (1.0 - l));
+            [-t.signum() * (DEAD_ZONE + u * (1.0 - DEAD_ZONE)).min(1.0), 0.0]
         }
         _ => [0.0, 0.0],
     }
@@ -278,7 +284,10 @@ mod tests {
         assert!(text.contains("[1, 0.45, 0.65]"), "{text}");
         assert!(text.lines().nth(4).is_some_and(|l| l.contains("[3, ")), "a new landing gets a new id: {text}");
         let [x, y] = joystick_for(Some(0.045), 0.09);
-        assert!((x + 0.70710677).abs() < 1e-5 && (y - 0.70710677).abs() < 1e-5, "half a turn left is up-left");
+        assert!(x < -0.5 && x > -1.0 && y == 0.0, "half a turn left is pushed left: {x}, {y}");
+        let stick = touchwalker_client::ui::FacingJoystick { max_turn_rad: 0.09, ..Default::default() };
+        let back = stick.turn_rad(glam::Vec2::new(x, y)).unwrap();
+        assert!((back - 0.045).abs() < 1e-5, "the client reads it back: {back}");
     }
 
     /// Lines that parse as JSON with the trace's fields.

@@ -267,6 +267,11 @@ impl Engine {
             });
             let max_turn = self.model.max_turn_rad;
             let asked = input.turn_rad.unwrap_or(0.0).clamp(-max_turn, max_turn);
+            // Released (a turn asked last step, none now): the held target had run ahead of the
+            // heading while turning; it is dropped to where the heading is, so the turn ends here.
+            if asked == 0.0 && state.last_input.turn_rad.is_some_and(|t| t != 0.0) {
+                state.target_heading_rad = current.heading_rad;
+            }
             let lead = wrap_angle(state.target_heading_rad + asked - current.heading_rad)
                 .clamp(-(asked.abs() + MAX_FACING_CORRECTION_RAD), asked.abs() + MAX_FACING_CORRECTION_RAD);
             let turn = lead.clamp(-max_turn, max_turn);
