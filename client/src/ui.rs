@@ -23,9 +23,9 @@ const RIGHT: usize = 1;
 /// A person walking at 1.2 m/s with 2 steps/s keeps each foot down for about 0.57 s, so a stance
 /// foot travels about 0.68 m relative to the body per step (it lands ~0.34 m ahead of the pelvis
 /// and lifts ~0.34 m behind; the server's synthetic walk uses exactly these numbers). A fingertip
-/// planted on the paper's 6 cm pad slides about 2 cm during its stance (1.5–2.5 cm observed), so
-/// 0.68 m / 2 cm = 0.34 m of ground per finger centimetre, i.e. 6 cm × 0.34 m/cm ≈ 2.0 m across
-/// the region. With 2 m the region reaches 1 m ahead, behind and to each side, which holds a long
+/// planted on the paper's pad (4.25 cm per side, 6 cm across its diagonal) slides about a third
+/// of the side during its stance, ~1.4 cm, so 0.68 m / 1.4 cm ≈ 0.47 m of ground per finger
+/// centimetre, i.e. 4.25 cm × 0.47 m/cm ≈ 2.0 m across the region. With 2 m the region reaches 1 m ahead, behind and to each side, which holds a long
 /// running stride, and its farthest point (a corner, 1.41 m away) stays inside the server's
 /// default `max_foot_distance_m` of 1.5 m, so no touch inside the region is refused.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -45,8 +45,8 @@ impl Default for TouchRegion {
 impl TouchRegion {
     /// Ground covered by the region by default (m); see the type's documentation.
     pub const DEFAULT_GROUND_SIDE_M: f32 = 2.0;
-    /// The paper's region size on screen (cm).
-    pub const DEFAULT_PHYSICAL_SIDE_CM: f32 = 6.0;
+    /// The paper's region size on screen (cm per side; its diagonal is 6 cm).
+    pub const DEFAULT_PHYSICAL_SIDE_CM: f32 = 4.25;
     /// Smallest and largest scale a user may give the on-screen region (the paper's ×0.5..×1.5).
     pub const SCALE_RANGE: (f32, f32) = (0.5, 1.5);
 
@@ -484,12 +484,12 @@ mod tests {
     #[test]
     fn a_natural_finger_stance_slide_is_a_natural_foot_stance() {
         let region = TouchRegion::default();
-        // 2 cm of finger slide on the 6 cm pad.
-        let slide_m = region.ground_m_per_finger_cm() * 2.0;
+        // 1.4 cm of finger slide on the 4.25 cm pad.
+        let slide_m = region.ground_m_per_finger_cm() * 1.4;
         assert!((0.6..=0.75).contains(&slide_m), "{slide_m} m");
         let far_corner_m = region.avatar_from_region(Vec2::ONE).length();
         assert!(far_corner_m < 1.5, "corners stay within the server's foot distance limit: {far_corner_m}");
-        assert_eq!(TouchRegion::scaled(3.0).physical_side_cm, 9.0);
+        assert_eq!(TouchRegion::scaled(3.0).physical_side_cm, 4.25 * 1.5);
         assert_eq!(TouchRegion::scaled(0.5).ground_side_m, region.ground_side_m);
     }
 

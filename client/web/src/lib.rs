@@ -13,7 +13,7 @@ pub mod display;
 pub mod idle;
 pub mod mesh;
 
-use glam::{Vec2, Vec3};
+use glam::{Quat, Vec2, Vec3};
 use touchwalker_client::FeetInput;
 use touchwalker_client::legs::LegAdjuster;
 use touchwalker_client::motion::avatar::AvatarFrame;
@@ -41,6 +41,8 @@ pub struct WebClient {
     idle: IdleStance,
     /// The world joints drawn this display frame, and when it was drawn.
     joints_m: Vec<Vec3>,
+    /// Their world rotations.
+    joint_rotations: Vec<Quat>,
     drawn_ms: Option<f64>,
     avatar: AvatarFrame,
     /// Whether a finger or the joystick has been used: until then no input is sent and the
@@ -69,7 +71,7 @@ fn binary(frame: WireFrame) -> Vec<u8> {
 #[wasm_bindgen]
 impl WebClient {
     /// A client that has not connected; empty strings mean "not set". `region_scale` is the
-    /// on-screen region size as a multiple of the paper's 6 cm; `condition` is `touchwalker` or
+    /// on-screen region size as a multiple of the paper's 4.25 cm; `condition` is `touchwalker` or
     /// `joystick` (anything else reads as `touchwalker`).
     #[wasm_bindgen(constructor)]
     pub fn new(
@@ -99,6 +101,7 @@ impl WebClient {
             legs: LegAdjuster::default(),
             idle: IdleStance::default(),
             joints_m: Vec::new(),
+            joint_rotations: Vec::new(),
             drawn_ms: None,
             avatar: AvatarFrame::IDENTITY,
             touched: false,
@@ -133,7 +136,7 @@ impl WebClient {
         self.ui.region.ground_side_m
     }
 
-    /// A new on-screen region size (multiple of 6 cm); the ground it covers stays.
+    /// A new on-screen region size (multiple of the paper's 4.25 cm); the ground it covers stays.
     pub fn set_region_scale(&mut self, scale: f32) {
         self.ui.region = TouchRegion::scaled(scale);
     }
@@ -315,6 +318,7 @@ impl WebClient {
         let fitted =
             self.legs.adjust(skeleton, &shown.pose, shown.contacts, shown.foot_heights_m, &self.terrain, dt_secs);
         self.joints_m = fitted.world.positions_m;
+        self.joint_rotations = fitted.world.rotations;
         self.drawn_ms = Some(now_ms);
         self.avatar = shown.avatar;
     }
@@ -327,6 +331,16 @@ impl WebClient {
     /// World joint positions drawn this frame, `[x, y, z]` per joint.
     pub fn joint_positions(&self) -> Vec<f32> {
         self.joints_m.iter().flat_map(|p| p.to_array()).collect()
+    }
+
+    /// World joint rotations drawn this frame, `[x, y, z, w]` per joint (for the skinned body).
+    pub fn joint_rotations(&self) -> Vec<f32> {
+        self.joint_rotations.iter().flat_map(|q| q.to_array()).collect()
+    }
+
+    /// The terrain's height at world (`x`, `z`) (m), for marks on the ground.
+    pub fn ground_height_at(&self, x: f32, z: f32) -> f32 {
+        self.terrain.height_at(Vec2::new(x, z))
     }
 
     /// The drawn avatar frame: `[x, ground height, z, heading_rad]`.

@@ -1,15 +1,16 @@
-// The page's glue: loads the wasm client core, owns the WebSocket (connect, drop, resume), feeds
-// touches on the region (or, in the joystick condition, the movement stick) and the joystick to it, runs the display-rate loop (interpolated pose ->
-// three.js), the HUD, and the test hook `window.touchwalker`.
+// The page's glue: loads the wasm client core, feeds touches on the region (or, in the joystick
+// condition, the movement stick) and the joystick to it, runs the display-rate loop (interpolated
+// pose -> three.js), the top bar (connection state; the experimenter's figures behind a setting),
+// the one instruction line, the first-run guide, the wake lock, and the test hook
+// `window.touchwalker`. The WebSocket and its states are connection.js's, the layout layout.js's.
 import init, { WebClient } from './pkg/touchwalker_web.js';
 import { View } from './view.js';
-import { bindSettingsPanel, loadSettings, regionSidePx, socketUrl } from './settings.js';
+import { Link } from './connection.js';
+import { Guide } from './guide.js';
+import { controlRects, fitLayout } from './layout.js';
+import { bindSettingsPanel, cssPxPerCm, loadSettings, socketUrl } from './settings.js';
 
 const CLIENT_NAME = 'touchwalker-web 0.1';
-/** Reconnect delays (ms), growing to the last one while the server stays away. */
-const RECONNECT_DELAYS_MS = [250, 500, 1000, 2000];
-/** A connection that has taken input but sent nothing back for this long is treated as dropped. */
-const SILENCE_LIMIT_MS = 3000;
 /** Inputs go out on every touch change and at least this often (ms). */
 const INPUT_INTERVAL_MS = 25;
 
@@ -21,133 +22,88 @@ const dom = {
   moveStick: document.getElementById('move-stick'),
   moveKnob: document.querySelector('#move-stick .knob'),
   connection: document.getElementById('hud-connection'),
+  connectionText: document.querySelector('#hud-connection .text'),
+  figures: document.getElementById('hud-figures'),
+  regionFigure: document.getElementById('hud-region'),
+  instruction: document.getElementById('instruction'),
+  topBar: document.getElementById('top-bar'),
+  bannerText: document.getElementById('banner-text'),
+  bannerAction: document.getElementById('banner-action'),
   fps: document.getElementById('hud-fps'),
   latency: document.getElementById('hud-latency'),
   tick: document.getElementById('hud-tick'),
   banner: document.getElementById('banner'),
 };
 
-await init();
+const wasm = await init();
 let client = newClient();
 const view = new View(document.getElementById('view'), client.region_ground_side_m());
 view.setTerrain(client.terrain_xs(), client.terrain_zs(), client.terrain_heights());
+view.setGroundHeight((x, z) => client.ground_height_at(x, z));
 
 // --- connection ---------------------------------------------------------------------------------
-const link = {
-  socket: null,
-  state: 'connecting', // connecting | connected | reconnecting | ended
-  attempts: 0,
-  // When the oldest input not followed by any server message was sent (null: none waiting).
-  unansweredSinceMs: null,
-  timer: 0,
-  message: '',
-  sessionId: '',
-  latencyMs: null,
-  resumes: 0,
-};
-
 function newClient() {
   return new WebClient(CLIENT_NAME, settings.token, settings.participant, settings.session, settings.scale, settings.condition);
 }
 
-function setState(state, message = '') {
-  link.state = state;
-  link.message = message;
-  dom.connection.textContent = state;
-  dom.connection.className = `state-${state}`;
-  dom.banner.hidden = state === 'connected' || (state === 'connecting' && !message);
-  dom.banner.className = state === 'ended' ? 'error' : '';
-  dom.banner.textContent = message;
-}
+const link = new Link({
+  url: () => socketUrl(settings),
+  client: () => client,
+  renewClient() {
+    client.free();
+    client = newClient();
+    client.set_region_scale(settings.scale);
+  },
+  onHello(message) {
+    view.setSkeleton(message.names, message.parents, message.offsets);
+    if (!message.resumed) view.clearFootMarks();
+  },
+  onChange: showConnection,
+});
 
-function connect() {
-  clearTimeout(link.timer);
-  let url;
-  try {
-    url = socketUrl(settings);
-  } catch {
-    setState('ended', `The server address "${settings.server}" is not a valid address; fix it in the settings.`);
-    return;
+/** What the participant reads about the connection: the state in the top bar, a banner. */
+const STATE_LABELS = {
+  connecting: 'Connecting…', connected: 'Connected', reconnecting: 'Reconnecting…', stopped: 'Server stopped — waiting', ended: 'Not connected',
+};
+function showConnection() {
+  dom.connection.className = `state-${link.state}`;
+  dom.connectionText.textContent = STATE_LABELS[link.state] ?? link.state;
+  let text = link.message;
+  let kind = link.state === 'ended' ? 'error' : '';
+  if (link.state === 'connected' || (link.state === 'connecting' && !text)) {
+    text = link.noticeText;
+    kind = link.notice === 'new_session' ? '' : 'info';
   }
-  const socket = new WebSocket(url, ['touchwalker.msgpack']);
-  socket.binaryType = 'arraybuffer';
-  link.socket = socket;
-  socket.onopen = () => {
-    link.unansweredSinceMs = null;
-    socket.send(client.hello_frame());
-  };
-  socket.onmessage = (event) => {
-    if (socket !== link.socket) return;
-    link.unansweredSinceMs = null;
-    const data = typeof event.data === 'string' ? new TextEncoder().encode(event.data) : new Uint8Array(event.data);
-    handle(JSON.parse(client.receive(data, performance.now())));
-  };
-  socket.onclose = (event) => {
-    if (socket !== link.socket) return;
-    link.socket = null;
-    client.disconnected();
-    client.cancel_touches();
-    if (client.phase() === 'ended') {
-      if (link.state !== 'ended') setState('ended', `The server closed the session (${event.code} ${event.reason}).`);
-      return;
-    }
-    const delay = RECONNECT_DELAYS_MS[Math.min(link.attempts, RECONNECT_DELAYS_MS.length - 1)];
-    link.attempts += 1;
-    const what = link.sessionId ? 'Connection lost — reconnecting; the walk resumes where it stopped.' : `Cannot reach the server at ${url} — retrying.`;
-    setState(link.sessionId ? 'reconnecting' : 'connecting', what);
-    link.timer = setTimeout(connect, delay);
-  };
+  dom.banner.hidden = !text;
+  dom.banner.className = kind;
+  dom.bannerText.textContent = text;
+  // Never a dead page: a refusal offers the settings, a long wait a retry now.
+  const action = link.state === 'ended' ? 'Open the settings' : link.state !== 'connected' && link.attempts >= 3 ? 'Try now' : '';
+  dom.bannerAction.hidden = !action;
+  dom.bannerAction.textContent = action;
+  showInstruction();
+  updateWakeLock();
 }
-
-function handle(message) {
-  switch (message.kind) {
-    case 'hello':
-      link.attempts = 0;
-      if (message.resumed) link.resumes += 1;
-      link.sessionId = message.session_id;
-      view.setSkeleton(message.names, message.parents, message.offsets);
-      setState('connected');
-      break;
-    case 'pose':
-      if (message.latency_ms !== null) {
-        link.latencyMs = link.latencyMs === null ? message.latency_ms : 0.9 * link.latencyMs + 0.1 * message.latency_ms;
-      }
-      break;
-    case 'event':
-      if (message.fatal) {
-        const hint = message.code === 'bad_token' ? ' Check the study token in the settings.' : '';
-        setState('ended', `${message.message}.${hint}`);
-      } else {
-        console.warn(`server event ${message.code}: ${message.message}`);
-      }
-      break;
-    case 'bye':
-      setState('ended', `The server ended the session: ${message.reason}.`);
-      break;
-    case 'error':
-      console.error(message.message);
-      break;
-  }
-}
+dom.bannerAction.addEventListener('click', () => {
+  if (link.state === 'ended') document.getElementById('open-settings').click();
+  else link.retryNow();
+});
 
 /** A new session (settings changed): say bye on the old one, then start afresh. */
 function restartSession() {
-  const old = link.socket;
-  link.socket = null;
-  if (old && old.readyState === WebSocket.OPEN) {
-    old.send(client.bye_frame('settings changed'));
-    old.close(1000, 'settings changed');
-  }
+  const bye = client.bye_frame('settings changed');
   client.free();
   client = newClient();
-  link.sessionId = '';
-  link.attempts = 0;
-  link.latencyMs = null;
-  setState('connecting');
-  connect();
+  client.set_region_scale(settings.scale);
+  view.clearFootMarks();
+  guide.show();
+  link.restart(bye);
 }
 
-// --- layout ---------------------------------------------------------------------------------
+// --- layout, instruction line, guide -------------------------------------------------------
+const guide = new Guide({ region: dom.region, joystick: dom.joystick, moveStick: dom.moveStick });
+let layoutNow = { regionPx: 0, wantedPx: 0, stickPx: 0, clamped: false, portrait: false };
+
 function applyLayout() {
   const joystickCondition = settings.condition === 'joystick';
   document.body.classList.toggle('condition-joystick', joystickCondition);
@@ -155,12 +111,42 @@ function applyLayout() {
   dom.region.setAttribute('aria-hidden', String(joystickCondition));
   document.body.classList.toggle('left-handed', settings.hand === 'left');
   document.body.classList.toggle('right-handed', settings.hand !== 'left');
-  dom.region.style.setProperty('--region-px', `${regionSidePx(settings)}px`);
+  dom.figures.hidden = !settings.experimenter;
+  layoutNow = fitLayout(settings, { topBar: dom.topBar });
+  const cm = layoutNow.regionPx / cssPxPerCm(settings);
+  dom.regionFigure.textContent = `region ${cm.toFixed(2)} cm${settings.devicePxPerCm > 0 ? '' : ' (uncalibrated)'}${layoutNow.clamped ? ', shrunk to fit' : ''}`;
   client.set_region_scale(settings.scale);
+  showInstruction();
 }
+
+/** One instruction line for what is on screen now. */
+function showInstruction() {
+  const joystickCondition = settings.condition === 'joystick';
+  const side = settings.hand === 'left' ? 'left' : 'right';
+  let text;
+  if (!document.getElementById('settings').hidden) text = 'Settings: changes apply with Apply.';
+  else if (!document.getElementById('calibration').hidden) text = 'Match the green box to a bank card.';
+  else if (link.state !== 'connected') text = link.state === 'ended' ? 'Ask the experimenter.' : 'Please wait…';
+  else if (guide.shown) {
+    text = joystickCondition
+      ? `Push the ${side} stick to walk; the other turns.`
+      : 'Walk two fingers on the square, like legs. Thumb on the circle turns.';
+  } else text = joystickCondition ? 'Stick: walk. Other stick: turn.' : 'Fingers walk · thumb turns';
+  if (dom.instruction.textContent !== text) dom.instruction.textContent = text;
+}
+
 addEventListener('resize', applyLayout);
-bindSettingsPanel(settings, { onLayout: applyLayout, onSession: restartSession });
+screen.orientation?.addEventListener?.('change', applyLayout);
+bindSettingsPanel(settings, {
+  onLayout: applyLayout,
+  onSession: restartSession,
+  onShowGuide: () => { guide.show(); showInstruction(); },
+});
+for (const id of ['settings', 'calibration']) {
+  new MutationObserver(showInstruction).observe(document.getElementById(id), { attributes: true, attributeFilter: ['hidden'] });
+}
 applyLayout();
+guide.show();
 
 // --- touches ----------------------------------------------------------------------------------
 /** Region coordinates of a point: (0, 0) bottom-left, (1, 1) top-right. */
@@ -173,7 +159,10 @@ function onRegionTouch(event) {
   const rect = dom.region.getBoundingClientRect();
   for (const touch of event.changedTouches) {
     const [x, y] = regionPos(rect, touch.clientX, touch.clientY);
-    if (event.type === 'touchstart') client.touch_down(touch.identifier, x, y);
+    if (event.type === 'touchstart') {
+      client.touch_down(touch.identifier, x, y);
+      guide.landed();
+    }
     else if (event.type === 'touchmove') client.touch_move(touch.identifier, x, y);
     else client.touch_up(touch.identifier);
   }
@@ -228,7 +217,10 @@ function moveStickRelease() {
 function onMoveStickTouch(event) {
   event.preventDefault();
   for (const touch of event.changedTouches) {
-    if (event.type === 'touchstart' && moveStick.id === null) moveStick.id = touch.identifier;
+    if (event.type === 'touchstart' && moveStick.id === null) {
+      moveStick.id = touch.identifier;
+      guide.landed();
+    }
     if (touch.identifier !== moveStick.id) continue;
     if (event.type === 'touchend' || event.type === 'touchcancel') moveStickRelease();
     else moveStickAt(touch.clientX, touch.clientY);
@@ -280,6 +272,36 @@ document.getElementById('fullscreen').addEventListener('click', async () => {
   }
 });
 
+// --- keeping the session on screen ---------------------------------------------------------------
+// The screen stays awake while connected (Screen Wake Lock; re-taken when the page is shown again).
+const wake = { lock: null, state: 'navigator' in globalThis && 'wakeLock' in navigator ? 'released' : 'unsupported' };
+async function updateWakeLock() {
+  if (wake.state === 'unsupported') return;
+  const want = link.state === 'connected' && document.visibilityState === 'visible';
+  if (want && !wake.lock) {
+    wake.lock = 'pending';
+    try {
+      wake.lock = await navigator.wakeLock.request('screen');
+      wake.state = 'held';
+      wake.lock.addEventListener('release', () => { wake.lock = null; wake.state = 'released'; });
+    } catch (error) {
+      wake.lock = null;
+      wake.state = `refused: ${error.name}`;
+    }
+  } else if (!want && wake.lock && wake.lock !== 'pending') {
+    wake.lock.release();
+  }
+}
+document.addEventListener('visibilitychange', updateWakeLock);
+// A back swipe or the back button would leave the session: the page keeps one history entry to
+// fall back on, and going back opens the settings instead.
+history.pushState({ touchwalker: true }, '');
+addEventListener('popstate', () => {
+  history.pushState({ touchwalker: true }, '');
+  document.getElementById('open-settings').click();
+});
+document.addEventListener('selectstart', (e) => { if (!e.target.closest?.('#settings input')) e.preventDefault(); });
+
 // --- finger markers ---------------------------------------------------------------------------
 const markers = [];
 function drawMarkers() {
@@ -308,20 +330,16 @@ function drawMarkers() {
  * hand turn into standing). Independent of the display rate.
  */
 function sendInput() {
-  const socket = link.socket;
-  if (!socket || socket.readyState !== WebSocket.OPEN) return;
+  if (!link.socket || link.socket.readyState !== WebSocket.OPEN) return;
   const now = performance.now();
-  const input = client.input_frame(now);
-  if (input) {
-    socket.send(input);
-    link.unansweredSinceMs ??= now;
-  }
-  if (link.unansweredSinceMs !== null && now - link.unansweredSinceMs > SILENCE_LIMIT_MS) socket.close(4000, 'no answer');
+  link.send(client.input_frame(now), now);
 }
 setInterval(sendInput, INPUT_INTERVAL_MS);
 
 // --- the display loop ---------------------------------------------------------------------------
 const fps = { frames: 0, since: performance.now(), value: 0 };
+/** The page's own work per drawn frame (ms), for the frame-budget benchmark: a ring of recent frames. */
+const work = { ms: new Float32Array(1024), count: 0 };
 /** The shortest time between drawn frames (ms); 0 draws at the display's rate (test hook). */
 const drawing = { minIntervalMs: 0, lastMs: -Infinity };
 function frame(now) {
@@ -330,13 +348,17 @@ function frame(now) {
     return;
   }
   drawing.lastMs = now;
+  const started = performance.now();
   client.advance(now);
   if (client.has_pose()) {
-    view.update(client.joint_positions(), client.avatar_frame(), client.contacts());
+    view.update(client.joint_positions(), client.joint_rotations(), client.avatar_frame(), client.contacts());
+    if (guide.shown) guide.moved(client.avatar_frame());
   }
   // The top-down view is drawn into the region, which the joystick condition hides.
   view.render(settings.condition === 'joystick' ? null : dom.region.getBoundingClientRect());
   drawMarkers();
+  work.ms[work.count % work.ms.length] = performance.now() - started;
+  work.count += 1;
 
   fps.frames += 1;
   if (now - fps.since >= 500) {
@@ -347,6 +369,7 @@ function frame(now) {
     dom.fps.textContent = `${fps.value.toFixed(0)} fps`;
     dom.latency.textContent = link.latencyMs === null ? '– ms' : `${link.latencyMs.toFixed(0)} ms`;
     dom.tick.textContent = client.has_pose() ? `tick ${client.tick()}` : '';
+    showInstruction();
   }
   requestAnimationFrame(frame);
 }
@@ -369,12 +392,40 @@ window.touchwalker = {
       message: link.message,
       session_id: link.sessionId,
       resumes: link.resumes,
+      new_sessions: link.newSessions,
+      notice: link.notice,
+      banner: dom.banner.hidden ? '' : dom.bannerText.textContent,
+      instruction: dom.instruction.textContent,
+      guide: guide.shown,
+      region_px: layoutNow.regionPx,
+      region_cm: layoutNow.regionPx / cssPxPerCm(settings),
+      region_clamped: layoutNow.clamped,
+      calibrated: settings.devicePxPerCm > 0,
+      wake_lock: wake.state,
+      camera_lag_rad: view.cameraLagRad(client.avatar_frame()[3]),
       fps: fps.value,
       latency_ms: link.latencyMs,
     };
   },
+  /** Rectangles of the visible controls (CSS px): region, sticks, buttons, top bar parts, banner. */
+  controls: controlRects,
+  /**
+   * The page's own work per drawn frame over the last `n` frames (ms: wasm advance, three.js
+   * scene update and draw calls, markers) and the wasm memory size, for the frame-budget benchmark.
+   */
+  frameWork(n = 600) {
+    const k = Math.min(n, work.count, work.ms.length);
+    const recent = [];
+    for (let i = 1; i <= k; i++) recent.push(work.ms[(work.count - i) % work.ms.length]);
+    recent.sort((a, b) => a - b);
+    const at = (q) => (recent.length ? recent[Math.min(recent.length - 1, Math.floor(q * recent.length))] : null);
+    return {
+      frames: work.count, sampled: k, mean_ms: k ? recent.reduce((a, b) => a + b, 0) / k : null,
+      p50_ms: at(0.5), p95_ms: at(0.95), max_ms: k ? recent[k - 1] : null, wasm_bytes: wasm.memory.buffer.byteLength,
+    };
+  },
 };
 
-setState('connecting');
-connect();
+link.connect();
+showConnection();
 requestAnimationFrame(frame);

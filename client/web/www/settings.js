@@ -1,29 +1,24 @@
 // The study settings: the condition (TouchWalker or the virtual-joystick baseline), handedness,
-// touch-region size, the screen's physical scale (calibration), server address, study token,
-// participant and session labels. Stored in localStorage; query parameters (?condition=, ?token=,
-// ?participant=, ?session=, ?server=, ?hand=, ?scale=) override them, so a lab can hand out
+// touch-region size, the screen's physical scale (bank-card calibration), server address, study
+// token, participant and session labels, and the experimenter's HUD figures. Stored in localStorage; query parameters (?condition=, ?token=,
+// ?participant=, ?session=, ?server=, ?hand=, ?scale=, ?experimenter=) override them, so a lab can hand out
 // tablets with a prepared link.
 
 const STORAGE_KEY = 'touchwalker.settings';
-/** The paper's touch region: a 6 cm square, offered from x0.5 to x1.5. */
-export const REGION_SIDE_CM = 6;
+/** The paper's touch region: 4.25 cm per side (6 cm is its diagonal), offered from x0.5 to x1.5. */
+export const REGION_SIDE_CM = 4.25;
 export const SCALE_MIN = 0.5;
 export const SCALE_MAX = 1.5;
 /** A bank card (ISO/IEC 7810 ID-1) is 85.60 mm by 53.98 mm. */
-const CARD_WIDTH_CM = 8.56;
+export const CARD_WIDTH_CM = 8.56;
 const CARD_ASPECT = 53.98 / 85.6;
-
 /**
- * CSS pixels per physical centimetre before calibration. Browsers do not expose the display's
- * density, so this guesses from the platform: iPads lay out 132 CSS px per inch, Android tablets
- * about 160 (a CSS px is a dp there), desktops the CSS reference of 96.
+ * CSS pixels per physical centimetre before calibration: the CSS reference (96 px per inch), the
+ * same on every browser. Browsers do not expose a display's density and user agents lie, so the
+ * size is only right after the bank-card calibration; until then it is the same on every browser
+ * of a device rather than a guess from the user agent.
  */
-function estimatedCssPxPerCm() {
-  const ios = /iPad|iPhone|iPod/.test(navigator.userAgent)
-    || (navigator.platform === 'MacIntel' && navigator.maxTouchPoints > 1);
-  const perInch = ios ? 132 : navigator.maxTouchPoints > 0 && /Android/.test(navigator.userAgent) ? 160 : 96;
-  return perInch / 2.54;
-}
+export const UNCALIBRATED_CSS_PX_PER_CM = 96 / 2.54;
 
 /** The study conditions a session may run in (docs/protocol.md, "The joystick condition"). */
 export const CONDITIONS = ['touchwalker', 'joystick'];
@@ -36,6 +31,8 @@ const DEFAULTS = {
   token: '',
   participant: '',
   session: '',
+  // The experimenter's figures (frame rate, latency, tick) in the HUD.
+  experimenter: false,
   // Physical calibration in *device* pixels per cm (CSS px x devicePixelRatio), so it survives
   // page zoom; 0 = not calibrated, use the estimate.
   devicePxPerCm: 0,
@@ -55,9 +52,11 @@ export function loadSettings() {
     if (query.has(key)) settings[key] = query.get(key);
   }
   if (query.has('scale')) settings.scale = Number(query.get('scale'));
+  if (query.has('experimenter')) settings.experimenter = query.get('experimenter') !== '0';
   settings.hand = settings.hand === 'left' ? 'left' : 'right';
   settings.condition = CONDITIONS.includes(settings.condition) ? settings.condition : 'touchwalker';
   settings.scale = clampScale(settings.scale);
+  settings.experimenter = settings.experimenter === true;
   saveSettings(settings);
   return settings;
 }
@@ -74,15 +73,14 @@ function clampScale(scale) {
   return Number.isFinite(scale) ? Math.min(SCALE_MAX, Math.max(SCALE_MIN, scale)) : 1;
 }
 
-/** CSS pixels per physical centimetre: the calibration if there is one, else the estimate. */
+/** CSS pixels per physical centimetre: the calibration if there is one, else the CSS reference. */
 export function cssPxPerCm(settings) {
-  return settings.devicePxPerCm > 0 ? settings.devicePxPerCm / devicePixelRatio : estimatedCssPxPerCm();
+  return settings.devicePxPerCm > 0 ? settings.devicePxPerCm / devicePixelRatio : UNCALIBRATED_CSS_PX_PER_CM;
 }
 
-/** The touch region's side in CSS pixels, kept on screen. */
+/** The touch region's side in CSS pixels as the settings ask (the layout may have to shrink it). */
 export function regionSidePx(settings) {
-  const wanted = REGION_SIDE_CM * settings.scale * cssPxPerCm(settings);
-  return Math.round(Math.min(wanted, innerHeight - 48, innerWidth / 2 - 48));
+  return REGION_SIDE_CM * settings.scale * cssPxPerCm(settings);
 }
 
 /** The WebSocket URL: the server-address setting, else this page's own server. */
@@ -102,7 +100,7 @@ export function socketUrl(settings) {
  * The settings form and the calibration dialog. `onLayout` runs when only the layout changed
  * (hand, size, calibration); `onSession` when the connection or labels did (a new session).
  */
-export function bindSettingsPanel(settings, { onLayout, onSession }) {
+export function bindSettingsPanel(settings, { onLayout, onSession, onShowGuide }) {
   const form = document.getElementById('settings');
   const fields = form.elements;
   const show = () => {
@@ -114,10 +112,15 @@ export function bindSettingsPanel(settings, { onLayout, onSession }) {
     fields.token.value = settings.token;
     fields.participant.value = settings.participant;
     fields.session.value = settings.session;
+    fields.experimenter.checked = settings.experimenter;
     form.hidden = false;
   };
   document.getElementById('open-settings').addEventListener('click', show);
   document.getElementById('close-settings').addEventListener('click', () => { form.hidden = true; });
+  document.getElementById('show-guide').addEventListener('click', () => {
+    form.hidden = true;
+    onShowGuide();
+  });
   fields.scale.addEventListener('input', () => {
     fields['scale-out'].value = `×${Number(fields.scale.value).toFixed(1)}`;
   });
@@ -134,6 +137,7 @@ export function bindSettingsPanel(settings, { onLayout, onSession }) {
     settings.token = fields.token.value;
     settings.participant = fields.participant.value.trim();
     settings.session = fields.session.value.trim();
+    settings.experimenter = fields.experimenter.checked;
     saveSettings(settings);
     form.hidden = true;
     onLayout();
@@ -148,18 +152,26 @@ export function bindSettingsPanel(settings, { onLayout, onSession }) {
     card.style.width = `${width}px`;
     card.style.height = `${width * CARD_ASPECT}px`;
   };
-  document.getElementById('calibrate').addEventListener('click', () => {
+  // The calibration replaces the settings panel on screen (never over it) and returns to it.
+  const openCalibration = () => {
+    form.hidden = true;
     slider.value = String(Math.round(CARD_WIDTH_CM * cssPxPerCm(settings)));
     drawCard();
     dialog.hidden = false;
-  });
+  };
+  const closeCalibration = () => {
+    dialog.hidden = true;
+    show();
+  };
+  document.getElementById('calibrate').addEventListener('click', openCalibration);
   slider.addEventListener('input', drawCard);
   document.getElementById('calibration-done').addEventListener('click', () => {
     settings.devicePxPerCm = (Number(slider.value) / CARD_WIDTH_CM) * devicePixelRatio;
     saveSettings(settings);
-    dialog.hidden = true;
     onLayout();
+    closeCalibration();
   });
+  document.getElementById('calibration-cancel').addEventListener('click', closeCalibration);
   document.getElementById('calibration-reset').addEventListener('click', () => {
     settings.devicePxPerCm = 0;
     saveSettings(settings);

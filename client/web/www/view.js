@@ -1,7 +1,9 @@
-// The three.js drawing: the avatar as shaded capsules on the server's skeleton, the terrain with
-// a metre grid, the third-person camera, and the touch region's top-down ground view rendered
-// into the region's square of the same canvas.
+// The three.js drawing: the avatar's skinned body (body.js) on the server's skeleton, the terrain
+// with a metre grid and a finer pattern that shows motion, foot marks where the stance feet were,
+// the third-person camera following the heading, and the touch region's top-down ground view
+// rendered into the region's square of the same canvas.
 import * as THREE from 'three';
+import { Body } from './body.js';
 
 /** Layers: the region's top-down camera sees the ground and the foot discs, not the body. */
 const LAYER_BODY = 1;
@@ -12,21 +14,14 @@ const MIN_PIXEL_RATIO = 0.35;
 /** Where the third-person camera sits relative to the avatar (m). */
 const CAMERA_BEHIND_M = 3.4;
 const CAMERA_HEIGHT_M = 1.9;
-
-/** Capsule radius (m) for the bone ending at a joint, by the joint's name. */
-function boneRadius(name) {
-  if (/Spine|Chest/.test(name)) return 0.11;
-  if (/Neck/.test(name)) return 0.05;
-  if (/Head/.test(name)) return 0.055;
-  if (/Shoulder/.test(name)) return 0.05;
-  if (/UpperArm/.test(name)) return 0.045;
-  if (/LowerArm|Hand/.test(name)) return 0.038;
-  if (/UpperLeg/.test(name)) return 0.07;
-  if (/LowerLeg/.test(name)) return 0.065;
-  if (/Foot/.test(name)) return 0.05;
-  if (/Toe/.test(name)) return 0.035;
-  return 0.05;
-}
+/**
+ * How quickly the camera swings round after the heading (time constant, s): the model's heading
+ * itself is smooth, so a short lag only takes the jitter out; mid-turn the camera stays within a
+ * few degrees of straight behind, so the region's ground view and the fingers agree with it.
+ */
+const CAMERA_HEADING_TAU_SECS = 0.06;
+/** Foot marks kept on the ground (the oldest goes first). */
+const FOOT_MARKS = 40;
 
 /**
  * The ground's material: a metre grid drawn in the fragment shader from the world position (no
@@ -44,6 +39,13 @@ function groundMaterial() {
       .replace('#include <color_fragment>', `#include <color_fragment>
         vec2 toLine = abs(fract(vGroundPos.xz - 0.5) - 0.5) / max(fwidth(vGroundPos.xz), vec2(1e-4));
         float line = 1.0 - min(min(toLine.x, toLine.y) / 1.5, 1.0);
+        // A 25 cm checker of slightly different greens, and a hash speckle per 5 cm cell, so the
+        // ground visibly streams past under a walking avatar.
+        vec2 cell = floor(vGroundPos.xz * 4.0);
+        float checker = mod(cell.x + cell.y, 2.0);
+        vec2 fine = floor(vGroundPos.xz * 20.0);
+        float speckle = fract(sin(dot(fine, vec2(12.9898, 78.233))) * 43758.5453);
+        diffuseColor.rgb *= 0.93 + 0.07 * checker + 0.08 * (speckle - 0.5);
         diffuseColor.rgb = mix(diffuseColor.rgb, vec3(0.28, 0.32, 0.27), line * 0.85);`);
   };
   return material;
@@ -83,6 +85,21 @@ export class View {
 
     this.body = null;
     this.cameraHeading = null;
+    this.cameraMs = null;
+    // Foot marks: a dark print where each stance foot came down, the newest FOOT_MARKS kept.
+    this.marks = new THREE.InstancedMesh(
+      new THREE.CircleGeometry(1, 20).rotateX(-Math.PI / 2),
+      new THREE.MeshBasicMaterial({ color: '#3a4335', transparent: true, opacity: 0.45, depthWrite: false }),
+      FOOT_MARKS,
+    );
+    this.marks.count = 0;
+    this.marks.frustumCulled = false;
+    this.marks.renderOrder = 1;
+    this.marks.layers.enableAll();
+    this.scene.add(this.marks);
+    this.nextMark = 0;
+    this.wasDown = [false, false];
+    this.groundAt = () => 0;
     this.footDiscs = [0, 1].map((foot) => {
       const disc = new THREE.Mesh(
         new THREE.CircleGeometry(0.07, 24),
@@ -122,76 +139,48 @@ export class View {
     this.scene.add(ground);
   }
 
-  /**
-   * The body from the server's skeleton: a shaded capsule per bone (joint to parent) made of an
-   * open cylinder and a sphere at each joint, plus a head. Two instanced meshes, so the whole
-   * body is two draw calls (software renderers pay per draw call).
-   */
+  /** The terrain's height at world (x, z), for placing foot marks. */
+  setGroundHeight(groundAt) {
+    this.groundAt = groundAt;
+  }
+
+  /** The body from the server's skeleton (body.js): one skinned mesh. */
   setSkeleton(names, parents, offsets) {
-    if (this.body) for (const mesh of this.body) this.scene.remove(mesh);
-    const material = new THREE.MeshStandardMaterial({ color: '#d9dde3', roughness: 0.55, metalness: 0.05 });
-    this.limbs = [];
-    names.forEach((name, joint) => {
-      const parent = parents[joint];
-      if (parent < 0 || Math.hypot(...offsets[joint]) < 0.02) return;
-      this.limbs.push({ joint, parent, radius: boneRadius(name) });
-    });
-    // A sphere per joint as wide as the bone ending there (the root's as the spine), then the head.
-    this.jointRadii = names.map((name, joint) => (parents[joint] < 0 ? boneRadius('Spine') * 0.9 : boneRadius(name)));
-    this.head = names.indexOf('Head');
-    this.neck = this.head >= 0 ? parents[this.head] : -1;
-    const cylinders = new THREE.InstancedMesh(new THREE.CylinderGeometry(1, 1, 1, 14, 1, true), material, this.limbs.length);
-    const spheres = new THREE.InstancedMesh(new THREE.SphereGeometry(1, 16, 12), material, names.length + 1);
-    spheres.count = names.length + (this.head >= 0 ? 1 : 0);
-    this.body = [cylinders, spheres];
-    for (const mesh of this.body) {
-      mesh.castShadow = true;
-      mesh.frustumCulled = false;
-      mesh.layers.set(LAYER_BODY);
-      this.scene.add(mesh);
+    if (this.body) {
+      this.scene.remove(this.body.mesh);
+      this.body.mesh.geometry.dispose();
+      this.body.mesh.material.dispose();
     }
+    this.body = new Body(names, parents, offsets);
+    this.body.mesh.layers.set(LAYER_BODY);
+    this.scene.add(this.body.mesh);
     this.feet = ['Foot_L', 'Foot_R'].map((n) => names.indexOf(n));
+    this.toes = ['Toes_L', 'Toes_R'].map((n) => names.indexOf(n));
+  }
+
+  /** Forgets the foot marks (a new session). */
+  clearFootMarks() {
+    this.marks.count = 0;
+    this.nextMark = 0;
+    this.wasDown = [false, false];
   }
 
   /**
-   * Places the body from world joint positions (3 floats per joint), shows the contact feet in
-   * the region view and moves the cameras to the avatar frame `[x, y, z, heading]`.
+   * Poses the body from world joint positions (3 floats per joint) and rotations (4 per joint),
+   * shows the contact feet in the region view, leaves a foot mark where a foot lands, and moves
+   * the cameras to the avatar frame `[x, y, z, heading]`.
    */
-  update(positions, avatar, contacts) {
-    const [cylinders, spheres] = this.body;
-    const a = new THREE.Vector3();
-    const b = new THREE.Vector3();
-    const q = new THREE.Quaternion();
-    const size = new THREE.Vector3();
-    const m = new THREE.Matrix4();
-    this.limbs.forEach((limb, i) => {
-      a.fromArray(positions, limb.joint * 3);
-      b.fromArray(positions, limb.parent * 3);
-      const length = a.distanceTo(b);
-      q.setFromUnitVectors(UP, a.clone().sub(b).divideScalar(length || 1));
-      m.compose(a.add(b).multiplyScalar(0.5), q, size.set(limb.radius, length, limb.radius));
-      cylinders.setMatrixAt(i, m);
-    });
-    q.identity();
-    this.jointRadii.forEach((r, joint) => {
-      m.compose(a.fromArray(positions, joint * 3), q, size.setScalar(r));
-      spheres.setMatrixAt(joint, m);
-    });
-    if (this.head >= 0) {
-      // The head sits a little beyond the Head joint, along the neck.
-      a.fromArray(positions, this.head * 3);
-      b.fromArray(positions, this.neck * 3);
-      a.add(a.clone().sub(b).normalize().multiplyScalar(0.1));
-      m.compose(a, q, size.setScalar(0.11));
-      spheres.setMatrixAt(this.jointRadii.length, m);
-    }
-    cylinders.instanceMatrix.needsUpdate = true;
-    spheres.instanceMatrix.needsUpdate = true;
+  update(positions, rotations, avatar, contacts) {
+    if (!this.body) return;
+    this.body.update(positions, rotations);
     const [x, y, z, heading] = avatar;
     this.feet?.forEach((joint, foot) => {
       const disc = this.footDiscs[foot];
-      disc.visible = joint >= 0 && contacts[foot];
-      if (disc.visible) disc.position.set(positions[joint * 3], positions[joint * 3 + 1] - 0.05, positions[joint * 3 + 2]);
+      const down = joint >= 0 && Boolean(contacts[foot]);
+      disc.visible = down;
+      if (down) disc.position.set(positions[joint * 3], positions[joint * 3 + 1] - 0.05, positions[joint * 3 + 2]);
+      if (down && !this.wasDown[foot]) this.addFootMark(positions, joint, this.toes[foot]);
+      this.wasDown[foot] = down;
     });
     this.followCamera(x, y, z, heading);
     const forward = new THREE.Vector3(Math.sin(heading), 0, Math.cos(heading));
@@ -202,21 +191,46 @@ export class View {
     this.sun.target.position.set(x, y, z);
   }
 
-  /** Third person: behind and above the avatar, its heading smoothed so turns do not jerk. */
+  /** A footprint between the ankle and the toes, along the foot, on the ground. */
+  addFootMark(positions, ankle, toe) {
+    const a = new THREE.Vector3().fromArray(positions, ankle * 3);
+    const t = toe >= 0 ? new THREE.Vector3().fromArray(positions, toe * 3) : a.clone();
+    const centre = a.clone().lerp(t, 0.6);
+    const yaw = Math.atan2(t.x - a.x, t.z - a.z);
+    centre.y = this.groundAt(centre.x, centre.z) + 0.004;
+    const m = new THREE.Matrix4().compose(
+      centre,
+      new THREE.Quaternion().setFromAxisAngle(UP, yaw),
+      new THREE.Vector3(0.055, 1, 0.12),
+    );
+    this.marks.setMatrixAt(this.nextMark, m);
+    this.marks.instanceMatrix.needsUpdate = true;
+    this.nextMark = (this.nextMark + 1) % FOOT_MARKS;
+    this.marks.count = Math.min(FOOT_MARKS, this.marks.count + 1);
+  }
+
+  /**
+   * Third person: straight behind and above the avatar, the heading followed with a short,
+   * frame-rate independent lag ([`CAMERA_HEADING_TAU_SECS`]).
+   */
   followCamera(x, y, z, heading) {
+    const now = performance.now();
+    const dt = this.cameraMs === null ? 0 : Math.min(0.5, (now - this.cameraMs) / 1000);
+    this.cameraMs = now;
     if (this.cameraHeading === null) this.cameraHeading = heading;
     let d = heading - this.cameraHeading;
     d = Math.atan2(Math.sin(d), Math.cos(d));
-    this.cameraHeading += d * 0.08;
+    this.cameraHeading += d * (1 - Math.exp(-dt / CAMERA_HEADING_TAU_SECS));
     const h = this.cameraHeading;
-    const target = new THREE.Vector3(x - Math.sin(h) * CAMERA_BEHIND_M, y + CAMERA_HEIGHT_M, z - Math.cos(h) * CAMERA_BEHIND_M);
-    if (!this.cameraPlaced) {
-      this.camera.position.copy(target);
-      this.cameraPlaced = true;
-    } else {
-      this.camera.position.lerp(target, 0.15);
-    }
+    this.camera.position.set(x - Math.sin(h) * CAMERA_BEHIND_M, y + CAMERA_HEIGHT_M, z - Math.cos(h) * CAMERA_BEHIND_M);
     this.camera.lookAt(x + Math.sin(h) * 1.2, y + 0.9, z + Math.cos(h) * 1.2);
+  }
+
+  /** How far the camera's heading trails the avatar's (rad), for the test hook. */
+  cameraLagRad(heading) {
+    if (this.cameraHeading === null) return 0;
+    const d = heading - this.cameraHeading;
+    return Math.atan2(Math.sin(d), Math.cos(d));
   }
 
   /**

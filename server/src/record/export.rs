@@ -199,7 +199,7 @@ pub fn to_touch_trace(frames: &[FrameRow], fps: f32, max_turn_rad: f32) -> Strin
         .flat_map(|p| [p[0].abs(), p[1].abs()])
         .fold(0.0f32, f32::max);
     let side_m = (2.0f32).max((reach * 2.0 * 10.0 * 1.05).ceil() / 10.0);
-    let mut out = format!("{{\"touch_trace\": 1, \"physical_side_cm\": 6.0, \"ground_side_m\": {side_m}}}\n");
+    let mut out = format!("{{\"touch_trace\": 1, \"physical_side_cm\": 4.25, \"ground_side_m\": {side_m}}}\n");
     let mut ids: [Option<u32>; 2] = [None; 2];
     let mut next_id = 1u32;
     let mut last_t = f64::NEG_INFINITY;
