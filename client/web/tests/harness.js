@@ -21,8 +21,11 @@ function serverBinary() {
   return path.join(target, 'release/touchwalker-server');
 }
 
-/** Starts `touchwalker-server serve` on a free loopback port; resolves once /healthz answers. */
-export async function startServer() {
+/**
+ * Starts `touchwalker-server serve` on a free loopback port; resolves once /healthz answers.
+ * `env` adds environment variables (e.g. TOUCHWALKER_STUDY_TOKEN).
+ */
+export async function startServer({ env = {} } = {}) {
   const binary = serverBinary();
   if (!fs.existsSync(binary)) throw new Error(`${binary} not found: run bash scripts/setup.sh`);
   if (!fs.existsSync(path.join(WEB_DIR, 'pkg/touchwalker_web_bg.wasm'))) {
@@ -31,6 +34,7 @@ export async function startServer() {
   const child = spawn(binary, ['serve', '--listen', '127.0.0.1:0', '--threads', '1', '--web-dir', WEB_DIR], {
     cwd: REPO,
     stdio: ['ignore', 'ignore', 'pipe'],
+    env: { ...process.env, ...env },
   });
   // A test run that dies still takes its server with it.
   process.once('exit', () => child.kill('SIGKILL'));
@@ -60,16 +64,26 @@ export async function startServer() {
     host,
     port: Number(port),
     log: () => log,
+    /** A graceful stop (SIGTERM: the server says bye to every client). */
     stop: () => new Promise((resolve) => {
+      if (child.exitCode !== null || child.signalCode !== null) return resolve();
       child.once('exit', resolve);
       child.kill('SIGTERM');
+    }),
+    /** A crash (SIGKILL: connections just drop). */
+    kill: () => new Promise((resolve) => {
+      if (child.exitCode !== null || child.signalCode !== null) return resolve();
+      child.once('exit', resolve);
+      child.kill('SIGKILL');
     }),
   };
 }
 
 /**
  * A TCP proxy on a free loopback port to `target`. `cut()` destroys every connection and refuses
- * new ones (the page sees the network drop); `restore()` lets connections through again.
+ * new ones (the page sees the network drop); `restore()` lets connections through again;
+ * `retarget(server)` sends new connections to another server (a restarted one), and while the
+ * target is down connections are refused as a stopped server's would be.
  */
 export async function startProxy(target) {
   const sockets = new Set();
@@ -80,6 +94,7 @@ export async function startProxy(target) {
       return;
     }
     const upstream = net.connect(target.port, target.host);
+    upstream.on('error', () => client.destroy());
     for (const s of [client, upstream]) {
       sockets.add(s);
       s.on('close', () => sockets.delete(s));
@@ -100,6 +115,9 @@ export async function startProxy(target) {
     restore() {
       open = true;
     },
+    retarget(server) {
+      target = server;
+    },
     close: () => new Promise((resolve) => {
       for (const s of sockets) s.destroy();
       server.close(resolve);
@@ -107,13 +125,17 @@ export async function startProxy(target) {
   };
 }
 
-/** Headless Chromium with touch, a landscape tablet-sized viewport, and a CDP session. */
-export async function startBrowser() {
+/**
+ * Headless Chromium with touch, a landscape tablet-sized viewport (or `viewport`), the browser's
+ * own user agent (or `userAgent`), and a CDP session.
+ */
+export async function startBrowser({ viewport = { width: 1180, height: 820 }, userAgent } = {}) {
   const profile = fs.mkdtempSync(path.join(os.tmpdir(), 'touchwalker-chromium-'));
   const context = await chromium.launchPersistentContext(profile, {
     executablePath: CHROMIUM,
     hasTouch: true,
-    viewport: { width: 1180, height: 820 },
+    viewport,
+    ...(userAgent ? { userAgent } : {}),
     args: [
       '--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
       '--disable-background-networking', '--disable-component-update', '--disable-sync',
@@ -197,5 +219,21 @@ export async function screenshot(page, name) {
   fs.mkdirSync(ARTIFACTS, { recursive: true });
   const file = path.join(ARTIFACTS, `${name}.png`);
   await page.screenshot({ path: file });
+  return file;
+}
+
+const DOC_IMAGES = path.join(REPO, 'docs/images');
+/**
+ * A screenshot for the docs: a JPEG in build/test-artifacts/web/, also written to docs/images/
+ * when TOUCHWALKER_UPDATE_DOC_IMAGES=1 (so a normal test run leaves the tree alone).
+ */
+export async function docScreenshot(page, name) {
+  fs.mkdirSync(ARTIFACTS, { recursive: true });
+  const file = path.join(ARTIFACTS, `${name}.jpg`);
+  await page.screenshot({ path: file, type: 'jpeg', quality: 72 });
+  if (process.env.TOUCHWALKER_UPDATE_DOC_IMAGES === '1') {
+    fs.mkdirSync(DOC_IMAGES, { recursive: true });
+    fs.copyFileSync(file, path.join(DOC_IMAGES, `${name}.jpg`));
+  }
   return file;
 }

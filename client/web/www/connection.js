@@ -110,7 +110,8 @@ export class Link {
     } else if (this.state !== 'stopped' && this.state !== 'reconnecting') {
       this.set('connecting', `Cannot reach the server — retrying…`);
     }
-    this.retry(client.phase() === 'disconnected' && event.code === 4004 ? 0 : null);
+    // 4004: the resume token was unknown; the fresh hello may go at once.
+    this.retry(event.code === 4004 && this.options.client().phase() === 'disconnected' ? 0 : null);
   }
 
   /** Tries again after the next backoff delay (or `delayMs`). */
@@ -119,6 +120,7 @@ export class Link {
     this.attempts += 1;
     this.retryAtMs = performance.now() + delay;
     this.timer = setTimeout(() => this.connect(), delay);
+    this.options.onChange(this);
   }
 
   handle(message) {
