@@ -313,11 +313,16 @@ function drawMarkers() {
     markers.push(el);
   }
   markers.forEach((el, i) => {
-    el.hidden = i >= count;
-    if (el.hidden) return;
+    const hidden = i >= count;
+    if (el.hidden !== hidden) el.hidden = hidden;
+    if (hidden) return;
+    // Only what changed is written: a new text node every frame would churn the DOM.
     const foot = m[i * 3 + 2];
-    el.className = `finger ${foot === 0 ? 'left' : foot === 1 ? 'right' : 'none'}`;
-    el.textContent = foot === 0 ? 'L' : foot === 1 ? 'R' : '';
+    if (el.dataset.foot !== String(foot)) {
+      el.dataset.foot = String(foot);
+      el.className = `finger ${foot === 0 ? 'left' : foot === 1 ? 'right' : 'none'}`;
+      el.textContent = foot === 0 ? 'L' : foot === 1 ? 'R' : '';
+    }
     el.style.left = `${m[i * 3] * 100}%`;
     el.style.top = `${(1 - m[i * 3 + 1]) * 100}%`;
   });
@@ -366,9 +371,11 @@ function frame(now) {
     fps.frames = 0;
     fps.since = now;
     view.adaptResolution(fps.value);
-    dom.fps.textContent = `${fps.value.toFixed(0)} fps`;
-    dom.latency.textContent = link.latencyMs === null ? '– ms' : `${link.latencyMs.toFixed(0)} ms`;
-    dom.tick.textContent = client.has_pose() ? `tick ${client.tick()}` : '';
+    if (settings.experimenter) {
+      dom.fps.textContent = `${fps.value.toFixed(0)} fps`;
+      dom.latency.textContent = link.latencyMs === null ? '– ms' : `${link.latencyMs.toFixed(0)} ms`;
+      dom.tick.textContent = client.has_pose() ? `tick ${client.tick()}` : '';
+    }
     showInstruction();
   }
   requestAnimationFrame(frame);
