@@ -263,7 +263,8 @@ describe('the web client in Chromium', () => {
     const walked = await state(page);
     assert.ok(walked.tick > resumed.tick + 30, `it walks on: tick ${resumed.tick} -> ${walked.tick}`);
     assert.ok(moved(resumed, walked).forward > 0.3, 'and moves forward again');
-    assert.equal(await page.isVisible('#banner'), false);
+    // Only the short "reconnected" notice may still show.
+    assert.ok(!(await page.isVisible('#banner')) || /reconnected/i.test(await page.textContent('#banner')));
     await screenshot(page, '7-resumed');
   });
 });
