@@ -251,7 +251,7 @@ mod tests {
 
     #[test]
     fn the_documented_example_parses() {
-        let text = r#"{"touch_trace": 1, "physical_side_cm": 6.0, "ground_side_m": 2.0}
+        let text = r#"{"touch_trace": 1, "physical_side_cm": 4.25, "ground_side_m": 2.0}
 {"t": 0.0, "touches": [[1, 0.45, 0.67]], "joystick": [0.0, 0.0]}
 
 {"t": 0.033, "touches": [[1, 0.45, 0.65], [2, 0.55, 0.37]]}

@@ -410,6 +410,7 @@ window.touchwalker = {
       calibrated: settings.devicePxPerCm > 0,
       wake_lock: wake.state,
       camera_lag_rad: view.cameraLagRad(client.avatar_frame()[3]),
+      foot_marks: view.marks.count,
       fps: fps.value,
       latency_ms: link.latencyMs,
     };

@@ -89,7 +89,7 @@ export class View {
     // Foot marks: a dark print where each stance foot came down, the newest FOOT_MARKS kept.
     this.marks = new THREE.InstancedMesh(
       new THREE.CircleGeometry(1, 20).rotateX(-Math.PI / 2),
-      new THREE.MeshBasicMaterial({ color: '#3a4335', transparent: true, opacity: 0.45, depthWrite: false }),
+      new THREE.MeshBasicMaterial({ color: '#262b22', transparent: true, opacity: 0.55, depthWrite: false, polygonOffset: true, polygonOffsetFactor: -2, polygonOffsetUnits: -2 }),
       FOOT_MARKS,
     );
     this.marks.count = 0;
