@@ -68,6 +68,9 @@ describe('the first minute on a tablet', () => {
       return s.guide ? null : s;
     }, 'the guide to go');
     assert.equal(await page.isVisible('#region .guide-left'), false);
+    // The stance feet left prints on the ground (two at the start, one per landing since).
+    const marks = await waitFor(page, () => window.touchwalker.state().foot_marks > 2 && window.touchwalker.state().foot_marks, 'foot marks');
+    console.log(`foot marks after the first steps: ${marks}`);
     assert.doesNotMatch(s.instruction, /like legs/i, `a shorter line once walking: ${s.instruction}`);
     await docScreenshot(page, 'guide-gone');
     // The experimenter setting brings the figures back.

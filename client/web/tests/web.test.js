@@ -180,7 +180,7 @@ describe('the web client in Chromium', () => {
     const { region, joystick } = await layout(page);
     assert.ok(region.width > 100 && Math.abs(region.width - region.height) < 1, `a square region: ${JSON.stringify(region)}`);
     assert.ok(region.left > joystick.left, 'right-handed: the region is right of the joystick');
-    assert.match(await page.textContent('#hud-connection'), /connected/);
+    assert.match(await page.textContent('#hud-connection'), /connected/i);
     await screenshot(page, '1-opened');
     assert.deepEqual(browser.errors, []);
   });
