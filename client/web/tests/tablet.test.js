@@ -102,7 +102,9 @@ describe('the first minute on a tablet', () => {
         }, 16);
         document.getElementById('joystick').addEventListener('touchend', () => {
           log.releasedMs = performance.now();
-          log.releasedHeading = window.touchwalker.state().heading;
+          const s = window.touchwalker.state();
+          log.releasedHeading = s.heading;
+          log.latencyMs = s.latency_ms;
         }, { once: true, capture: true });
       });
       await touch.set(new Map([[3, { x: centre.x - x * (j.width / 2), y: centre.y }]]));
@@ -112,8 +114,8 @@ describe('the first minute on a tablet', () => {
       await sleep(1600);
       const log = await page.evaluate(() => {
         clearInterval(window.turnLog.timer);
-        const { samples, releasedMs, releasedHeading, lag } = window.turnLog;
-        return { samples, releasedMs, releasedHeading, lag };
+        const { samples, releasedMs, releasedHeading, lag, latencyMs } = window.turnLog;
+        return { samples, releasedMs, releasedHeading, lag, latencyMs };
       });
       // Unwrapped heading over time.
       let total = 0;
@@ -129,22 +131,28 @@ describe('the first minute on a tablet', () => {
       const rate = (at(start + 2500) - at(start + 1000)) / 1.5;
       const released = at(log.releasedMs);
       const afterRelease = at(log.releasedMs + 1500) - released;
-      const late = at(log.releasedMs + 1500) - at(log.releasedMs + 300);
-      results.push({ x, input, rate, afterRelease, late, lag: log.lag });
+      // What was already on its way when the thumb lifted: one input-to-pose latency (as the page
+      // measures it, its own processing included) of turning. After twice that, nothing.
+      const inFlightSecs = (log.latencyMs ?? 100) / 1000;
+      const settledMs = Math.max(300, 2 * log.latencyMs);
+      const late = at(log.releasedMs + 1500) - at(log.releasedMs + settledMs);
+      results.push({ x, input, rate, afterRelease, late, lag: log.lag, inFlightSecs, settledMs });
       await docScreenshot(page, `turning-${x === 1 ? 'full' : 'half'}`);
     }
     await page.evaluate(() => window.touchwalker.limitDrawing(0));
     console.log(`turning: ${JSON.stringify(results.map((r) => ({
       deflection: r.x, asked_deg_s: +(askedRateRadPerSec(r.x) * 180 / Math.PI).toFixed(1), measured_deg_s: +(r.rate * 180 / Math.PI).toFixed(1),
-      after_release_rad: +r.afterRelease.toFixed(3), after_release_from_0_3s_rad: +r.late.toFixed(3), camera_lag_max_rad: +r.lag.toFixed(3),
+      latency_ms: Math.round(r.inFlightSecs * 1000), after_release_rad: +r.afterRelease.toFixed(3),
+      [`after_${r.settledMs.toFixed(0)}ms_rad`]: +r.late.toFixed(3), camera_lag_max_rad: +r.lag.toFixed(3),
     })))}`);
     for (const r of results) {
       const asked = askedRateRadPerSec(r.x);
       assert.ok(r.input > 0, 'pushed left turns left');
       assert.ok(Math.abs(r.rate - asked) < 0.25 * asked, `deflection ${r.x}: ${r.rate.toFixed(3)} rad/s, asked ${asked.toFixed(3)}`);
-      // After the release only what was already on its way (one input-to-pose latency) turns.
-      assert.ok(Math.abs(r.afterRelease) < asked * 0.15 + 0.03, `deflection ${r.x}: ${r.afterRelease.toFixed(3)} rad after the release`);
-      assert.ok(Math.abs(r.late) < 0.02, `deflection ${r.x}: still turning ${r.late.toFixed(3)} rad from 0.3 s after the release`);
+      // After the release only what was already on its way turns (with a tick and 0.03 rad to spare).
+      const inFlight = asked * (r.inFlightSecs + 1 / 30) + 0.03;
+      assert.ok(Math.abs(r.afterRelease) < inFlight, `deflection ${r.x}: ${r.afterRelease.toFixed(3)} rad after the release (in flight: ${inFlight.toFixed(3)})`);
+      assert.ok(Math.abs(r.late) < 0.02, `deflection ${r.x}: still turning ${r.late.toFixed(3)} rad from ${r.settledMs} ms after the release`);
       assert.ok(r.lag < 0.2, `deflection ${r.x}: the camera trailed the heading by up to ${r.lag.toFixed(3)} rad`);
     }
     assert.ok(results[1].rate > 2.5 * results[0].rate, 'a full push turns much faster than a half push');
