@@ -113,6 +113,9 @@ export function bindSettingsPanel(settings, { onLayout, onSession, onShowGuide }
     fields.participant.value = settings.participant;
     fields.session.value = settings.session;
     fields.experimenter.checked = settings.experimenter;
+    document.getElementById('calibration-state').textContent = settings.devicePxPerCm > 0
+      ? `Calibrated on this device: ${cssPxPerCm(settings).toFixed(1)} CSS px per cm.`
+      : 'Not calibrated: sizes assume 96 CSS px per inch, which few tablets have. Calibrate before a study.';
     form.hidden = false;
   };
   document.getElementById('open-settings').addEventListener('click', show);
