@@ -20,6 +20,9 @@ pub enum ClientMessage {
     /// A labelled mark the server keeps in the session's recording (task and stage markers,
     /// questionnaire answers); never answered unless refused.
     Mark(Mark),
+    /// Moves the avatar where a scene asks (back to a spawn point after a fall, pushed back by
+    /// wind or a bounce), keeping its motion state; never answered unless refused.
+    Move(Move),
     /// The client ends its session for good (no resume).
     Bye(Bye),
 }
@@ -388,6 +391,65 @@ impl Mark {
     }
 }
 
+/// A client's request to move its avatar in the world: exactly one of `to` (put the avatar
+/// frame there) and `by_m` (shift it). The whole motion state moves rigidly, so the gait goes on.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Move {
+    /// Where the avatar frame goes: world origin `[x, z]` and heading.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub to: Option<AvatarInfo>,
+    /// How far to shift it: world `[dx, dz]` (m), at most [`MOVE_BY_MAX_M`] long.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub by_m: Option<[f32; 2]>,
+    /// Why, for the recording (`"fall"`, `"wind"`, `"bounce"`); a mark label's characters.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+}
+
+/// Longest shift of one `move` (m).
+pub const MOVE_BY_MAX_M: f32 = 5.0;
+/// Farthest a `move` may put the avatar from the world origin (m).
+pub const MOVE_TO_MAX_M: f32 = 10_000.0;
+
+impl Move {
+    /// Checks the fields; the error names the field and what is wrong with it.
+    pub fn validate(&self) -> Result<(), String> {
+        match (&self.to, self.by_m) {
+            (Some(_), Some(_)) => return Err("move has both `to` and `by_m`; send one".into()),
+            (None, None) => return Err("move needs `to` or `by_m`".into()),
+            (Some(to), None) => {
+                let [x, z] = to.origin_m;
+                if !(x.is_finite() && z.is_finite() && to.heading_rad.is_finite()) {
+                    return Err(format!(
+                        "move to.origin_m [{x}, {z}] and heading_rad {} must be finite",
+                        to.heading_rad
+                    ));
+                }
+                let far = x.hypot(z);
+                if far > MOVE_TO_MAX_M {
+                    return Err(format!(
+                        "move to.origin_m is {far:.0} m from the origin, the limit is {MOVE_TO_MAX_M} m"
+                    ));
+                }
+            }
+            (None, Some([dx, dz])) => {
+                if !(dx.is_finite() && dz.is_finite()) {
+                    return Err(format!("move by_m [{dx}, {dz}] is not finite"));
+                }
+                let length = dx.hypot(dz);
+                if length > MOVE_BY_MAX_M {
+                    return Err(format!("move by_m is {length:.2} m long, the limit is {MOVE_BY_MAX_M} m"));
+                }
+            }
+        }
+        if let Some(reason) = &self.reason {
+            let as_label = Mark { label: reason.clone(), data: None, client_time_ms: None };
+            as_label.validate().map_err(|e| format!("move reason: {e}"))?;
+        }
+        Ok(())
+    }
+}
+
 /// The avatar's pose after a step.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Pose {
@@ -572,6 +634,22 @@ mod tests {
         assert!(big.validate().unwrap_err().contains("data"));
         let nan = Mark { client_time_ms: Some(f64::NAN), ..mark("q") };
         assert!(nan.validate().unwrap_err().contains("client_time_ms"));
+    }
+
+    #[test]
+    fn moves_name_the_bad_field() {
+        let by = |by_m: [f32; 2]| Move { to: None, by_m: Some(by_m), reason: Some("wind".into()) };
+        assert!(by([0.0, -0.5]).validate().is_ok());
+        assert!(by([6.0, 0.0]).validate().unwrap_err().contains("by_m is 6.00 m long"));
+        assert!(by([f32::NAN, 0.0]).validate().unwrap_err().contains("not finite"));
+        let to = AvatarInfo { origin_m: [1.0, 2.0], heading_rad: 0.5 };
+        let both = Move { to: Some(to), ..by([0.0, 0.0]) };
+        assert!(both.validate().unwrap_err().contains("both"));
+        assert!(Move { to: None, by_m: None, reason: None }.validate().unwrap_err().contains("needs"));
+        let far = Move { to: Some(AvatarInfo { origin_m: [2e4, 0.0], heading_rad: 0.0 }), by_m: None, reason: None };
+        assert!(far.validate().unwrap_err().contains("to.origin_m"));
+        let bad_reason = Move { reason: Some("a fall".into()), ..by([0.0, 0.1]) };
+        assert!(bad_reason.validate().unwrap_err().contains("move reason"));
     }
 
     #[test]

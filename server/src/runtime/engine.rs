@@ -77,6 +77,40 @@ pub enum StepError {
     Inference(String),
 }
 
+/// A move of an avatar in the world that a scene asks for (see [`MotionState::relocate`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Relocation {
+    /// Put the avatar frame here (a spawn point).
+    To(AvatarFrame),
+    /// Shift it by this world (x, z) offset (m): wind, a bounce.
+    By(Vec2),
+}
+
+impl Relocation {
+    /// The frame an avatar standing in `current` ends in.
+    pub fn target(self, current: AvatarFrame) -> AvatarFrame {
+        match self {
+            Self::To(frame) => frame,
+            Self::By(offset_m) => AvatarFrame { origin_m: current.origin_m + offset_m, ..current },
+        }
+    }
+
+    /// The rigid world-to-world move taking `current` to its target, applied to a world point.
+    pub fn point_mover(self, current: AvatarFrame) -> impl Fn(Vec3) -> Vec3 {
+        let target = self.target(current);
+        move |p| target.world_from_local_point(current.local_from_world_point(p))
+    }
+
+    /// The same move applied to a frame.
+    pub fn frame_mover(self, current: AvatarFrame) -> impl Fn(AvatarFrame) -> AvatarFrame {
+        let target = self.target(current);
+        move |f| {
+            let (origin_local_m, turn_rad) = current.relative(&f);
+            target.compose(origin_local_m, turn_rad)
+        }
+    }
+}
+
 /// A pose for clients and recording.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PoseFrame {
@@ -96,6 +130,23 @@ pub struct PoseFrame {
     pub contacts: [bool; 2],
     /// Foot point heights above the ground (m).
     pub foot_heights_m: [f32; 2],
+}
+
+impl PoseFrame {
+    /// This pose moved rigidly as `relocation` moves an avatar standing in its frame.
+    pub fn relocate(&mut self, relocation: Relocation) {
+        let current = self.avatar;
+        let target = relocation.target(current);
+        let point = relocation.point_mover(current);
+        let turn = Quat::from_rotation_y(target.heading_rad - current.heading_rad);
+        self.root_position_m = point(self.root_position_m);
+        self.root_rotation = (turn * self.root_rotation).normalize();
+        if let Some(root) = self.local_rotations.first_mut() {
+            *root = self.root_rotation;
+        }
+        self.joint_positions_m.iter_mut().for_each(|p| *p = point(*p));
+        self.avatar = target;
+    }
 }
 
 /// How many recent avatar frames a session keeps for inputs given in an earlier frame (about a
@@ -130,6 +181,29 @@ impl MotionState {
     /// The history, oldest first.
     pub fn history(&self) -> &VecDeque<FrameState> {
         &self.history
+    }
+
+    /// Moves the whole state rigidly (history, recent frames, foot points, planted feet, facing
+    /// target) so that frame t lands where `relocation` asks. Every feature MotionNet sees is in
+    /// the avatar frame, so the next step is the one it would have taken without the move.
+    pub fn relocate(&mut self, relocation: Relocation) {
+        let current = self.current().avatar;
+        let target = relocation.target(current);
+        let point = relocation.point_mover(current);
+        let frame = relocation.frame_mover(current);
+        for state in &mut self.history {
+            *state = state.relative_to(&current).placed_in(&target);
+        }
+        for f in &mut self.recent_frames {
+            *f = frame(*f);
+        }
+        self.foot_points_m = self.foot_points_m.map(&point);
+        let ground = |p: Vec2| {
+            let moved = point(Vec3::new(p.x, 0.0, p.y));
+            Vec2::new(moved.x, moved.z)
+        };
+        self.stance_world_m = self.stance_world_m.map(|f| f.map(ground));
+        self.target_heading_rad = wrap_angle(self.target_heading_rad + (target.heading_rad - current.heading_rad));
     }
 
     /// The avatar frame after `frame_tick` steps, if still kept; the oldest kept for an older

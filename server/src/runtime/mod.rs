@@ -6,5 +6,5 @@ pub mod engine;
 pub mod model;
 pub mod synthetic;
 
-pub use engine::{Engine, EngineOptions, MotionState, PoseFrame, StepError, StepInput, StepTimings};
+pub use engine::{Engine, EngineOptions, MotionState, PoseFrame, Relocation, StepError, StepInput, StepTimings};
 pub use model::{Model, ModelError, resolve_ort_library};

@@ -7,11 +7,12 @@
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use glam::Vec2;
+use touchwalker_motion::AvatarFrame;
 use touchwalker_motion::Skeleton;
 use touchwalker_motion::profile::JointRoles;
-use touchwalker_proto::{AvatarInfo, Condition, Event, EventCode, Input, Pose, SkeletonInfo};
+use touchwalker_proto::{AvatarInfo, Condition, Event, EventCode, Input, Move, Pose, SkeletonInfo};
 
-use crate::runtime::{PoseFrame, StepError, StepInput};
+use crate::runtime::{PoseFrame, Relocation, StepError, StepInput};
 
 /// An event with `code`, `message` and the input it concerns.
 pub(crate) fn event(code: EventCode, message: impl Into<String>, seq: Option<u64>) -> Event {
@@ -99,6 +100,16 @@ pub(crate) fn input_from_wire(input: &Input, check: InputCheck) -> Result<StepIn
         return bad(format!("frame_tick {tick} is ahead of the session's newest pose (tick {latest_tick})"));
     }
     Ok(StepInput { feet, turn_rad: input.turn_rad, frame_tick: input.frame_tick, stick })
+}
+
+/// Checks a `move` and turns it into the runtime's relocation; the error (`bad_message`) names the
+/// field and what was wrong.
+pub(crate) fn relocation_from_wire(wire: &Move) -> Result<Relocation, Event> {
+    wire.validate().map_err(|e| event(EventCode::BadMessage, format!("{e}; the avatar was not moved"), None))?;
+    Ok(match (wire.to, wire.by_m) {
+        (Some(to), _) => Relocation::To(AvatarFrame { origin_m: Vec2::from(to.origin_m), heading_rad: to.heading_rad }),
+        (None, by) => Relocation::By(Vec2::from(by.unwrap_or([0.0, 0.0]))),
+    })
 }
 
 fn now_ms() -> u64 {
@@ -203,6 +214,18 @@ mod tests {
         assert!(e.message.contains("frame_tick 11") && e.message.contains("tick 10"), "{}", e.message);
         let known = Input { frame_tick: Some(4), ..input(3, None) };
         assert_eq!(input_from_wire(&known, after(Some(2))).unwrap().frame_tick, Some(4));
+    }
+
+    #[test]
+    fn moves_become_relocations_or_name_the_bad_field() {
+        let by = Move { to: None, by_m: Some([0.0, -0.4]), reason: Some("wind".into()) };
+        assert_eq!(relocation_from_wire(&by).unwrap(), Relocation::By(Vec2::new(0.0, -0.4)));
+        let to = Move { to: Some(AvatarInfo { origin_m: [1.0, 2.0], heading_rad: 0.3 }), by_m: None, reason: None };
+        let frame = AvatarFrame { origin_m: Vec2::new(1.0, 2.0), heading_rad: 0.3 };
+        assert_eq!(relocation_from_wire(&to).unwrap(), Relocation::To(frame));
+        let e = relocation_from_wire(&Move { by_m: Some([9.0, 0.0]), ..by }).unwrap_err();
+        assert_eq!(e.code, EventCode::BadMessage);
+        assert!(e.message.contains("by_m") && e.message.contains("not moved"), "{}", e.message);
     }
 
     #[test]

@@ -7,7 +7,7 @@ use touchwalker_motion::AvatarFrame;
 use touchwalker_proto::Condition;
 
 use super::source::{MotionSource, SourceInfo};
-use crate::runtime::{PoseFrame, StepError, StepInput, StepTimings};
+use crate::runtime::{PoseFrame, Relocation, StepError, StepInput, StepTimings};
 
 /// TouchWalker's source and, when the server has its clips, the joystick baseline's.
 pub struct Conditions<T, J> {
@@ -87,6 +87,14 @@ impl<T: MotionSource, J: MotionSource> MotionSource for Conditions<T, J> {
         match (state, &self.joystick) {
             (ConditionState::Touchwalker(s), _) => self.touchwalker.steps(s),
             (ConditionState::Joystick(s), Some(joystick)) => joystick.steps(s),
+            (ConditionState::Joystick(_), None) => unreachable!("joystick states are only made with a joystick source"),
+        }
+    }
+
+    fn relocate(&self, state: &mut Self::State, relocation: Relocation) {
+        match (state, &self.joystick) {
+            (ConditionState::Touchwalker(s), _) => self.touchwalker.relocate(s, relocation),
+            (ConditionState::Joystick(s), Some(joystick)) => joystick.relocate(s, relocation),
             (ConditionState::Joystick(_), None) => unreachable!("joystick states are only made with a joystick source"),
         }
     }

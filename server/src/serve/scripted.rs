@@ -15,7 +15,7 @@ use touchwalker_proto::{Condition, ModelInfo};
 
 use super::adapter::skeleton_info;
 use super::source::{MotionSource, SourceInfo};
-use crate::runtime::{PoseFrame, StepError, StepInput, StepTimings};
+use crate::runtime::{PoseFrame, Relocation, StepError, StepInput, StepTimings};
 
 /// Frames per second of the scripted motion.
 const FPS: f32 = 30.0;
@@ -124,6 +124,19 @@ impl MotionSource for ScriptedSource {
 
     fn steps(&self, state: &ScriptedState) -> u64 {
         state.steps
+    }
+
+    fn relocate(&self, state: &mut ScriptedState, relocation: Relocation) {
+        let current = state.current();
+        let frame = relocation.frame_mover(current);
+        let point = relocation.point_mover(current);
+        state.frames.iter_mut().for_each(|f| *f = frame(*f));
+        state.planted_world_m = state.planted_world_m.map(|p| {
+            p.map(|p| {
+                let moved = point(Vec3::new(p.x, 0.0, p.y));
+                Vec2::new(moved.x, moved.z)
+            })
+        });
     }
 
     fn step(

@@ -18,7 +18,7 @@ use touchwalker_proto::{Bye, ClientMessage, EventCode, Input, Mode, ServerMessag
 use tracing::{Instrument, debug, info};
 
 use super::App;
-use super::adapter::{InputCheck, event, input_from_wire, loggable, step_error_event};
+use super::adapter::{InputCheck, event, input_from_wire, loggable, relocation_from_wire, step_error_event};
 use super::config::Config;
 use super::connection::{Connection, Reader, Received, Writer};
 use super::handshake::{FLUSH_TIMEOUT, admit};
@@ -234,6 +234,13 @@ async fn handle(
             Ok(mark) => {
                 app.record(mark);
                 Ok(())
+            }
+            Err(e) => queue(app, &claimed.id, out, watch, ServerMessage::Event(e)).await,
+        },
+        ClientMessage::Move(wire) => match relocation_from_wire(&wire) {
+            Ok(relocation) => {
+                let command = Command::Move { id: claimed.id.clone(), relocation, wire };
+                watch.guard(app.stepper.send(command)).await?.map_err(|e| End::Dropped(e.to_string()))
             }
             Err(e) => queue(app, &claimed.id, out, watch, ServerMessage::Event(e)).await,
         },

@@ -9,7 +9,7 @@ use touchwalker_motion::AvatarFrame;
 use touchwalker_proto::{Condition, ModelInfo, SkeletonInfo, StickSpeeds};
 
 use super::adapter::skeleton_info;
-use crate::runtime::{Engine, PoseFrame, StepError, StepInput, StepTimings};
+use crate::runtime::{Engine, PoseFrame, Relocation, StepError, StepInput, StepTimings};
 
 /// What a source tells clients about itself (in the server hello).
 #[derive(Clone, Debug, PartialEq)]
@@ -52,6 +52,11 @@ pub trait MotionSource: Send + 'static {
     /// Steps a state has taken (its pose's `tick`).
     fn steps(&self, state: &Self::State) -> u64;
 
+    /// Moves a state's avatar in the world as a scene asks (a spawn point, a push), rigidly, so
+    /// its motion goes on as it would have; its pose shows the move at once, its step count
+    /// stays.
+    fn relocate(&self, state: &mut Self::State, relocation: Relocation);
+
     /// Steps every state with its input, in one batch where the source can; results in order.
     /// A state whose result is an error is unchanged.
     fn step(
@@ -85,6 +90,10 @@ impl MotionSource for Engine {
 
     fn steps(&self, state: &Self::State) -> u64 {
         state.frame
+    }
+
+    fn relocate(&self, state: &mut Self::State, relocation: Relocation) {
+        state.relocate(relocation);
     }
 
     fn step(

@@ -24,7 +24,7 @@ use super::link::{SessionLink, lock};
 use super::metrics::Metrics;
 use super::source::{MotionSource, SourceInfo};
 use super::tap::{Tap, TapEvent};
-use crate::runtime::{StepError, StepInput};
+use crate::runtime::{Relocation, StepError, StepInput};
 
 /// Commands queued for the stepper at most; a further sender waits for a slot.
 pub(crate) const COMMAND_QUEUE: usize = 256;
@@ -52,6 +52,8 @@ pub(crate) enum Command {
     Current { id: String, reply: oneshot::Sender<Option<Pose>> },
     /// Step a lockstep session once.
     Lockstep { id: String, step: StepInput, wire: Input, reply: oneshot::Sender<Result<Pose, StepError>> },
+    /// Move a session's avatar where a scene asks (recorded as a `moved` notice).
+    Move { id: String, relocation: Relocation, wire: touchwalker_proto::Move },
     /// Forget a session.
     Close { id: String, reason: String },
     /// End the thread (every session ends with reason `shutdown`).
@@ -229,6 +231,13 @@ impl<S: MotionSource> Stepper<S> {
             Command::Lockstep { id, step, wire, reply } => {
                 let received = Instant::now();
                 let _ = reply.send(self.lockstep(&id, step, wire, received));
+            }
+            Command::Move { id, relocation, wire } => {
+                if let Some(entry) = self.sessions.get_mut(&id) {
+                    self.source.relocate(&mut entry.state, relocation);
+                    let detail = serde_json::to_string(&wire).unwrap_or_default();
+                    self.offer(TapEvent::happened(&id, "moved", detail));
+                }
             }
             Command::Close { id, reason } => {
                 if self.sessions.remove(&id).is_some() {

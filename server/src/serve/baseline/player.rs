@@ -37,7 +37,7 @@ use touchwalker_motion::{AvatarFrame, Skeleton};
 use touchwalker_proto::{Condition, ModelInfo, StickSpeeds};
 
 use super::clips::{ClipKind, ClipSet, LoopClip};
-use crate::runtime::{PoseFrame, StepError, StepInput, StepTimings};
+use crate::runtime::{PoseFrame, Relocation, StepError, StepInput, StepTimings};
 use crate::serve::adapter::{MAX_STICK_LENGTH, skeleton_info};
 use crate::serve::{MotionSource, SourceInfo};
 
@@ -490,6 +490,16 @@ impl MotionSource for ClipSource {
 
     fn steps(&self, state: &ClipState) -> u64 {
         state.steps
+    }
+
+    fn relocate(&self, state: &mut ClipState, relocation: Relocation) {
+        let current = AvatarFrame { origin_m: state.origin_m, heading_rad: state.heading_rad };
+        let target = relocation.target(current);
+        let point = relocation.point_mover(current);
+        state.foot_points_m = state.foot_points_m.map(&point);
+        state.pose.relocate(relocation);
+        state.origin_m = target.origin_m;
+        state.heading_rad = target.heading_rad;
     }
 
     fn step(
