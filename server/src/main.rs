@@ -153,6 +153,9 @@ struct ServeArgs {
     /// The built web client served at / [default: build/web].
     #[arg(long)]
     web_dir: Option<PathBuf>,
+    /// The scene files served at /scenes/ [default: scenes].
+    #[arg(long)]
+    scenes_dir: Option<PathBuf>,
     /// Record every session here: a SQLite file or a postgres:// URL [default: recording.db].
     #[arg(long, conflicts_with = "no_record")]
     record: Option<String>,
@@ -205,6 +208,7 @@ fn serve_flags(args: ServeArgs) -> (Option<PathBuf>, Vec<(&'static str, toml::Va
         allow_origin,
         log_level,
         web_dir,
+        scenes_dir,
         record,
         no_record,
     } = args;
@@ -219,6 +223,7 @@ fn serve_flags(args: ServeArgs) -> (Option<PathBuf>, Vec<(&'static str, toml::Va
     flags.extend(max_sessions.map(|v| ("max_sessions", count(v))));
     flags.extend(log_level.map(|v| ("log_level", text(v))));
     flags.extend(web_dir.map(|v| ("web_dir", path(v))));
+    flags.extend(scenes_dir.map(|v| ("scenes_dir", path(v))));
     flags.extend(record.map(|v| ("record", text(v))));
     flags.extend(no_record.then(|| ("record", text("off".into()))));
     if !allow_origin.is_empty() {

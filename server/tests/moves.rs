@@ -148,3 +148,24 @@ async fn bad_moves_are_refused_naming_the_field_and_the_session_goes_on() {
     assert!(Vec2::from(pose.avatar.origin_m).distance(Vec2::from(start.avatar.origin_m)) < 0.2, "nothing moved it");
     server.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn scene_files_are_served_from_disk_so_an_edit_applies_at_once() {
+    let dir = std::env::temp_dir().join(format!("touchwalker-scenes-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let shipped = ws::repo().join("scenes/s1.json");
+    std::fs::copy(&shipped, dir.join("s1.json")).unwrap();
+    let config = touchwalker_server::serve::Config { scenes_dir: dir.clone(), ..config() };
+    let server = TestServer::start(config, Hooks::default()).await;
+    let (head, list) = server.get_with_head("/scenes/").await;
+    assert!(head.contains("200") && list.contains("\"s1.json\""), "{head}\n{list}");
+    let (_, body) = server.get("/scenes/s1.json").await;
+    assert_eq!(body, std::fs::read_to_string(&shipped).unwrap());
+    std::fs::write(dir.join("s1.json"), body.replace("Stage 1", "Edited stage")).unwrap();
+    let (_, edited) = server.get("/scenes/s1.json").await;
+    assert!(edited.contains("Edited stage"), "the edit is served without a restart");
+    let (head, _) = server.get_with_head("/scenes/../Cargo.toml").await;
+    assert!(head.contains("404") || head.contains("400"), "{head}");
+    server.shutdown().await.unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -668,6 +668,27 @@ mod tests {
     }
 
     #[test]
+    fn every_shipped_scene_and_the_task_list_load() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes");
+        let read = |name: &str| std::fs::read_to_string(dir.join(name)).expect("a shipped file");
+        let tasks = TaskList::from_json("tasks.json", &read("tasks.json")).expect("the task list loads");
+        let ids: Vec<&str> = tasks.tasks.iter().map(|t| t.id.as_str()).collect();
+        assert_eq!(ids, ["tutorial", "t1", "t2"]);
+        assert_eq!(tasks.stages_of("t1"), ["s1", "s2", "s3", "s4", "s5"]);
+        assert_eq!(tasks.stages_of("s3"), ["s3"]);
+        assert!(tasks.stages_of("nope").is_empty());
+        for stage in tasks.tasks.iter().flat_map(|t| &t.stages) {
+            let file = format!("{stage}.json");
+            let scene = Scene::from_json(&file, &read(&file)).unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(&scene.name, stage, "{file} names itself");
+            for (i, goal) in scene.goals.iter().enumerate() {
+                let under = scene.surface_at(Vec2::from(goal.centre_m));
+                assert_eq!(under, Surface::Ground, "{file}: goal {i} stands on ground");
+            }
+        }
+    }
+
+    #[test]
     fn balls_roll_down_their_lane_one_per_interval() {
         let lane = Obstacle {
             from_m: [0.0, 10.0],

@@ -75,6 +75,9 @@ pub struct Config {
     pub log_level: String,
     /// The built web client served at `/` (made by `scripts/build-web.sh`).
     pub web_dir: PathBuf,
+    /// The study's scene files served at `/scenes/` (`docs/tasks.md`); a lab edits them there,
+    /// no rebuild.
+    pub scenes_dir: PathBuf,
     /// Where sessions are recorded: a SQLite file path, a `postgres://` URL, or `off`
     /// (`docs/recording.md`).
     pub record: String,
@@ -111,6 +114,7 @@ impl Default for Config {
             shutdown_grace_secs: 5.0,
             log_level: "info".into(),
             web_dir: PathBuf::from("build/web"),
+            scenes_dir: PathBuf::from("scenes"),
             record: "recording.db".into(),
             record_batch_ms: 200,
             record_queue: 65_536,
@@ -180,6 +184,7 @@ const KEYS: &[(&str, Kind)] = &[
     ("shutdown_grace_secs", Kind::Float),
     ("log_level", Kind::Text),
     ("web_dir", Kind::Text),
+    ("scenes_dir", Kind::Text),
     ("record", Kind::Text),
     ("record_batch_ms", Kind::Integer),
     ("record_queue", Kind::Integer),

@@ -1,6 +1,7 @@
 //! The built browser client (`web_dir`, made by `scripts/build-web.sh`) served as static files
 //! at `/`: content types by extension, no path outside the directory, and a clear 404 when the
-//! client has not been built.
+//! client has not been built; and the study's scene files (`scenes_dir`) at `/scenes/`, read
+//! from disk on every request so a lab's edits apply at once.
 
 use std::path::{Component, Path, PathBuf};
 use std::sync::Arc;
@@ -20,6 +21,44 @@ pub(super) async fn index(State(app): State<Arc<App>>) -> Response {
 /// `GET /{*path}`: one file under the web directory.
 pub(super) async fn asset(State(app): State<Arc<App>>, UrlPath(path): UrlPath<String>) -> Response {
     file(&app.config.web_dir, &path).await
+}
+
+/// `GET /scenes/{*path}`: one scene file (or the task list) as it is on disk.
+pub(super) async fn scene(State(app): State<Arc<App>>, UrlPath(path): UrlPath<String>) -> Response {
+    if !app.config.scenes_dir.is_dir() {
+        return missing_scenes(&app.config.scenes_dir);
+    }
+    file(&app.config.scenes_dir, &path).await
+}
+
+/// `GET /scenes/`: the JSON file names in the scenes directory, sorted.
+pub(super) async fn scene_list(State(app): State<Arc<App>>) -> Response {
+    let dir = app.config.scenes_dir.clone();
+    let listed = tokio::task::spawn_blocking(move || -> std::io::Result<Vec<String>> {
+        let mut names: Vec<String> = std::fs::read_dir(&dir)?
+            .filter_map(Result::ok)
+            .filter_map(|e| e.file_name().into_string().ok())
+            .filter(|n| n.ends_with(".json"))
+            .collect();
+        names.sort();
+        Ok(names)
+    })
+    .await;
+    match listed {
+        Ok(Ok(names)) => {
+            let body = serde_json::json!({ "scenes": names }).to_string();
+            ([(header::CONTENT_TYPE, "application/json"), (header::CACHE_CONTROL, "no-cache")], body).into_response()
+        }
+        _ => missing_scenes(&app.config.scenes_dir),
+    }
+}
+
+fn missing_scenes(dir: &Path) -> Response {
+    let message = format!(
+        "no scenes: {} is not a readable directory; set scenes_dir (or --scenes-dir) to the study's scene folder\n",
+        dir.display()
+    );
+    (StatusCode::NOT_FOUND, [(header::CONTENT_TYPE, "text/plain; charset=utf-8")], message).into_response()
 }
 
 /// The web directory's file at the URL path `path` (already percent-decoded), or why not.
