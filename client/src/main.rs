@@ -21,6 +21,7 @@ mod cli {
     use clap::{Parser, Subcommand, ValueEnum};
     use touchwalker_client::gait::{Gait, GaitSynth};
     use touchwalker_client::native::bot::{self, BotOptions, BotReport, TouchSource};
+    use touchwalker_client::native::task_bot::{self, TaskBotOptions};
     use touchwalker_client::proto::{Condition, Encoding};
     use touchwalker_client::trace::{TouchTrace, TraceHeader};
     use touchwalker_client::ui::TouchRegion;
@@ -92,6 +93,17 @@ mod cli {
         /// for scripts/compare-conditions.py.
         #[arg(long, requires = "json")]
         tracks: bool,
+        /// Play a study task instead of walking a gait: a task id from the server's
+        /// /scenes/tasks.json (`tutorial`, `t1`, `t2`) or one stage (`s3`); reports its metrics
+        /// (docs/tasks.md). Lockstep, one session.
+        #[arg(long, conflicts_with_all = ["trace", "sessions", "lockstep", "tracks", "samples"])]
+        task: Option<String>,
+        /// With --task: varies the bot's pace, first step and precision.
+        #[arg(long, default_value_t = 1, requires = "task")]
+        seed: u64,
+        /// With --task: give up on a stage after this many (simulated) seconds.
+        #[arg(long, default_value_t = 180.0, requires = "task")]
+        max_stage_secs: f64,
     }
 
     #[derive(clap::Args)]
@@ -126,6 +138,9 @@ mod cli {
     }
 
     fn run_bot(args: BotArgs) -> anyhow::Result<ExitCode> {
+        if let Some(task) = args.task.clone() {
+            return run_task_bot(args, task);
+        }
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if args.sessions == 0
             || !positive(args.seconds)
@@ -169,6 +184,56 @@ mod cli {
         }
         let connected = report.per_session.iter().any(|s| !s.session_id.is_empty());
         Ok(if connected { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+    }
+
+    fn run_task_bot(args: BotArgs, task: String) -> anyhow::Result<ExitCode> {
+        let options = TaskBotOptions {
+            url: args.url,
+            token: args.token.or_else(|| std::env::var("TOUCHWALKER_STUDY_TOKEN").ok()),
+            task,
+            condition: args.condition,
+            seed: args.seed,
+            encoding: match args.encoding {
+                Wire::Msgpack => Encoding::MessagePack,
+                Wire::Json => Encoding::Json,
+            },
+            max_stage_secs: args.max_stage_secs,
+        };
+        let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+        let report = runtime.block_on(task_bot::run(&options))?;
+        println!(
+            "task {} ({}, seed {}) against {} (bot on {})",
+            report.task, report.condition, report.seed, report.url, report.machine
+        );
+        println!(
+            "{:>12} {:>5} {:>8} {:>6} {:>6} {:>8} {:>8} {:>7} {:>9} {:>9}",
+            "stage", "done", "time s", "falls", "water", "buttons", "collide", "speed s", "footholds", "landed"
+        );
+        for s in &report.stages {
+            let m = &s.metrics;
+            println!(
+                "{:>12} {:>5} {:>8.1} {:>6} {:>6} {:>8} {:>8} {:>7.2} {:>9} {:>9}",
+                m.stage,
+                if s.completed { "yes" } else { "NO" },
+                m.completion_time_s.unwrap_or(f64::NAN),
+                m.falls,
+                m.water_contacts,
+                m.button_presses,
+                m.collisions,
+                m.speed_violation_s(),
+                s.footholds_planned,
+                s.footholds_landed
+            );
+        }
+        for e in &report.errors {
+            println!("       server: {e}");
+        }
+        if let Some(path) = &args.json {
+            let json = serde_json::to_string_pretty(&report)?;
+            std::fs::write(path, json + "\n").with_context(|| format!("writing {}", path.display()))?;
+            println!("report written to {}", path.display());
+        }
+        Ok(if report.completed { ExitCode::SUCCESS } else { ExitCode::from(2) })
     }
 
     fn print_report(report: &BotReport) {

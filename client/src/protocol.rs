@@ -104,6 +104,9 @@ pub enum ProtocolError {
     /// A mark the server would refuse (it names the field).
     #[error("mark not sent: {0}")]
     BadMark(String),
+    /// A move the server would refuse (it names the field).
+    #[error("move not sent: {0}")]
+    BadMove(String),
     /// An input was asked for outside a session.
     #[error("cannot send input while {0:?}: wait for the server's hello")]
     NotReady(Phase),
@@ -281,6 +284,16 @@ impl ProtocolClient {
         }
         mark.validate().map_err(ProtocolError::BadMark)?;
         Ok(codec::encode(&ClientMessage::Mark(mark.clone()), self.config.encoding)?)
+    }
+
+    /// The frame asking the server to move the avatar (a scene's reset or push), checked as the
+    /// server checks it.
+    pub fn move_frame(&self, wire: &touchwalker_proto::Move) -> Result<WireFrame, ProtocolError> {
+        if self.phase != Phase::Ready {
+            return Err(ProtocolError::NotReady(self.phase));
+        }
+        wire.validate().map_err(ProtocolError::BadMove)?;
+        Ok(codec::encode(&ClientMessage::Move(wire.clone()), self.config.encoding)?)
     }
 
     /// The frame ending the session for good; the client is [`Phase::Ended`] afterwards.
