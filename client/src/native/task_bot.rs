@@ -207,11 +207,23 @@ pub async fn run(options: &TaskBotOptions) -> anyhow::Result<TaskReport> {
                 && !pending.iter().any(|a| matches!(a, TaskAction::Move(m) if m.to.is_some()))
             {
                 let observation = feet.observe(&pose, t)?;
+                if std::env::var_os("TW_DEBUG").is_some() && steps % 5 == 0 {
+                    eprintln!("{t:.2} {:?} {:?} {:?} {:?}", observation.avatar.origin_m, observation.feet.map(|f| (f.ground_m, f.contact)), pose.foot_heights_m, pose.contacts);
+                }
                 pending.extend(runner.observe(&observation));
             }
             for action in pending.drain(..) {
                 match action {
-                    TaskAction::Mark(mark) => connection.send(client.mark_frame(&mark)?).await?,
+                    TaskAction::Mark(mark) => {
+                        // A bot, like a person, walks on once the button lights up.
+                        if mark.label == "task:button" {
+                            fingers.release_hold();
+                            if let Some(s) = stick.as_mut() {
+                                s.release_hold();
+                            }
+                        }
+                        connection.send(client.mark_frame(&mark)?).await?;
+                    }
                     TaskAction::Move(wire) => {
                         connection.send(client.move_frame(&wire)?).await?;
                         if let Some(to) = wire.to {

@@ -331,7 +331,7 @@ pub fn plan(scene: &Scene) -> Result<Plan, PlanError> {
             .min_by(|a, b| a.1.distance(here).total_cmp(&b.1.distance(here)))
             .ok_or_else(|| fail("no button".into()))?;
         let b = buttons.remove(i);
-        targets.push((b, scene.button_hold_s + 0.6, 0.08));
+        targets.push((b, scene.button_hold_s + 2.5, 0.08));
         here = b;
     }
     for g in &scene.goals {
@@ -390,11 +390,18 @@ struct RouteFollower {
 enum Want {
     /// Walk this way (world, unit) at this speed.
     Walk(Vec2, f32),
-    /// Stand still (at a button, or at the end).
-    Stand,
+    /// Stand still (on a button, with a foot on this point; or at the end).
+    Stand(Option<Vec2>),
 }
 
 impl RouteFollower {
+    /// Ends a hold now (the button it waits on was pressed).
+    fn release(&mut self) {
+        if self.holding_since_s.take().is_some() {
+            self.next += 1;
+        }
+    }
+
     fn want(&mut self, at: Vec2, time_s: f64) -> Want {
         while let Some(w) = self.route.get(self.next) {
             if at.distance(w.at_m) > w.arrive_m {
@@ -403,14 +410,14 @@ impl RouteFollower {
             if w.hold_s > 0.0 {
                 let since = *self.holding_since_s.get_or_insert(time_s);
                 if time_s - since < f64::from(w.hold_s) {
-                    return Want::Stand;
+                    return Want::Stand(Some(w.at_m));
                 }
                 self.holding_since_s = None;
             }
             self.next += 1;
         }
         let Some(w) = self.route.get(self.next) else {
-            return Want::Stand;
+            return Want::Stand(None);
         };
         let to = w.at_m - at;
         // Slow down into a hold so as to stop on it.
@@ -468,10 +475,15 @@ pub struct FingerDriver {
 impl FingerDriver {
     /// Fingers for `plan` on `region`, turning at most `max_turn_rad` per step.
     pub fn new(plan: &Plan, facing: Facing, region: TouchRegion, max_turn_rad: f32) -> Self {
+        // A finger puts the foot on a button, so the body need only come near it.
+        let mut route = plan.route.clone();
+        for w in route.iter_mut().filter(|w| w.hold_s > 0.0) {
+            w.arrive_m = w.arrive_m.max(0.18);
+        }
         Self {
             region,
             ui: TouchWalkerUi::new(region),
-            follower: RouteFollower { route: plan.route.clone(), next: 0, holding_since_s: None },
+            follower: RouteFollower { route, next: 0, holding_since_s: None },
             footholds: plan.footholds.iter().copied().collect(),
             fingers: [None; 2],
             next_land_s: [0.0, 0.5],
@@ -485,6 +497,11 @@ impl FingerDriver {
     /// Whether the route is done.
     pub fn finished(&self) -> bool {
         self.follower.next >= self.follower.route.len()
+    }
+
+    /// The button being stood on was pressed: walk on.
+    pub fn release_hold(&mut self) {
+        self.follower.release();
     }
 
     /// The avatar was put back at a spawn point: lift both fingers and start the route over.
@@ -505,23 +522,26 @@ impl FingerDriver {
     pub fn input(&mut self, avatar: &AvatarFrame, time_s: f64) -> FeetInput {
         let want = self.follower.want(avatar.origin_m, time_s);
         match want {
-            Want::Stand => {
-                // Both fingers rest beside the centre line and stay.
+            Want::Stand(_) => {
+                // Both fingers rest still beside the centre line, as a person's do to stand (on
+                // a button the body is within reach of it, so one foot is on it).
                 for finger in 0..2 {
                     let side = if finger == 0 { 1.0 } else { -1.0 };
-                    match &mut self.fingers[finger] {
-                        Some(p) => {
-                            p.landed_local_m = p.local_at(time_s);
-                            p.landed_s = time_s;
-                            p.slide_m_per_s = Vec2::ZERO;
-                            p.lift_at_s = f64::INFINITY;
-                        }
-                        None => self.land(finger, Vec2::new(0.1 * side, 0.0), Vec2::ZERO, time_s, f64::INFINITY),
+                    let still = Vec2::new(0.1 * side, 0.0);
+                    let settled = self.fingers[finger].is_some_and(|p| p.lift_at_s.is_infinite());
+                    if !settled {
+                        self.land(finger, still, Vec2::ZERO, time_s, f64::INFINITY);
                     }
                 }
                 self.next_land_s = [time_s + 0.1, time_s + 0.6];
             }
             Want::Walk(dir, speed) => {
+                // Coming out of a stand: the fingers lift in turn.
+                if self.fingers.iter().flatten().any(|p| p.lift_at_s.is_infinite()) {
+                    for (k, p) in self.fingers.iter_mut().flatten().enumerate() {
+                        p.lift_at_s = time_s + 0.25 * k as f64;
+                    }
+                }
                 let running = speed > 1.6;
                 let (cadence, stance_fraction) = if running {
                     (2.8 * (speed / 3.0).max(0.7), 0.35)
@@ -545,8 +565,17 @@ impl FingerDriver {
                         let slide = travel * speed;
                         let natural = slide * stance_s as f32 * 0.5 + Vec2::new(half_spacing * side, 0.0);
                         let natural_world = avatar.world_from_local_ground(natural);
+                        // Footholds the body has passed are gone; once on the chain, every
+                        // landing takes the next one.
+                        while self.footholds.front().is_some_and(|h| avatar.local_from_world_ground(*h).y < -0.15) {
+                            self.footholds.pop_front();
+                        }
+                        let crossing = self.landings_on_footholds > 0;
                         let landing = match self.footholds.front() {
-                            Some(&hold) if hold.distance(natural_world) < 0.45 => {
+                            Some(&hold)
+                                if hold.distance(natural_world) < 0.45
+                                    || (crossing && hold.distance(avatar.origin_m) < 0.9) =>
+                            {
                                 self.footholds.pop_front();
                                 self.landings_on_footholds += 1;
                                 avatar.local_from_world_ground(hold)
@@ -575,7 +604,7 @@ impl FingerDriver {
         let mut input = self.ui.input();
         let dir = match want {
             Want::Walk(dir, _) => dir,
-            Want::Stand => Vec2::ZERO,
+            Want::Stand(_) => Vec2::ZERO,
         };
         input.turn_rad = turn_toward(avatar, dir, self.facing, self.max_turn_rad);
         input
@@ -602,6 +631,11 @@ impl StickDriver {
         self.follower.next >= self.follower.route.len()
     }
 
+    /// The button being stood on was pressed: walk on.
+    pub fn release_hold(&mut self) {
+        self.follower.release();
+    }
+
     /// The avatar was put back at a spawn point: start the route over.
     pub fn reset(&mut self) {
         self.follower.next = 0;
@@ -611,7 +645,7 @@ impl StickDriver {
     /// The stick deflection (x right, y front) and facing turn for the pose showing `avatar`.
     pub fn input(&mut self, avatar: &AvatarFrame, time_s: f64) -> (Vec2, Option<f32>) {
         match self.follower.want(avatar.origin_m, time_s) {
-            Want::Stand => (Vec2::ZERO, None),
+            Want::Stand(_) => (Vec2::ZERO, None),
             Want::Walk(dir, speed) => {
                 let local = avatar.local_from_world_ground(avatar.origin_m + dir * speed);
                 (stick_for_velocity(local, &self.speeds), turn_toward(avatar, dir, self.facing, self.max_turn_rad))
