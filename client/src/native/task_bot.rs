@@ -207,9 +207,6 @@ pub async fn run(options: &TaskBotOptions) -> anyhow::Result<TaskReport> {
                 && !pending.iter().any(|a| matches!(a, TaskAction::Move(m) if m.to.is_some()))
             {
                 let observation = feet.observe(&pose, t)?;
-                if std::env::var_os("TW_DEBUG").is_some() && steps % 5 == 0 {
-                    eprintln!("{t:.2} {:?} {:?} {:?} {:?}", observation.avatar.origin_m, observation.feet.map(|f| (f.ground_m, f.contact)), pose.foot_heights_m, pose.contacts);
-                }
                 pending.extend(runner.observe(&observation));
             }
             for action in pending.drain(..) {
@@ -263,7 +260,7 @@ pub async fn run(options: &TaskBotOptions) -> anyhow::Result<TaskReport> {
                     Received::Hello { .. } => {}
                 }
             }
-            if steps % 15 == 0 {
+            if steps.is_multiple_of(15) {
                 path_m.push(avatar.origin_m.to_array());
             }
             steps += 1;
@@ -276,7 +273,11 @@ pub async fn run(options: &TaskBotOptions) -> anyhow::Result<TaskReport> {
             steps,
             footholds_planned,
             path_m,
-            footholds_landed: if options.condition == Condition::Touchwalker { fingers.landings_on_footholds } else { 0 },
+            footholds_landed: if options.condition == Condition::Touchwalker {
+                fingers.landings_on_footholds
+            } else {
+                0
+            },
         });
     }
     if let Ok(bye) = client.bye_frame("task done") {

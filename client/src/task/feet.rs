@@ -37,7 +37,13 @@ pub struct SceneFeet {
 impl SceneFeet {
     /// For poses of `skeleton` on `scene`.
     pub fn new(skeleton: AvatarSkeleton, scene: &Scene) -> Self {
-        Self { skeleton, legs: LegAdjuster::default(), terrain: scene.terrain(SCENE_CELL_M), last_time_s: None, last_feet_m: None }
+        Self {
+            skeleton,
+            legs: LegAdjuster::default(),
+            terrain: scene.terrain(SCENE_CELL_M),
+            last_time_s: None,
+            last_feet_m: None,
+        }
     }
 
     /// The scene's heights.

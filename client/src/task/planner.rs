@@ -288,10 +288,7 @@ fn foothold_chain(scene: &Scene, from: Vec2, to: Vec2) -> Option<(Vec<Vec2>, Vec
     let mut came = vec![usize::MAX; all.len()];
     let mut done = vec![false; all.len()];
     cost[0] = 0.0;
-    loop {
-        let Some(i) = (0..all.len()).filter(|&i| !done[i]).min_by(|&a, &b| cost[a].total_cmp(&cost[b])) else {
-            break;
-        };
+    while let Some(i) = (0..all.len()).filter(|&i| !done[i]).min_by(|&a, &b| cost[a].total_cmp(&cost[b])) {
         if !cost[i].is_finite() || i == last {
             break;
         }
@@ -623,7 +620,12 @@ pub struct StickDriver {
 impl StickDriver {
     /// A stick for `plan` with the session's announced speeds.
     pub fn new(plan: &Plan, facing: Facing, speeds: StickSpeeds, max_turn_rad: f32) -> Self {
-        Self { follower: RouteFollower { route: plan.route.clone(), next: 0, holding_since_s: None }, speeds, facing, max_turn_rad }
+        Self {
+            follower: RouteFollower { route: plan.route.clone(), next: 0, holding_since_s: None },
+            speeds,
+            facing,
+            max_turn_rad,
+        }
     }
 
     /// Whether the route is done.
@@ -707,7 +709,10 @@ mod tests {
         let scene = shipped("s2");
         let plan = plan(&scene).unwrap_or_else(|e| panic!("{e}"));
         let speed_at_z = |z: f32| {
-            plan.route.iter().min_by(|a, b| (a.at_m.y - z).abs().total_cmp(&(b.at_m.y - z).abs())).map(|w| w.speed_m_per_s)
+            plan.route
+                .iter()
+                .min_by(|a, b| (a.at_m.y - z).abs().total_cmp(&(b.at_m.y - z).abs()))
+                .map(|w| w.speed_m_per_s)
         };
         assert!(speed_at_z(9.0) >= Some(2.0), "fast through the wind: {:?}", speed_at_z(9.0));
         assert!(speed_at_z(22.0) <= Some(0.6), "slow in the limit zone: {:?}", speed_at_z(22.0));

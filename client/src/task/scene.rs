@@ -128,7 +128,10 @@ impl Area {
             }
             Self::Path { points_m, width_m } => {
                 if points_m.len() < 2 {
-                    return Err(format!("{field}.path.points_m has {} point(s), a path needs at least 2", points_m.len()));
+                    return Err(format!(
+                        "{field}.path.points_m has {} point(s), a path needs at least 2",
+                        points_m.len()
+                    ));
                 }
                 if let Some(i) = points_m.iter().position(|p| !finite(p)) {
                     return Err(format!("{field}.path.points_m[{i}] must be finite"));
@@ -149,11 +152,7 @@ fn not_negative(value: f32, field: &str) -> Result<(), String> {
 }
 
 fn finite2(value: [f32; 2], field: &str) -> Result<(), String> {
-    if value[0].is_finite() && value[1].is_finite() {
-        Ok(())
-    } else {
-        Err(format!("{field} {value:?} must be finite"))
-    }
+    if value[0].is_finite() && value[1].is_finite() { Ok(()) } else { Err(format!("{field} {value:?} must be finite")) }
 }
 
 /// Where and which way the avatar starts the stage (and returns to after a fall).
@@ -476,7 +475,12 @@ impl Scene {
             not_negative(o.offset_s, &field("offset_s"))?;
             not_negative(o.bounce_m, &field("bounce_m"))?;
             if o.bounce_m > touchwalker_proto::MOVE_BY_MAX_M {
-                return Err(format!("{} is {} m; a move is at most {} m", field("bounce_m"), o.bounce_m, touchwalker_proto::MOVE_BY_MAX_M));
+                return Err(format!(
+                    "{} is {} m; a move is at most {} m",
+                    field("bounce_m"),
+                    o.bounce_m,
+                    touchwalker_proto::MOVE_BY_MAX_M
+                ));
             }
         }
         if self.goals.is_empty() && self.buttons.is_empty() {
@@ -498,7 +502,8 @@ impl Scene {
 
     /// What is under world point `p`: a stone or plank first, then holes, ground, water.
     pub fn surface_at(&self, p: Vec2) -> Surface {
-        if let Some(i) = self.stones.iter().position(|s| p.distance(Vec2::from(s.centre_m)) <= s.radius_m + FOOTHOLD_TOLERANCE_M)
+        if let Some(i) =
+            self.stones.iter().position(|s| p.distance(Vec2::from(s.centre_m)) <= s.radius_m + FOOTHOLD_TOLERANCE_M)
         {
             return Surface::Stone(i);
         }
@@ -651,11 +656,19 @@ mod tests {
     fn every_malformed_scene_names_the_file_the_field_and_the_problem() {
         for (from, to, says) in [
             (r#""radius_m": 0.5}}]"#, r#""radius_m": -1}}]"#, "holes[0].circle.radius_m is -1"),
-            (r#""goals": [{"centre_m": [0, 8], "radius_m": 0.5}]"#, r#""goals": [{"centre_m": [0, 8]}]"#, "goals[0]: missing field `radius_m`"),
+            (
+                r#""goals": [{"centre_m": [0, 8], "radius_m": 0.5}]"#,
+                r#""goals": [{"centre_m": [0, 8]}]"#,
+                "goals[0]: missing field `radius_m`",
+            ),
             (r#""rect""#, r#""square""#, "ground[0]: unknown variant `square`"),
             (r#""title""#, r#""titel""#, "unknown field `titel`"),
             (r#""version": 1"#, r#""version": 2"#, "version is 2"),
-            (r#""spawn": {"origin_m": [0, 0]}"#, r#""spawn": {"origin_m": [0, 4]}"#, "spawn.origin_m [0.0, 4.0] is not on walkable ground"),
+            (
+                r#""spawn": {"origin_m": [0, 0]}"#,
+                r#""spawn": {"origin_m": [0, 4]}"#,
+                "spawn.origin_m [0.0, 4.0] is not on walkable ground",
+            ),
             (r#""max_m": [2, 10]"#, r#""max_m": [-3, 10]"#, "ground[0].rect min_m"),
             (r#"[0, 8]"#, r#"[0, "far"]"#, "goals[0].centre_m[1]: invalid type"),
         ] {

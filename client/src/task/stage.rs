@@ -259,7 +259,8 @@ impl StageRunner {
         }
 
         // Falls: a foot touching down in a hole sends the avatar back to the spawn point.
-        let fell = obs.time_s >= self.grace_until_s && (0..2).any(|s| obs.feet[s].contact && surfaces[s] == Surface::Hole);
+        let fell =
+            obs.time_s >= self.grace_until_s && (0..2).any(|s| obs.feet[s].contact && surfaces[s] == Surface::Hole);
         if fell {
             self.metrics.falls += 1;
             actions.push(mark("task:fall", data(serde_json::json!({ "falls": self.metrics.falls })), obs.time_s));
@@ -274,17 +275,17 @@ impl StageRunner {
         }
 
         // Water: counted once per touch of each foot.
-        for s in 0..2 {
-            let wet = obs.feet[s].contact
-                && match surfaces[s] {
+        for (s, (foot, surface)) in obs.feet.iter().zip(surfaces).enumerate() {
+            let wet = foot.contact
+                && match surface {
                     Surface::Water => true,
                     Surface::Plank(i) => self.plank_sink_m[i] >= self.scene.planks[i].freeboard_m,
                     _ => false,
                 };
             if wet && !self.in_water[s] {
                 self.metrics.water_contacts += 1;
-                let foot = if s == 0 { "left" } else { "right" };
-                let extra = serde_json::json!({ "foot": foot, "water_contacts": self.metrics.water_contacts });
+                let side = if s == 0 { "left" } else { "right" };
+                let extra = serde_json::json!({ "foot": side, "water_contacts": self.metrics.water_contacts });
                 actions.push(mark("task:water", data(extra), obs.time_s));
             }
             self.in_water[s] = wet;
@@ -337,7 +338,11 @@ impl StageRunner {
         if obs.time_s - self.wind_sent_s >= WIND_PUSH_PERIOD_S {
             if self.wind_pending_m.length() > 1e-3 {
                 let by = self.wind_pending_m.clamp_length_max(touchwalker_proto::MOVE_BY_MAX_M);
-                actions.push(TaskAction::Move(Move { to: None, by_m: Some(by.to_array()), reason: Some("wind".into()) }));
+                actions.push(TaskAction::Move(Move {
+                    to: None,
+                    by_m: Some(by.to_array()),
+                    reason: Some("wind".into()),
+                }));
                 self.shift_pending_m += by;
                 self.wind_pending_m = Vec2::ZERO;
             }
@@ -356,7 +361,11 @@ impl StageRunner {
                 let by = lane.direction() * lane.bounce_m;
                 let extra = serde_json::json!({ "lane": i, "collisions": self.metrics.collisions });
                 actions.push(mark("task:collision", data(extra), obs.time_s));
-                actions.push(TaskAction::Move(Move { to: None, by_m: Some(by.to_array()), reason: Some("bounce".into()) }));
+                actions.push(TaskAction::Move(Move {
+                    to: None,
+                    by_m: Some(by.to_array()),
+                    reason: Some("bounce".into()),
+                }));
                 self.shift_pending_m += by;
             }
         }
