@@ -19,7 +19,7 @@ pub const SCENE_CELL_M: f32 = 0.05;
 /// A foot point this low above the ground (m) and this slow (m/s) stands, whatever the pose's
 /// own contact flag says (a model standing still may hold its feet a little above its 0.10 m
 /// threshold).
-pub const STANDING_FOOT: (f32, f32) = (0.14, 0.3);
+pub const STANDING_FOOT: (f32, f32) = (0.16, 0.3);
 /// Time constant of the foot-point smoothing the standing speed is judged on (s): the model's
 /// feet jitter by a centimetre or two from frame to frame.
 pub const FOOT_SMOOTHING_S: f32 = 0.1;

@@ -8,10 +8,12 @@
 //! - [`display`]: display-rate playback of the 30 Hz poses.
 //! - [`idle`]: what the feet do while no finger is on the region.
 //! - [`mesh`]: the terrain as a small mesh for drawing.
+//! - [`task`]: a study task's scene and stage rules in the page.
 
 pub mod display;
 pub mod idle;
 pub mod mesh;
+pub mod task;
 
 use glam::{Vec2, Vec3};
 use touchwalker_client::FeetInput;
@@ -52,6 +54,8 @@ pub struct WebClient {
     move_stick: Vec2,
     /// The last stick sent (joystick condition).
     sent_stick: Option<Vec2>,
+    /// The study stage loaded, if any.
+    stage: Option<task::WebStage>,
 }
 
 /// `None` for an empty setting.
@@ -105,6 +109,7 @@ impl WebClient {
             sent: None,
             move_stick: Vec2::ZERO,
             sent_stick: None,
+            stage: None,
         }
     }
 
@@ -222,6 +227,7 @@ impl WebClient {
     fn on_pose(&mut self, now_ms: f64) -> Result<(), String> {
         let shown = self.latest_shown().ok_or("a pose before the skeleton")?;
         self.track.push(shown, now_ms);
+        self.observe_stage(now_ms);
         Ok(())
     }
 

@@ -4,6 +4,7 @@
 import init, { WebClient } from './pkg/touchwalker_web.js';
 import { View } from './view.js';
 import { bindSettingsPanel, loadSettings, regionSidePx, socketUrl } from './settings.js';
+import { Tasks } from './tasks.js';
 
 const CLIENT_NAME = 'touchwalker-web 0.1';
 /** Reconnect delays (ms), growing to the last one while the server stays away. */
@@ -161,6 +162,15 @@ function applyLayout() {
 addEventListener('resize', applyLayout);
 bindSettingsPanel(settings, { onLayout: applyLayout, onSession: restartSession });
 applyLayout();
+
+// The study tasks (tasks.js): picker, scenes, stage HUD; the rules run in the client core.
+const tasks = new Tasks({
+  client: () => client,
+  view,
+  send: (bytes) => link.socket?.readyState === WebSocket.OPEN && (link.socket.send(bytes), true),
+  condition: () => settings.condition,
+  setRegionScale: (scale) => { settings.scale = scale; applyLayout(); },
+});
 
 // --- touches ----------------------------------------------------------------------------------
 /** Region coordinates of a point: (0, 0) bottom-left, (1, 1) top-right. */
@@ -335,6 +345,7 @@ function frame(now) {
     view.update(client.joint_positions(), client.avatar_frame(), client.contacts());
   }
   // The top-down view is drawn into the region, which the joystick condition hides.
+  tasks.frame();
   view.render(settings.condition === 'joystick' ? null : dom.region.getBoundingClientRect());
   drawMarkers();
 
@@ -373,6 +384,8 @@ window.touchwalker = {
       latency_ms: link.latencyMs,
     };
   },
+  /** The study task's state, and its controls for tests. */
+  tasks,
 };
 
 setState('connecting');

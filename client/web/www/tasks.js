@@ -1,0 +1,221 @@
+// The study tasks in the page: a task picker (from the server's /scenes/tasks.json), the
+// tutorial's touch-region size step (TouchWalker: x0.5-x1.5), and each stage in turn — its
+// scene loaded into the client core (which runs the stage rules on every pose), drawn by
+// scene.js, its title, instruction and timer on screen, a start card and a "done" card. The
+// marks and moves the rules ask for are sent on the session's socket. `?task=t1` or `?scene=s3`
+// in the page's address skips the picker.
+import { SceneView } from './scene.js';
+
+const REGION_SCALES = [0.5, 0.75, 1, 1.25, 1.5];
+
+function element(tag, className, text) {
+  const el = document.createElement(tag);
+  if (className) el.className = className;
+  if (text !== undefined) el.textContent = text;
+  return el;
+}
+
+export class Tasks {
+  /**
+   * `hooks`: `client()` the current WebClient, `view` the View, `send(bytes)` on the session's
+   * socket (false when closed), `condition()`, `setRegionScale(scale)`.
+   */
+  constructor(hooks) {
+    this.hooks = hooks;
+    this.sceneView = new SceneView(hooks.view.scene);
+    this.task = null;
+    this.stages = [];
+    this.index = -1;
+    this.sceneText = null;
+    this.sceneFile = null;
+    this.error = '';
+    this.results = [];
+    this.card = element('div', 'task-card');
+    this.card.hidden = true;
+    this.hud = element('div', 'task-hud');
+    this.hud.hidden = true;
+    this.hudTitle = element('div', 'task-title');
+    this.hudInstruction = element('div', 'task-instruction');
+    this.hudTimer = element('div', 'task-timer');
+    this.hud.append(this.hudTitle, this.hudInstruction, this.hudTimer);
+    document.body.append(this.hud, this.card);
+    const params = new URLSearchParams(location.search);
+    this.ready = this.boot(params.get('task'), params.get('scene'));
+  }
+
+  async fetchJson(path) {
+    const response = await fetch(path, { cache: 'no-store' });
+    const text = await response.text();
+    if (!response.ok) throw new Error(`${path}: ${response.status} ${text.trim()}`);
+    return text;
+  }
+
+  async boot(taskId, sceneName) {
+    try {
+      this.list = JSON.parse(await this.fetchJson('scenes/tasks.json'));
+    } catch (e) {
+      this.list = { tasks: [] };
+      if (taskId || sceneName) this.fail(`The task list cannot be loaded: ${e.message}`);
+      return;
+    }
+    if (taskId || sceneName) {
+      await this.begin(taskId ?? sceneName);
+    } else {
+      this.showPicker();
+    }
+  }
+
+  fail(message) {
+    this.error = message;
+    this.showCard(message, [['Back to the tasks', () => this.showPicker()]]);
+  }
+
+  showCard(text, buttons) {
+    this.card.replaceChildren(element('p', '', text));
+    const row = element('div', 'task-buttons');
+    for (const [label, action] of buttons) {
+      const button = element('button', '', label);
+      button.type = 'button';
+      button.addEventListener('click', action);
+      row.append(button);
+    }
+    this.card.append(row);
+    this.card.hidden = false;
+  }
+
+  showPicker() {
+    this.hud.hidden = true;
+    const buttons = this.list.tasks.map((t) => [t.title, () => this.begin(t.id)]);
+    buttons.push(['Free walk', () => { this.card.hidden = true; }]);
+    this.showCard('Choose a task.', buttons);
+  }
+
+  /** Starts a task by id, or a single stage by its scene name. */
+  async begin(name) {
+    const task = this.list.tasks.find((t) => t.id === name);
+    this.task = task ?? { id: name, title: name, stages: [name], region_size_step: false };
+    if (!task && !this.list.tasks.some((t) => t.stages.includes(name))) {
+      this.fail(`There is no task or stage called "${name}".`);
+      return;
+    }
+    this.stages = this.task.stages;
+    this.results = [];
+    this.index = -1;
+    if (this.task.region_size_step && this.hooks.condition() === 'touchwalker') {
+      this.showCard('Pick the touch-region size that suits your fingers.', REGION_SCALES.map((s) => [`×${s}`, () => {
+        this.hooks.setRegionScale(s);
+        this.nextStage();
+      }]));
+    } else {
+      await this.nextStage();
+    }
+  }
+
+  async nextStage() {
+    this.index += 1;
+    if (this.index >= this.stages.length) {
+      this.hud.hidden = true;
+      this.sceneFile = null;
+      this.showCard(`${this.task.title}: done.`, [['Back to the tasks', () => this.showPicker()]]);
+      return;
+    }
+    const name = this.stages[this.index];
+    const file = `scenes/${name}.json`;
+    try {
+      this.sceneText = await this.fetchJson(file);
+    } catch (e) {
+      this.fail(`The scene cannot be loaded: ${e.message}`);
+      return;
+    }
+    this.sceneFile = file;
+    if (!this.loadIntoClient()) return;
+    const stage = this.stage();
+    this.hud.hidden = false;
+    this.showCard(`${stage.title}\n${stage.instruction}`, [['Start', () => this.start()]]);
+  }
+
+  /** Loads the current scene into the current client (again after a new session). */
+  loadIntoClient() {
+    const client = this.hooks.client();
+    const error = client.load_scene(this.sceneFile, this.sceneText);
+    if (error) {
+      this.fail(error);
+      return false;
+    }
+    const view = this.hooks.view;
+    view.setTerrain(client.terrain_xs(), client.terrain_zs(), client.terrain_heights());
+    this.sceneView.setScene(JSON.parse(client.scene_json()));
+    document.getElementById('joystick').hidden = client.stage_facing_fixed();
+    this.loaded = client;
+    return true;
+  }
+
+  /** Starts the loaded stage (the start card's button; tests call it too). */
+  start() {
+    const client = this.hooks.client();
+    if (this.loaded !== client && this.sceneText) this.loadIntoClient();
+    if (!client.stage_start(performance.now())) return false;
+    this.card.hidden = true;
+    return true;
+  }
+
+  stage() {
+    return this.sceneFile ? JSON.parse(this.hooks.client().stage_json()) : null;
+  }
+
+  /** Every display frame: send what the rules asked for, follow the stage on screen. */
+  frame() {
+    const client = this.hooks.client();
+    if (!this.sceneFile || !this.sceneText) return;
+    if (this.loaded !== client && !this.loadIntoClient()) return;
+    for (let frame = client.stage_next_frame(); frame; frame = client.stage_next_frame()) this.hooks.send(frame);
+    const stage = this.stage();
+    if (!stage) return;
+    this.sceneView.update(stage, client.has_pose() ? client.avatar_frame() : null, this.hooks.view.camera);
+    this.hudTitle.textContent = stage.title;
+    this.hudInstruction.textContent = stage.instruction;
+    const elapsed = stage.view.elapsed_s;
+    const limit = stage.time_limit_s;
+    const m = stage.metrics;
+    const counts = [
+      m.falls ? `falls ${m.falls}` : '', m.water_contacts ? `water ${m.water_contacts}` : '',
+      stage.view.buttons.length ? `buttons ${m.button_presses}/${stage.view.buttons.length}` : '',
+      m.collisions ? `hits ${m.collisions}` : '', stage.view.violating ? 'speed!' : '',
+    ].filter(Boolean).join(' · ');
+    const clock = limit > 0 ? `${Math.max(0, limit - elapsed).toFixed(0)} s left` : `${elapsed.toFixed(1)} s`;
+    this.hudTimer.textContent = `${clock}${counts ? ` · ${counts}` : ''}`;
+    this.hudTimer.classList.toggle('late', limit > 0 && elapsed > limit);
+    if (stage.phase === 'complete' && this.results.length <= this.index) {
+      this.results.push(stage.metrics);
+      const last = this.index + 1 >= this.stages.length;
+      this.showCard(`${stage.title}: done in ${m.completion_time_s.toFixed(1)} s.`, [[last ? 'Finish' : 'Next stage', () => this.nextStage()]]);
+    }
+  }
+
+  /**
+   * Loads a scene from its text (a lab trying a new file; the tests' own scenes) as a one-stage
+   * task; returns "" or the error naming the file, the field and the problem.
+   */
+  loadSceneText(file, text) {
+    this.task = { id: 'custom', title: file, stages: [file], region_size_step: false };
+    this.stages = this.task.stages;
+    this.index = 0;
+    this.results = [];
+    this.sceneFile = file;
+    this.sceneText = text;
+    const error = this.hooks.client().load_scene(file, text);
+    if (error) {
+      this.sceneFile = null;
+      this.error = error;
+      return error;
+    }
+    this.loadIntoClient();
+    this.hud.hidden = false;
+    return '';
+  }
+
+  /** For the test hook. */
+  state() {
+    return { task: this.task?.id ?? null, index: this.index, stage: this.stage(), error: this.error, card: this.card.hidden ? null : this.card.textContent };
+  }
+}
