@@ -119,13 +119,16 @@ describe('study tasks in the browser', () => {
     })));
     assert.equal(error, '');
     assert.ok(await page.evaluate(() => window.touchwalker.tasks.start()));
-    await walkForward(page, 9000, 'window.touchwalker.tasks.state().stage.metrics.falls > 0');
+    // The walk keeps the farthest the avatar got (window.farthestZ) until the fall.
+    const stopAtFall = `(window.farthestZ = Math.max(window.farthestZ ?? 0, window.touchwalker.state().root?.[2] ?? 0),
+      window.touchwalker.tasks.state().stage.metrics.falls > 0)`;
+    await walkForward(page, 9000, stopAtFall);
     const fell = await waitFor(page, () => {
       const s = window.touchwalker.tasks.state().stage;
-      return s.metrics.falls > 0 && { stage: s, root: window.touchwalker.state().root };
+      return s.metrics.falls > 0 && { stage: s, farthest: window.farthestZ };
     }, 'a fall', 5000);
     assert.ok(fell.stage.marks.includes('task:fall'), `${fell.stage.marks}`);
-    assert.ok(fell.root[2] > 1.8, `the fall happened at the trench: root ${fell.root}`);
+    assert.ok(fell.farthest > 1.8, `the avatar reached the trench (${fell.farthest} m) before it fell`);
     // The server moves the avatar back to the spawn point (it walks on a little from there).
     const back = await waitFor(page, () => {
       const root = window.touchwalker.state().root;

@@ -90,7 +90,8 @@ export class SceneView {
     this.balls = [];
     const lift = 0.004;
     for (const area of scene.ground) this.root.add(areaMesh(area, lift, flat(COLOURS.ground)));
-    for (const area of scene.holes ?? []) this.root.add(areaMesh(area, -0.95, flat(COLOURS.hole)));
+    // Holes are drawn black on top of the ground they cut (the pit below is the terrain's).
+    for (const area of scene.holes ?? []) this.root.add(areaMesh(area, 0.01, flat(COLOURS.hole)));
     for (const area of scene.water ?? []) this.root.add(areaMesh(area, -0.12, flat(COLOURS.water, 0.85)));
     for (const stone of scene.stones ?? []) {
       const mesh = new THREE.Mesh(new THREE.CylinderGeometry(stone.radius_m, stone.radius_m * 1.15, 0.3, 28), flat(COLOURS.stone));

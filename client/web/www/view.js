@@ -119,6 +119,12 @@ export class View {
     geometry.computeVertexNormals();
     const ground = new THREE.Mesh(geometry, groundMaterial());
     ground.receiveShadow = true;
+    // A new terrain (a study scene's) replaces the one drawn before.
+    if (this.ground) {
+      this.scene.remove(this.ground);
+      this.ground.geometry.dispose();
+    }
+    this.ground = ground;
     this.scene.add(ground);
   }
 
