@@ -155,3 +155,27 @@ impl WebClient {
         .to_string()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn client() -> WebClient {
+        WebClient::new("test".into(), String::new(), String::new(), String::new(), 1.0, String::new())
+    }
+
+    #[test]
+    fn a_loaded_scene_becomes_the_terrain_and_a_bad_one_names_its_field() {
+        let mut client = client();
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/s1.json");
+        let text = std::fs::read_to_string(path).expect("the shipped S1");
+        assert_eq!(client.load_scene("scenes/s1.json", &text), "");
+        assert!(client.terrain_heights().iter().any(|h| *h < -0.5), "S1's holes are pits in the terrain");
+        let stage: serde_json::Value = serde_json::from_str(&client.stage_json()).expect("JSON");
+        assert_eq!((stage["name"].as_str(), stage["phase"].as_str()), (Some("s1"), Some("waiting")));
+        assert!(!client.stage_start(0.0), "no session yet: nothing starts");
+        assert!(client.stage_next_frame().is_none());
+        let error = client.load_scene("lab.json", &text.replace("\"radius_m\": 0.8", "\"radius_m\": \"big\""));
+        assert!(error.starts_with("scene lab.json: ") && error.contains("radius_m"), "{error}");
+    }
+}
