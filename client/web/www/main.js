@@ -9,6 +9,7 @@ import { Link } from './connection.js';
 import { Guide } from './guide.js';
 import { controlRects, fitLayout } from './layout.js';
 import { bindSettingsPanel, cssPxPerCm, loadSettings, socketUrl } from './settings.js';
+import { Tasks } from './tasks.js';
 
 const CLIENT_NAME = 'touchwalker-web 0.1';
 /** Inputs go out on every touch change and at least this often (ms). */
@@ -147,6 +148,15 @@ for (const id of ['settings', 'calibration']) {
 }
 applyLayout();
 guide.show();
+
+// The study tasks (tasks.js): picker, scenes, stage HUD; the rules run in the client core.
+const tasks = new Tasks({
+  client: () => client,
+  view,
+  send: (bytes) => link.socket?.readyState === WebSocket.OPEN && (link.socket.send(bytes), true),
+  condition: () => settings.condition,
+  setRegionScale: (scale) => { settings.scale = scale; applyLayout(); },
+});
 
 // --- touches ----------------------------------------------------------------------------------
 /** Region coordinates of a point: (0, 0) bottom-left, (1, 1) top-right. */
@@ -360,6 +370,7 @@ function frame(now) {
     if (guide.shown) guide.moved(client.avatar_frame());
   }
   // The top-down view is drawn into the region, which the joystick condition hides.
+  tasks.frame();
   view.render(settings.condition === 'joystick' ? null : dom.region.getBoundingClientRect());
   drawMarkers();
   work.ms[work.count % work.ms.length] = performance.now() - started;
@@ -432,6 +443,8 @@ window.touchwalker = {
       p50_ms: at(0.5), p95_ms: at(0.95), max_ms: k ? recent[k - 1] : null, wasm_bytes: wasm.memory.buffer.byteLength,
     };
   },
+  /** The study task's state, and its controls for tests. */
+  tasks,
 };
 
 link.connect();
