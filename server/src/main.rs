@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use touchwalker_server::runtime::{Engine, EngineOptions, Model};
-use touchwalker_server::tools::{bench, dataset, eval};
+use touchwalker_server::tools::{bench, dataset, eval, traces};
 use touchwalker_server::{record, serve};
 
 /// The model `serve`, `eval` and `bench` use unless told otherwise.
@@ -20,14 +20,18 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run a model autoregressively on clips and report FCPE, FCTE, MPJPE and FS.
+    /// Run a model autoregressively on clips and report FCPE, FCTE, MPJPE and FS; or, with
+    /// --traces, replay touch traces and report how the avatar follows the fingers.
     Eval {
         /// The ONNX model (its sidecar <name>.json beside it).
         #[arg(long, default_value = DEFAULT_MODEL)]
         model: PathBuf,
         /// BVH files or directories.
-        #[arg(long, required = true, num_args = 1..)]
+        #[arg(long, required_unless_present = "traces", conflicts_with = "traces", num_args = 1..)]
         bvh: Vec<PathBuf>,
+        /// Touch traces (.jsonl files or directories, docs/touch-trace.md) to replay instead of clips.
+        #[arg(long, num_args = 1..)]
+        traces: Vec<PathBuf>,
         /// Skeleton profile.
         #[arg(long, default_value = "bandai")]
         profile: String,
@@ -37,8 +41,8 @@ enum Command {
         /// Write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
-        /// Write per-clip SVG plots (top-down feet, contact timelines) into this directory.
-        #[arg(long)]
+        /// Write per-clip (or per-trace) SVG plots into this directory.
+        #[arg(long, alias = "plot")]
         plots: Option<PathBuf>,
         /// Smoothing weight of the new prediction (1 disables smoothing).
         #[arg(long, default_value_t = 0.7)]
@@ -289,6 +293,7 @@ fn baseline_build(
 /// What `eval` was asked for, besides the model and the runtime library.
 struct EvalRequest {
     bvh: Vec<PathBuf>,
+    traces: Vec<PathBuf>,
     profile: String,
     split: String,
     json: Option<PathBuf>,
@@ -307,6 +312,9 @@ fn eval(model_path: &Path, ort_lib: Option<&Path>, request: EvalRequest) -> anyh
         other => anyhow::bail!("--split must be `validation` or `all`, not `{other}`"),
     };
     let mut engine = Engine::new(model, EngineOptions { smoothing_beta: request.beta });
+    if !request.traces.is_empty() {
+        return eval_traces(&mut engine, &request);
+    }
     let report = eval::evaluate(
         &mut engine,
         &request.bvh,
@@ -327,6 +335,22 @@ fn eval(model_path: &Path, ort_lib: Option<&Path>, request: EvalRequest) -> anyh
         let sidecar_path = model_path.with_extension("json");
         eval::record(&sidecar_path, &report, &request.split)?;
         println!("recorded in {}", sidecar_path.display());
+    }
+    Ok(())
+}
+
+/// `eval --traces`: the traces replayed, the table, and the JSON and plots asked for.
+fn eval_traces(engine: &mut Engine, request: &EvalRequest) -> anyhow::Result<()> {
+    let files = traces::collect_traces(&request.traces)?;
+    let runtime = format!("beta {}", engine.options.smoothing_beta);
+    let report = traces::evaluate_traces(engine, &files, request.plots.as_deref(), &runtime)?;
+    print!("{}", report.table());
+    if let Some(path) = &request.json {
+        std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")?;
+        println!("wrote {}", path.display());
+    }
+    if let Some(dir) = &request.plots {
+        println!("plots in {}", dir.display());
     }
     Ok(())
 }
@@ -376,8 +400,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Baseline { command: BaselineCommand::Build { bvh, idle, profile, model, out } } => {
             baseline_build(bvh, idle, profile, &model, &out)
         }
-        Command::Eval { model, bvh, profile, split, json, plots, beta, teacher_forced, record, ort_lib } => {
-            let request = EvalRequest { bvh, profile, split, json, plots, beta, teacher_forced, record };
+        Command::Eval { model, bvh, traces, profile, split, json, plots, beta, teacher_forced, record, ort_lib } => {
+            let request = EvalRequest { bvh, traces, profile, split, json, plots, beta, teacher_forced, record };
             eval(&model, ort_lib.as_deref(), request)
         }
         Command::Bench { model, sessions, frames, threads, json, ort_lib } => {

@@ -106,3 +106,61 @@ fn rollout_samples_start_at_the_clip_and_come_from_the_models_own_history() {
     assert!(max_diff(&row(0), &row(n)) < 1e-5, "the rollout starts from the clip's own history");
     assert!(max_diff(&row(n / 2), &row(n + n / 2)) > 1e-3, "later rollout inputs are the model's own");
 }
+
+#[test]
+fn eval_traces_replays_the_shipped_traces_and_reports_following_resting_and_lifting() {
+    let input = tempdir("eval-traces-input");
+    for name in ["walk-front-1.0", "walk-left-1.0", "rest", "walk-then-lift"] {
+        let file = format!("{name}.jsonl");
+        std::fs::copy(repo().join("docs/examples/traces").join(&file), input.join(&file)).unwrap();
+    }
+    let out_dir = tempdir("eval-traces-out");
+    let out = server()
+        .args(["eval", "--traces"])
+        .arg(&input)
+        .arg("--json")
+        .arg(out_dir.join("traces.json"))
+        .arg("--plot")
+        .arg(out_dir.join("plots"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    for header in ["dir err°", "speed", "FCPE cm", "rest cm/s", "lift cm/s", "follow fr", "overall", "targets"] {
+        assert!(stdout.contains(header), "table lacks `{header}`: {stdout}");
+    }
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out_dir.join("traces.json")).unwrap()).unwrap();
+    let traces = report["traces"].as_array().unwrap();
+    assert_eq!(traces.len(), 4);
+    let trace = |name: &str| traces.iter().find(|t| t["name"] == name).unwrap();
+    let kinds = |name: &str| -> Vec<String> {
+        trace(name)["segments"].as_array().unwrap().iter().map(|s| s["kind"].as_str().unwrap().to_owned()).collect()
+    };
+    assert_eq!(kinds("walk-front-1.0"), ["moving"]);
+    assert_eq!(kinds("rest"), ["resting"]);
+    assert_eq!(kinds("walk-then-lift"), ["moving", "lifted"]);
+    let forward = &trace("walk-front-1.0")["segments"][0];
+    let asked = forward["asked_m_per_s"].as_array().unwrap();
+    assert!((asked[1].as_f64().unwrap() - 1.0).abs() < 0.05, "the fingers ask 1 m/s forward: {forward}");
+    // Forward walking is what the shipped model already does well.
+    assert!(forward["direction_error_deg"].as_f64().unwrap() < 10.0, "{forward}");
+    assert!((0.8..1.2).contains(&forward["speed_ratio"].as_f64().unwrap()), "{forward}");
+    assert!(trace("rest")["segments"][0]["creep_cm_per_s"].as_f64().is_some());
+    for name in ["walk-left-1.0.path.svg", "walk-left-1.0.speed.svg", "velocities.svg"] {
+        let svg = std::fs::read_to_string(out_dir.join("plots").join(name)).unwrap();
+        assert!(svg.starts_with("<svg") && (svg.contains("polyline") || svg.contains("<circle")), "{name}");
+    }
+}
+
+#[test]
+fn eval_traces_names_a_bad_trace_and_its_line() {
+    let input = tempdir("eval-traces-bad");
+    std::fs::write(input.join("bad.jsonl"), "{\"t\": 0.0, \"touches\": []}\n{\"t\": 0.0, \"touches\": []}\n").unwrap();
+    let out = server().args(["eval", "--traces"]).arg(&input).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("bad.jsonl") && stderr.contains("line 2"), "{stderr}");
+    let out = server().args(["eval", "--traces"]).arg(input.join("missing")).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no such trace file"), "{:?}", out);
+}

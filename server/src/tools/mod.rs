@@ -7,6 +7,8 @@
 //!   send for a clip's frame.
 //! - [`drive`]: the clip-rollout driver: the runtime stepped over many clips at once.
 //! - [`eval`]: autoregressive evaluation with the paper's metrics, tables, JSON, plots, `--record`.
+//! - [`traces`]: `eval --traces`: touch traces through TouchWalker-UI and the runtime; does the
+//!   avatar go where the fingers say, and stand when they stop.
 //! - [`rollout`]: samples from a model's own rollout, for training against drift.
 //! - [`dataset`]: `dataset build` — BVH clips to training tensors plus the typed manifest.
 //! - [`bench`](mod@bench): the step benchmark (µs per session-frame).
@@ -19,11 +21,13 @@ pub mod eval;
 pub mod plot;
 pub mod rollout;
 pub mod safetensors;
+pub mod traces;
 
 #[cfg(test)]
 mod tests {
     /// The layer order of the list above: a module may use only modules before it.
-    const LAYERS: [&str; 8] = ["safetensors", "plot", "clips", "drive", "eval", "rollout", "dataset", "bench"];
+    const LAYERS: [&str; 9] =
+        ["safetensors", "plot", "clips", "drive", "eval", "traces", "rollout", "dataset", "bench"];
 
     /// The tool modules `source` refers to (`super::x`, `crate::tools::x`, `tools::x`).
     fn uses(source: &str) -> Vec<&'static str> {

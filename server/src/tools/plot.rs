@@ -1,4 +1,5 @@
-//! Small SVG plots (no plotting dependency): top-down foot paths and contact timelines.
+//! Small SVG plots (no plotting dependency): top-down foot paths, contact timelines, and values
+//! over time.
 
 use std::fmt::Write as _;
 
@@ -42,44 +43,7 @@ pub fn xy_plot(title: &str, x_label: &str, y_label: &str, series: &[Series]) -> 
         yl = size + margin + 30.0,
         ym = margin + size / 2.0,
     );
-    for (i, s) in series.iter().enumerate() {
-        if s.dots {
-            for (x, y) in &s.points {
-                let (px, py) = map(*x, *y);
-                let _ = writeln!(
-                    svg,
-                    "<circle cx=\"{px:.1}\" cy=\"{py:.1}\" r=\"2.5\" fill=\"{}\" fill-opacity=\"0.6\"/>",
-                    s.colour
-                );
-            }
-        } else {
-            let path: Vec<String> = s
-                .points
-                .iter()
-                .map(|(x, y)| {
-                    let (px, py) = map(*x, *y);
-                    format!("{px:.1},{py:.1}")
-                })
-                .collect();
-            let _ = writeln!(
-                svg,
-                "<polyline points=\"{}\" fill=\"none\" stroke=\"{}\" stroke-width=\"1.5\"/>",
-                path.join(" "),
-                s.colour
-            );
-        }
-        let ly = margin + 20.0 * i as f32 + 10.0;
-        let lx = margin + size + 15.0;
-        let _ = writeln!(
-            svg,
-            "<rect x=\"{lx}\" y=\"{}\" width=\"12\" height=\"12\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{}</text>",
-            ly - 10.0,
-            s.colour,
-            lx + 18.0,
-            ly,
-            s.label
-        );
-    }
+    draw_series(&mut svg, series, map, margin + size + 15.0, margin);
     svg.push_str("</svg>\n");
     svg
 }
@@ -122,4 +86,68 @@ pub fn timeline(title: &str, rows: &[(&str, &str, Vec<bool>)]) -> String {
     );
     svg.push_str("</svg>\n");
     svg
+}
+
+/// A plot of values over a quantity (own scale per axis, e.g. speed over time), as SVG text.
+pub fn line_plot(title: &str, x_label: &str, y_label: &str, series: &[Series]) -> String {
+    let all: Vec<(f32, f32)> =
+        series.iter().flat_map(|s| s.points.iter().copied()).filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+    let x0 = all.iter().map(|p| p.0).fold(f32::MAX, f32::min).min(0.0);
+    let x1 = all.iter().map(|p| p.0).fold(f32::MIN, f32::max).max(x0 + 1.0);
+    let y0 = all.iter().map(|p| p.1).fold(f32::MAX, f32::min).min(0.0);
+    let y1 = all.iter().map(|p| p.1).fold(f32::MIN, f32::max).max(y0 + 0.5) * 1.05;
+    let (width, height, margin) = (640.0, 300.0, 50.0);
+    let map = |x: f32, y: f32| (margin + (x - x0) / (x1 - x0) * width, margin + height - (y - y0) / (y1 - y0) * height);
+    let mut svg = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"{margin}\" y=\"20\" font-size=\"14\">{title}</text>\n<rect x=\"{margin}\" y=\"{margin}\" width=\"{width}\" height=\"{height}\" fill=\"none\" stroke=\"#999\"/>\n<text x=\"{xl}\" y=\"{yl}\" text-anchor=\"middle\">{x_label} ({x0:.1} .. {x1:.1})</text>\n<text x=\"14\" y=\"{ym}\" transform=\"rotate(-90 14 {ym})\" text-anchor=\"middle\">{y_label} ({y0:.1} .. {y1:.1})</text>\n",
+        w = width + 2.0 * margin + 190.0,
+        h = height + 2.0 * margin,
+        xl = margin + width / 2.0,
+        yl = height + margin + 30.0,
+        ym = margin + height / 2.0,
+    );
+    draw_series(&mut svg, series, map, margin + width + 15.0, margin);
+    svg.push_str("</svg>\n");
+    svg
+}
+
+/// Draws each series (dots or a polyline) through `map` and its legend entry at `(lx, top)`.
+fn draw_series(svg: &mut String, series: &[Series], map: impl Fn(f32, f32) -> (f32, f32), lx: f32, top: f32) {
+    for (i, s) in series.iter().enumerate() {
+        if s.dots {
+            for (x, y) in &s.points {
+                let (px, py) = map(*x, *y);
+                let _ = writeln!(
+                    svg,
+                    "<circle cx=\"{px:.1}\" cy=\"{py:.1}\" r=\"2.5\" fill=\"{}\" fill-opacity=\"0.6\"/>",
+                    s.colour
+                );
+            }
+        } else {
+            let path: Vec<String> = s
+                .points
+                .iter()
+                .map(|(x, y)| {
+                    let (px, py) = map(*x, *y);
+                    format!("{px:.1},{py:.1}")
+                })
+                .collect();
+            let _ = writeln!(
+                svg,
+                "<polyline points=\"{}\" fill=\"none\" stroke=\"{}\" stroke-width=\"1.5\"/>",
+                path.join(" "),
+                s.colour
+            );
+        }
+        let ly = top + 20.0 * i as f32 + 10.0;
+        let _ = writeln!(
+            svg,
+            "<rect x=\"{lx}\" y=\"{}\" width=\"12\" height=\"12\" fill=\"{}\"/><text x=\"{}\" y=\"{}\">{}</text>",
+            ly - 10.0,
+            s.colour,
+            lx + 18.0,
+            ly,
+            s.label
+        );
+    }
 }
