@@ -50,6 +50,13 @@ enum Command {
         /// Start every step from the clip's own history (one-step error) instead of the model's.
         #[arg(long)]
         teacher_forced: bool,
+        /// Foot locking, 0..=1: how much of the root's step planted fingers (stance feet) decide
+        /// (0: the model's own step, the runtime before foot locking).
+        #[arg(long, default_value_t = 1.0)]
+        foot_lock: f32,
+        /// Leave out the standing rule (a hand lifted longer than a running flight comes to a stand).
+        #[arg(long)]
+        no_stand: bool,
         /// Record the overall and per-content figures in the model's sidecar (`metrics.autoregressive`).
         #[arg(long)]
         record: bool,
@@ -301,6 +308,8 @@ struct EvalRequest {
     beta: f32,
     teacher_forced: bool,
     record: bool,
+    foot_lock: f32,
+    no_stand: bool,
 }
 
 /// `eval`: the model on the clips, the table, and the JSON, plots and sidecar record asked for.
@@ -311,7 +320,15 @@ fn eval(model_path: &Path, ort_lib: Option<&Path>, request: EvalRequest) -> anyh
         "all" => None,
         other => anyhow::bail!("--split must be `validation` or `all`, not `{other}`"),
     };
-    let mut engine = Engine::new(model, EngineOptions { smoothing_beta: request.beta });
+    if !(0.0..=1.0).contains(&request.foot_lock) {
+        anyhow::bail!("--foot-lock must be between 0 and 1, not {}", request.foot_lock);
+    }
+    let options = EngineOptions {
+        smoothing_beta: request.beta,
+        foot_lock: request.foot_lock,
+        stand_after_steps: if request.no_stand { None } else { EngineOptions::default().stand_after_steps },
+    };
+    let mut engine = Engine::new(model, options);
     if !request.traces.is_empty() {
         return eval_traces(&mut engine, &request);
     }
@@ -342,7 +359,7 @@ fn eval(model_path: &Path, ort_lib: Option<&Path>, request: EvalRequest) -> anyh
 /// `eval --traces`: the traces replayed, the table, and the JSON and plots asked for.
 fn eval_traces(engine: &mut Engine, request: &EvalRequest) -> anyhow::Result<()> {
     let files = traces::collect_traces(&request.traces)?;
-    let runtime = format!("beta {}", engine.options.smoothing_beta);
+    let runtime = engine.options.describe();
     let report = traces::evaluate_traces(engine, &files, request.plots.as_deref(), &runtime)?;
     print!("{}", report.table());
     if let Some(path) = &request.json {
@@ -400,8 +417,34 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Baseline { command: BaselineCommand::Build { bvh, idle, profile, model, out } } => {
             baseline_build(bvh, idle, profile, &model, &out)
         }
-        Command::Eval { model, bvh, traces, profile, split, json, plots, beta, teacher_forced, record, ort_lib } => {
-            let request = EvalRequest { bvh, traces, profile, split, json, plots, beta, teacher_forced, record };
+        Command::Eval {
+            model,
+            bvh,
+            traces,
+            profile,
+            split,
+            json,
+            plots,
+            beta,
+            teacher_forced,
+            foot_lock,
+            no_stand,
+            record,
+            ort_lib,
+        } => {
+            let request = EvalRequest {
+                bvh,
+                traces,
+                profile,
+                split,
+                json,
+                plots,
+                beta,
+                teacher_forced,
+                record,
+                foot_lock,
+                no_stand,
+            };
             eval(&model, ort_lib.as_deref(), request)
         }
         Command::Bench { model, sessions, frames, threads, json, ort_lib } => {

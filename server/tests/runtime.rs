@@ -82,7 +82,10 @@ fn a_nan_input_never_reaches_the_history() {
 
 #[test]
 fn feet_given_in_an_earlier_frame_are_moved_into_the_current_one_through_the_ground() {
-    let mut engine = engine();
+    // The model's own input (foot locking reads fingers relative to the body now, and holds a
+    // planted foot anyway).
+    let model = Model::load(&shipped_model(), None, 1).expect("the shipped model loads");
+    let mut engine = Engine::new(model, EngineOptions::MODEL_ONLY);
     let walk = SyntheticWalk { fps: engine.model.fps, ..SyntheticWalk::default() };
     let mut state = engine.new_state(AvatarFrame::IDENTITY);
     for frame in 0..20 {
@@ -211,4 +214,89 @@ fn a_sidecar_of_another_format_version_is_refused_saying_which() {
     write_sidecar(&onnx, &sidecar);
     let text = Model::load(&onnx, None, 1).err().expect("refused").to_string();
     assert!(text.contains("format is missing, expected `touchwalker-model`"), "{text}");
+}
+
+/// `walk`'s finger pattern turned by `angle_rad` (positive: toward the avatar's left), so the body
+/// is asked to travel that way while facing forward.
+fn turned(walk: &SyntheticWalk, frame: u64, angle_rad: f32) -> StepInput {
+    let input = walk.input(frame);
+    let turn = Vec2::from_angle(-angle_rad);
+    StepInput { feet: input.feet.map(|f| f.map(|p| turn.rotate(p))), ..input }
+}
+
+/// Net ground speed of the avatar over `states` (m/s, from the first to the last).
+fn net_speed(start: AvatarFrame, end: AvatarFrame, steps: usize, fps: f32) -> f32 {
+    start.origin_m.distance(end.origin_m) / (steps as f32 / fps)
+}
+
+#[test]
+fn with_foot_locking_side_steps_go_sideways_at_the_asked_speed_and_without_they_do_not() {
+    let walk = SyntheticWalk { speed_m_per_s: 1.0, ..SyntheticWalk::default() };
+    let left = std::f32::consts::FRAC_PI_2;
+    let mut results = Vec::new();
+    for options in [EngineOptions::default(), EngineOptions::MODEL_ONLY] {
+        let model = Model::load(&shipped_model(), None, 1).expect("the shipped model loads");
+        let mut engine = Engine::new(model, options);
+        let mut state = engine.new_state(AvatarFrame::IDENTITY);
+        for frame in 0..60 {
+            engine.step(&mut [&mut state], &[turned(&walk, frame, left)]).0[0].as_ref().expect("steps");
+        }
+        let start = state.current().avatar;
+        for frame in 60..210 {
+            engine.step(&mut [&mut state], &[turned(&walk, frame, left)]).0[0].as_ref().expect("steps");
+        }
+        let (moved, _) = start.relative(&state.current().avatar);
+        let velocity = moved / (150.0 / engine.model.fps);
+        results.push((velocity.y.atan2(velocity.x).to_degrees().abs(), velocity.length()));
+    }
+    let (locked, model_only) = (results[0], results[1]);
+    // Asked: 1 m/s toward +x (left), i.e. 0° from the x axis.
+    assert!(locked.0 < 10.0 && (0.8..1.2).contains(&locked.1), "locked: {locked:?} (deg off, m/s)");
+    assert!(model_only.0 > 20.0, "the model alone walks mostly forward: {model_only:?}");
+}
+
+#[test]
+fn two_still_fingers_hold_the_avatar_still() {
+    let fingers = StepInput { feet: [Some(Vec2::new(0.1, 0.0)), Some(Vec2::new(-0.1, 0.0))], ..StepInput::default() };
+    let mut creep = Vec::new();
+    for options in [EngineOptions::default(), EngineOptions::MODEL_ONLY] {
+        let model = Model::load(&shipped_model(), None, 1).expect("the shipped model loads");
+        let mut engine = Engine::new(model, options);
+        let mut state = engine.new_state(AvatarFrame::IDENTITY);
+        for _ in 0..30 {
+            engine.step(&mut [&mut state], &[fingers]).0[0].as_ref().expect("steps");
+        }
+        let start = state.current().avatar;
+        for _ in 0..120 {
+            engine.step(&mut [&mut state], &[fingers]).0[0].as_ref().expect("steps");
+        }
+        creep.push(net_speed(start, state.current().avatar, 120, engine.model.fps));
+    }
+    assert!(creep[0] < 0.005, "held still: {:.4} m/s", creep[0]);
+    assert!(creep[1] > creep[0], "the model alone creeps more: {creep:?}");
+}
+
+#[test]
+fn a_lifted_hand_brings_a_running_avatar_to_a_stand_instead_of_running_on() {
+    let run = SyntheticWalk { speed_m_per_s: 3.0, stance_frames: 7, swing_frames: 13, ..SyntheticWalk::default() };
+    let mut after_lift = Vec::new();
+    for stand in [EngineOptions::default().stand_after_steps, None] {
+        let model = Model::load(&shipped_model(), None, 1).expect("the shipped model loads");
+        let mut engine = Engine::new(model, EngineOptions { stand_after_steps: stand, ..EngineOptions::default() });
+        let mut state = engine.new_state(AvatarFrame::IDENTITY);
+        for frame in 0..90 {
+            engine.step(&mut [&mut state], &[run.input(frame)]).0[0].as_ref().expect("steps");
+        }
+        let mut poses = Vec::new();
+        for _ in 0..90 {
+            poses.push(engine.step(&mut [&mut state], &[StepInput::default()]).0.remove(0).expect("steps"));
+        }
+        // The last second of the three lifted.
+        after_lift.push(net_speed(poses[59].avatar, poses[89].avatar, 30, engine.model.fps));
+        if stand.is_some() {
+            assert!(poses[89].contacts.iter().all(|&c| c), "stands on both feet: {:?}", poses[89].contacts);
+        }
+    }
+    assert!(after_lift[0] < 0.02, "came to a stand: {:.3} m/s", after_lift[0]);
+    assert!(after_lift[1] > 0.5, "without the rule it runs on: {:.3} m/s", after_lift[1]);
 }

@@ -146,11 +146,38 @@ fn eval_traces_replays_the_shipped_traces_and_reports_following_resting_and_lift
     // Forward walking is what the shipped model already does well.
     assert!(forward["direction_error_deg"].as_f64().unwrap() < 10.0, "{forward}");
     assert!((0.8..1.2).contains(&forward["speed_ratio"].as_f64().unwrap()), "{forward}");
-    assert!(trace("rest")["segments"][0]["creep_cm_per_s"].as_f64().is_some());
+    // With foot locking and the standing rule (the runtime's defaults) side steps go sideways,
+    // still fingers hold the avatar still and a lifted hand stops it.
+    let side = &trace("walk-left-1.0")["segments"][0];
+    assert!(side["direction_error_deg"].as_f64().unwrap() < 10.0, "{side}");
+    assert!((0.8..1.2).contains(&side["speed_ratio"].as_f64().unwrap()), "{side}");
+    assert!(trace("rest")["segments"][0]["creep_cm_per_s"].as_f64().unwrap() < 2.0);
+    assert!(trace("walk-then-lift")["segments"][1]["creep_cm_per_s"].as_f64().unwrap() < 2.0);
+    assert!(report["runtime"].as_str().unwrap().contains("foot lock 1"), "{}", report["runtime"]);
     for name in ["walk-left-1.0.path.svg", "walk-left-1.0.speed.svg", "velocities.svg"] {
         let svg = std::fs::read_to_string(out_dir.join("plots").join(name)).unwrap();
         assert!(svg.starts_with("<svg") && (svg.contains("polyline") || svg.contains("<circle")), "{name}");
     }
+}
+
+#[test]
+fn eval_traces_without_the_corrections_shows_the_model_alone() {
+    let input = tempdir("eval-traces-model-only");
+    std::fs::copy(repo().join("docs/examples/traces/walk-left-1.0.jsonl"), input.join("walk-left-1.0.jsonl")).unwrap();
+    let out_dir = tempdir("eval-traces-model-only-out");
+    let out = server()
+        .args(["eval", "--foot-lock", "0", "--no-stand", "--traces"])
+        .arg(&input)
+        .arg("--json")
+        .arg(out_dir.join("t.json"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(out_dir.join("t.json")).unwrap()).unwrap();
+    let side = &report["traces"][0]["segments"][0];
+    assert!(side["direction_error_deg"].as_f64().unwrap() > 20.0, "the model alone walks mostly forward: {side}");
+    let out = server().args(["eval", "--foot-lock", "1.5", "--traces"]).arg(&input).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--foot-lock must be between 0 and 1"), "{out:?}");
 }
 
 #[test]

@@ -250,7 +250,7 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         (replay_model, super::replay::replay_with(&mut clips, Condition::Joystick, &frames))
     } else {
         let replay_model = format!("{} {}", model.name, model.manifest_sha256);
-        let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta });
+        let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta, ..EngineOptions::default() });
         (replay_model, super::replay::replay(&mut engine, &frames))
     };
     report.session_id = args.session.clone();

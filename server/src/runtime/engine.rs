@@ -1,16 +1,25 @@
 //! The autoregressive step, batched over sessions: input -> x_t (shared feature code) -> one
 //! MotionNet call for every session -> decode -> new frame {t+1} from the predicted hips ->
-//! exponential smoothing -> history and pose. A session whose input or prediction is bad keeps its
-//! last good state; the others step on.
+//! exponential smoothing -> foot locking -> history and pose. A session whose input or prediction
+//! is bad keeps its last good state; the others step on.
+//!
+//! Foot locking and standing (every client gets them, since they live here): a finger that stays
+//! planted keeps its foot where it landed (leg IK) and the body is moved over it as the finger
+//! slides ([`EngineOptions::foot_lock`]), so two still fingers hold it still; and a hand lifted
+//! for longer than a running flight ([`EngineOptions::stand_after_steps`]) brings it to a stand
+//! over two feet planted where it will stop, instead of running on.
 
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use glam::{Quat, Vec2, Vec3};
+use touchwalker_client::legs::ik_two_bone;
 use touchwalker_motion::AvatarFrame;
 use touchwalker_motion::contact::foot_point;
 use touchwalker_motion::features::{self, FrameState, HISTORY, K, Prediction};
+use touchwalker_motion::profile::JointRoles;
 use touchwalker_motion::rotation::{nlerp, wrap_angle};
+use touchwalker_motion::skeleton::{Skeleton, fk_rigid};
 
 use super::model::{Model, ModelError};
 
@@ -24,6 +33,18 @@ pub const MAX_FACING_CORRECTION_RAD: f32 = 0.05;
 /// that jumps farther was lifted and put down elsewhere, so it is stepped as a swing first and
 /// lands at the next step (the model never saw a planted foot teleport).
 pub const MAX_STANCE_MOVE_M: f32 = 0.5;
+
+/// The largest correction planted fingers may make to the root in one frame (m; 5 m/s at 30
+/// fps): a finger that lifts and another that lands nearby in the same snapshot reads as a slide,
+/// and must not throw the body.
+pub const MAX_FINGER_STEP_M: f32 = 0.17;
+
+/// Per frame, how much of its last step a body keeps while it comes to a stand (0.85: from a
+/// 3.5 m/s run to under 0.1 m/s in about 0.7 s, stopping within about 0.7 m).
+pub const STAND_DECAY: f32 = 0.85;
+
+/// Half the distance between the feet of a standing avatar (m).
+pub const STAND_HALF_SPACING_M: f32 = 0.1;
 
 /// One frame of user input, in the avatar's current frame {t}.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -117,8 +138,15 @@ pub struct MotionState {
     target_heading_rad: f32,
     /// The avatar frames of the last [`RECENT_FRAMES`] steps, oldest first; the last is frame t.
     recent_frames: VecDeque<AvatarFrame>,
-    /// The world ground positions of the stance feet the last step applied.
+    /// The world ground positions of the stance feet the last step applied (with foot locking,
+    /// where each planted foot is held).
     stance_world_m: [Option<Vec2>; 2],
+    /// The last root step, in the avatar frame it started from (m): what a body in flight keeps.
+    last_step_local_m: Vec2,
+    /// Steps in a row with no finger down.
+    lifted_steps: u32,
+    /// While the avatar stands for a lifted hand: the world positions of its planted feet.
+    standing_feet_m: Option<[Vec2; 2]>,
 }
 
 impl MotionState {
@@ -152,12 +180,100 @@ impl MotionState {
 pub struct EngineOptions {
     /// Weight of the new prediction in exponential smoothing (1 = none); the paper's 0.7.
     pub smoothing_beta: f32,
+    /// Foot locking, 0..=1: how much of the gap between where a planted finger says the body is
+    /// (relative to its held foot) and where it is gets closed each step, and how far a held
+    /// foot is pulled back to where it landed. At 1 the body follows the fingers' slide and planted
+    /// feet stay put; at 0 the model alone moves the body (the runtime before foot locking).
+    /// See `docs/evaluation.md`.
+    pub foot_lock: f32,
+    /// With no finger down for more than this many steps the avatar comes to a stand (`None`:
+    /// never; the model then reads the lifted hand as a flight and runs on). 10 steps at 30 fps
+    /// is 0.33 s, longer than a running flight; 8 cut into the clips' labelled flights and made
+    /// the clip figures worse.
+    pub stand_after_steps: Option<u32>,
 }
 
 impl Default for EngineOptions {
     fn default() -> Self {
-        Self { smoothing_beta: 0.7 }
+        Self { smoothing_beta: 0.7, foot_lock: 1.0, stand_after_steps: Some(10) }
     }
+}
+
+impl EngineOptions {
+    /// The runtime as it was before foot locking and the standing rule (for comparisons).
+    pub const MODEL_ONLY: Self = Self { smoothing_beta: 0.7, foot_lock: 0.0, stand_after_steps: None };
+
+    /// A short description for reports: `beta 0.7, foot lock 1, stand after 10 steps`.
+    pub fn describe(&self) -> String {
+        let stand =
+            self.stand_after_steps.map_or_else(|| "no standing rule".to_owned(), |n| format!("stand after {n} steps"));
+        format!("beta {}, foot lock {}, {stand}", self.smoothing_beta, self.foot_lock)
+    }
+}
+
+/// How the root moves this step, decided before the model runs.
+#[derive(Clone, Copy, Debug)]
+enum RootPlan {
+    /// The model's own step.
+    Model,
+    /// This world step (m), blended with the model's by [`EngineOptions::foot_lock`].
+    Step(Vec2),
+    /// The model's step plus this world correction (m), scaled by [`EngineOptions::foot_lock`].
+    Correct(Vec2),
+}
+
+/// What the step does beside the model: how the root moves, and where each locked foot is held
+/// (world ground position of its foot point; `None`: as the model puts it).
+#[derive(Clone, Copy, Debug)]
+struct Plan {
+    root: RootPlan,
+    hold: [Option<Vec2>; 2],
+}
+
+/// The farthest a held foot is pulled by leg IK in one frame (m); beyond it the leg would bend
+/// into poses the model never saw.
+pub const MAX_HOLD_PULL_M: f32 = 0.15;
+
+/// Foot locking on the legs: bends each held foot's leg (two-joint IK, ankle orientation kept) so
+/// its foot point goes `share` of the way to where it is held, then re-poses the body by FK.
+fn hold_feet(frame: &mut FrameState, skeleton: &Skeleton, roles: JointRoles, hold: [Option<Vec2>; 2], share: f32) {
+    let parents = &skeleton.parents;
+    let mut world_rotations = frame.joint_rotations.clone();
+    for j in 0..world_rotations.len() {
+        if let Some(parent) = parents[j] {
+            world_rotations[j] = world_rotations[parent] * frame.joint_rotations[j];
+        }
+    }
+    let p = &frame.joint_positions_m;
+    let mut changed = false;
+    for s in 0..2 {
+        let Some(target) = hold[s] else { continue };
+        let (ankle, toe) = (roles.feet[s], roles.toes[s]);
+        let Some(knee) = parents[ankle] else { continue };
+        let Some(hip) = parents[knee] else { continue };
+        let point = foot_point(p[ankle], p[toe]);
+        let pull = ((target - Vec2::new(point.x, point.z)) * share).clamp_length_max(MAX_HOLD_PULL_M);
+        let front = (p[roles.hips[0]] - p[roles.hips[1]]).cross(Vec3::Y);
+        let ik = ik_two_bone(p[hip], p[knee], p[ankle], p[ankle] + Vec3::new(pull.x, 0.0, pull.y), front);
+        let hip_world = (ik.hip_turn * world_rotations[hip]).normalize();
+        let knee_world = (ik.knee_turn * world_rotations[knee]).normalize();
+        let hip_parent = parents[hip].map_or(Quat::IDENTITY, |q| world_rotations[q]);
+        frame.joint_rotations[hip] = (hip_parent.inverse() * hip_world).normalize();
+        frame.joint_rotations[knee] = (hip_world.inverse() * knee_world).normalize();
+        frame.joint_rotations[ankle] = (knee_world.inverse() * world_rotations[ankle]).normalize();
+        world_rotations[hip] = hip_world;
+        world_rotations[knee] = knee_world;
+        changed = true;
+    }
+    if changed {
+        frame.joint_positions_m = fk_rigid(skeleton, frame.joint_positions_m[0], &frame.joint_rotations).positions_m;
+    }
+}
+
+/// A ground vector of `frame`'s (x, z) in world (x, z).
+fn world_from_local_vector(frame: &AvatarFrame, local: Vec2) -> Vec2 {
+    let v = frame.rotation() * Vec3::new(local.x, 0.0, local.y);
+    Vec2::new(v.x, v.z)
 }
 
 /// Time spent in each part of a batched step.
@@ -206,6 +322,8 @@ impl Engine {
             |f: &FrameState| [0, 1].map(|s| foot_point(f.joint_positions_m[r.feet[s]], f.joint_positions_m[r.toes[s]]));
         let last = &frames[K];
         let foot_points_m = points(last);
+        let step = last.avatar.origin_m - frames[K - 1].avatar.origin_m;
+        let last_step_local_m = frames[K - 1].avatar.local_from_world_ground(frames[K - 1].avatar.origin_m + step);
         MotionState {
             history: frames.iter().cloned().collect(),
             last_input: StepInput::default(),
@@ -215,6 +333,9 @@ impl Engine {
             target_heading_rad: last.avatar.heading_rad,
             recent_frames: VecDeque::from([last.avatar]),
             stance_world_m: [None; 2],
+            last_step_local_m,
+            lifted_steps: 0,
+            standing_feet_m: None,
         }
     }
 
@@ -246,6 +367,7 @@ impl Engine {
         let mut batch: Vec<usize> = Vec::with_capacity(states.len());
         let mut next_feet: Vec<[Option<Vec2>; 2]> = Vec::with_capacity(states.len());
         let mut next_targets: Vec<f32> = Vec::with_capacity(states.len());
+        let mut plans: Vec<Plan> = Vec::with_capacity(states.len());
         self.x.clear();
         for (i, (state, input)) in states.iter_mut().zip(inputs).enumerate() {
             if let Err(e) = input.validate() {
@@ -261,10 +383,7 @@ impl Engine {
                 }
             };
             let asked_feet = input.feet.map(|f| f.map(|p| reference.world_from_local_ground(p)));
-            let feet = [0, 1].map(|s| match (state.stance_world_m[s], asked_feet[s]) {
-                (Some(before), Some(now)) if before.distance(now) > MAX_STANCE_MOVE_M => None,
-                (_, now) => now,
-            });
+            let (feet, plan) = self.plan_feet_and_root(state, input, asked_feet);
             let max_turn = self.model.max_turn_rad;
             let asked = input.turn_rad.unwrap_or(0.0).clamp(-max_turn, max_turn);
             let lead = wrap_angle(state.target_heading_rad + asked - current.heading_rad)
@@ -274,6 +393,7 @@ impl Engine {
             batch.push(i);
             next_feet.push(feet);
             next_targets.push(wrap_angle(current.heading_rad + lead));
+            plans.push(plan);
         }
         timings.features = started.elapsed();
         if !batch.is_empty() {
@@ -298,7 +418,7 @@ impl Engine {
                         let outcome =
                             features::decode_output(&self.model.layout, y).map_err(StepError::BadOutput).map(|p| {
                                 states[i].target_heading_rad = next_targets[row];
-                                self.advance(states[i], &p, next_feet[row], inputs[i])
+                                self.advance(states[i], &p, next_feet[row], plans[row], inputs[i])
                             });
                         results[i] = Some(outcome);
                     }
@@ -311,16 +431,88 @@ impl Engine {
         (results, timings)
     }
 
-    /// Applies a decoded prediction: smoothing, the new frame, contacts, history.
+    /// The stance feet the model is given (world) and how the root will move, from the asked
+    /// feet (world, `None` in swing): the standing rule, the stance-jump rule, foot locking.
+    fn plan_feet_and_root(
+        &self,
+        state: &mut MotionState,
+        input: &StepInput,
+        asked_feet: [Option<Vec2>; 2],
+    ) -> ([Option<Vec2>; 2], Plan) {
+        let current = state.current().avatar;
+        let lock = self.options.foot_lock.clamp(0.0, 1.0);
+        let last_step = world_from_local_vector(&current, state.last_step_local_m);
+        let lifted = asked_feet.iter().all(Option::is_none);
+        let lifted_steps = if lifted { state.lifted_steps.saturating_add(1) } else { 0 };
+        if self.options.stand_after_steps.is_some_and(|after| lifted_steps > after) {
+            // A lifted hand: two feet planted where the body will stop, and the body slowing.
+            let feet = *state.standing_feet_m.get_or_insert_with(|| {
+                let stop = state.last_step_local_m * (STAND_DECAY / (1.0 - STAND_DECAY));
+                let h = STAND_HALF_SPACING_M;
+                [h, -h].map(|x| current.world_from_local_ground(stop + Vec2::new(x, 0.0)))
+            });
+            let root = if lock > 0.0 { RootPlan::Step(last_step * STAND_DECAY) } else { RootPlan::Model };
+            return (feet.map(Some), Plan { root, hold: [None; 2] });
+        }
+        if !lifted {
+            state.standing_feet_m = None;
+        }
+        let mut feet = [0, 1].map(|s| match (state.stance_world_m[s], asked_feet[s]) {
+            (Some(before), Some(now)) if before.distance(now) > MAX_STANCE_MOVE_M => None,
+            (_, now) => now,
+        });
+        if lock == 0.0 {
+            return (feet, Plan { root: RootPlan::Model, hold: [None; 2] });
+        }
+        // A foot planted last step and still planted is locked: held where it is (blended toward
+        // the finger when the lock is partial). Where its finger now is, seen from the body as it
+        // is (frame t, whatever frame the input names: no delayed feedback), tells how far the
+        // body is off the foot; the body is moved by that much on top of the model's own step.
+        let reused = input.frame_tick.is_some() && *input == state.last_input;
+        let mut error = Vec2::ZERO;
+        let mut locked = 0;
+        let mut held_feet = [None; 2];
+        for s in 0..2 {
+            if let (Some(held), Some(asked), Some(now), Some(_)) =
+                (state.stance_world_m[s], feet[s], input.feet[s], state.last_input.feet[s])
+            {
+                held_feet[s] = Some(held);
+                feet[s] = Some(held + (1.0 - lock) * (asked - held));
+                error += held - current.world_from_local_ground(now);
+                locked += 1;
+            }
+        }
+        // Between strides (a flight, a landing) the model steps on its own: carrying the last
+        // step through flights instead was worse on the clips (docs/evaluation.md). With no new
+        // finger positions this tick (a reused input) too; the next input corrects.
+        let root = if locked == 0 || reused {
+            RootPlan::Model
+        } else {
+            RootPlan::Correct((error / locked as f32).clamp_length_max(MAX_FINGER_STEP_M))
+        };
+        let plan = Plan { root, hold: held_feet };
+        // A landing foot is held where its finger puts it relative to the body now.
+        for s in 0..2 {
+            if state.stance_world_m[s].is_none() || state.last_input.feet[s].is_none() {
+                if let (Some(_), Some(now)) = (feet[s], input.feet[s]) {
+                    feet[s] = Some(current.world_from_local_ground(now));
+                }
+            }
+        }
+        (feet, plan)
+    }
+
+    /// Applies a decoded prediction: smoothing, the new frame, foot locking, contacts, history.
     fn advance(
         &self,
         state: &mut MotionState,
         prediction: &Prediction,
         feet: [Option<Vec2>; 2],
+        plan: Plan,
         input: StepInput,
     ) -> PoseFrame {
         let m = &self.model;
-        let current = state.current();
+        let current = state.current().clone();
         let beta = self.options.smoothing_beta;
         let mut smoothed = prediction.clone();
         let previous_root = current.avatar.rotation().inverse() * current.joint_rotations[0];
@@ -330,7 +522,27 @@ impl Engine {
         }
         smoothed.root_height_m =
             current.joint_positions_m[0].y + beta * (prediction.root_height_m - current.joint_positions_m[0].y);
-        let next = features::frame_from_prediction(&current.avatar, &smoothed, &m.skeleton, m.roles, feet);
+        let mut next = features::frame_from_prediction(&current.avatar, &smoothed, &m.skeleton, m.roles, feet);
+        let lock = self.options.foot_lock.clamp(0.0, 1.0);
+        let shift = match plan.root {
+            RootPlan::Model => None,
+            RootPlan::Step(step) => Some(lock * (step - (next.avatar.origin_m - current.avatar.origin_m))),
+            RootPlan::Correct(error) => Some(lock * error),
+        };
+        if let Some(shift) = shift {
+            // Foot locking: the whole body moves, so the pose and the history stay consistent.
+            next.avatar.origin_m += shift;
+            for p in &mut next.joint_positions_m {
+                *p += Vec3::new(shift.x, 0.0, shift.y);
+            }
+        }
+        if lock > 0.0 && plan.hold.iter().any(Option::is_some) {
+            hold_feet(&mut next, &m.skeleton, m.roles, plan.hold, lock);
+        }
+        let final_step = next.avatar.origin_m - current.avatar.origin_m;
+        state.last_step_local_m = current.avatar.local_from_world_ground(current.avatar.origin_m + final_step);
+        state.lifted_steps =
+            if input.feet.iter().all(Option::is_none) { state.lifted_steps.saturating_add(1) } else { 0 };
         let points = [0, 1]
             .map(|s| foot_point(next.joint_positions_m[m.roles.feet[s]], next.joint_positions_m[m.roles.toes[s]]));
         let contacts = [0, 1].map(|s| {

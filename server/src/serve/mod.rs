@@ -287,7 +287,7 @@ pub async fn run(
         (config.model.clone(), config.ort_lib.clone(), config.threads, config.smoothing_beta);
     let engine = tokio::task::spawn_blocking(move || {
         Model::load(&path, ort_lib.as_deref(), threads).map(|model| {
-            let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta });
+            let mut engine = Engine::new(model, EngineOptions { smoothing_beta: beta, ..EngineOptions::default() });
             // ONNX Runtime's first run sets itself up (tens of ms): do it now, not in the first
             // participant's tick.
             let mut state = engine.new_state(touchwalker_motion::AvatarFrame::IDENTITY);
