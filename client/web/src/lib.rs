@@ -6,11 +6,9 @@
 //!
 //! # Layout
 //! - [`display`]: display-rate playback of the 30 Hz poses.
-//! - [`idle`]: what the feet do while no finger is on the region.
 //! - [`mesh`]: the terrain as a small mesh for drawing.
 
 pub mod display;
-pub mod idle;
 pub mod mesh;
 
 use glam::{Vec2, Vec3};
@@ -25,7 +23,6 @@ use touchwalker_client::ui::{TouchRegion, TouchWalkerUi};
 use wasm_bindgen::prelude::wasm_bindgen;
 
 use display::{DisplayTrack, Shown};
-use idle::IdleStance;
 use mesh::TerrainMesh;
 
 /// One tablet's client: touches in, frames out, frames in, joints out.
@@ -38,7 +35,6 @@ pub struct WebClient {
     terrain: Terrain,
     mesh: TerrainMesh,
     legs: LegAdjuster,
-    idle: IdleStance,
     /// The world joints drawn this display frame, and when it was drawn.
     joints_m: Vec<Vec3>,
     drawn_ms: Option<f64>,
@@ -97,7 +93,6 @@ impl WebClient {
             mesh: TerrainMesh::new(&terrain),
             terrain,
             legs: LegAdjuster::default(),
-            idle: IdleStance::default(),
             joints_m: Vec::new(),
             drawn_ms: None,
             avatar: AvatarFrame::IDENTITY,
@@ -205,7 +200,6 @@ impl WebClient {
         }
         self.track = DisplayTrack::new(tick_hz);
         self.legs.reset();
-        self.idle = IdleStance::default();
         if let Some(shown) = self.latest_shown() {
             self.track.reset(shown, now_ms);
         }
@@ -245,7 +239,8 @@ impl WebClient {
             self.sent_stick = Some(self.move_stick);
             return frame;
         }
-        let input = self.idle.apply(self.ui.input(), now_ms);
+        // A lifted hand is brought to a stand by the server (runtime standing rule), for every client.
+        let input = self.ui.input();
         let frame = self.protocol.input_frame(&input, now_ms).ok().map(binary);
         self.sent = Some(input);
         frame
