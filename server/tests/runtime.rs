@@ -300,3 +300,19 @@ fn a_lifted_hand_brings_a_running_avatar_to_a_stand_instead_of_running_on() {
     assert!(after_lift[0] < 0.02, "came to a stand: {:.3} m/s", after_lift[0]);
     assert!(after_lift[1] > 0.5, "without the rule it runs on: {:.3} m/s", after_lift[1]);
 }
+
+#[test]
+fn a_finger_that_lands_again_nearby_between_two_ticks_does_not_throw_the_body() {
+    let mut engine = engine();
+    let mut state = engine.new_state(AvatarFrame::IDENTITY);
+    let still = StepInput { feet: [Some(Vec2::new(0.1, 0.0)), Some(Vec2::new(-0.1, 0.0))], ..StepInput::default() };
+    for _ in 0..30 {
+        engine.step(&mut [&mut state], &[still]).0[0].as_ref().expect("steps");
+    }
+    // The left finger lifts and lands 0.35 m ahead within one tick (the wire has no touch ids).
+    let relanded = StepInput { feet: [Some(Vec2::new(0.1, 0.35)), Some(Vec2::new(-0.1, 0.0))], ..still };
+    let before = state.current().avatar.origin_m;
+    engine.step(&mut [&mut state], &[relanded]).0[0].as_ref().expect("steps");
+    let jump = before.distance(state.current().avatar.origin_m);
+    assert!(jump < 0.05, "the body moved {jump:.3} m in one tick");
+}

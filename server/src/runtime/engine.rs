@@ -473,8 +473,10 @@ impl Engine {
         let mut locked = 0;
         let mut held_feet = [None; 2];
         for s in 0..2 {
-            if let (Some(held), Some(asked), Some(now), Some(_)) =
+            if let (Some(held), Some(asked), Some(now), Some(before)) =
                 (state.stance_world_m[s], feet[s], input.feet[s], state.last_input.feet[s])
+                // A finger that jumps farther than a slide lifted and landed between two ticks.
+                && now.distance(before) <= MAX_FINGER_STEP_M
             {
                 held_feet[s] = Some(held);
                 feet[s] = Some(held + (1.0 - lock) * (asked - held));
@@ -483,8 +485,9 @@ impl Engine {
             }
         }
         // Between strides (a flight, a landing) the model steps on its own: carrying the last
-        // step through flights instead was worse on the clips (docs/evaluation.md). With no new
-        // finger positions this tick (a reused input) too; the next input corrects.
+        // step through flights, or capping the step at it, was worse on the clips
+        // (docs/evaluation.md). With no new finger positions this tick (a reused input) too; the
+        // next input corrects.
         let root = if locked == 0 || reused {
             RootPlan::Model
         } else {
@@ -493,10 +496,10 @@ impl Engine {
         let plan = Plan { root, hold: held_feet };
         // A landing foot is held where its finger puts it relative to the body now.
         for s in 0..2 {
-            if state.stance_world_m[s].is_none() || state.last_input.feet[s].is_none() {
-                if let (Some(_), Some(now)) = (feet[s], input.feet[s]) {
-                    feet[s] = Some(current.world_from_local_ground(now));
-                }
+            if held_feet[s].is_none()
+                && let (Some(_), Some(now)) = (feet[s], input.feet[s])
+            {
+                feet[s] = Some(current.world_from_local_ground(now));
             }
         }
         (feet, plan)
