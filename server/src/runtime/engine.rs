@@ -246,8 +246,8 @@ fn hold_feet(frame: &mut FrameState, skeleton: &Skeleton, roles: JointRoles, hol
     }
     let p = &frame.joint_positions_m;
     let mut changed = false;
-    for s in 0..2 {
-        let Some(target) = hold[s] else { continue };
+    for (s, target) in hold.into_iter().enumerate() {
+        let Some(target) = target else { continue };
         let (ankle, toe) = (roles.feet[s], roles.toes[s]);
         let Some(knee) = parents[ankle] else { continue };
         let Some(hip) = parents[knee] else { continue };
@@ -495,11 +495,11 @@ impl Engine {
         };
         let plan = Plan { root, hold: held_feet };
         // A landing foot is held where its finger puts it relative to the body now.
-        for s in 0..2 {
-            if held_feet[s].is_none()
-                && let (Some(_), Some(now)) = (feet[s], input.feet[s])
+        for ((foot, held), finger) in feet.iter_mut().zip(held_feet).zip(input.feet) {
+            if held.is_none()
+                && let (Some(_), Some(now)) = (*foot, finger)
             {
-                feet[s] = Some(current.world_from_local_ground(now));
+                *foot = Some(current.world_from_local_ground(now));
             }
         }
         (feet, plan)
