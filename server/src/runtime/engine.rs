@@ -461,14 +461,19 @@ impl Engine {
             (Some(before), Some(now)) if before.distance(now) > MAX_STANCE_MOVE_M => None,
             (_, now) => now,
         });
-        if lock == 0.0 {
+        // Foot locking needs fingers read against the body as it is: an input given in an earlier
+        // frame (a realtime client answering a late pose) is left to the model alone. Reading it
+        // against the body now, or correcting a delayed error, both failed the network tests
+        // (tests/network: a client whose feet stay put in the world fell 17-60 % short, a sliding
+        // finger walked 23 % fast); see docs/evaluation.md.
+        let lag = input.frame_tick.map_or(0, |tick| state.frame.saturating_sub(tick));
+        if lock == 0.0 || lag > 0 {
             return (feet, Plan { root: RootPlan::Model, hold: [None; 2] });
         }
         // A foot planted last step and still planted is locked: held where it is (blended toward
-        // the finger when the lock is partial). Where its finger now is, seen from the body as it
-        // is (frame t, whatever frame the input names: no delayed feedback), tells how far the
-        // body is off the foot; the body is moved by that much on top of the model's own step.
-        let reused = input.frame_tick.is_some() && *input == state.last_input;
+        // the finger when the lock is partial). Where its finger now is tells how far the body is
+        // off the foot; the body is moved by that much on top of the model's own step.
+        let seen_now = |p: Vec2| current.world_from_local_ground(p);
         let mut error = Vec2::ZERO;
         let mut locked = 0;
         let mut held_feet = [None; 2];
@@ -480,15 +485,14 @@ impl Engine {
             {
                 held_feet[s] = Some(held);
                 feet[s] = Some(held + (1.0 - lock) * (asked - held));
-                error += held - current.world_from_local_ground(now);
+                error += held - seen_now(now);
                 locked += 1;
             }
         }
         // Between strides (a flight, a landing) the model steps on its own: carrying the last
         // step through flights, or capping the step at it, was worse on the clips
-        // (docs/evaluation.md). With no new finger positions this tick (a reused input) too; the
-        // next input corrects.
-        let root = if locked == 0 || reused {
+        // (docs/evaluation.md).
+        let root = if locked == 0 {
             RootPlan::Model
         } else {
             RootPlan::Correct((error / locked as f32).clamp_length_max(MAX_FINGER_STEP_M))
@@ -499,7 +503,7 @@ impl Engine {
             if held.is_none()
                 && let (Some(_), Some(now)) = (*foot, finger)
             {
-                *foot = Some(current.world_from_local_ground(now));
+                *foot = Some(seen_now(now));
             }
         }
         (feet, plan)
