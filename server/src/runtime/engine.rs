@@ -3,9 +3,10 @@
 //! exponential smoothing -> foot locking -> history and pose. A session whose input or prediction
 //! is bad keeps its last good state; the others step on.
 //!
-//! Foot locking and standing (every client gets them, since they live here): a finger that stays
+//! Foot locking and standing (they live here, so every client gets them): a finger that stays
 //! planted keeps its foot where it landed (leg IK) and the body is moved over it as the finger
-//! slides ([`EngineOptions::foot_lock`]), so two still fingers hold it still; and a hand lifted
+//! slides ([`EngineOptions::foot_lock`]; for inputs given in the current frame only, so lockstep
+//! clients), so two still fingers hold it still; and a hand lifted
 //! for longer than a running flight ([`EngineOptions::stand_after_steps`]) brings it to a stand
 //! over two feet planted where it will stop, instead of running on.
 
