@@ -296,7 +296,7 @@ pub async fn run(
     let engine = tokio::task::spawn_blocking(move || {
         let mut model = Model::load(&path, ort_lib.as_deref(), threads)?;
         model.warm_up()?;
-        anyhow::Ok(Engine::new(model, EngineOptions { smoothing_beta: beta }))
+        anyhow::Ok(Engine::new(model, EngineOptions { smoothing_beta: beta, ..EngineOptions::default() }))
     })
     .await??;
     info!(
