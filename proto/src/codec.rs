@@ -157,8 +157,9 @@ impl Tagged for ClientMessage {
             "hello" => Self::Hello(body.parse()?),
             "input" => Self::Input(body.parse()?),
             "mark" => Self::Mark(body.parse()?),
+            "move" => Self::Move(body.parse()?),
             "bye" => Self::Bye(body.parse()?),
-            _ => return Err(body.unknown(tag, &["hello", "input", "mark", "bye"])),
+            _ => return Err(body.unknown(tag, &["hello", "input", "mark", "move", "bye"])),
         })
     }
 }

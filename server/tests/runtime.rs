@@ -294,6 +294,7 @@ fn releasing_the_joystick_stops_the_turn_where_the_heading_is() {
         assert!(most < 0.02, "turn {turn_rad}: kept turning {most:.3} rad after the release ({after:?})");
         assert!(end.abs() < 0.02, "turn {turn_rad}: settled {end:.3} rad from the release heading");
     }
+}
 
 /// `walk`'s finger pattern turned by `angle_rad` (positive: toward the avatar's left), so the body
 /// is asked to travel that way while facing forward.
