@@ -175,6 +175,12 @@ pub struct SessionReport {
     pub errors: u64,
     /// The first few error messages.
     pub error_messages: Vec<String>,
+    /// The ticks of the poses received, as inclusive runs `[first, last]` (what a recording of
+    /// the session must hold; `scripts/soak.py` checks it).
+    pub tick_ranges: Vec<[u64; 2]>,
+    /// The wrapping sum of the received poses' `root_position_m[0]` bit patterns (f32), to check
+    /// the recorded frames are the ones sent.
+    pub root_x_bits_sum: u64,
     /// Every input and pose, when asked for.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub track: Option<SessionTrack>,
@@ -350,6 +356,15 @@ impl SessionRun {
                 self.report.late_poses += 1;
             }
         }
+    }
+
+    /// Notes a received pose's tick and root for the recording check.
+    fn received(&mut self, tick: u64, root_x: f32) {
+        match self.report.tick_ranges.last_mut() {
+            Some(run) if run[1] + 1 == tick => run[1] = tick,
+            _ => self.report.tick_ranges.push([tick, tick]),
+        }
+        self.report.root_x_bits_sum = self.report.root_x_bits_sum.wrapping_add(u64::from(root_x.to_bits()));
     }
 
     fn moved(&mut self, start: &AvatarInfo, now: &AvatarInfo) {
@@ -537,6 +552,7 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
                         }
                         if let Some(pose) = client.pose() {
                             let (tick, dropped, avatar) = (pose.tick, pose.dropped_poses, pose.avatar);
+                            run.received(tick, pose.root_position_m[0]);
                             run.pose(tick, dropped, latency_ms, period_ms);
                             run.moved(&start_avatar, &avatar);
                         }
@@ -636,5 +652,16 @@ mod tests {
         let report = run.finish();
         assert_eq!((report.poses, report.missed_ticks, report.late_poses, report.dropped_poses), (3, 2, 1, 1));
         assert_eq!(report.latency_ms.count, 2);
+    }
+
+    #[test]
+    fn received_ticks_are_kept_as_runs() {
+        let mut run = SessionRun::new(0);
+        for tick in [4, 5, 6, 9, 10, 12] {
+            run.received(tick, 1.0);
+        }
+        let report = run.finish();
+        assert_eq!(report.tick_ranges, vec![[4, 6], [9, 10], [12, 12]]);
+        assert_eq!(report.root_x_bits_sum, 6 * u64::from(1.0f32.to_bits()));
     }
 }

@@ -35,6 +35,20 @@ pub struct Config {
     pub smoothing_beta: f32,
     /// The study token every hello must carry; `None` admits any client (loopback only).
     pub study_token: Option<Secret>,
+    /// Per-participant tokens, each `"LABEL:TOKEN"`: a hello carrying one opens sessions only as
+    /// participant LABEL and resumes only LABEL's sessions (`docs/reliability.md`, access).
+    pub participant_tokens: Vec<Secret>,
+    /// The token the admin surface (`/metrics`) asks for as `Authorization: Bearer`; `None`: it
+    /// answers loopback peers only.
+    pub admin_token: Option<Secret>,
+    /// Failed token attempts (study, participant, resume or admin) one IP address may make per
+    /// minute; beyond that its hellos and admin requests are refused until the minute is over.
+    pub max_failed_tokens_per_minute: usize,
+    /// A PEM certificate chain: with `tls_key`, the server speaks TLS itself (`https://`,
+    /// `wss://`).
+    pub tls_cert: Option<PathBuf>,
+    /// The PEM private key for `tls_cert`.
+    pub tls_key: Option<PathBuf>,
     /// Browser origins allowed to connect (exact, e.g. `"http://lab-pc:8080"`; `"*"` for any).
     /// Requests without an `Origin` header (non-browser clients) are always allowed, same-origin
     /// requests when their `Host` is trusted (see `allowed_hosts`).
@@ -94,6 +108,11 @@ impl Default for Config {
             threads: 2,
             smoothing_beta: 0.7,
             study_token: None,
+            participant_tokens: Vec::new(),
+            admin_token: None,
+            max_failed_tokens_per_minute: 10,
+            tls_cert: None,
+            tls_key: None,
             allowed_origins: Vec::new(),
             allowed_hosts: Vec::new(),
             max_connections_per_address: 256,
@@ -163,6 +182,11 @@ const KEYS: &[(&str, Kind)] = &[
     ("threads", Kind::Integer),
     ("smoothing_beta", Kind::Float),
     ("study_token", Kind::Text),
+    ("participant_tokens", Kind::List),
+    ("admin_token", Kind::Text),
+    ("max_failed_tokens_per_minute", Kind::Integer),
+    ("tls_cert", Kind::Text),
+    ("tls_key", Kind::Text),
     ("allowed_origins", Kind::List),
     ("allowed_hosts", Kind::List),
     ("max_connections_per_address", Kind::Integer),
@@ -213,14 +237,9 @@ impl Config {
     ) -> Result<Self, ConfigError> {
         let mut table = toml::Table::new();
         if let Some(path) = file {
-            let shown = path.display().to_string();
             let text = std::fs::read_to_string(path)
-                .map_err(|e| ConfigError::File { path: shown.clone(), message: e.to_string() })?;
-            table =
-                toml::from_str(&text).map_err(|e| ConfigError::File { path: shown.clone(), message: e.to_string() })?;
-            // Check the file on its own so that its mistakes are reported as its own.
-            Self::deserialize(toml::Value::Table(table.clone()))
-                .map_err(|e| ConfigError::File { path: shown, message: e.to_string() })?;
+                .map_err(|e| ConfigError::File { path: path.display().to_string(), message: e.to_string() })?;
+            table = Self::file_table(&text, path)?;
         }
         let env: Vec<(String, String)> = env.into_iter().collect();
         for (key, kind) in KEYS {
@@ -237,6 +256,25 @@ impl Config {
         for (key, value) in flags {
             table.insert(key.into(), value);
         }
+        let config = Self::deserialize(toml::Value::Table(table)).map_err(|e| ConfigError::Invalid(e.to_string()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// A settings file's text (`path` names it in errors) as its table, checked on its own so that
+    /// its mistakes are reported as its own.
+    fn file_table(text: &str, path: &Path) -> Result<toml::Table, ConfigError> {
+        let shown = || path.display().to_string();
+        let table: toml::Table =
+            toml::from_str(text).map_err(|e| ConfigError::File { path: shown(), message: e.to_string() })?;
+        Self::deserialize(toml::Value::Table(table.clone()))
+            .map_err(|e| ConfigError::File { path: shown(), message: e.to_string() })?;
+        Ok(table)
+    }
+
+    /// The settings a file's text gives over the defaults (no environment, no flags), checked.
+    pub fn from_file_text(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let table = Self::file_table(text, path)?;
         let config = Self::deserialize(toml::Value::Table(table)).map_err(|e| ConfigError::Invalid(e.to_string()))?;
         config.validate()?;
         Ok(config)
@@ -299,29 +337,48 @@ impl Config {
         if tracing_level(&self.log_level).is_none() {
             return invalid(format!("log_level `{}` is not one of error, warn, info, debug, trace", self.log_level));
         }
-        if self.study_token.is_none() && !self.listen.ip().is_loopback() {
+        if !self.requires_tokens() && !self.listen.ip().is_loopback() {
             return invalid(format!(
-                "refusing to listen on {} without a study token: set study_token (or {}), or listen on 127.0.0.1",
+                "refusing to listen on {} without a study token: set study_token (or {}) or participant_tokens, \
+                 or listen on 127.0.0.1",
                 self.listen,
                 env_name("study_token")
             ));
         }
-        if let Some(token) = &self.study_token {
-            let token = token.expose();
-            if token.trim().is_empty() {
-                return invalid("study_token is empty or only whitespace".into());
+        for (key, token) in [("study_token", &self.study_token), ("admin_token", &self.admin_token)] {
+            if let Some(token) = token {
+                check_token(key, token.expose()).or_else(invalid)?;
             }
-            if token.chars().count() < MIN_TOKEN_CHARS || token.trim() != token {
-                return invalid(format!(
-                    "study_token must be at least {MIN_TOKEN_CHARS} characters without leading or trailing spaces \
-                     (it guards every session; try `openssl rand -hex 8`)"
-                ));
+        }
+        let mut seen = Vec::new();
+        for entry in &self.participant_tokens {
+            let Some((label, token)) = entry.expose().split_once(':') else {
+                return invalid("participant_tokens entries are \"LABEL:TOKEN\"; one has no `:`".into());
+            };
+            if label.trim().is_empty() || label.trim() != label {
+                return invalid("participant_tokens: an entry's LABEL is empty or padded with spaces".into());
             }
+            check_token(&format!("participant_tokens ({label})"), token).or_else(invalid)?;
+            if seen.contains(&token) || self.study_token.as_ref().is_some_and(|s| s.expose() == token) {
+                return invalid(format!("participant_tokens ({label}): the token is used twice; each must be unique"));
+            }
+            seen.push(token);
+        }
+        if self.max_failed_tokens_per_minute == 0 {
+            return invalid("max_failed_tokens_per_minute must be at least 1".into());
+        }
+        if self.tls_cert.is_some() != self.tls_key.is_some() {
+            return invalid("tls_cert and tls_key go together: set both (PEM files) or neither".into());
         }
         if self.max_connections_per_address == 0 || self.max_pending_per_address == 0 {
             return invalid("max_connections_per_address and max_pending_per_address must be at least 1".into());
         }
         Ok(())
+    }
+
+    /// Whether hellos must carry a token (a study token or participant tokens are configured).
+    pub fn requires_tokens(&self) -> bool {
+        self.study_token.is_some() || !self.participant_tokens.is_empty()
     }
 
     /// Most WebSocket connections at once: every session plus as many again (at least 16) still
@@ -340,6 +397,20 @@ impl Config {
     pub fn secs(value: f32) -> Duration {
         Duration::from_secs_f32(value)
     }
+}
+
+/// A token's shape: at least [`MIN_TOKEN_CHARS`] characters, no surrounding spaces.
+fn check_token(key: &str, token: &str) -> Result<(), String> {
+    if token.trim().is_empty() {
+        return Err(format!("{key} is empty or only whitespace"));
+    }
+    if token.chars().count() < MIN_TOKEN_CHARS || token.trim() != token {
+        return Err(format!(
+            "{key} must be at least {MIN_TOKEN_CHARS} characters without leading or trailing spaces \
+             (it guards sessions; try `openssl rand -hex 8`)"
+        ));
+    }
+    Ok(())
 }
 
 /// The tracing level a `log_level` names.

@@ -1,8 +1,9 @@
-//! The handshake: a new connection's hello checked (version, study token) and turned into a
-//! claimed session (a new one, or a resumed one with its current pose), answered with the
+//! The handshake: a new connection's hello checked (version, token: [`super::access`]) and
+//! turned into a claimed session (a new one, or a resumed one with its current pose), answered with the
 //! server's hello; or refused with an event and a close code. Waiting for the hello sits beside
 //! the hello timeout and shutdown.
 
+use std::net::IpAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -14,6 +15,7 @@ use touchwalker_proto::{
 use tracing::{debug, info, warn};
 
 use super::App;
+use super::access::Grant;
 use super::adapter::{event, loggable};
 use super::config::Config;
 use super::connection::{Reader, Received, Writer};
@@ -37,8 +39,8 @@ pub(crate) async fn refuse(app: &App, reader: &mut Reader, writer: &mut Writer, 
     }
 }
 
-/// The hello: checks it and claims a new or resumed session; `None` when refused.
-pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer) -> Option<Claimed> {
+/// The hello from `peer`: checks it and claims a new or resumed session; `None` when refused.
+pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer, peer: IpAddr) -> Option<Claimed> {
     let hello_timeout = Config::secs(app.config.hello_timeout_secs);
     let deadline = Instant::now() + hello_timeout;
     let mut shutdown = app.shutdown.clone();
@@ -94,10 +96,19 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
         }
         Received::Heartbeat | Received::Closed(_) | Received::Violation { .. } => return None,
     };
-    if let Err(refusal) = check_hello(app, &hello) {
-        refuse(app, reader, writer, refusal).await;
-        return None;
-    }
+    let grant = match check_hello(app, &hello, peer) {
+        Ok(grant) => grant,
+        Err(refusal) => {
+            refuse(app, reader, writer, refusal).await;
+            return None;
+        }
+    };
+    let owner = match grant {
+        Grant::Participant(label) => Some(label),
+        Grant::Any => None,
+    };
+    // A participant token's hello without a label is its participant's.
+    let participant = hello.participant.clone().or_else(|| owner.clone());
     let asked = hello.condition.unwrap_or_default();
     if hello.resume_token.is_none() && app.stepper.offer(asked).is_none() {
         let message = format!(
@@ -110,8 +121,8 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
     let claim = {
         let mut registry = lock(&app.registry);
         match &hello.resume_token {
-            Some(token) => registry.resume(token),
-            None => registry.open(hello.mode, asked, app.config.max_sessions),
+            Some(token) => registry.resume(token, owner.as_deref()),
+            None => registry.open(hello.mode, asked, app.config.max_sessions, owner.clone()),
         }
     };
     let claimed = match claim {
@@ -122,6 +133,7 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
             return None;
         }
         Err(ClaimError::UnknownToken) => {
+            app.failures.failed(peer, Instant::now());
             let message = "no session has this resume token (unknown, expired, or replaced by a newer one)";
             refuse(app, reader, writer, event(EventCode::UnknownResumeToken, message, None)).await;
             return None;
@@ -138,7 +150,7 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
     } else {
         let labels = SessionLabels {
             client: hello.client.clone(),
-            participant: hello.participant.clone(),
+            participant: participant.clone(),
             session_label: hello.session_label.clone(),
         };
         let (id, link, mode, condition) =
@@ -182,7 +194,7 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
         mode = ?claimed.mode,
         condition = claimed.condition.as_str(),
         client = loggable(&hello.client),
-        participant = loggable(hello.participant.as_deref().unwrap_or("-")),
+        participant = loggable(participant.as_deref().unwrap_or("-")),
         label = loggable(hello.session_label.as_deref().unwrap_or("-")),
         "session {}",
         if claimed.resumed { "resumed" } else { "opened" }
@@ -190,8 +202,9 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
     Some(claimed)
 }
 
-/// Version and study token.
-fn check_hello(app: &App, hello: &ClientHello) -> Result<(), Event> {
+/// Version and token; what the token allows. A wrong token counts against `peer`, and an
+/// address that spent its failed attempts is refused before its token is looked at.
+fn check_hello(app: &App, hello: &ClientHello, peer: IpAddr) -> Result<Grant, Event> {
     if hello.protocol == NOT_A_VERSION {
         return Err(event(
             EventCode::UnsupportedVersion,
@@ -208,20 +221,17 @@ fn check_hello(app: &App, hello: &ClientHello) -> Result<(), Event> {
             None,
         ));
     }
-    if let Some(required) = &app.config.study_token {
-        match &hello.token {
-            None => {
-                return Err(event(
-                    EventCode::BadToken,
-                    "this server requires a study token in the hello (`token`)",
-                    None,
-                ));
-            }
-            Some(token) if !token.matches(required) => {
-                return Err(event(EventCode::BadToken, "the study token is wrong", None));
-            }
-            Some(_) => {}
-        }
+    let now = Instant::now();
+    if let Some(wait) = app.failures.blocked(peer, now) {
+        let message = format!(
+            "too many failed token attempts from this address ({} a minute at most); try again in {} s",
+            app.config.max_failed_tokens_per_minute,
+            wait.as_secs().max(1)
+        );
+        return Err(event(EventCode::BadToken, message, None));
     }
-    Ok(())
+    app.tokens.grant(hello.token.as_ref(), hello.participant.as_deref()).map_err(|denied| {
+        app.failures.failed(peer, now);
+        event(EventCode::BadToken, denied.message(), None)
+    })
 }

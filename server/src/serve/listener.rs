@@ -2,8 +2,9 @@
 //! `max_connections_per_address` connections per IP address (more are closed at accept; loopback
 //! peers are not limited unless `address_limits_on_loopback`), a first
 //! request head within `request_timeout_secs` (a connection that sends none is closed), no Nagle
-//! delay on small pose messages, and a small kernel send buffer so that what a slow reader has in
-//! flight stays bounded (the newest pose is what it gets, not a backlog).
+//! delay on small pose messages, a small kernel send buffer so that what a slow reader has in
+//! flight stays bounded (the newest pose is what it gets, not a backlog), and TLS when configured
+//! ([`super::tls`]).
 
 use std::collections::HashMap;
 use std::io;
@@ -16,11 +17,12 @@ use std::time::Duration;
 use axum::extract::connect_info::Connected;
 use axum::serve::{IncomingStream, Listener};
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
-use tokio::net::{TcpListener, TcpStream};
+use tokio::net::TcpListener;
 use tokio::time::{Instant, Sleep, sleep_until};
 use tracing::debug;
 
 use super::link::lock;
+use super::tls::Transport;
 
 /// The kernel send buffer asked for per connection (bytes; Linux doubles it for bookkeeping).
 /// About ten MotionNet poses in JSON, where autotuning would allow megabytes (minutes of poses).
@@ -57,6 +59,13 @@ pub(crate) struct AddressGuard {
     ip: IpAddr,
 }
 
+impl AddressGuard {
+    /// The address counted.
+    pub fn ip(&self) -> IpAddr {
+        self.ip
+    }
+}
+
 impl Drop for AddressGuard {
     fn drop(&mut self) {
         let mut open = lock(&self.book.open);
@@ -76,12 +85,18 @@ pub(crate) struct GuardedListener {
     per_address: usize,
     limit_loopback: bool,
     request_timeout: Duration,
+    tls: Option<tokio_rustls::TlsAcceptor>,
 }
 
 impl GuardedListener {
     /// `per_address` connections at most per IP address (loopback ones only if `limit_loopback`).
     pub fn new(inner: TcpListener, per_address: usize, limit_loopback: bool, request_timeout: Duration) -> Self {
-        Self { inner, book: Arc::default(), per_address, limit_loopback, request_timeout }
+        Self { inner, book: Arc::default(), per_address, limit_loopback, request_timeout, tls: None }
+    }
+
+    /// Every connection speaks TLS with `acceptor`.
+    pub fn with_tls(self, acceptor: tokio_rustls::TlsAcceptor) -> Self {
+        Self { tls: Some(acceptor), ..self }
     }
 }
 
@@ -123,6 +138,7 @@ impl Listener for GuardedListener {
             let _ = stream.set_nodelay(true);
             let _ = socket2::SockRef::from(&stream).set_send_buffer_size(SEND_BUFFER_BYTES);
             let deadline = Box::pin(sleep_until(Instant::now() + self.request_timeout));
+            let stream = Transport::new(stream, self.tls.as_ref());
             let stream = GuardedStream { stream, _guard: guard, head: HeadWatch::Waiting { deadline, tail: 0 } };
             return (stream, peer);
         }
@@ -168,7 +184,7 @@ impl HeadWatch {
 
 /// A connection with its address count and its request-head deadline.
 pub(crate) struct GuardedStream {
-    stream: TcpStream,
+    stream: Transport,
     _guard: AddressGuard,
     head: HeadWatch,
 }

@@ -4,12 +4,14 @@
 //!
 //! # Layout
 //! - [`config`]: settings from defaults, a TOML file, the environment and flags.
+//! - [`access`]: tokens (study, participant, admin) and the failed-attempt limit.
 //! - [`connection`]: the one type owning a socket and its codec.
 //! - [`adapter`]: every proto <-> runtime conversion (input validation, poses, step errors).
 //! - [`handshake`]: a connection's hello, turned into a new or resumed session or a refusal.
 //! - [`session`]: a session's message loop and send task.
 //! - [`lifetime`]: what happens to a session whose connection goes (resume grace).
-//! - [`listener`]: TCP accept: per-address limits, the request-head timeout, socket options.
+//! - [`listener`]: TCP accept: per-address limits, the request-head timeout, socket options;
+//!   [`tls`]: TLS served directly from a configured certificate and key.
 //! - [`registry`]: which sessions exist, their resume tokens and attaches.
 //! - [`link`]: what a session's connection and the stepper share (inputs, outbox);
 //!   [`playout`]: the buffer that applies realtime inputs at their sampling cadence.
@@ -22,12 +24,14 @@
 //! - [`tap`]: the frame-path tap a recorder consumes.
 //! - [`metrics`]: counters, histograms and their Prometheus rendering.
 //! - [`web`]: the built browser client as static files at `/`.
+//! - [`untrusted`]: every reader of outside bytes as one function, for the fuzz targets.
 //! - [`baseline`]: the virtual-joystick condition: its clip file (`baseline build`) and the
 //!   clip-playing blend space that steps joystick sessions.
 //!
 //! [`run`] takes an already-bound listener and a shutdown future, so tests bind `127.0.0.1:0`
 //! and talk to the real server.
 
+mod access;
 pub(crate) mod adapter;
 pub mod baseline;
 pub mod conditions;
@@ -45,6 +49,8 @@ mod session;
 pub mod source;
 mod stepper;
 pub mod tap;
+mod tls;
+pub mod untrusted;
 mod web;
 
 use std::future::Future;
@@ -97,6 +103,10 @@ pub(crate) struct App {
     connections: Arc<Semaphore>,
     /// WebSocket connections per address that have not said hello yet.
     pending: Arc<AddressBook>,
+    /// The configured tokens.
+    tokens: access::Tokens,
+    /// Failed token attempts per address.
+    failures: access::Failures,
     /// Each connection holds a clone; shutdown waits until all are dropped. `None` once
     /// shutting down.
     done: Mutex<Option<mpsc::Sender<()>>>,
@@ -134,13 +144,44 @@ async fn healthz(State(app): State<Arc<App>>) -> Response {
     (status, [(header::CONTENT_TYPE, "application/json")], body.to_string() + "\n").into_response()
 }
 
-async fn metrics_text(State(app): State<Arc<App>>) -> Response {
+async fn metrics_text(
+    State(app): State<Arc<App>>,
+    ConnectInfo(peer): ConnectInfo<PeerAddr>,
+    headers: HeaderMap,
+) -> Response {
+    if let Err(refusal) = admin_check(&app, &headers, peer) {
+        return refusal;
+    }
     let counts = lock(&app.registry).counts();
     let mut text = app.metrics.render(counts);
     if let Some(tap) = &app.tap {
         tap.shared().render_metrics(&mut text);
     }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
+}
+
+/// Whether a request may see the admin surface (`/metrics`); the refusal otherwise (401, 403, or
+/// 429 for an address that spent its failed token attempts).
+fn admin_check(app: &App, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Response> {
+    let ip = peer.0.ip();
+    let now = tokio::time::Instant::now();
+    if let Some(wait) = app.failures.blocked(ip, now) {
+        let message = format!("too many failed token attempts from this address; try again in {} s\n", wait.as_secs());
+        return Err((StatusCode::TOO_MANY_REQUESTS, message).into_response());
+    }
+    let authorization = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
+    app.tokens.admin(authorization, ip).map_err(|denied| {
+        let status = match denied {
+            access::AdminDenied::NotLoopback => StatusCode::FORBIDDEN,
+            access::AdminDenied::Missing => StatusCode::UNAUTHORIZED,
+            access::AdminDenied::Wrong => {
+                app.failures.failed(ip, now);
+                StatusCode::UNAUTHORIZED
+            }
+        };
+        info!(peer = %ip, "admin request refused: {}", denied.message());
+        (status, format!("{}\n", denied.message())).into_response()
+    })
 }
 
 /// Whether a browser `Origin` may connect: no header (not a browser), `*` or an exact entry in
@@ -157,7 +198,7 @@ fn check_origin(headers: &HeaderMap, config: &Config) -> Result<(), String> {
     let origin_host = origin.split_once("://").map(|(_, rest)| rest);
     match host {
         Some(host) if origin_host == Some(host) => {
-            if config.study_token.is_some() || host_is_trusted(host, &config.allowed_hosts) {
+            if config.requires_tokens() || host_is_trusted(host, &config.allowed_hosts) {
                 Ok(())
             } else {
                 Err(format!(
@@ -318,6 +359,10 @@ pub async fn run_with_source<S: MotionSource>(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     config.validate()?;
+    let tls = match (&config.tls_cert, &config.tls_key) {
+        (Some(cert), Some(key)) => Some(tls::acceptor(cert, key)?),
+        _ => None,
+    };
     let metrics = Arc::new(Metrics::default());
     let tap = hooks.tap.clone();
     let stepper = StepperHandle::spawn(source, Arc::clone(&metrics), hooks.tap)?;
@@ -338,6 +383,8 @@ pub async fn run_with_source<S: MotionSource>(
         },
         connections: Arc::new(Semaphore::new(config.max_connections())),
         pending: Arc::default(),
+        tokens: access::Tokens::new(&config),
+        failures: access::Failures::new(config.max_failed_tokens_per_minute),
         config,
         metrics,
         tap,
@@ -352,10 +399,13 @@ pub async fn run_with_source<S: MotionSource>(
         model = info.model.name.as_str(),
         hash = info.model.hash.as_str(),
         tick_hz = info.fps,
+        tls = tls.is_some(),
         study_token = if app.config.study_token.is_some() { "required" } else { "none" },
+        participant_tokens = app.config.participant_tokens.len(),
+        admin = if app.config.admin_token.is_some() { "token" } else { "loopback only" },
         "listening"
     );
-    if app.config.study_token.is_none() {
+    if !app.config.requires_tokens() {
         warn!("no study token configured: any local client may connect");
     }
     if app.config.web_dir.is_dir() {
@@ -371,12 +421,15 @@ pub async fn run_with_source<S: MotionSource>(
         info!("shutting down: saying bye to every client");
         let _ = stopping.send(true);
     };
-    let listener = GuardedListener::new(
+    let mut listener = GuardedListener::new(
         listener,
         app.config.max_connections_per_address,
         app.config.address_limits_on_loopback,
         Config::secs(app.config.request_timeout_secs),
     );
+    if let Some(acceptor) = tls {
+        listener = listener.with_tls(acceptor);
+    }
     let service = router(Arc::clone(&app)).into_make_service_with_connect_info::<PeerAddr>();
     let served = axum::serve(listener, service).with_graceful_shutdown(signal).await;
     // Upgraded connections outlive axum's own tracking: wait for ours to finish their bye.

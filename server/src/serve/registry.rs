@@ -34,6 +34,8 @@ struct Record {
     epoch: u64,
     /// Tells the attached connection that another one resumed the session.
     taken_over: Arc<Notify>,
+    /// The participant whose token opened it; then only that participant's token resumes it.
+    owner: Option<String>,
 }
 
 /// A session a connection now holds.
@@ -69,7 +71,14 @@ pub(crate) struct Registry {
 
 impl Registry {
     /// A new session, if there is room.
-    pub fn open(&mut self, mode: Mode, condition: Condition, max_sessions: usize) -> Result<Claimed, ClaimError> {
+    /// `owner`: the participant whose token opens it (`None` for the study token).
+    pub fn open(
+        &mut self,
+        mode: Mode,
+        condition: Condition,
+        max_sessions: usize,
+        owner: Option<String>,
+    ) -> Result<Claimed, ClaimError> {
         if self.sessions.len() >= max_sessions {
             return Err(ClaimError::Full(max_sessions));
         }
@@ -91,6 +100,7 @@ impl Registry {
                 attached: true,
                 epoch: 0,
                 taken_over: Arc::clone(&taken_over),
+                owner,
             },
         );
         Ok(Claimed { id, resume_token, mode, condition, link, resumed: false, epoch: 0, taken_over })
@@ -98,8 +108,9 @@ impl Registry {
 
     /// The session `token` names, attached to a new connection with a fresh token. A session
     /// whose old connection still looks alive (a client often notices a dead network before the
-    /// server does) is taken over: the old connection is told to end.
-    pub fn resume(&mut self, token: &Secret) -> Result<Claimed, ClaimError> {
+    /// server does) is taken over: the old connection is told to end. With `participant` (a
+    /// participant token's), only that participant's sessions are found.
+    pub fn resume(&mut self, token: &Secret, participant: Option<&str>) -> Result<Claimed, ClaimError> {
         // Compare against every record (constant time per comparison, no early exit).
         let mut found = None;
         for (id, record) in &self.sessions {
@@ -109,6 +120,9 @@ impl Registry {
         }
         let id = found.ok_or(ClaimError::UnknownToken)?;
         let record = self.sessions.get_mut(&id).ok_or(ClaimError::UnknownToken)?;
+        if participant.is_some_and(|p| record.owner.as_deref() != Some(p)) {
+            return Err(ClaimError::UnknownToken);
+        }
         if record.attached {
             record.taken_over.notify_one();
         }
@@ -174,20 +188,20 @@ mod tests {
     #[test]
     fn a_session_resumes_once_with_a_fresh_token_and_expires_only_if_still_detached() {
         let mut registry = Registry::default();
-        let first = registry.open(Mode::Lockstep, Condition::Touchwalker, 2).unwrap();
+        let first = registry.open(Mode::Lockstep, Condition::Touchwalker, 2, None).unwrap();
         assert_eq!(first.resume_token.expose().len(), 32);
         assert!(registry.detach(&first.id, first.epoch));
-        let again = registry.resume(&first.resume_token).unwrap();
+        let again = registry.resume(&first.resume_token, None).unwrap();
         assert_eq!(again.id, first.id);
         assert_ne!(again.resume_token, first.resume_token);
         assert!(!registry.expire(&first.id, first.epoch), "a resumed session is not expired by the old timer");
         // Resuming a session that still looks connected takes it over from the old connection,
         // whose late detach then changes nothing.
-        let third = registry.resume(&again.resume_token).unwrap();
+        let third = registry.resume(&again.resume_token, None).unwrap();
         assert!(!registry.detach(&first.id, again.epoch));
         assert_eq!(registry.counts().connected, 1);
         assert!(registry.detach(&first.id, third.epoch));
-        assert_eq!(registry.resume(&first.resume_token).unwrap_err(), ClaimError::UnknownToken);
+        assert_eq!(registry.resume(&first.resume_token, None).unwrap_err(), ClaimError::UnknownToken);
         assert!(registry.expire(&first.id, third.epoch));
         assert_eq!(registry.counts(), SessionCounts::default());
     }
@@ -195,8 +209,20 @@ mod tests {
     #[test]
     fn the_session_limit_counts_detached_sessions() {
         let mut registry = Registry::default();
-        let a = registry.open(Mode::Realtime, Condition::Joystick, 1).unwrap();
+        let a = registry.open(Mode::Realtime, Condition::Joystick, 1, None).unwrap();
         registry.detach(&a.id, a.epoch);
-        assert_eq!(registry.open(Mode::Realtime, Condition::Joystick, 1).unwrap_err(), ClaimError::Full(1));
+        assert_eq!(registry.open(Mode::Realtime, Condition::Joystick, 1, None).unwrap_err(), ClaimError::Full(1));
+    }
+
+    #[test]
+    fn a_participant_resumes_only_its_own_sessions() {
+        let mut registry = Registry::default();
+        let theirs = registry.open(Mode::Realtime, Condition::Touchwalker, 4, Some("P01".into())).unwrap();
+        let shared = registry.open(Mode::Realtime, Condition::Touchwalker, 4, None).unwrap();
+        assert_eq!(registry.resume(&theirs.resume_token, Some("P02")).unwrap_err(), ClaimError::UnknownToken);
+        assert_eq!(registry.resume(&shared.resume_token, Some("P01")).unwrap_err(), ClaimError::UnknownToken);
+        let again = registry.resume(&theirs.resume_token, Some("P01")).unwrap();
+        assert!(again.resumed);
+        assert!(registry.resume(&again.resume_token, None).is_ok(), "the study token resumes any session");
     }
 }

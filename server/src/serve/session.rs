@@ -77,7 +77,7 @@ pub(crate) async fn run(connection: Connection, app: Arc<App>, pending: AddressG
     let span = tracing::info_span!("session", id = tracing::field::Empty);
     async move {
         let (mut reader, mut writer) = connection.split();
-        let admitted = admit(&app, &mut reader, &mut writer).await;
+        let admitted = admit(&app, &mut reader, &mut writer, pending.ip()).await;
         drop(pending);
         let Some(claimed) = admitted else {
             return;
