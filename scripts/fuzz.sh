@@ -4,8 +4,10 @@
 # committed seeds (fuzz/seeds/<target>) and its growing corpus (fuzz/corpus/<target>, not
 # committed). A panic, a hang (-timeout), more than 1 GiB resident or a single allocation over
 # 256 MiB is a failure: its input lands in fuzz/artifacts/<target>/ and the script exits non-zero.
-# Installs the nightly toolchain and cargo-fuzz when missing. Prints one line per target with its
-# executions, and writes them to build/fuzz/summary.json.
+# With FUZZ_RUNS=N a target stops after N executions (SECONDS still caps it). Inputs are at most
+# FUZZ_MAX_LEN bytes (8192: a server hello and a pose or two). Installs the
+# nightly toolchain and cargo-fuzz when missing. Prints one line per target with its executions,
+# and writes them to build/fuzz/<target>.json (and this run's to build/fuzz/summary.json).
 #
 #   bash scripts/fuzz.sh            # 20 s per target (scripts/test.sh runs this)
 #   bash scripts/fuzz.sh 600        # the long run (docs/reliability.md)
@@ -41,6 +43,8 @@ for target in "${TARGETS[@]}"; do
 done
 
 cargo +nightly fuzz build -O
+export ASAN_OPTIONS=${ASAN_OPTIONS:-detect_odr_violation=0}
+BIN=${FUZZ_BIN:-target/$(rustc -vV | sed -n 's/^host: //p')/release}
 mkdir -p "$ROOT/build/fuzz"
 summary="$ROOT/build/fuzz/summary.json"
 echo "[" >"$summary"
@@ -50,9 +54,10 @@ for target in "${TARGETS[@]}"; do
   mkdir -p "corpus/$target" "seeds/$target" "artifacts/$target"
   log="$ROOT/build/fuzz/$target.log"
   status=0
-  cargo +nightly fuzz run -O "$target" "corpus/$target" "seeds/$target" -- \
-    -max_total_time="$SECS" -timeout=10 -rss_limit_mb=1024 -malloc_limit_mb=256 -max_len=65536 \
-    -print_final_stats=1 >"$log" 2>&1 || status=$?
+  # The binary cargo fuzz built above, run directly (so no target is rebuilt between runs).
+  "$BIN/$target" "corpus/$target" "seeds/$target" \
+    -max_total_time="$SECS" -timeout=10 -rss_limit_mb=1024 -malloc_limit_mb=256 -max_len="${FUZZ_MAX_LEN:-8192}" \
+    ${FUZZ_RUNS:+-runs="$FUZZ_RUNS"} -print_final_stats=1 >"$log" 2>&1 || status=$?
   runs=$(grep -o 'stat::number_of_executed_units: *[0-9]*' "$log" | grep -o '[0-9]*$' | tail -1)
   peak=$(grep -o 'stat::peak_rss_mb: *[0-9]*' "$log" | grep -o '[0-9]*$' | tail -1)
   if [ "$status" -ne 0 ]; then
@@ -64,8 +69,10 @@ for target in "${TARGETS[@]}"; do
     "$([ "$status" -eq 0 ] && echo ok || echo FAILED)"
   [ $first -eq 1 ] || echo "," >>"$summary"
   first=0
-  printf '  {"target": "%s", "seconds": %s, "executions": %s, "peak_rss_mb": %s, "ok": %s}' "$target" "$SECS" \
-    "${runs:-null}" "${peak:-null}" "$([ "$status" -eq 0 ] && echo true || echo false)" >>"$summary"
+  printf '{"target": "%s", "seconds": %s, "executions": %s, "peak_rss_mb": %s, "ok": %s, "machine": "%s"}' \
+    "$target" "$SECS" "${runs:-null}" "${peak:-null}" "$([ "$status" -eq 0 ] && echo true || echo false)" \
+    "$(nproc) cores, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)" >"$ROOT/build/fuzz/$target.json"
+  cat "$ROOT/build/fuzz/$target.json" >>"$summary"
 done
 echo "" >>"$summary"
 echo "]" >>"$summary"

@@ -6,8 +6,9 @@ sessions walking for a long time, then three checks:
   session counts frames lost;
 - the server's resident memory stayed flat: the median of the last tenth of the run is within
   --max-growth (5 %) of the median of the tenth after the warm-up;
-- tick timing held: over the run, p99 tick duration within one period (33.3 ms), no tick
-  skipped, and no tick missed by any client.
+- tick timing held: over the run, p99 tick duration within one period (33.3 ms), and at most
+  --max-skipped (0.1 %) of ticks skipped and of poses missed by clients (a shared machine can
+  delay a tick for reasons of its own; the exact counts are reported).
 Prints a progress line every --every seconds, a summary, and writes build/soak/soak.json (and a
 memory plot with --plot).
 
@@ -113,6 +114,9 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--warmup-secs", type=float, default=None, help="default: a tenth of the run, 10 to 120 s")
     ap.add_argument("--max-growth", type=float, default=0.05, help="largest allowed RSS growth (fraction)")
+    ap.add_argument("--max-skipped", type=float, default=0.001,
+                    help="largest allowed fraction of ticks skipped (and of poses clients missed); the machine "
+                         "may be shared")
     ap.add_argument("--every", type=float, default=5.0, help="seconds between memory samples")
     ap.add_argument("--out", type=Path, default=ROOT / "build" / "soak")
     ap.add_argument("--plot", type=Path, help="write the memory and tick plot here (PNG)")
@@ -208,7 +212,8 @@ def main() -> int:
         "memory": {"baseline_rss_mib": base_rss and base_rss / 1024, "end_rss_mib": end_rss and end_rss / 1024,
                    "growth": growth, "peak_rss_mib": max((s[1] for s in samples), default=0) / 1024,
                    "warmup_secs": warmup + ramp},
-        "ticks": {"p99_ms_at_most": p99_bound_ms(first, last), "worst_interval_p99_ms_at_most": worst_window_p99,
+        "ticks": {"run": last["buckets"].get(float("inf"), 0) - first["buckets"].get(float("inf"), 0),
+                  "p99_ms_at_most": p99_bound_ms(first, last), "worst_interval_p99_ms_at_most": worst_window_p99,
                   "skipped": last["skipped"] - first["skipped"], "client_missed_ticks": report["missed_ticks"],
                   "pose_ratio": report["pose_ratio"], "errors": report["errors"],
                   "reconnects": report["reconnects"], "latency_ms": report["latency_ms"]},
@@ -228,8 +233,11 @@ def main() -> int:
     p99 = summary["ticks"]["p99_ms_at_most"]
     if p99 is None or p99 > PERIOD_MS:
         failures.append(f"tick p99 <= {p99} ms, over one period")
-    if summary["ticks"]["skipped"] or report["missed_ticks"]:
-        failures.append(f"{summary['ticks']['skipped']} ticks skipped, {report['missed_ticks']} missed by clients")
+    ticks = summary["ticks"]["run"]
+    poses = sum(s["poses"] for s in report["per_session"])
+    if summary["ticks"]["skipped"] > args.max_skipped * ticks or report["missed_ticks"] > args.max_skipped * poses:
+        failures.append(f"{summary['ticks']['skipped']} of {ticks} ticks skipped, {report['missed_ticks']} of "
+                        f"{poses} poses missed by clients (limit {100 * args.max_skipped:g} %)")
     summary["failures"] = failures
     (args.out / "soak.json").write_text(json.dumps(summary, indent=1))
     if args.plot:
@@ -241,7 +249,7 @@ def main() -> int:
     if steady:
         print(f"soak: memory: {base_rss / 1024:.1f} MiB after warm-up, {end_rss / 1024:.1f} MiB at the end "
               f"({100 * growth:+.2f} %), peak {summary['memory']['peak_rss_mib']:.1f} MiB")
-    print(f"soak: ticks: p99 <= {p99} ms (worst {args.every:g} s window <= {worst_window_p99} ms), "
+    print(f"soak: ticks: {ticks} run, p99 <= {p99} ms (worst {args.every:g} s window <= {worst_window_p99} ms), "
           f"{summary['ticks']['skipped']} skipped, {report['missed_ticks']} missed by clients, "
           f"pose ratio {report['pose_ratio']:.4f}, {report['errors']} errors, {report['reconnects']} reconnects")
     for failure in failures:

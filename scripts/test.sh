@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The whole test suite: setup, Rust formatting, lints and tests, the web client's browser tests,
-# then the Python trainer's tests.
+# The whole test suite: setup, Rust formatting, lints and tests, a short fuzz run, the web client's
+# browser tests, then the Python tests (the trainer's, tests/network, tests/reliability).
 # Stops at (and exits non-zero on) the first failure.
 #
 #   bash scripts/test.sh
@@ -35,6 +35,10 @@ cargo check -p touchwalker-proto -p touchwalker-motion -p touchwalker-client --t
 CURRENT="cargo test --workspace --release (beside a throwaway PostgreSQL: scripts/with-postgres.sh)"
 step "$CURRENT"
 bash scripts/with-postgres.sh cargo test --workspace --release
+
+CURRENT="scripts/fuzz.sh 20 (every fuzz target for 20 s; the long run: docs/reliability.md)"
+step "$CURRENT"
+bash scripts/fuzz.sh 20
 
 export TOUCHWALKER_SERVER="${TOUCHWALKER_SERVER:-${CARGO_TARGET_DIR:-$ROOT/target}/release/touchwalker-server}"
 CURRENT="node --test client/web/tests/ (the web client in headless Chromium; screenshots in build/test-artifacts/web)"

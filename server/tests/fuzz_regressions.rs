@@ -56,8 +56,11 @@ fn settings(data: &[u8]) {
     let _ = read_settings(&String::from_utf8_lossy(data));
 }
 
+/// A fuzz target's reader of one input.
+type Reader = fn(&[u8]);
+
 /// Each target's reader, by its fuzz target's name.
-const TARGETS: &[(&str, fn(&[u8]))] = &[
+const TARGETS: &[(&str, Reader)] = &[
     ("client_message", client_message),
     ("server_message", server_message),
     ("bvh", bvh),
@@ -83,7 +86,8 @@ fn every_target_with_regressions_has_a_reader_here() {
 }
 
 fn inputs_or_dirs(dir: &Path) -> Vec<PathBuf> {
-    std::fs::read_dir(dir).map(|entries| entries.flatten().map(|e| e.path()).filter(|p| p.is_dir()).collect())
+    std::fs::read_dir(dir)
+        .map(|entries| entries.flatten().map(|e| e.path()).filter(|p| p.is_dir()).collect())
         .unwrap_or_default()
 }
 

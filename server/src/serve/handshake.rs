@@ -133,7 +133,11 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
             return None;
         }
         Err(ClaimError::UnknownToken) => {
-            app.failures.failed(peer, Instant::now());
+            // Guessing resume tokens counts where tokens guard the server (without any, a client
+            // coming back after its grace is no attacker, and there is nothing to guess).
+            if app.config.requires_tokens() {
+                app.failures.failed(peer, Instant::now());
+            }
             let message = "no session has this resume token (unknown, expired, or replaced by a newer one)";
             refuse(app, reader, writer, event(EventCode::UnknownResumeToken, message, None)).await;
             return None;

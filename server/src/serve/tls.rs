@@ -53,7 +53,7 @@ pub(crate) enum Transport {
     /// Plain TCP.
     Plain(TcpStream),
     /// A TLS handshake under way.
-    Handshaking(Accept<TcpStream>),
+    Handshaking(Box<Accept<TcpStream>>),
     /// TLS, after its handshake.
     Tls(Box<TlsStream<TcpStream>>),
     /// The handshake failed; every read and write fails.
@@ -64,7 +64,7 @@ impl Transport {
     /// A TLS connection when `acceptor` is given, else plain.
     pub fn new(stream: TcpStream, acceptor: Option<&TlsAcceptor>) -> Self {
         match acceptor {
-            Some(acceptor) => Self::Handshaking(acceptor.accept(stream)),
+            Some(acceptor) => Self::Handshaking(Box::new(acceptor.accept(stream))),
             None => Self::Plain(stream),
         }
     }
@@ -72,7 +72,7 @@ impl Transport {
     /// Drives a handshake under way; ready once the stream can carry data.
     fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
         match self {
-            Self::Handshaking(accept) => match Pin::new(accept).poll(cx) {
+            Self::Handshaking(accept) => match Pin::new(&mut **accept).poll(cx) {
                 Poll::Ready(Ok(stream)) => {
                     *self = Self::Tls(Box::new(stream));
                     Poll::Ready(Ok(()))
