@@ -28,12 +28,15 @@ def tmp(tmp_path):
 
 
 def assert_walked(report):
-    """The bot's sessions walked undisturbed: no errors, their poses all but on time. This
-    machine is shared, so a tick or two in a hundred may come late for reasons of its own."""
+    """The bot's sessions walked on through the fault: no errors, no dropped connection, and their
+    poses kept coming. The bounds leave room for this machine being shared (other builds and
+    browsers delay ticks for reasons of their own: a 14 s walk here has measured pose ratios of
+    0.91 to 1.0 with no fault at all); a server that stalled for a second would miss them."""
     poses = sum(s["poses"] for s in report["per_session"])
     assert report["errors"] == 0, [s["error_messages"] for s in report["per_session"] if s["errors"]][:2]
-    assert report["pose_ratio"] > 0.97, f"pose ratio {report['pose_ratio']}"
-    assert report["missed_ticks"] <= 0.01 * poses, f"{report['missed_ticks']} ticks missed of {poses}"
+    assert report["reconnects"] == 0, "a session lost its connection"
+    assert report["pose_ratio"] > 0.85, f"pose ratio {report['pose_ratio']}"
+    assert report["missed_ticks"] <= 0.05 * poses, f"{report['missed_ticks']} ticks missed of {poses}"
 
 
 def test_a_missing_or_corrupt_model_is_a_clear_error_before_listening(tmp):
