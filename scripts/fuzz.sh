@@ -55,7 +55,7 @@ for target in "${TARGETS[@]}"; do
   log="$ROOT/build/fuzz/$target.log"
   status=0
   # The binary cargo fuzz built above, run directly (so no target is rebuilt between runs).
-  "$BIN/$target" "corpus/$target" "seeds/$target" \
+  "$BIN/$target" "corpus/$target" "seeds/$target" -artifact_prefix="artifacts/$target/" \
     -max_total_time="$SECS" -timeout=10 -rss_limit_mb=1024 -malloc_limit_mb=256 -max_len="${FUZZ_MAX_LEN:-8192}" \
     ${FUZZ_RUNS:+-runs="$FUZZ_RUNS"} -print_final_stats=1 >"$log" 2>&1 || status=$?
   runs=$(grep -o 'stat::number_of_executed_units: *[0-9]*' "$log" | grep -o '[0-9]*$' | tail -1)

@@ -205,7 +205,9 @@ pub fn read_bvh_str(text: &str, source_name: &str) -> Result<Bvh, BvhError> {
         .filter(|t| *t > 0.0)
         .ok_or_else(|| err(time_line + 1, format!("expected `Frame Time: <seconds>`, found `{}`", time_text.trim())))?;
 
-    let mut frames = Vec::with_capacity(frame_count);
+    // The count is the file's claim: reserve no more than it has lines (a huge count is refused
+    // below as truncated, not allocated).
+    let mut frames = Vec::with_capacity(frame_count.min(lines.len()));
     for (index, text) in rest {
         if frames.len() == frame_count {
             return Err(err(index + 1, format!("more frame lines than `Frames: {frame_count}` announces")));
@@ -441,6 +443,8 @@ mod tests {
             (SMALL.replacen("\t}\r\n}\r\n", "\t}\r\n", 1), 15, "unbalanced braces"),
             (SMALL.replace("}\r\nMOTION", "}\r\n}\r\nMOTION"), 16, "unbalanced braces"),
             (SMALL.replace("OFFSET 0 90 0", "OFFSET 0 abc 0"), 4, "OFFSET y value"),
+            // Found by fuzzing (fuzz/regressions/bvh): a count beyond memory was reserved up front.
+            (SMALL.replace("Frames: 2", "Frames: 1287669459731058232"), 0, "truncated motion section"),
         ];
         for (text, line, needle) in cases {
             let e = error_of(&text);

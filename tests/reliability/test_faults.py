@@ -30,8 +30,8 @@ def tmp(tmp_path):
 def assert_walked(report):
     """The bot's sessions walked on through the fault: no errors, no dropped connection, and their
     poses kept coming. The bounds leave room for this machine being shared (other builds and
-    browsers delay ticks for reasons of their own: a 14 s walk here has measured pose ratios of
-    0.91 to 1.0 with no fault at all); a server that stalled for a second would miss them."""
+    browsers delay ticks: these walks measured pose ratios of 0.91 to 0.99 here at load averages
+    of 10 to 16 on 2 cores); a session stalled for two seconds of a 14 s walk would miss them."""
     poses = sum(s["poses"] for s in report["per_session"])
     assert report["errors"] == 0, [s["error_messages"] for s in report["per_session"] if s["errors"]][:2]
     assert report["reconnects"] == 0, "a session lost its connection"
