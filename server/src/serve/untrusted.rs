@@ -6,11 +6,11 @@ use std::path::Path;
 
 use touchwalker_proto::{ClientMessage, Condition, Encoding, WireFrame};
 
-use super::adapter::{InputCheck, input_from_wire};
+use super::adapter::{InputCheck, input_from_wire, relocation_from_wire};
 use super::config::{Config, ConfigError};
 
 /// Reads a client frame as a session would: the size limit, the decoder, then the input checks
-/// of both conditions (or the mark's). `Ok` when a session would apply or record it.
+/// of both conditions (or the mark's, or the move's). `Ok` when a session would apply or record it.
 pub fn read_client_frame(frame: &WireFrame, encoding: Encoding, max_message_bytes: usize) -> Result<(), String> {
     if frame.len() > max_message_bytes {
         return Err(format!("a message of {} bytes exceeds the limit of {max_message_bytes} bytes", frame.len()));
@@ -28,6 +28,7 @@ pub fn read_client_frame(frame: &WireFrame, encoding: Encoding, max_message_byte
             if accepted == 0 { Err("refused in both conditions".into()) } else { Ok(()) }
         }
         ClientMessage::Mark(mark) => mark.validate(),
+        ClientMessage::Move(wire) => relocation_from_wire(&wire).map(|_| ()).map_err(|e| e.message),
         ClientMessage::Hello(_) | ClientMessage::Bye(_) => Ok(()),
     }
 }
