@@ -234,7 +234,7 @@ impl Model {
         }
         let rows_per_thread = batch.div_ceil(threads);
         let (first, rest) = self.sessions.split_at_mut(1);
-        std::thread::scope(|scope| {
+        let spawned = std::thread::scope(|scope| {
             let mut chunks = x.chunks(rows_per_thread * input_size);
             let first_rows = chunks.next().unwrap_or_default();
             let others: Vec<_> = rest
@@ -249,10 +249,12 @@ impl Model {
                 })
                 .collect();
             let mine = run_rows(&mut first[0], first_rows, first_rows.len() / input_size, input_size, output_size, y);
+            let spawned = others.len();
             let theirs = others.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(panicked()))).collect::<Vec<_>>();
-            mine.and(theirs.into_iter().collect::<Result<(), _>>())
+            mine.and(theirs.into_iter().collect::<Result<(), _>>()).map(|()| spawned)
         })?;
-        for out in &self.chunk_outputs[..threads - 1] {
+        // Only the buffers this step filled (a stale one from an earlier, larger split stays out).
+        for out in &self.chunk_outputs[..spawned] {
             y.extend_from_slice(out);
         }
         Ok(())
