@@ -542,13 +542,15 @@ impl Engine {
             (Some(before), Some(now)) if before.distance(now) > MAX_STANCE_MOVE_M => None,
             (_, now) => now,
         });
-        // Foot locking needs fingers read against the body as it is: an input given in an earlier
-        // frame (a realtime client answering a late pose) is left to the model alone. Reading it
+        // Foot locking needs fingers read against the body as it is: an input that names a frame
+        // (a realtime client answering a late pose) is left to the model alone. Reading it
         // against the body now, or correcting a delayed error, both failed the network tests
         // (tests/network: a client whose feet stay put in the world fell 17-60 % short, a sliding
         // finger walked 23 % fast); see docs/evaluation.md.
-        let lag = input.frame_tick.map_or(0, |tick| state.frame.saturating_sub(tick));
-        if lock == 0.0 || lag > 0 {
+        // Realtime sessions always name the frame (the stepper sets it), so they get the model
+        // alone too: a tick that reuses an input mixed with locked fresh ones walked side steps
+        // forward (client/tests/bot.rs).
+        if lock == 0.0 || input.frame_tick.is_some() {
             return (feet, Plan { root: RootPlan::Model, hold: [None; 2] });
         }
         // A foot planted last step and still planted is locked: held where it is (blended toward

@@ -290,7 +290,8 @@ impl<S: MotionSource> Stepper<S> {
             let mut step = taken.step;
             if taken.fresh.is_some() {
                 *latest_applied_at = Some(self.source.steps(state));
-            } else if step.frame_tick.is_none() {
+            }
+            if step.frame_tick.is_none() {
                 step.frame_tick = *latest_applied_at;
             }
             due.push(Due { id, link, last_applied, fresh: taken.fresh });
