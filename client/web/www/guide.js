@@ -9,7 +9,9 @@ const LANDINGS_TO_DISMISS = 4;
 const DISTANCE_TO_DISMISS_M = 0.6;
 
 export class Guide {
-  constructor({ region, joystick, moveStick }) {
+  /** `onHide` runs when the guide goes, so the instruction line changes with it. */
+  constructor({ region, joystick, moveStick, onHide = () => {} }) {
+    this.onHide = onHide;
     this.elements = [];
     const finger = (parent, cls) => {
       const el = document.createElement('div');
@@ -42,6 +44,7 @@ export class Guide {
     this.shown = false;
     this.dismissedAt = performance.now();
     document.body.classList.remove('guide-on');
+    this.onHide();
   }
 
   /** A finger landed on the region (or a thumb on the movement stick). */

@@ -102,7 +102,9 @@ function restartSession() {
 }
 
 // --- layout, instruction line, guide -------------------------------------------------------
-const guide = new Guide({ region: dom.region, joystick: dom.joystick, moveStick: dom.moveStick });
+const guide = new Guide({
+  region: dom.region, joystick: dom.joystick, moveStick: dom.moveStick, onHide: () => showInstruction(),
+});
 let layoutNow = { regionPx: 0, wantedPx: 0, stickPx: 0, clamped: false, portrait: false };
 
 function applyLayout() {
