@@ -7,7 +7,7 @@ session-tick (from /proc, over the run) and the bot's (its rusage), so the serve
 depend on the bot sharing the machine. Prints a table, writes JSON reports and plots.
 
     python3 scripts/bench-load.py [--seconds 10] [--out build/bench-load] [--plots docs/images]
-        [--model models/motionnet-int8.onnx] [--threads 2] [--network-threads 1]
+        [--model models/motionnet.onnx] [--threads 2] [--network-threads 1] [--network-coalesce-us 0]
         [--bot-nice 10] [--bot-cpus 1] [--counts 1 10 100 1000]
 
 Before the ramp it measures the server's CPU with one connected session that sends nothing (as
@@ -60,6 +60,19 @@ def process_cpu_secs(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def context_switches(pid: int) -> int:
+    """Context switches (voluntary + involuntary) of all a process's threads, from /proc: each is a
+    wake-up or a preemption, the cost the network path pays per message when it sleeps between them."""
+    total = 0
+    for status in Path(f"/proc/{pid}/task").glob("*/status"):
+        try:
+            text = status.read_text()
+        except OSError:  # the thread ended
+            continue
+        total += sum(int(n) for n in re.findall(r"ctxt_switches:\s+(\d+)", text))
+    return total
+
+
 def realtime_steps(address: str) -> int:
     text = urllib.request.urlopen(f"http://{address}/metrics", timeout=10).read().decode()
     return int(re.search(r'touchwalker_steps_total\{mode="realtime"\} (\d+)', text).group(1))
@@ -79,7 +92,8 @@ def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool, s
         command.append("--samples")
     print(f"\n--- {sessions} session(s), {seconds:g} s", flush=True)
     address = url.split("//", 1)[1].split("/", 1)[0]
-    before = (process_cpu_secs(server.pid), realtime_steps(address), children_cpu_secs()) if server else None
+    before = (process_cpu_secs(server.pid), realtime_steps(address), children_cpu_secs(),
+              context_switches(server.pid)) if server else None
     result = subprocess.run(command, cwd=ROOT, stdout=subprocess.PIPE, text=True)
     lines = result.stdout.splitlines()
     print("\n".join(line for line in lines if line.startswith(("overall", "server"))), flush=True)
@@ -90,8 +104,10 @@ def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool, s
         steps = max(1, realtime_steps(address) - before[1])
         report["server_cpu_us_per_session_tick"] = 1e6 * (process_cpu_secs(server.pid) - before[0]) / steps
         report["bot_cpu_us_per_session_tick"] = 1e6 * (children_cpu_secs() - before[2]) / steps
+        report["server_switches_per_session_tick"] = (context_switches(server.pid) - before[3]) / steps
         print(f"CPU per session-tick: server {report['server_cpu_us_per_session_tick']:.1f} µs, "
-              f"bot {report['bot_cpu_us_per_session_tick']:.1f} µs ({steps} steps)", flush=True)
+              f"bot {report['bot_cpu_us_per_session_tick']:.1f} µs ({steps} steps); "
+              f"server context switches per session-tick {report['server_switches_per_session_tick']:.2f}", flush=True)
     return report
 
 
@@ -168,12 +184,16 @@ def main() -> None:
     parser.add_argument("--plots", type=Path, default=None, help="where to write the plot (default: --out)")
     parser.add_argument("--max", type=int, default=2000, help="largest session count tried")
     parser.add_argument("--counts", type=int, nargs="+", help="run exactly these session counts (no ramp)")
-    parser.add_argument("--model", help="the server's model (default: its own, models/motionnet.onnx)")
+    parser.add_argument("--model", help="the server's model (default: its own, models/motionnet-int8.onnx)")
     parser.add_argument("--threads", type=int, help="the server's inference threads")
     parser.add_argument("--network-threads", type=int, help="the server's network threads")
+    parser.add_argument("--network-coalesce-us", type=int,
+                        help="the server's network_coalesce_us (TOUCHWALKER_NETWORK_COALESCE_US; 0: off)")
     parser.add_argument("--bot-nice", type=int, default=0, help="run the bot at this niceness")
     parser.add_argument("--bot-cpus", help="pin the bot to these CPUs (taskset list, e.g. 1)")
     args = parser.parse_args()
+    if args.network_coalesce_us is not None:
+        os.environ["TOUCHWALKER_NETWORK_COALESCE_US"] = str(args.network_coalesce_us)
     if args.bot_nice:
         BOT_PREFIX.extend(["nice", "-n", str(args.bot_nice)])
     if args.bot_cpus:
@@ -221,20 +241,22 @@ def main() -> None:
         server.terminate()
         server.wait()
     ramp.sort(key=lambda r: r[0])
-    setting = " ".join(extra) or "default settings"
+    setting = " ".join([*extra, *([f"network_coalesce_us={args.network_coalesce_us}"]
+                                  if args.network_coalesce_us is not None else [])]) or "default settings"
     bot = " ".join(BOT_PREFIX) or "the bot at normal priority"
     print(f"\nLoad benchmark on {label} (bot and server sharing it), {args.seconds:g} s per run, gait `mixed`;"
           f" server: {setting}; {bot}")
     print(f"One idle connected session: server CPU {idle_share:.2f} % of a core")
-    print("\n| sessions | latency p50 (ms) | p95 | p99 | poses received | server tick p50 / p99 (ms, bucket bound) | ticks skipped | clients missed | server CPU µs/session-tick | bot CPU µs/session-tick |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("\n| sessions | latency p50 (ms) | p95 | p99 | poses received | server tick p50 / p99 (ms, bucket bound) | ticks skipped | clients missed | server CPU µs/session-tick | bot CPU µs/session-tick | server switches/session-tick |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows = sorted({**{n: r for n, r in ramp}, **latency_runs}.items())
     for n, r in rows:
         s = r.get("server") or {}
         print(f"| {n} | {r['latency_ms']['p50']:.1f} | {r['latency_ms']['p95']:.1f} | {r['latency_ms']['p99']:.1f} "
               f"| {100 * r['pose_ratio']:.1f} % | {bound(s.get('tick_p50_ms_at_most'))} / {bound(s.get('tick_p99_ms_at_most'))} "
               f"| {s.get('ticks_skipped')} | {r['missed_ticks']} "
-              f"| {r.get('server_cpu_us_per_session_tick', float('nan')):.1f} | {r.get('bot_cpu_us_per_session_tick', float('nan')):.1f} |")
+              f"| {r.get('server_cpu_us_per_session_tick', float('nan')):.1f} | {r.get('bot_cpu_us_per_session_tick', float('nan')):.1f} "
+              f"| {r.get('server_switches_per_session_tick', float('nan')):.2f} |")
     runs = {**dict(ramp), **latency_runs}
     limit = f"at least {low}" if high is None else f"{low} (fails at {high}: {holds(runs[high])[1]})"
     print(f"\nMost realtime sessions held at 30 Hz (p99 tick < 33.3 ms, no missed ticks): {limit}")

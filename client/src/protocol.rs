@@ -384,6 +384,27 @@ impl ProtocolClient {
     }
 }
 
+/// Feeds a run of frames from an untrusted server to a fresh client after its hello: the first
+/// byte picks the encoding (even: JSON, odd: MessagePack), 0xFF separates frames, a resumable
+/// client says hello again. What the `server_message` fuzz target and its regression replay run;
+/// every frame gets a value or an error, never a panic.
+pub fn feed_untrusted_frames(data: &[u8]) {
+    let Some((&pick, rest)) = data.split_first() else { return };
+    let encoding = if pick & 1 == 0 { Encoding::Json } else { Encoding::MessagePack };
+    let mut client = ProtocolClient::new(ClientConfig { encoding, ..ClientConfig::new("fuzz") });
+    let _ = client.hello_frame();
+    for (i, part) in rest.split(|&b| b == 0xFF).enumerate() {
+        let frame = match encoding {
+            Encoding::Json => WireFrame::Text(String::from_utf8_lossy(part).into_owned()),
+            Encoding::MessagePack => WireFrame::Binary(part.to_vec()),
+        };
+        let _ = client.receive(frame, i as f64 * 33.0);
+        if client.can_resume() {
+            let _ = client.hello_frame();
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use glam::Vec2;

@@ -8,7 +8,8 @@ use touchwalker_server::runtime::{Engine, EngineOptions, Model};
 use touchwalker_server::tools::{bench, dataset, eval, traces};
 use touchwalker_server::{record, serve};
 
-/// The model `serve`, `eval` and `bench` use unless told otherwise.
+/// The trained (float) model the tools (`eval`, `bench`, `dataset`) use unless told otherwise;
+/// `serve` runs its int8 copy ([`touchwalker_server::serve::config::SERVED_MODEL`]).
 const DEFAULT_MODEL: &str = "models/motionnet.onnx";
 
 #[derive(Parser)]
@@ -143,7 +144,7 @@ struct ServeArgs {
     /// Address to listen on [default: 127.0.0.1:8620].
     #[arg(long)]
     listen: Option<String>,
-    /// The ONNX model [default: models/motionnet.onnx].
+    /// The ONNX model [default: models/motionnet-int8.onnx].
     #[arg(long)]
     model: Option<PathBuf>,
     /// The ONNX Runtime library.
@@ -258,8 +259,16 @@ fn serve(file: Option<PathBuf>, flags: Vec<(&str, toml::Value)>) -> anyhow::Resu
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
+    // A thread out of work first waits `network_coalesce_us`: inputs arriving meanwhile (one per
+    // session per tick, each its own wake-up otherwise) are read together (docs/performance.md).
+    let coalesce = std::time::Duration::from_micros(config.network_coalesce_us);
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(config.network_threads)
+        .on_thread_park(move || {
+            if !coalesce.is_zero() {
+                std::thread::sleep(coalesce);
+            }
+        })
         .enable_all()
         .build()?
         .block_on(touchwalker_server::service::serve_recorded(config))

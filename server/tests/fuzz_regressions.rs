@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use touchwalker_client::protocol::{ClientConfig, ProtocolClient};
+use touchwalker_client::protocol::feed_untrusted_frames;
 use touchwalker_client::trace::TouchTrace;
 use touchwalker_motion::bvh::read_bvh_str;
 use touchwalker_proto::{Encoding, WireFrame};
@@ -20,23 +20,6 @@ fn client_message(data: &[u8]) {
         (WireFrame::Binary(rest.to_vec()), Encoding::MessagePack)
     };
     let _ = read_client_frame(&frame, encoding, 16 * 1024);
-}
-
-fn server_message(data: &[u8]) {
-    let Some((&pick, rest)) = data.split_first() else { return };
-    let encoding = if pick & 1 == 0 { Encoding::Json } else { Encoding::MessagePack };
-    let mut client = ProtocolClient::new(ClientConfig { encoding, ..ClientConfig::new("fuzz") });
-    let _ = client.hello_frame();
-    for (i, part) in rest.split(|&b| b == 0xFF).enumerate() {
-        let frame = match encoding {
-            Encoding::Json => WireFrame::Text(String::from_utf8_lossy(part).into_owned()),
-            Encoding::MessagePack => WireFrame::Binary(part.to_vec()),
-        };
-        let _ = client.receive(frame, i as f64 * 33.0);
-        if client.can_resume() {
-            let _ = client.hello_frame();
-        }
-    }
 }
 
 fn bvh(data: &[u8]) {
@@ -62,7 +45,7 @@ type Reader = fn(&[u8]);
 /// Each target's reader, by its fuzz target's name.
 const TARGETS: &[(&str, Reader)] = &[
     ("client_message", client_message),
-    ("server_message", server_message),
+    ("server_message", feed_untrusted_frames),
     ("bvh", bvh),
     ("touch_trace", touch_trace),
     ("settings", settings),

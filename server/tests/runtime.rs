@@ -234,6 +234,8 @@ fn a_large_batch_split_across_inference_threads_equals_one_thread() {
     let mut one = engine();
     let mut two = Engine::new(Model::load(&shipped_model(), None, 2).expect("loads"), EngineOptions::default());
     assert_eq!(two.model.threads(), 2);
+    // Split whatever one thread would take.
+    two.model.split_above = std::time::Duration::ZERO;
     // 130 rows: over the split threshold, and not an even split.
     let mut a = walking_rows(&mut one, 130);
     let mut b = a.clone();

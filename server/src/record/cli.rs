@@ -12,6 +12,7 @@ use super::store::{self, SessionFilter, Store, Target};
 use crate::runtime::{Engine, EngineOptions, Model};
 use crate::serve::MotionSource;
 use crate::serve::baseline::{ClipSet, ClipSource};
+use crate::serve::config::SERVED_MODEL;
 
 /// `touchwalker-server recordings ...`.
 #[derive(Debug, Subcommand)]
@@ -78,14 +79,14 @@ pub struct ReplayArgs {
     /// The session id.
     #[arg(long)]
     session: String,
-    /// The model to replay with [default: models/motionnet.onnx].
-    #[arg(long, default_value = "models/motionnet.onnx")]
-    model: PathBuf,
+    /// The model to replay with [default: the one it was recorded with, from models/].
+    #[arg(long)]
+    model: Option<PathBuf>,
     /// The ONNX Runtime library.
     #[arg(long)]
     ort_lib: Option<PathBuf>,
     /// The joystick clips a joystick session is replayed with [default: joystick-clips.json.gz
-    /// beside the model].
+    /// beside --model, else the recorded clips from models/].
     #[arg(long)]
     clips: Option<PathBuf>,
     /// Print the report (with every frame's deviation) as JSON.
@@ -240,9 +241,19 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     let frames = store.frames(&args.session)?;
     let beta = store.run(&session.session.run_id)?.map_or(0.7, |(beta, _)| beta);
     drop(store);
-    let model = Model::load(&args.model, args.ort_lib.as_deref(), 1)?;
-    let (replay_model, mut report) = if session.session.condition == Condition::Joystick.as_str() {
-        let path = args.clips.clone().unwrap_or_else(|| args.model.with_file_name("joystick-clips.json.gz"));
+    // By default what it was recorded with: the model (a joystick session: its clips) from models/.
+    let joystick = session.session.condition == Condition::Joystick.as_str();
+    let recorded = Path::new("models").join(&session.session.model_name);
+    let model_path = match (&args.model, joystick) {
+        (Some(path), _) => path.clone(),
+        (None, true) => PathBuf::from(SERVED_MODEL),
+        (None, false) => recorded.clone(),
+    };
+    let model = Model::load(&model_path, args.ort_lib.as_deref(), 1)?;
+    let (replay_model, mut report) = if joystick {
+        let path = (args.clips.clone())
+            .or_else(|| args.model.as_ref().map(|m| m.with_file_name("joystick-clips.json.gz")))
+            .unwrap_or(recorded);
         let set = ClipSet::load(&path)?;
         let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("joystick-clips").to_owned();
         let mut clips = ClipSource::new(&set, &name, model.max_turn_rad);

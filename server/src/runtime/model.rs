@@ -1,11 +1,12 @@
 //! Loading MotionNet: ONNX Runtime found and loaded dynamically (never a panic when it is missing
 //! or wrong), the ONNX graph, and its JSON sidecar checked against this build's feature layout.
-//! Running it: a large batch is split across the inference threads, each with a single-threaded
+//! Running it: a batch runs on the caller's thread, each inference thread with a single-threaded
 //! ort session of its own (no thread pool that wakes per graph node, nothing running between
-//! steps); a small one runs on the caller's thread alone.
+//! steps); one that thread would take longer than [`SPLIT_ABOVE`] over is split across them.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
+use std::time::{Duration, Instant};
 
 use ort::session::Session;
 use ort::value::TensorRef;
@@ -105,11 +106,21 @@ fn environment(explicit: Option<&Path>) -> Result<&'static ort::environment::Env
 /// thread's hand-off costs more than it saves on a few rows).
 pub const MIN_ROWS_PER_THREAD: usize = 48;
 
+/// A batch is split only when one thread would take longer than this: a split costs CPU (a
+/// thread per tick, two caches warming; 25-50 % more per row on the 2-core machine), so it is
+/// spent only where the tick needs the time.
+pub const SPLIT_ABOVE: Duration = Duration::from_millis(8);
+
 /// A loaded MotionNet: one ort session per inference thread plus what its sidecar says about it.
 pub struct Model {
     sessions: Vec<Session>,
     /// Each extra thread's output rows (reused between steps).
     chunk_outputs: Vec<Vec<f32>>,
+    /// One thread's time per row (a running mean of the stepper thread's own runs), ns.
+    row_cost_ns: f64,
+    /// A batch one thread would run longer than this is split ([`SPLIT_ABOVE`]; zero: every
+    /// batch with enough rows).
+    pub split_above: Duration,
     /// `int8` when the sidecar records a quantization, else `fp32`.
     pub precision: &'static str,
     /// The feature layout (checked equal to this build's).
@@ -192,6 +203,8 @@ impl Model {
         Ok(Self {
             chunk_outputs: vec![Vec::new(); sessions.len() - 1],
             sessions,
+            row_cost_ns: 0.0,
+            split_above: SPLIT_ABOVE,
             precision: if sidecar.quantization.is_some() { "int8" } else { "fp32" },
             layout: m.layout,
             skeleton,
@@ -223,14 +236,17 @@ impl Model {
     }
 
     /// Runs y = MotionNet(x) for `batch` rows of x (row-major) into `y`, split across the
-    /// inference threads when the batch is large enough.
+    /// inference threads when one thread would take longer than [`Model::split_above`].
     pub fn infer(&mut self, x: &[f32], batch: usize, y: &mut Vec<f32>) -> Result<(), ModelError> {
         let (input_size, output_size) = (self.layout.input_size(), self.layout.output_size());
         debug_assert_eq!(x.len(), batch * input_size);
-        let threads = self.sessions.len().min(batch / MIN_ROWS_PER_THREAD).max(1);
+        let threads = self.threads_for(batch);
         y.clear();
         if threads == 1 {
-            return run_rows(&mut self.sessions[0], x, batch, input_size, output_size, y);
+            let started = Instant::now();
+            let ran = run_rows(&mut self.sessions[0], x, batch, input_size, output_size, y);
+            self.note_row_cost(started.elapsed(), batch);
+            return ran;
         }
         let rows_per_thread = batch.div_ceil(threads);
         let (first, rest) = self.sessions.split_at_mut(1);
@@ -248,16 +264,40 @@ impl Model {
                     })
                 })
                 .collect();
+            let started = Instant::now();
             let mine = run_rows(&mut first[0], first_rows, first_rows.len() / input_size, input_size, output_size, y);
+            let my_time = started.elapsed();
             let spawned = others.len();
             let theirs = others.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(panicked()))).collect::<Vec<_>>();
-            mine.and(theirs.into_iter().collect::<Result<(), _>>()).map(|()| spawned)
-        })?;
+            mine.and(theirs.into_iter().collect::<Result<(), _>>()).map(|()| (spawned, my_time))
+        });
+        let (spawned, my_time) = spawned?;
+        self.note_row_cost(my_time, rows_per_thread.min(batch));
         // Only the buffers this step filled (a stale one from an earlier, larger split stays out).
         for out in &self.chunk_outputs[..spawned] {
             y.extend_from_slice(out);
         }
         Ok(())
+    }
+}
+
+impl Model {
+    /// How many threads a batch of `batch` rows runs on: one, unless one would take longer than
+    /// `split_above` (by the running row cost) and every thread gets enough rows.
+    fn threads_for(&self, batch: usize) -> usize {
+        let by_rows = self.sessions.len().min(batch / MIN_ROWS_PER_THREAD).max(1);
+        if self.split_above.is_zero() {
+            return by_rows;
+        }
+        let one_thread_ns = self.row_cost_ns * batch as f64;
+        let by_time = (one_thread_ns / self.split_above.as_nanos().max(1) as f64).ceil() as usize;
+        by_rows.min(by_time.max(1))
+    }
+
+    /// Folds one run's time per row into the running cost (a few ticks' memory).
+    fn note_row_cost(&mut self, elapsed: Duration, rows: usize) {
+        let ns = elapsed.as_nanos() as f64 / rows.max(1) as f64;
+        self.row_cost_ns = if self.row_cost_ns == 0.0 { ns } else { 0.8 * self.row_cost_ns + 0.2 * ns };
     }
 }
 

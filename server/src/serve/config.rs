@@ -9,6 +9,13 @@ use std::time::Duration;
 use serde::Deserialize;
 use touchwalker_proto::Secret;
 
+/// The model `serve` runs unless told otherwise: the int8 copy of the trained model (clip and
+/// trace figures within 0.1 of the float one's, half its CPU; docs/performance.md).
+pub const SERVED_MODEL: &str = "models/motionnet-int8.onnx";
+
+/// The longest `network_coalesce_us` (µs): a tenth of a 30 Hz tick.
+pub const MAX_NETWORK_COALESCE_US: u64 = 3_300;
+
 /// The shortest study token accepted.
 pub const MIN_TOKEN_CHARS: usize = 8;
 
@@ -34,6 +41,9 @@ pub struct Config {
     pub threads: usize,
     /// Threads for the network (WebSocket reading, writing, the web client and metrics).
     pub network_threads: usize,
+    /// How long a network thread out of work waits before it sleeps (µs; 0: not at all): what
+    /// arrives meanwhile is handled in the same wake-up, not one wake-up per message.
+    pub network_coalesce_us: u64,
     /// Weight of the new prediction in pose smoothing (1 = none).
     pub smoothing_beta: f32,
     /// The study token every hello must carry; `None` admits any client (loopback only).
@@ -108,11 +118,12 @@ impl Default for Config {
     fn default() -> Self {
         Self {
             listen: SocketAddr::from(([127, 0, 0, 1], 8620)),
-            model: PathBuf::from("models/motionnet.onnx"),
+            model: PathBuf::from(SERVED_MODEL),
             ort_lib: None,
             joystick_clips: None,
             threads: 2,
             network_threads: 1,
+            network_coalesce_us: 1000,
             smoothing_beta: 0.7,
             study_token: None,
             participant_tokens: Vec::new(),
@@ -189,6 +200,7 @@ const KEYS: &[(&str, Kind)] = &[
     ("joystick_clips", Kind::Text),
     ("threads", Kind::Integer),
     ("network_threads", Kind::Integer),
+    ("network_coalesce_us", Kind::Integer),
     ("smoothing_beta", Kind::Float),
     ("study_token", Kind::Text),
     ("participant_tokens", Kind::List),
@@ -301,6 +313,12 @@ impl Config {
         }
         if self.network_threads == 0 {
             return invalid("network_threads must be at least 1".into());
+        }
+        if self.network_coalesce_us > MAX_NETWORK_COALESCE_US {
+            return invalid(format!(
+                "network_coalesce_us is {}, it must be at most {MAX_NETWORK_COALESCE_US} (every message waits up to that long)",
+                self.network_coalesce_us
+            ));
         }
         if self.outgoing_queue == 0 {
             return invalid("outgoing_queue must be at least 1".into());
@@ -442,7 +460,7 @@ mod tests {
     #[test]
     fn no_arguments_means_the_shipped_model_on_localhost() {
         let config = Config::load(None, Vec::new(), Vec::new()).unwrap();
-        assert_eq!(config.model, PathBuf::from("models/motionnet.onnx"));
+        assert_eq!(config.model, PathBuf::from("models/motionnet-int8.onnx"));
         assert!(config.listen.ip().is_loopback());
         assert!(config.study_token.is_none());
     }
