@@ -15,6 +15,7 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 ROOT=$(pwd)
 PYTHON=${PYTHON:-python3}
 REQUIREMENTS=models/training/requirements.txt
+STUDY_REQUIREMENTS=study/requirements.txt
 
 step() { printf '\n==> %s\n' "$*"; }
 info() { printf '    %s\n' "$*"; }
@@ -23,11 +24,10 @@ fail() { printf 'setup.sh: error: %s\n' "$*" >&2; exit 1; }
 command -v "$PYTHON" >/dev/null || fail "$PYTHON not found (python3 and pip must be preinstalled)"
 command -v cargo >/dev/null || fail "cargo not found (install rustup first: https://rustup.rs)"
 
-# --- 1. Python packages for the trainer and its tests (exact pins) -------------------------------
-step "Python packages ($REQUIREMENTS)"
-# Exit status 0 when every `name==version` pin is installed at exactly that version.
+# --- 1. Python packages for the trainer, the study analysis and their tests (exact pins) ---------
+# Exit status 0 when every `name==version` pin of the file $1 is installed at exactly that version.
 pins_satisfied() {
-  "$PYTHON" - "$REQUIREMENTS" <<'EOF'
+  "$PYTHON" - "$1" <<'EOF'
 import sys
 from importlib.metadata import PackageNotFoundError, version
 
@@ -48,17 +48,32 @@ for m in missing:
 sys.exit(1 if missing else 0)
 EOF
 }
-if pins_satisfied; then
-  info "all pinned versions already installed"
-else
-  # Debian's system python refuses pip installs (PEP 668) unless told otherwise.
-  if [ -f "$("$PYTHON" -c 'import sysconfig; print(sysconfig.get_path("stdlib"))')/EXTERNALLY-MANAGED" ]; then
-    info "externally managed python: installing with PIP_BREAK_SYSTEM_PACKAGES=1"
-    export PIP_BREAK_SYSTEM_PACKAGES=1
+# Debian's system python refuses pip installs (PEP 668) unless told otherwise.
+if [ -f "$("$PYTHON" -c 'import sysconfig; print(sysconfig.get_path("stdlib"))')/EXTERNALLY-MANAGED" ]; then
+  info "externally managed python: installing with PIP_BREAK_SYSTEM_PACKAGES=1"
+  export PIP_BREAK_SYSTEM_PACKAGES=1
+fi
+for requirements in "$REQUIREMENTS" "$STUDY_REQUIREMENTS"; do
+  step "Python packages ($requirements)"
+  if pins_satisfied "$requirements"; then
+    info "all pinned versions already installed"
+  else
+    info "$PYTHON -m pip install -r $requirements"
+    "$PYTHON" -m pip install -r "$requirements"
+    pins_satisfied "$requirements" || fail "pip finished but the pinned versions of $requirements are still not all installed"
   fi
-  info "$PYTHON -m pip install -r $REQUIREMENTS"
-  "$PYTHON" -m pip install -r "$REQUIREMENTS"
-  pins_satisfied || fail "pip finished but the pinned versions are still not all installed"
+done
+
+# The study analysis as a package: `touchwalker-study` and `python3 -m touchwalker_study` anywhere
+# (editable: the checkout's code; docs/study-analysis.md).
+step "touchwalker-study (pip install -e study, no dependencies: they are pinned above)"
+if "$PYTHON" -c 'import sys, touchwalker_study; sys.exit(not touchwalker_study.__file__.startswith(sys.argv[1]))' \
+    "$ROOT/study/" 2>/dev/null; then
+  info "installed from this checkout"
+else
+  "$PYTHON" -m pip install --no-deps --no-build-isolation -e study >/dev/null \
+    || fail "pip install -e study failed"
+  info "installed (editable) from $ROOT/study"
 fi
 
 # --- 2. ONNX Runtime shared library for the server (from the onnxruntime wheel) ------------------

@@ -1,0 +1,155 @@
+"""A real study recording for the analysis tests: the real server records bot participants playing
+the tasks in both conditions in their assigned (counterbalanced) order; the study tables are then
+filled with seeded, scripted answers as the study flow would write them (docs/study-analysis.md).
+
+UNTIL RECORDING SCHEMA v4 LANDS (the study branch, server/src/record/schema.rs): the server does not
+create the three study tables yet, so `ensure_study_tables` creates them here with exactly the data
+contract's DDL when they are absent. Once v4 lands the server creates them and this is a no-op.
+
+Participant labels are the bot's own (`bot-seed-N`: `touchwalker-client bot --task` names its hello's
+participant after its seed and has no --participant flag yet), one seed per participant, used in both
+conditions.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tests" / "reliability"))
+import harness  # noqa: E402
+
+TW, VJ = "touchwalker", "joystick"
+STUDY_ID = "touchwalker-paper-example"
+
+# The data contract's DDL (/work/notes/study-contract.md; schema v4), for SQLite and PostgreSQL alike.
+CONTRACT_DDL = [
+    """CREATE TABLE IF NOT EXISTS study_participants (
+        participant TEXT PRIMARY KEY,
+        study TEXT NOT NULL,
+        order_json TEXT NOT NULL,
+        created_ms BIGINT NOT NULL,
+        region_scale REAL,
+        notes TEXT
+    )""",
+    """CREATE TABLE IF NOT EXISTS study_answers (
+        participant TEXT NOT NULL,
+        form TEXT NOT NULL,
+        condition TEXT,
+        item TEXT NOT NULL,
+        section TEXT,
+        value TEXT NOT NULL,
+        answered_ms BIGINT NOT NULL,
+        PRIMARY KEY (participant, form, condition, item)
+    )""",
+    """CREATE TABLE IF NOT EXISTS study_steps (
+        participant TEXT NOT NULL,
+        step_index BIGINT NOT NULL,
+        kind TEXT NOT NULL,
+        condition TEXT,
+        ref TEXT,
+        started_ms BIGINT,
+        ended_ms BIGINT,
+        PRIMARY KEY (participant, step_index)
+    )""",
+]
+
+# The post-task form: 11 Likert items 1..7 in three sections (the example study's ids).
+ITEMS = {"emb1": "embodiment", "emb2": "embodiment", "emb3": "embodiment", "emb4": "embodiment",
+         "enj1": "enjoyment", "enj2": "enjoyment", "enj3": "enjoyment", "enj4": "enjoyment",
+         "imm1": "immersion", "imm2": "immersion", "imm3": "immersion"}
+
+
+def label(seed: int) -> str:
+    return f"bot-seed-{seed}"
+
+
+def order_of(index: int) -> list[str]:
+    """Counterbalanced: even positions TW first, odd VJ first."""
+    return [TW, VJ] if index % 2 == 0 else [VJ, TW]
+
+
+def play(server: "harness.Server", seed: int, condition: str, task: str, tmp: Path) -> dict:
+    """`touchwalker-client bot --task` against the server; its JSON report (every stage must finish)."""
+    report = tmp / f"bot-{seed}-{condition}-{task}.json"
+    done = subprocess.run([str(harness.BOT), "bot", "--url", server.url(), "--task", task, "--condition", condition,
+                           "--seed", str(seed), "--json", str(report)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, f"bot {task} {condition} seed {seed} failed:\n{done.stdout}\n{done.stderr}"
+    return json.loads(report.read_text())
+
+
+def record_study(server: "harness.Server", seeds: list[int], tasks: list[str], tmp: Path) -> dict:
+    """Plays every participant's conditions in their order; {(seed, condition): (start_ms, end_ms)}."""
+    times = {}
+    for index, seed in enumerate(seeds):
+        for condition in order_of(index):
+            start = int(time.time() * 1000)
+            for task in tasks:
+                play(server, seed, condition, task, tmp)
+            times[(seed, condition)] = (start, int(time.time() * 1000))
+    return times
+
+
+def ensure_study_tables(execute) -> None:
+    """Creates the study tables with the contract's DDL where the server (before v4) has not."""
+    for ddl in CONTRACT_DDL:
+        execute(ddl)
+
+
+def scripted_answers(seeds: list[int], familiarity: list[int], rng_seed: int = 18, no_condition=None) -> list[tuple]:
+    """study_answers rows: demographics (condition `no_condition`) and one post-task form per condition.
+
+    `no_condition`: NULL in SQLite; PostgreSQL needs '' (a primary-key column is NOT NULL there, so the
+    contract's key (participant, form, condition, item) refuses NULL).
+
+    Seeded: each item is a participant's base level plus noise; TouchWalker gets an advantage that
+    shrinks with joystick familiarity, so the familiarity tests have something to find.
+    """
+    rng = random.Random(rng_seed)
+    now = int(time.time() * 1000)
+    rows = []
+    for index, (seed, fam) in enumerate(zip(seeds, familiarity)):
+        who = label(seed)
+        demographics = {"age": str(rng.randint(19, 41)), "gender": rng.choice(["female", "male", "non-binary"]),
+                        "dominant_hand": rng.choice(["right", "right", "left"]), "vj_familiarity": str(fam),
+                        "hand_length_cm": f"{rng.uniform(16.5, 20.5):.1f}"}
+        for item, value in demographics.items():
+            rows.append((who, "demographics", no_condition, item, None, value, now + index))
+        base = rng.randint(3, 5)
+        for condition in (TW, VJ):
+            lift = (3 - fam) * 0.6 + 0.8 if condition == TW else 0.0
+            for item, section in ITEMS.items():
+                value = min(7, max(1, round(base + lift + rng.gauss(0, 0.9))))
+                rows.append((who, "post_task", condition, item, section, str(value), now + index))
+    return rows
+
+
+def participant_rows(seeds: list[int]) -> list[tuple]:
+    now = int(time.time() * 1000)
+    return [(label(seed), STUDY_ID, json.dumps(order_of(i)), now + i, [0.75, 1.0, 1.25][i % 3], None)
+            for i, seed in enumerate(seeds)]
+
+
+def step_rows(seeds: list[int], tasks: list[str], times: dict) -> list[tuple]:
+    rows = []
+    now = int(time.time() * 1000)
+    for i, seed in enumerate(seeds):
+        steps = [("consent", None, None), ("form", None, "demographics")]
+        for condition in order_of(i):
+            steps += [("task", condition, task) for task in tasks] + [("form", condition, "post_task")]
+        steps.append(("thanks", None, None))
+        for index, (kind, condition, ref) in enumerate(steps):
+            start, end = times.get((seed, condition), (None, None)) if condition else (now, now)
+            rows.append((label(seed), index, kind, condition, ref, start, end))
+    return rows
+
+
+def insert(execute, table: str, rows: list[tuple], placeholder: str = "?") -> None:
+    for row in rows:
+        execute(f"INSERT INTO {table} VALUES ({', '.join(placeholder for _ in row)})", row)
