@@ -133,7 +133,10 @@ def prepare(raw: RawStudy) -> Study:
             notes.append(f"answers of {len(strangers)} label(s) not in study_participants left out: "
                          f"{', '.join(strangers)}")
         answers = answers[answers["participant"].isin(known)]
-        demo = answers[answers["condition"].isna() & answers["item"].isin(DEMOGRAPHICS)]
+        # Demographics: the items with no condition and no section (the example study's five, and a lab's own).
+        demo = answers[answers["condition"].isna() & answers["section"].map(_blank)]
+        for item in sorted(set(demo["item"]) - set(DEMOGRAPHICS)):
+            participants[item] = None
         for row in demo.itertuples():
             participants.at[row.participant, row.item] = row.value
         for label, value in participants["vj_familiarity"].items():

@@ -174,7 +174,8 @@ def _questionnaire(study: Study, results: dict, md: list[str], figures: Path):
                      f"W = {fmt(w['statistic'])}, p = {fmt(w['p'])}" if "p" in w else f"not run: {w['skipped']}",
                      f"U = {fmt(m['statistic'])}, p = {fmt(m['p'])} (low {m['n_low']}, high {m['n_high']})"
                      if "p" in m else f"not run: {m['skipped']}",
-                     f"ρ = {fmt(s['rho'])}, p = {fmt(s['p'])} (n {s['n']})" if "p" in s else f"not run: {s['skipped']}"])
+                     f"ρ = {fmt(s['rho'])}, p = {fmt(s['p'])} (n {s['n']})" if "p" in s
+                     else f"not run: {s['skipped']}"])
     md.append(_table(["section", "TW median [IQR]", "VJ median [IQR]", "pairs",
                       "Wilcoxon signed-rank TW vs VJ", "Mann–Whitney U of TW − VJ, low vs high familiarity",
                       "Spearman familiarity vs TW − VJ"], rows))
@@ -218,7 +219,7 @@ def write(study: Study, results: dict, out: Path) -> Path:
     for old in figures.glob("*.png"):
         old.unlink()
     now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    md = [f"# Study report\n",
+    md = ["# Study report\n",
           f"Source: `{study.source}` · {results['participants']} participant(s) · generated {now} with "
           f"SciPy {scipy.__version__}, pandas {pd.__version__}, Python {platform.python_version()} "
           f"(touchwalker-study; docs/study-analysis.md).\n",
@@ -234,8 +235,10 @@ def write(study: Study, results: dict, out: Path) -> Path:
     p = study.participants.reset_index()
     p.to_csv(tables / "participants.csv", index=False)
     md.append("## Participants\n")
-    md.append(_table([h for _, h in PARTICIPANT_COLUMNS], [[row[c] for c, _ in PARTICIPANT_COLUMNS]
-                                                             for _, row in p.iterrows()]))
+    named = {c for c, _ in PARTICIPANT_COLUMNS}
+    extra = [(c, c.replace("_", " ")) for c in p.columns if c not in named and c != "first"]
+    columns = PARTICIPANT_COLUMNS[:8] + extra + PARTICIPANT_COLUMNS[8:]
+    md.append(_table([h for _, h in columns], [[row[c] for c, _ in columns] for _, row in p.iterrows()]))
     firsts = p["first"].value_counts()
     ages = pd.to_numeric(p["age"], errors="coerce").dropna()
     fam = pd.to_numeric(p["vj_familiarity"], errors="coerce")
