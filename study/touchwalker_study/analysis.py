@@ -218,7 +218,7 @@ def prepare(raw: RawStudy) -> Study:
         for metric in ALL_METRICS:
             if metric in data:
                 rows.append({"participant": label, "condition": condition, "stage": stage, "metric": metric,
-                             "value": _number(data[metric]), "time_ms": int(mark.time_ms)})
+                             "value": _number(data[metric]), "time_ms": _number(mark.time_ms) or 0})
     if unknown_sessions:
         notes.append(f"{len(unknown_sessions)} session(s) with task marks whose participant is not in the study left "
                      f"out: {', '.join(sorted(unknown_sessions))}")

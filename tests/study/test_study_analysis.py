@@ -87,12 +87,21 @@ def copy_db(source: Path, target: Path) -> Path:
 def expected_stats(fetch, keys=EXPECTED) -> dict:
     """Every statistic of the report, from the raw tables with numpy/SciPy only."""
     participants = {row[0] for row in fetch("SELECT participant FROM study_participants")}
-    familiarity = {p: int(v) for p, v in fetch(
+    def number(text, low, high):
+        try:
+            value = float(text)
+        except ValueError:
+            return None
+        return value if low <= value <= high else None
+
+    familiarity = {p: number(v, 1, 5) for p, v in fetch(
         "SELECT participant, value FROM study_answers WHERE form = 'demographics' AND item = 'vj_familiarity'")}
+    familiarity = {p: v for p, v in familiarity.items() if v is not None}
     items: dict[tuple, list[float]] = {}
     for p, condition, section, value in fetch(
             "SELECT participant, condition, section, value FROM study_answers WHERE form = 'post_task'"):
-        items.setdefault((p, condition, section), []).append(float(value))
+        if number(value, 1, 7) is not None:
+            items.setdefault((p, condition, section), []).append(float(value))
     out = {"sections": {}, "tasks": {}}
     for section in SECTIONS:
         both = sorted(p for p in participants if (p, TW, section) in items and (p, VJ, section) in items)
@@ -264,6 +273,13 @@ def test_a_partial_study_is_analysed_and_says_what_it_left_out(recording, tmp_pa
         # bot-seed-5 skipped one item; a participant was created and never came.
         conn.execute("DELETE FROM study_answers WHERE participant = ? AND item = 'imm2' AND condition = 'touchwalker'",
                      (gap,))
+        # Answers that are not what the form asks: left out, said so.
+        conn.execute("UPDATE study_answers SET value = 'n/a' WHERE participant = ? AND item = 'emb1' AND "
+                     "condition = 'joystick'", (fx.label(4),))
+        conn.execute("UPDATE study_answers SET value = '9' WHERE participant = ? AND item = 'vj_familiarity'",
+                     (fx.label(6),))
+        conn.execute("UPDATE study_participants SET order_json = 'TW then VJ' WHERE participant = ?",
+                     (fx.label(6),))
         conn.execute("INSERT INTO study_participants VALUES ('P99', ?, '[\"touchwalker\",\"joystick\"]', 0, NULL, "
                      "'no show')", (fx.STUDY_ID,))
     out = tmp_path / "report"
@@ -279,6 +295,12 @@ def test_a_partial_study_is_analysed_and_says_what_it_left_out(recording, tmp_pa
     assert f"participant {gap}, touchwalker, immersion: mean of the 2 item(s) answered" in report
     assert f"{dropout} (no joystick)" in report
     assert "| P99 |" in report
+    assert f"participant {fx.label(4)}, joystick, item emb1: answer 'n/a' is not a number 1..7" in report
+    assert f"participant {fx.label(6)}: vj_familiarity '9' is not 1..5" in report
+    assert f"participant {fx.label(6)}: order_json 'TW then VJ' is unreadable" in report
+    # Low 1-3: seeds 1, 5 (3 has no joystick); high 4-5: seeds 2, 4 (6's familiarity is unreadable).
+    groups = results["sections"]["embodiment"]["mann_whitney"]
+    assert (groups["n_low"], groups["n_high"], groups["without_familiarity"]) == (2, 2, 1), groups
     check_agrees(results, report, expected_stats(sqlite_fetch(db)))
 
 
