@@ -71,8 +71,9 @@ if "$PYTHON" -c 'import sys, touchwalker_study; sys.exit(not touchwalker_study._
     "$ROOT/study/" 2>/dev/null; then
   info "installed from this checkout"
 else
-  "$PYTHON" -m pip install --no-deps --no-build-isolation -e study >/dev/null \
-    || fail "pip install -e study failed"
+  # The installed setuptools builds it; where there is none, pip fetches one.
+  "$PYTHON" -m pip install -q --no-deps --no-build-isolation -e study 2>/dev/null \
+    || "$PYTHON" -m pip install -q --no-deps -e study || fail "pip install -e study failed"
   info "installed (editable) from $ROOT/study"
 fi
 
