@@ -18,6 +18,7 @@ import random
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -25,7 +26,7 @@ sys.path.insert(0, str(ROOT / "tests" / "reliability"))
 import harness  # noqa: E402
 
 TW, VJ = "touchwalker", "joystick"
-STUDY_ID = "touchwalker-paper-example"
+STUDY_ID = "touchwalker-vs-joystick-example"  # studies/example.toml's id
 
 # The data contract's DDL (/work/notes/study-contract.md; schema v4), for SQLite and PostgreSQL alike.
 CONTRACT_DDL = [
@@ -85,14 +86,20 @@ def play(server: "harness.Server", seed: int, condition: str, task: str, tmp: Pa
 
 
 def record_study(server: "harness.Server", seeds: list[int], tasks: list[str], tmp: Path) -> dict:
-    """Plays every participant's conditions in their order; {(seed, condition): (start_ms, end_ms)}."""
+    """Plays every participant's conditions in their order, three participants at a time (as a lab with
+    three tablets would); {(seed, condition): (start_ms, end_ms)}."""
     times = {}
-    for index, seed in enumerate(seeds):
+
+    def participant(index: int, seed: int):
         for condition in order_of(index):
             start = int(time.time() * 1000)
             for task in tasks:
                 play(server, seed, condition, task, tmp)
             times[(seed, condition)] = (start, int(time.time() * 1000))
+
+    with ThreadPoolExecutor(3) as pool:
+        for done in [pool.submit(participant, i, seed) for i, seed in enumerate(seeds)]:
+            done.result()
     return times
 
 
@@ -105,8 +112,9 @@ def ensure_study_tables(execute) -> None:
 def scripted_answers(seeds: list[int], familiarity: list[int], rng_seed: int = 18, no_condition=None) -> list[tuple]:
     """study_answers rows: demographics (condition `no_condition`) and one post-task form per condition.
 
-    `no_condition`: NULL in SQLite; PostgreSQL needs '' (a primary-key column is NOT NULL there, so the
-    contract's key (participant, form, condition, item) refuses NULL).
+    `no_condition`: NULL in SQLite; '' in PostgreSQL, where the contract's DDL (a primary key over the
+    nullable `condition`) makes the column NOT NULL. (The study branch's v4 keys the table by a unique
+    index on COALESCE(condition, '') instead, which takes either.)
 
     Seeded: each item is a participant's base level plus noise; TouchWalker gets an advantage that
     shrinks with joystick familiarity, so the familiarity tests have something to find.
@@ -116,7 +124,7 @@ def scripted_answers(seeds: list[int], familiarity: list[int], rng_seed: int = 1
     rows = []
     for index, (seed, fam) in enumerate(zip(seeds, familiarity)):
         who = label(seed)
-        demographics = {"age": str(rng.randint(19, 41)), "gender": rng.choice(["female", "male", "non-binary"]),
+        demographics = {"age": str(rng.randint(19, 41)), "gender": rng.choice(["woman", "man", "non-binary"]),
                         "dominant_hand": rng.choice(["right", "right", "left"]), "vj_familiarity": str(fam),
                         "hand_length_cm": f"{rng.uniform(16.5, 20.5):.1f}"}
         for item, value in demographics.items():
