@@ -116,14 +116,27 @@ def _read_tables(source: str, kind: str, names: set[str], query) -> RawStudy:
     return raw
 
 
+# The columns an export's CSV must have (the others may be absent: blank).
+REQUIRED = {
+    "sessions": ["session_id", "participant", "condition"],
+    "events": ["session_id", "label", "data"],
+    "study_participants": ["participant", "order_json"],
+    "study_answers": ["participant", "form", "condition", "item", "section", "value"],
+    "study_steps": ["participant", "step_index", "kind"],
+}
+
+
 def _read_csv(path: Path, columns: list[str]) -> pd.DataFrame:
     try:
         frame = pd.read_csv(path, dtype=str, keep_default_na=False, na_values=[""])
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
         raise StudyInputError(f"{path}: not a readable CSV table: {e}") from e
-    absent = [c for c in columns if c not in frame.columns]
+    absent = [c for c in REQUIRED[path.stem] if c not in frame.columns]
     if absent:
         raise StudyInputError(f"{path}: missing column(s) {', '.join(absent)} (it has {', '.join(frame.columns)})")
+    for column in columns:
+        if column not in frame.columns:
+            frame[column] = None
     frame = frame[columns].astype(object)
     return frame.where(frame.notna(), None)
 
