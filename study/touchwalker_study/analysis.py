@@ -227,7 +227,8 @@ def prepare(raw: RawStudy) -> Study:
             notes.append(f"participant {label}, {condition}, stage {stage}: {count} stage ends; the last is used")
     metrics = pd.DataFrame(rows, columns=["participant", "condition", "stage", "metric", "value", "time_ms"])
     if len(metrics):
-        metrics = metrics.sort_values("time_ms", kind="stable").groupby(["participant", "condition", "stage", "metric"]).tail(1)
+        metrics = metrics.sort_values("time_ms", kind="stable")
+        metrics = metrics.groupby(["participant", "condition", "stage", "metric"]).tail(1)
         metrics = metrics[metrics.apply(_metric_applies, axis=1, args=(metrics,))]
         metrics = metrics.drop(columns="time_ms").reset_index(drop=True)
     else:
