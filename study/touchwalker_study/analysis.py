@@ -170,9 +170,10 @@ def prepare(raw: RawStudy) -> Study:
         scores["items"] = grouped.count().values
         # Fewer items than the most anyone answered for that section: said, still averaged.
         full = scores.groupby("section")["items"].transform("max")
-        for row in scores[scores["items"] < full].itertuples():
-            notes.append(f"participant {row.participant}, {row.condition}, {row.section}: mean of the {row.items} "
-                         "item(s) answered (others blank)")
+        for row, most in zip(scores.itertuples(), full):
+            if row.items < most:
+                notes.append(f"participant {row.participant}, {row.condition}, {row.section}: mean of the "
+                             f"{row.items} of {most} item(s) with a usable answer")
     elif answers is not None:
         notes.append("`study_answers` is empty: no demographics or questionnaire answers")
 
@@ -235,6 +236,18 @@ def prepare(raw: RawStudy) -> Study:
         metrics = metrics.drop(columns="time_ms")
     if tutorial:
         notes.append(f"{tutorial} tutorial stage end(s) are practice and not analysed")
+
+    # Who lacks a condition altogether (questionnaire and tasks): out of every paired test.
+    for label in participants.index:
+        have = set(scores[scores["participant"] == label]["condition"]) | \
+            set(metrics[metrics["participant"] == label]["condition"])
+        lacking = [c for c in CONDITIONS if c not in have]
+        if len(lacking) == len(CONDITIONS):
+            notes.append(f"participant {label}: no post-task answers and no task stage ends (in the participants "
+                         "table only)")
+        elif lacking:
+            notes.append(f"participant {label}: nothing for {lacking[0]} (no answers, no stage ends): out of "
+                         "every paired test")
 
     participants["sessions"] = [int((sessions["participant"] == p).sum()) for p in participants.index]
     return Study(raw.source, participants, scores, metrics, notes, questionnaire_available)

@@ -147,7 +147,9 @@ def test_a_partial_study_is_analysed_and_says_what_it_left_out(recording, tmp_pa
         assert results["sections"][section]["unpaired"] == {dropout: VJ}, section
     for task in results["tasks"]:
         assert task["unpaired"] == {dropout: VJ}, task
-    assert f"participant {gap}, touchwalker, immersion: mean of the 2 item(s) answered" in report
+    assert f"participant {gap}, touchwalker, immersion: mean of the 2 of 3 item(s) with a usable answer" in report
+    assert f"participant {dropout}: nothing for joystick (no answers, no stage ends)" in report
+    assert "participant P99: no post-task answers and no task stage ends" in report
     assert f"{dropout} (no joystick)" in report
     assert "| P99 |" in report
     assert f"participant {fx.label(4)}, joystick, item emb1: answer 'n/a' is not a number 1..7" in report
