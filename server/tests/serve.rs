@@ -710,7 +710,7 @@ fn the_serve_command_uses_the_shipped_model_and_stops_cleanly_on_sigterm() {
     runtime.block_on(async {
         let mut client = Client::connect(address, Some(Encoding::Json), None).await.unwrap();
         let hello = client.hello(Mode::Lockstep).await;
-        assert_eq!(hello.model.name, "motionnet.onnx");
+        assert_eq!(hello.model.name, "motionnet-int8.onnx");
         let status = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
         assert!(status.success());
         let closed = client.until_close().await;

@@ -1,8 +1,6 @@
 """Realtime walking over a slow, jittery network (issue 12): the real server with the shipped
 model, clients behind an in-process delay proxy (0-100 ms one way, +-30 ms jitter), compared with
-the same walk unharmed by the network: the bot's realtime walk on a direct connection (a lockstep
-walk gets foot locking, which realtime does not yet), the world walker's lockstep walk. Two kinds
-of client:
+the same walk unharmed by the network: the same client's lockstep walk. Two kinds of client:
 - the project's bot, whose fingers slide under the body as in TouchWalker-UI;
 - an independent Python client whose feet stay put in the world and are sent in the frame of the
   newest pose it has received, with that pose's `frame_tick` (tests/network/world_walker.py).
@@ -72,9 +70,7 @@ def bot(url, gait, lockstep, seconds, tmp_path):
 @pytest.mark.parametrize("gait", ["walk", "side"])
 def test_the_bots_finger_walk_keeps_its_lockstep_pace_over_a_jittery_network(server, gait, tmp_path):
     host, port = server
-    # The bot's own walk on a direct connection: realtime too, since foot locking (lockstep only)
-    # makes a lockstep walk follow the fingers more closely than realtime can yet (issue 14).
-    (want_x, want_z), want_turn = bot(f"ws://{host}:{port}/ws", gait, False, 8, tmp_path)
+    (want_x, want_z), want_turn = bot(f"ws://{host}:{port}/ws", gait, True, 8, tmp_path)
     want = math.hypot(want_x, want_z)
     for i, (one_way, jitter) in enumerate(NETWORKS):
         tries = []
@@ -85,12 +81,12 @@ def test_the_bots_finger_walk_keeps_its_lockstep_pace_over_a_jittery_network(ser
                 (x, z), turn = bot(f"ws://127.0.0.1:{proxy_port}/ws", gait, False, 8, tmp_path)
             finally:
                 proxy.stop()
-            along = (x * want_x + z * want_z) / want  # progress in the direct walk's direction
+            along = (x * want_x + z * want_z) / want  # progress in the lockstep walk's direction
             tries.append((round(along, 3), round((turn - want_turn) * 240, 3)))
             if abs(along / want - 1.0) <= 0.10 and abs(turn - want_turn) * 240 <= 0.1:
                 break
         else:
-            pytest.fail(f"{gait} at {one_way}+-{jitter} ms: (pace m/s, heading error rad) {tries}, direct {want:.3f} m/s")
+            pytest.fail(f"{gait} at {one_way}+-{jitter} ms: (pace m/s, heading error rad) {tries}, lockstep {want:.3f} m/s")
 
 
 def test_feet_that_stay_put_in_the_world_walk_as_in_lockstep_over_a_jittery_network(server):

@@ -44,6 +44,10 @@ pub const MAX_FINGER_STEP_M: f32 = 0.17;
 /// 3.5 m/s run to under 0.1 m/s in about 0.7 s, stopping within about 0.7 m).
 pub const STAND_DECAY: f32 = 0.85;
 
+/// Ticks in a row a reused input carries the last step on in full (a late input's wait); after
+/// them the body slows by [`STAND_DECAY`] a tick, as for a lifted hand.
+pub const CARRY_REUSED_STEPS: u32 = 3;
+
 /// Half the distance between the feet of a standing avatar (m).
 pub const STAND_HALF_SPACING_M: f32 = 0.1;
 
@@ -197,6 +201,8 @@ pub struct MotionState {
     last_step_local_m: Vec2,
     /// Steps in a row with no finger down.
     lifted_steps: u32,
+    /// Steps in a row that reused the last input (a realtime client's next one was late).
+    reused_steps: u32,
     /// While the avatar stands for a lifted hand: the world positions of its planted feet.
     standing_feet_m: Option<[Vec2; 2]>,
 }
@@ -411,6 +417,7 @@ impl Engine {
             stance_world_m: [None; 2],
             last_step_local_m,
             lifted_steps: 0,
+            reused_steps: 0,
             standing_feet_m: None,
         }
     }
@@ -542,16 +549,32 @@ impl Engine {
             (Some(before), Some(now)) if before.distance(now) > MAX_STANCE_MOVE_M => None,
             (_, now) => now,
         });
-        // Foot locking needs fingers read against the body as it is: an input that names a frame
-        // (a realtime client answering a late pose) is left to the model alone. Reading it
-        // against the body now, or correcting a delayed error, both failed the network tests
-        // (tests/network: a client whose feet stay put in the world fell 17-60 % short, a sliding
-        // finger walked 23 % fast); see docs/evaluation.md.
-        // Realtime sessions always name the frame (the stepper sets it), so they get the model
-        // alone too: a tick that reuses an input mixed with locked fresh ones walked side steps
-        // forward (client/tests/bot.rs).
-        if lock == 0.0 || input.frame_tick.is_some() {
+        // Foot locking reads the fingers against the body as it is now: inputs in the current
+        // frame (lockstep, and a realtime tick's fresh input). A tick that reuses the last input
+        // (the next one is late) carries the last step on, the planted feet held, for a few
+        // ticks. An input a client gave in an earlier frame (answering a late pose) is left to the
+        // model alone: reading it against the body now, or correcting a delayed error, both failed
+        // the network tests (a client whose feet stay put in the world fell 17-60 % short, a
+        // sliding finger walked 23 % fast); see docs/evaluation.md.
+        let in_current_frame = input.frame_tick.is_none_or(|t| t == state.frame);
+        let reused =
+            !in_current_frame && input.frame_tick == state.last_input.frame_tick && input.feet == state.last_input.feet;
+        state.reused_steps = if reused { state.reused_steps.saturating_add(1) } else { 0 };
+        if lock == 0.0 || !(in_current_frame || reused) {
             return (feet, Plan { root: RootPlan::Model, hold: [None; 2] });
+        }
+        if reused {
+            let mut hold = [None; 2];
+            for s in 0..2 {
+                if let (Some(held), Some(_)) = (state.stance_world_m[s], feet[s]) {
+                    hold[s] = Some(held);
+                    feet[s] = Some(held);
+                }
+            }
+            let carry = if state.reused_steps <= CARRY_REUSED_STEPS { 1.0 } else { STAND_DECAY };
+            let root =
+                if hold.iter().any(Option::is_some) { RootPlan::Step(last_step * carry) } else { RootPlan::Model };
+            return (feet, Plan { root, hold });
         }
         // A foot planted last step and still planted is locked: held where it is (blended toward
         // the finger when the lock is partial). Where its finger now is tells how far the body is
