@@ -596,6 +596,9 @@ pub mod close {
     pub const IDLE_TIMEOUT: u16 = 4008;
     /// Another connection resumed this session (with its resume token).
     pub const TAKEN_OVER: u16 = 4010;
+    /// The server drains (a rolling upgrade): the session was saved for another server; connect
+    /// again (through the proxy) with the resume token to go on there.
+    pub const MOVED: u16 = 4011;
     /// Too many sessions.
     pub const SERVER_FULL: u16 = 4029;
 }

@@ -7,6 +7,8 @@
 //! - [`serve`]: `serve` — the motion server: WebSocket sessions, the batched 30 Hz stepper,
 //!   limits, resume, health and metrics, and the study conditions' motion sources (MotionNet and
 //!   the virtual-joystick `baseline`).
+//! - [`cluster`]: scale-out — the PostgreSQL store instances behind one proxy share for live
+//!   sessions' motion states and their own registrations (serve's `SessionStore`).
 //! - [`service`]: the whole service the `serve` command runs: the server with its recorder.
 //! - [`tools`]: the offline tools on top of the runtime, bottom-up: `clips` (BVH files, clip
 //!   names, loading, a clip frame's UI input), `drive` (the runtime stepped over clips), `eval`
@@ -15,6 +17,7 @@
 //!   manifest typed by [`touchwalker_motion::contract`]), `bench`, and `plot` / `safetensors`
 //!   (writers).
 
+pub mod cluster;
 pub mod record;
 pub mod runtime;
 pub mod serve;
@@ -24,11 +27,11 @@ pub mod tools;
 #[cfg(test)]
 mod layers {
     //! The top-level modules form layers, bottom-up: `runtime`, `tools`, `serve`, `record`,
-    //! `service`; a module uses only those below it.
+    //! `cluster`, `service`; a module uses only those below it.
 
     use std::path::Path;
 
-    const LAYERS: &[&str] = &["runtime", "tools", "serve", "record", "service"];
+    const LAYERS: &[&str] = &["runtime", "tools", "serve", "record", "cluster", "service"];
 
     fn sources(dir: &Path, out: &mut Vec<(String, String)>) {
         for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {

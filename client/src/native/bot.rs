@@ -19,7 +19,7 @@ use glam::Vec2;
 use serde::Serialize;
 use touchwalker_motion::avatar::AvatarFrame;
 use touchwalker_motion::rotation::wrap_angle;
-use touchwalker_proto::{AvatarInfo, Condition, Encoding, Mode};
+use touchwalker_proto::{AvatarInfo, Condition, Encoding, Mode, close};
 
 use super::connection::{Connection, ConnectionError};
 use super::server_metrics::{self, ServerFigures};
@@ -167,6 +167,8 @@ pub struct SessionReport {
     pub dropped_poses: u64,
     /// Reconnections (with resume) after a dropped connection.
     pub reconnects: u64,
+    /// Each reconnection: when the connection went and how the session came back.
+    pub resumes: Vec<ResumeReport>,
     /// Where the avatar ended up in its starting frame `[left, front]` (m).
     pub displacement_m: [f32; 2],
     /// How far it turned (rad, positive = left).
@@ -184,6 +186,25 @@ pub struct SessionReport {
     /// Every input and pose, when asked for.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub track: Option<SessionTrack>,
+}
+
+/// One reconnection of a session.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ResumeReport {
+    /// Why the connection went (the transport's error or the server's close).
+    pub cause: String,
+    /// The WebSocket close code, if the server sent one (4011: it drained and saved the session).
+    pub close_code: Option<u16>,
+    /// The tick of the last pose before the loss.
+    pub last_tick: Option<u64>,
+    /// Whether the server resumed the session (`false`: a new one).
+    pub resumed: bool,
+    /// The tick of the pose the resumed hello carried.
+    pub resumed_tick: u64,
+    /// From the last pose before the loss to the resumed hello (ms).
+    pub gap_ms: f64,
+    /// From noticing the loss to the resumed hello (ms).
+    pub reconnect_ms: f64,
 }
 
 /// The whole run's figures.
@@ -314,7 +335,7 @@ fn summarize(options: &BotOptions, runs: Vec<SessionRun>, server: Option<ServerF
 /// How many error messages a session report keeps.
 const KEPT_ERRORS: usize = 5;
 /// Attempts to reconnect after a dropped connection before the session gives up.
-const RECONNECT_ATTEMPTS: u32 = 5;
+const RECONNECT_ATTEMPTS: u32 = 8;
 
 /// One session's figures while it runs.
 struct SessionRun {
@@ -323,6 +344,7 @@ struct SessionRun {
     last_tick: Option<u64>,
     last_heading_rad: Option<f32>,
     started: Option<Instant>,
+    last_pose_at: Option<Instant>,
 }
 
 impl SessionRun {
@@ -333,6 +355,7 @@ impl SessionRun {
             last_tick: None,
             last_heading_rad: None,
             started: None,
+            last_pose_at: None,
         }
     }
 
@@ -345,6 +368,7 @@ impl SessionRun {
 
     fn pose(&mut self, tick: u64, dropped_poses: u64, latency_ms: Option<f64>, period_ms: f64) {
         self.report.poses += 1;
+        self.last_pose_at = Some(Instant::now());
         if let Some(last) = self.last_tick {
             self.report.missed_ticks += tick.saturating_sub(last + 1);
         }
@@ -571,14 +595,35 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
                     }
                     Ok(Received::Hello { .. }) => {}
                     Err(e) => {
-                        run.error(e.to_string());
-                        progress.errors.fetch_add(1, Ordering::Relaxed);
+                        let close_code = match &e {
+                            ConnectionError::Closed { code, .. } => *code,
+                            _ => None,
+                        };
+                        // A drained server's move is no error: the session goes on elsewhere.
+                        if close_code != Some(close::MOVED) {
+                            run.error(e.to_string());
+                            progress.errors.fetch_add(1, Ordering::Relaxed);
+                        }
+                        let noticed = Instant::now();
+                        let last_tick = run.last_tick;
                         client.disconnected();
                         match reconnect(options, &mut client, now_ms).await {
-                            Some(again) => {
+                            Some((again, resumed)) => {
                                 connection = again;
                                 run.report.reconnects += 1;
                                 awaiting_pose = false;
+                                let since = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
+                                run.report.resumes.push(ResumeReport {
+                                    cause: e.to_string(),
+                                    close_code,
+                                    last_tick,
+                                    resumed,
+                                    resumed_tick: client.pose().map_or(0, |p| p.tick),
+                                    gap_ms: since(run.last_pose_at.unwrap_or(noticed)),
+                                    reconnect_ms: since(noticed),
+                                });
+                                // The resumed session's ticks go on from its hello's pose.
+                                run.last_tick = client.pose().map(|p| p.tick);
                             }
                             None => break,
                         }
@@ -600,19 +645,22 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
     run
 }
 
-/// Reconnects with resume, a few times with growing pauses; `None` when the session is over.
+/// Reconnects with resume, a few times with growing pauses (the first at once: behind a proxy
+/// another server may take the session); with whether it resumed; `None` when the session is over.
 async fn reconnect(
     options: &BotOptions,
     client: &mut ProtocolClient,
     now_ms: impl Fn() -> f64 + Copy,
-) -> Option<Connection> {
+) -> Option<(Connection, bool)> {
     for attempt in 0..RECONNECT_ATTEMPTS {
         if client.phase() == Phase::Ended {
             return None;
         }
-        tokio::time::sleep(Duration::from_millis(100 << attempt)).await;
-        if let Ok((connection, _)) = Connection::open(&options.url, client, now_ms).await {
-            return Some(connection);
+        if attempt > 0 {
+            tokio::time::sleep(Duration::from_millis(50 << attempt)).await;
+        }
+        if let Ok(opened) = Connection::open(&options.url, client, now_ms).await {
+            return Some(opened);
         }
     }
     None

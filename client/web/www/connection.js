@@ -110,8 +110,11 @@ export class Link {
     } else if (this.state !== 'stopped' && this.state !== 'reconnecting') {
       this.set('connecting', `Cannot reach the server — retrying…`);
     }
+    // 4011: the server drained and saved the session for another; resume there at once.
+    if (event.code === 4011) this.lostBecause = 'the server moved the session to another';
     // 4004: the resume token was unknown; the fresh hello may go at once.
-    this.retry(event.code === 4004 && this.options.client().phase() === 'disconnected' ? 0 : null);
+    const atOnce = event.code === 4011 || (event.code === 4004 && this.options.client().phase() === 'disconnected');
+    this.retry(atOnce ? 0 : null);
   }
 
   /** Tries again after the next backoff delay (or `delayMs`). */

@@ -286,6 +286,21 @@ impl Writer {
                     client_time_ms,
                 });
             }
+            TapEvent::SessionMoved { session_id, reason } => {
+                // Another server goes on with it (and ends it): not ended here, not at a stop.
+                self.ensure_session(&session_id, now, batch);
+                self.open.remove(&session_id);
+                batch.events.push(EventRow {
+                    session_id,
+                    time_ms: now,
+                    kind: "moved".into(),
+                    message: Some(reason),
+                    seq: None,
+                    label: None,
+                    data: None,
+                    client_time_ms: None,
+                });
+            }
             TapEvent::SessionEnded { session_id, reason } => {
                 self.ensure_session(&session_id, now, batch);
                 self.open.remove(&session_id);

@@ -14,6 +14,7 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use glam::{Quat, Vec2, Vec3};
+use serde::{Deserialize, Serialize};
 use touchwalker_client::legs::ik_two_bone;
 use touchwalker_motion::AvatarFrame;
 use touchwalker_motion::contact::foot_point;
@@ -48,7 +49,7 @@ pub const STAND_DECAY: f32 = 0.85;
 pub const STAND_HALF_SPACING_M: f32 = 0.1;
 
 /// One frame of user input, in the avatar's current frame {t}.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct StepInput {
     /// Each touched (stance) foot's avatar-local ground position (x = left, z = forward), `None`
     /// for a foot in swing.
@@ -134,7 +135,7 @@ impl Relocation {
 }
 
 /// A pose for clients and recording.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PoseFrame {
     /// Frames stepped so far.
     pub frame: u64,
@@ -175,8 +176,9 @@ impl PoseFrame {
 /// second at 30 Hz).
 pub const RECENT_FRAMES: usize = 32;
 
-/// One session's motion: the k+1-frame history and the last input.
-#[derive(Clone, Debug)]
+/// One session's motion: the k+1-frame history and the last input. Serializable, so a session can
+/// be saved and resumed on another server (`serve::handoff`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct MotionState {
     history: VecDeque<FrameState>,
     /// The last input applied.

@@ -6,7 +6,7 @@
 use touchwalker_motion::AvatarFrame;
 use touchwalker_proto::Condition;
 
-use super::source::{MotionSource, SourceInfo};
+use super::source::{MotionSource, Snapshot, SourceInfo};
 use crate::runtime::{PoseFrame, Relocation, StepError, StepInput, StepTimings};
 
 /// TouchWalker's source and, when the server has its clips, the joystick baseline's.
@@ -96,6 +96,28 @@ impl<T: MotionSource, J: MotionSource> MotionSource for Conditions<T, J> {
             (ConditionState::Touchwalker(s), _) => self.touchwalker.relocate(s, relocation),
             (ConditionState::Joystick(s), Some(joystick)) => joystick.relocate(s, relocation),
             (ConditionState::Joystick(_), None) => unreachable!("joystick states are only made with a joystick source"),
+        }
+    }
+
+    fn snapshot(&self, state: &Self::State) -> Option<Snapshot> {
+        match (state, &self.joystick) {
+            (ConditionState::Touchwalker(s), _) => self.touchwalker.snapshot(s),
+            (ConditionState::Joystick(s), Some(joystick)) => joystick.snapshot(s),
+            (ConditionState::Joystick(_), None) => unreachable!("joystick states are only made with a joystick source"),
+        }
+    }
+
+    fn restore(&self, condition: Condition, bytes: &[u8], steps: u64) -> Result<Self::State, String> {
+        match (condition, &self.joystick) {
+            (Condition::Touchwalker, _) => {
+                self.touchwalker.restore(condition, bytes, steps).map(ConditionState::Touchwalker)
+            }
+            (Condition::Joystick, Some(joystick)) => {
+                joystick.restore(condition, bytes, steps).map(ConditionState::Joystick)
+            }
+            (Condition::Joystick, None) => {
+                Err("this server does not offer the joystick condition (its clips are not installed)".into())
+            }
         }
     }
 

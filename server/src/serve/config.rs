@@ -102,6 +102,14 @@ pub struct Config {
     pub record_batch_ms: u64,
     /// Events the recorder's queue holds before the tap drops (and counts) them.
     pub record_queue: usize,
+    /// The shared store of live sessions' motion states and of the instances (`postgres://...`),
+    /// so a session resumes on another instance behind the same proxy; `off` (`docs/deploy.md`).
+    pub cluster: String,
+    /// This instance's name in the cluster store (empty: host name and listen port).
+    pub instance: String,
+    /// How often each live session's motion state is saved to the cluster store (ms): at most
+    /// this much motion is lost when an instance dies.
+    pub state_save_ms: u64,
 }
 
 impl Default for Config {
@@ -141,6 +149,9 @@ impl Default for Config {
             record: "recording.db".into(),
             record_batch_ms: 200,
             record_queue: 65_536,
+            cluster: "off".into(),
+            instance: String::new(),
+            state_save_ms: 500,
         }
     }
 }
@@ -217,6 +228,9 @@ const KEYS: &[(&str, Kind)] = &[
     ("record", Kind::Text),
     ("record_batch_ms", Kind::Integer),
     ("record_queue", Kind::Integer),
+    ("cluster", Kind::Text),
+    ("instance", Kind::Text),
+    ("state_save_ms", Kind::Integer),
 ];
 
 /// The environment variable for a key: `TOUCHWALKER_` and the key in capitals.
@@ -343,6 +357,19 @@ impl Config {
                 "record_batch_ms is {}, it must be 10 to 1000 (a crash loses at most that much)",
                 self.record_batch_ms
             ));
+        }
+        if !(100..=5000).contains(&self.state_save_ms) {
+            return invalid(format!(
+                "state_save_ms is {}, it must be 100 to 5000 (an instance that dies loses at most that much motion)",
+                self.state_save_ms
+            ));
+        }
+        if self.cluster != "off"
+            && !self.cluster.starts_with("postgres://")
+            && !self.cluster.starts_with("postgresql://")
+        {
+            // Not echoed: a URL may carry a password.
+            return invalid("cluster must be a postgres:// URL or `off`".into());
         }
         if self.record_queue == 0 {
             return invalid("record_queue must be at least 1".into());

@@ -9,8 +9,8 @@ use std::time::Duration;
 
 use tokio::time::Instant;
 use touchwalker_proto::{
-    Bye, ClientHello, ClientMessage, Event, EventCode, NOT_A_VERSION, PROTOCOL_VERSION, ServerHello, ServerMessage,
-    close,
+    Bye, ClientHello, ClientMessage, Event, EventCode, NOT_A_VERSION, PROTOCOL_VERSION, Pose, Secret, ServerHello,
+    ServerMessage, close,
 };
 use tracing::{debug, info, warn};
 
@@ -19,10 +19,12 @@ use super::access::Grant;
 use super::adapter::{event, loggable};
 use super::config::Config;
 use super::connection::{Reader, Received, Writer};
+use super::handoff::{ClaimOutcome, ClaimedState, SavedSession, SessionStore, check_compatible, token_sha256};
 use super::lifetime::{detach, stopping};
+use super::link::SessionLink;
 use super::link::lock;
-use super::registry::{ClaimError, Claimed};
-use super::stepper::{Command, SessionLabels};
+use super::registry::{ClaimError, Claimed, random_hex};
+use super::stepper::{Command, Restoring, SessionLabels};
 use super::tap::TapEvent;
 
 /// How long a refused connection's last messages may take to flush.
@@ -118,12 +120,48 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
         refuse(app, reader, writer, event(EventCode::BadHello, message, None)).await;
         return None;
     }
+    if app.is_draining() {
+        // A draining server takes no session, not even a resume: the client goes to another.
+        let reason = "this server is draining; connect again to reach another";
+        info!("refused: {reason}");
+        if writer.close(close::MOVED, reason).await.is_ok() {
+            reader.finish(FLUSH_TIMEOUT).await;
+        }
+        return None;
+    }
     let claim = {
         let mut registry = lock(&app.registry);
         match &hello.resume_token {
             Some(token) => registry.resume(token, owner.as_deref()),
             None => registry.open(hello.mode, asked, app.config.max_sessions, owner.clone()),
         }
+    };
+    let mut restored = None;
+    let claim = match (claim, &hello.resume_token, &app.sessions) {
+        (Err(ClaimError::UnknownToken), Some(token), Some(store)) => {
+            match resume_saved(app, store, token, owner.clone()).await {
+                Ok(Some((claimed, pose))) => {
+                    restored = Some(pose);
+                    Ok(claimed)
+                }
+                Ok(None) => Err(ClaimError::UnknownToken),
+                Err(refusal) => {
+                    refuse(app, reader, writer, refusal).await;
+                    return None;
+                }
+            }
+        }
+        (Ok(claimed), Some(_), Some(store)) => {
+            // The store must know the fresh token before the client does.
+            let (store, id, hash) = (Arc::clone(store), claimed.id.clone(), claimed.link.resume_sha256());
+            match tokio::task::spawn_blocking(move || store.rotate_token(&id, &hash)).await {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => warn!("the session-state store did not take the new resume token: {e}"),
+                Err(e) => warn!("the session-state store did not take the new resume token: {e}"),
+            }
+            Ok(claimed)
+        }
+        (other, _, _) => other,
     };
     let claimed = match claim {
         Ok(claimed) => claimed,
@@ -144,7 +182,9 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
         }
     };
     tracing::Span::current().record("id", claimed.id.as_str());
-    let pose = if claimed.resumed {
+    let pose = if let Some(pose) = restored {
+        Some(pose)
+    } else if claimed.resumed {
         let id = claimed.id.clone();
         let current = app.stepper.request(|reply| Command::Current { id, reply });
         tokio::select! {
@@ -156,6 +196,7 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
             client: hello.client.clone(),
             participant: participant.clone(),
             session_label: hello.session_label.clone(),
+            owner: owner.clone(),
         };
         let (id, link, mode, condition) =
             (claimed.id.clone(), Arc::clone(&claimed.link), claimed.mode, claimed.condition);
@@ -204,6 +245,80 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
         if claimed.resumed { "resumed" } else { "opened" }
     );
     Some(claimed)
+}
+
+/// A session another server saved, claimed from the shared store with a fresh resume token and
+/// made live here: the claimed session and its pose; `None` when no saved session has the token;
+/// a refusal when one has but cannot continue here (another model, the server full).
+async fn resume_saved(
+    app: &Arc<App>,
+    store: &Arc<dyn SessionStore>,
+    token: &Secret,
+    owner: Option<String>,
+) -> Result<Option<(Claimed, Pose)>, Event> {
+    if lock(&app.registry).len() >= app.config.max_sessions {
+        let message = format!("the server holds its maximum of {} sessions; try again later", app.config.max_sessions);
+        return Err(event(EventCode::ServerFull, message, None));
+    }
+    let fresh = Secret::new(random_hex(16));
+    let (old_hash, new_hash) = (token_sha256(token), token_sha256(&fresh));
+    let offers = app.stepper.offers.clone();
+    let (store_for_claim, participant) = (Arc::clone(store), owner.clone());
+    let outcome = tokio::task::spawn_blocking(move || {
+        let check = |saved: &SavedSession, format: i32| check_compatible(saved, format, &offers);
+        store_for_claim.claim(&old_hash, &new_hash, participant.as_deref(), &check)
+    })
+    .await
+    .map_err(|e| e.to_string())
+    .and_then(|r| r);
+    let claimed = match outcome {
+        Ok(ClaimOutcome::Claimed(claimed)) => claimed,
+        Ok(ClaimOutcome::Unknown) => return Ok(None),
+        Ok(ClaimOutcome::Incompatible(why)) => {
+            warn!("a saved session cannot resume here: {why}");
+            return Err(event(EventCode::UnknownResumeToken, format!("this session cannot resume here: {why}"), None));
+        }
+        Err(e) => {
+            warn!("the session-state store failed: {e}");
+            return Ok(None);
+        }
+    };
+    let ClaimedState { session, state, from_instance, saved_ms, recorded_steps } = *claimed;
+    // Recorded ticks stay unique: the session goes on after both its save and its last recorded frame.
+    let steps = recorded_steps.map_or(session.steps, |r| session.steps.max(r + 1));
+    let age_ms = i64::try_from(super::tap::now_ms()).unwrap_or(i64::MAX).saturating_sub(saved_ms);
+    let detail = serde_json::json!({
+        "from_instance": from_instance,
+        "saved_steps": session.steps,
+        "saved_age_ms": age_ms,
+        "recorded_steps": recorded_steps,
+        "steps": steps,
+    })
+    .to_string();
+    info!(
+        session_id = session.session_id.as_str(),
+        from = from_instance.as_str(),
+        saved_steps = session.steps,
+        age_ms,
+        "restoring a saved session"
+    );
+    let (id, mode, condition) = (session.session_id.clone(), session.mode, session.condition);
+    let link = Arc::new(SessionLink::new());
+    let restoring = Box::new(Restoring { session, state, steps, detail });
+    let reply = app.stepper.request(|reply| Command::Restore { restoring, link: Arc::clone(&link), reply }).await;
+    let pose = match reply {
+        Ok(Ok(pose)) => pose,
+        Ok(Err(why)) => {
+            warn!("a saved session cannot resume here: {why}");
+            return Err(event(EventCode::UnknownResumeToken, format!("this session cannot resume here: {why}"), None));
+        }
+        Err(_) => return Err(event(EventCode::ServerFull, "the server is stopping", None)),
+    };
+    let adopted = lock(&app.registry).adopt(&id, mode, condition, owner, fresh, link);
+    match adopted {
+        Some(claimed) => Ok(Some((claimed, pose))),
+        None => Err(event(EventCode::UnknownResumeToken, format!("session {id} is already live on this server"), None)),
+    }
 }
 
 /// Version and token; what the token allows. A wrong token counts against `peer`, and an

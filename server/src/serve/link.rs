@@ -60,6 +60,8 @@ pub(crate) struct SessionLink {
     seq_exhausted: AtomicBool,
     /// The tick of the session's newest pose.
     latest_tick: AtomicU64,
+    /// SHA-256 of the current resume token, for the session-state store (`handoff`).
+    resume_sha256: Mutex<String>,
 }
 
 impl SessionLink {
@@ -101,6 +103,16 @@ impl SessionLink {
         if seq == u64::MAX {
             self.seq_exhausted.store(true, Ordering::Relaxed);
         }
+    }
+
+    /// SHA-256 of the session's current resume token.
+    pub fn resume_sha256(&self) -> String {
+        lock(&self.resume_sha256).clone()
+    }
+
+    /// Notes the session's new resume token (its hash is what the state store keeps).
+    pub fn set_resume_token(&self, token: &touchwalker_proto::Secret) {
+        *lock(&self.resume_sha256) = super::handoff::token_sha256(token);
     }
 
     /// The tick of the session's newest pose.

@@ -13,6 +13,9 @@
 //! - [`listener`]: TCP accept: per-address limits, the request-head timeout, socket options;
 //!   [`tls`]: TLS served directly from a configured certificate and key.
 //! - [`registry`]: which sessions exist, their resume tokens and attaches.
+//! - [`handoff`]: sessions that move between servers: what is saved of each, the
+//!   [`SessionStore`] it goes to, the model check on resume; draining (`POST /admin/drain`,
+//!   SIGUSR1) and the all-instances view (`GET /admin/cluster`).
 //! - [`link`]: what a session's connection and the stepper share (inputs, outbox);
 //!   [`playout`]: the buffer that applies realtime inputs at their sampling cadence.
 //! - [`stepper`]: the thread owning the motion source; the 30 Hz batched realtime tick and
@@ -37,6 +40,7 @@ pub mod baseline;
 pub mod conditions;
 pub mod config;
 mod connection;
+pub mod handoff;
 mod handshake;
 mod lifetime;
 mod link;
@@ -69,6 +73,7 @@ use tracing::{info, warn};
 
 pub use conditions::Conditions;
 pub use config::Config;
+pub use handoff::SessionStore;
 pub use scripted::ScriptedSource;
 pub use source::{MotionSource, SourceInfo};
 pub use tap::{Tap, TapEvent};
@@ -103,6 +108,10 @@ pub(crate) struct App {
     stepper: StepperHandle,
     registry: Mutex<Registry>,
     shutdown: watch::Receiver<bool>,
+    /// The session-state store, if sessions are saved for other servers.
+    sessions: Option<Arc<dyn SessionStore>>,
+    /// `true` once the server drains (no new sessions; live ones move).
+    draining: watch::Sender<bool>,
     connections: Arc<Semaphore>,
     /// WebSocket connections per address that have not said hello yet.
     pending: Arc<AddressBook>,
@@ -121,6 +130,8 @@ fn router(app: Arc<App>) -> Router {
         .route("/ws", get(upgrade))
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics_text))
+        .route("/admin/drain", axum::routing::post(drain_request))
+        .route("/admin/cluster", get(cluster_view))
         .route("/scenes", get(web::scene_list))
         .route("/scenes/", get(web::scene_list))
         .route("/scenes/{*path}", get(web::scene))
@@ -133,8 +144,10 @@ async fn healthz(State(app): State<Arc<App>>) -> Response {
     let counts = lock(&app.registry).counts();
     let running = app.stepper.is_running();
     let recording = app.tap.as_ref().and_then(|t| t.shared().degraded());
+    let draining = app.is_draining();
     let status = match (running, &recording) {
         (false, _) => "stepper stopped",
+        _ if draining => "draining",
         (true, Some(_)) => "degraded",
         (true, None) => "ok",
     };
@@ -146,8 +159,59 @@ async fn healthz(State(app): State<Arc<App>>) -> Response {
     if let Some(why) = recording {
         body["recording"] = serde_json::Value::String(why);
     }
-    let status = if running { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    let status = if running && !draining { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
     (status, [(header::CONTENT_TYPE, "application/json")], body.to_string() + "\n").into_response()
+}
+
+impl App {
+    /// Whether the server drains.
+    pub(crate) fn is_draining(&self) -> bool {
+        *self.draining.borrow()
+    }
+}
+
+/// `POST /admin/drain`: starts draining (admin only); 202 with the sessions to move.
+async fn drain_request(
+    State(app): State<Arc<App>>,
+    ConnectInfo(peer): ConnectInfo<PeerAddr>,
+    headers: HeaderMap,
+) -> Response {
+    if let Err(refusal) = admin_check(&app, &headers, peer) {
+        return refusal;
+    }
+    let sessions = lock(&app.registry).len();
+    if app.sessions.is_none() {
+        warn!("drain asked without a session-state store: sessions end instead of moving");
+    }
+    app.draining.send_replace(true);
+    info!(sessions, "draining: no new sessions; live ones move to other servers");
+    let body = serde_json::json!({ "status": "draining", "sessions": sessions, "moves": app.sessions.is_some() });
+    (StatusCode::ACCEPTED, [(header::CONTENT_TYPE, "application/json")], body.to_string() + "\n").into_response()
+}
+
+/// `GET /admin/cluster`: every instance and every saved session in the shared store (admin only).
+async fn cluster_view(
+    State(app): State<Arc<App>>,
+    ConnectInfo(peer): ConnectInfo<PeerAddr>,
+    headers: HeaderMap,
+) -> Response {
+    if let Err(refusal) = admin_check(&app, &headers, peer) {
+        return refusal;
+    }
+    let Some(store) = app.sessions.clone() else {
+        return (StatusCode::NOT_FOUND, "this server has no session-state store (the `cluster` setting is off)\n")
+            .into_response();
+    };
+    match tokio::task::spawn_blocking(move || store.overview()).await {
+        Ok(Ok(view)) => {
+            ([(header::CONTENT_TYPE, "application/json")], serde_json::to_string_pretty(&view).unwrap_or_default())
+                .into_response()
+        }
+        Ok(Err(e)) => {
+            (StatusCode::SERVICE_UNAVAILABLE, format!("the session-state store failed: {e}\n")).into_response()
+        }
+        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, format!("{e}\n")).into_response(),
+    }
 }
 
 async fn metrics_text(
@@ -162,6 +226,9 @@ async fn metrics_text(
     let mut text = app.metrics.render(counts);
     if let Some(tap) = &app.tap {
         tap.shared().render_metrics(&mut text);
+    }
+    if let Some(store) = &app.sessions {
+        store.render_metrics(&mut text);
     }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
 }
@@ -331,6 +398,18 @@ pub async fn run(
     hooks: Hooks,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
+    run_clustered(listener, config, hooks, None, shutdown).await
+}
+
+/// [`run`], saving every session's motion state to `sessions` (when given) so that another
+/// server sharing the store can resume it, and taking over sessions others saved.
+pub async fn run_clustered(
+    listener: TcpListener,
+    config: Config,
+    hooks: Hooks,
+    sessions: Option<Arc<dyn SessionStore>>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
     config.validate()?;
     let (path, ort_lib, threads, beta) =
         (config.model.clone(), config.ort_lib.clone(), config.threads, config.smoothing_beta);
@@ -357,7 +436,7 @@ pub async fn run(
         );
     }
     let conditions = Conditions::new(engine, joystick)?;
-    run_with_source(listener, config, conditions, hooks, shutdown).await
+    serve_source(listener, config, conditions, hooks, sessions, shutdown).await
 }
 
 /// [`run`] with any motion source.
@@ -368,6 +447,18 @@ pub async fn run_with_source<S: MotionSource>(
     hooks: Hooks,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
+    serve_source(listener, config, source, hooks, None, shutdown).await
+}
+
+/// [`run_clustered`] with any motion source.
+pub async fn serve_source<S: MotionSource>(
+    listener: TcpListener,
+    config: Config,
+    source: S,
+    hooks: Hooks,
+    sessions: Option<Arc<dyn SessionStore>>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
     config.validate()?;
     let tls = match (&config.tls_cert, &config.tls_key) {
         (Some(cert), Some(key)) => Some(tls::acceptor(cert, key)?),
@@ -375,7 +466,11 @@ pub async fn run_with_source<S: MotionSource>(
     };
     let metrics = Arc::new(Metrics::default());
     let tap = hooks.tap.clone();
-    let stepper = StepperHandle::spawn(source, Arc::clone(&metrics), hooks.tap)?;
+    let saving = sessions.clone().map(|store| stepper::Saving {
+        store,
+        every_ticks: (f64::from(source.info().fps) * config.state_save_ms as f64 / 1e3).round().max(1.0) as u64,
+    });
+    let stepper = StepperHandle::spawn(source, Arc::clone(&metrics), hooks.tap, saving)?;
     let info = stepper.info.clone();
     if let Some(tap) = &tap {
         tap.set_source(&info);
@@ -401,6 +496,8 @@ pub async fn run_with_source<S: MotionSource>(
         stepper,
         registry: Mutex::new(Registry::default()),
         shutdown: shutdown_rx,
+        sessions,
+        draining: watch::channel(false).0,
         done: Mutex::new(Some(done)),
     });
     let address = listener.local_addr()?;
@@ -426,11 +523,18 @@ pub async fn run_with_source<S: MotionSource>(
             "the web client is not built (run `bash scripts/setup.sh`): / answers 404"
         );
     }
+    let mut drain_asked = app.draining.subscribe();
     let signal = async move {
-        shutdown.await;
-        info!("shutting down: saying bye to every client");
-        let _ = stopping.send(true);
+        // A drain stops accepting at once (the proxy sends new connections elsewhere); the
+        // sessions move before the bye below.
+        tokio::select! {
+            () = shutdown => {}
+            () = lifetime::stopping(&mut drain_asked) => {}
+        }
     };
+    tokio::spawn(report_load(Arc::clone(&app)));
+    #[cfg(unix)]
+    tokio::spawn(drain_on_sigusr1(Arc::clone(&app)));
     let mut listener = GuardedListener::new(
         listener,
         app.config.max_connections_per_address,
@@ -442,6 +546,11 @@ pub async fn run_with_source<S: MotionSource>(
     }
     let service = router(Arc::clone(&app)).into_make_service_with_connect_info::<PeerAddr>();
     let served = axum::serve(listener, service).with_graceful_shutdown(signal).await;
+    if app.is_draining() {
+        drain(&app).await;
+    }
+    info!("shutting down: saying bye to every client");
+    let _ = stopping.send(true);
     // Upgraded connections outlive axum's own tracking: wait for ours to finish their bye.
     lock(&app.done).take();
     let grace = Config::secs(app.config.shutdown_grace_secs);
@@ -452,6 +561,55 @@ pub async fn run_with_source<S: MotionSource>(
     tokio::task::spawn_blocking(move || stopper.stepper.stop()).await?;
     info!("stopped");
     Ok(served?)
+}
+
+/// Moves every session away (connected ones move themselves when told; detached ones are saved
+/// here) and waits until none is left or the shutdown grace passed.
+async fn drain(app: &Arc<App>) {
+    let grace = Config::secs(app.config.shutdown_grace_secs);
+    let deadline = tokio::time::Instant::now() + grace;
+    let detached = lock(&app.registry).detached();
+    for (id, epoch) in detached {
+        session::move_session(app, &id, epoch).await;
+    }
+    while lock(&app.registry).len() > 0 && tokio::time::Instant::now() < deadline {
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    let left = lock(&app.registry).len();
+    if left > 0 {
+        warn!(left, "drained with sessions left after {grace:?}; they end");
+    } else {
+        info!("drained: every session moved");
+    }
+}
+
+/// Tells the session-state store this server's load, every second.
+async fn report_load(app: Arc<App>) {
+    let Some(store) = app.sessions.clone() else { return };
+    let mut every = tokio::time::interval(std::time::Duration::from_secs(1));
+    let mut shutdown = app.shutdown.clone();
+    loop {
+        tokio::select! {
+            _ = every.tick() => store.report_load(lock(&app.registry).len(), app.is_draining()),
+            () = lifetime::stopping(&mut shutdown) => return,
+        }
+    }
+}
+
+/// SIGUSR1 starts draining.
+#[cfg(unix)]
+async fn drain_on_sigusr1(app: Arc<App>) {
+    let Ok(mut signal) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::user_defined1()) else {
+        return;
+    };
+    let mut shutdown = app.shutdown.clone();
+    tokio::select! {
+        _ = signal.recv() => {
+            info!("SIGUSR1: draining");
+            app.draining.send_replace(true);
+        }
+        () = lifetime::stopping(&mut shutdown) => {}
+    }
 }
 
 /// Completes on SIGINT (Ctrl-C) or SIGTERM.

@@ -13,7 +13,7 @@ use super::link::SessionLink;
 use super::metrics::SessionCounts;
 
 /// `bytes` random bytes from the operating system, as lowercase hex.
-fn random_hex(bytes: usize) -> String {
+pub(crate) fn random_hex(bytes: usize) -> String {
     let mut buf = vec![0u8; bytes];
     // The OS random source failing is not recoverable in any meaningful way for a server that
     // hands out bearer tokens; refuse to continue rather than issue guessable ones.
@@ -89,6 +89,7 @@ impl Registry {
         let resume_token = Secret::new(random_hex(16));
         let link = Arc::new(SessionLink::new());
         link.attached.store(true, Ordering::Relaxed);
+        link.set_resume_token(&resume_token);
         let taken_over = Arc::new(Notify::new());
         self.sessions.insert(
             id.clone(),
@@ -130,6 +131,7 @@ impl Registry {
         record.epoch += 1;
         record.taken_over = Arc::new(Notify::new());
         record.resume_token = Secret::new(random_hex(16));
+        record.link.set_resume_token(&record.resume_token);
         record.link.clear_latest();
         record.link.attached.store(true, Ordering::Relaxed);
         Ok(Claimed {
@@ -142,6 +144,47 @@ impl Registry {
             epoch: record.epoch,
             taken_over: Arc::clone(&record.taken_over),
         })
+    }
+
+    /// A session saved by another server and claimed from the shared store, attached to this
+    /// connection with `resume_token` (already stored as its hash). `None` if the id is taken here.
+    pub fn adopt(
+        &mut self,
+        id: &str,
+        mode: Mode,
+        condition: Condition,
+        owner: Option<String>,
+        resume_token: Secret,
+        link: Arc<SessionLink>,
+    ) -> Option<Claimed> {
+        if self.sessions.contains_key(id) {
+            return None;
+        }
+        link.attached.store(true, Ordering::Relaxed);
+        link.set_resume_token(&resume_token);
+        let taken_over = Arc::new(Notify::new());
+        let record = Record {
+            mode,
+            condition,
+            link: Arc::clone(&link),
+            resume_token: resume_token.clone(),
+            attached: true,
+            epoch: 0,
+            taken_over: Arc::clone(&taken_over),
+            owner,
+        };
+        self.sessions.insert(id.to_owned(), record);
+        Some(Claimed { id: id.to_owned(), resume_token, mode, condition, link, resumed: true, epoch: 0, taken_over })
+    }
+
+    /// Sessions no connection holds, with their attach epochs (a draining server moves them).
+    pub fn detached(&self) -> Vec<(String, u64)> {
+        self.sessions.iter().filter(|(_, r)| !r.attached).map(|(id, r)| (id.clone(), r.epoch)).collect()
+    }
+
+    /// Sessions held, connected or not.
+    pub fn len(&self) -> usize {
+        self.sessions.len()
     }
 
     /// Marks a session's connection (attach `epoch`) gone; whether it was still the current one

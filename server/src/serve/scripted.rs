@@ -14,7 +14,7 @@ use touchwalker_motion::{AvatarFrame, Skeleton};
 use touchwalker_proto::{Condition, ModelInfo};
 
 use super::adapter::skeleton_info;
-use super::source::{MotionSource, SourceInfo};
+use super::source::{MotionSource, Snapshot, SourceInfo};
 use crate::runtime::{PoseFrame, Relocation, StepError, StepInput, StepTimings};
 
 /// Frames per second of the scripted motion.
@@ -43,7 +43,7 @@ impl Default for ScriptedSource {
 }
 
 /// One scripted session.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct ScriptedState {
     frames: VecDeque<AvatarFrame>,
     steps: u64,
@@ -124,6 +124,19 @@ impl MotionSource for ScriptedSource {
 
     fn steps(&self, state: &ScriptedState) -> u64 {
         state.steps
+    }
+
+    fn snapshot(&self, state: &ScriptedState) -> Option<Snapshot> {
+        Some(Snapshot::of(state.clone()))
+    }
+
+    fn restore(&self, _condition: Condition, bytes: &[u8], steps: u64) -> Result<ScriptedState, String> {
+        let mut state: ScriptedState = Snapshot::decode(bytes)?;
+        if state.frames.is_empty() {
+            return Err("the saved scripted state has no frames".into());
+        }
+        state.steps = steps;
+        Ok(state)
     }
 
     fn relocate(&self, state: &mut ScriptedState, relocation: Relocation) {

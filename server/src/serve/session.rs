@@ -47,6 +47,8 @@ enum End {
     ClientBye,
     TakenOver,
     Shutdown,
+    /// The server drains: the session is saved for another server and the client told to move.
+    Moved,
     Idle,
     /// The client sent what the transport cannot take; close with this code.
     Violation(u16, String),
@@ -74,13 +76,19 @@ impl Heard {
 }
 
 impl Watch {
-    fn new(mut shutdown: watch::Receiver<bool>, taken_over: Arc<Notify>, idle: Duration) -> Self {
+    fn new(
+        mut shutdown: watch::Receiver<bool>,
+        mut draining: watch::Receiver<bool>,
+        taken_over: Arc<Notify>,
+        idle: Duration,
+    ) -> Self {
         let heard = Arc::new(Heard { since: Instant::now(), ms: AtomicU64::new(0) });
         let last = Arc::clone(&heard);
         let ends = Box::pin(async move {
             tokio::select! {
                 biased;
                 () = stopping(&mut shutdown) => End::Shutdown,
+                () = stopping(&mut draining) => End::Moved,
                 () = taken_over.notified() => End::TakenOver,
                 () = async {
                     // Sleeps to the deadline of the last message seen, and again while newer ones came.
@@ -131,7 +139,7 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
     let heartbeat = Config::secs(app.config.heartbeat_secs);
     let mut sender = tokio::spawn(send_loop(writer, queue, Arc::clone(&claimed.link), heartbeat).in_current_span());
     let idle = Config::secs(app.config.idle_timeout_secs);
-    let mut watch = Watch::new(app.shutdown.clone(), Arc::clone(&claimed.taken_over), idle);
+    let mut watch = Watch::new(app.shutdown.clone(), app.draining.subscribe(), Arc::clone(&claimed.taken_over), idle);
     let mut sender_finished = false;
     let end = loop {
         let received = tokio::select! {
@@ -152,7 +160,7 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
         End::TakenOver => Some("another connection resumed the session".to_owned()),
         End::Idle => Some("idle timeout".to_owned()),
         End::Violation(_, why) | End::Dropped(why) => Some(why.clone()),
-        End::ClientBye | End::Shutdown => None,
+        End::ClientBye | End::Shutdown | End::Moved => None,
     };
     if let Some(why) = gone {
         app.record(TapEvent::happened(&claimed.id, "disconnected", why));
@@ -215,6 +223,18 @@ async fn closing(app: &Arc<App>, claimed: &Claimed, end: End) -> Option<Outgoing
             let last = vec![ServerMessage::Bye(Bye { reason: reason.clone() })];
             Some(Outgoing::Close { last, code: close::GOING_AWAY, reason })
         }
+        End::Moved => {
+            if move_session(app, &claimed.id, claimed.epoch).await {
+                info!("session moved: saved for another server");
+                let reason = "this server is draining; reconnect with your resume token to go on elsewhere".to_owned();
+                Some(Outgoing::Close { last: Vec::new(), code: close::MOVED, reason })
+            } else {
+                info!("session ended: the server drains and could not save it");
+                let reason = "the server is shutting down".to_owned();
+                let last = vec![ServerMessage::Bye(Bye { reason: reason.clone() })];
+                Some(Outgoing::Close { last, code: close::GOING_AWAY, reason })
+            }
+        }
         End::Idle => {
             let message =
                 format!("no message or pong for {} s; the session can be resumed", app.config.idle_timeout_secs);
@@ -233,6 +253,37 @@ async fn closing(app: &Arc<App>, claimed: &Claimed, end: End) -> Option<Outgoing
             info!("connection dropped ({why}); resumable for {} s", app.config.resume_grace_secs);
             detach(app, claimed);
             None
+        }
+    }
+}
+
+/// Hands session `id` (attach `epoch`) to the shared store for another server: stops it here and
+/// waits until its last state is saved; whether it was (otherwise it is ended here).
+pub(crate) async fn move_session(app: &Arc<App>, id: &str, epoch: u64) -> bool {
+    let Some(store) = app.sessions.clone() else {
+        if lock(&app.registry).remove(id, epoch) {
+            let close = app.stepper.send(Command::Close { id: id.to_owned(), reason: "shutdown".into() });
+            let _ = timeout(FLUSH_TIMEOUT, close).await;
+        }
+        return false;
+    };
+    if !lock(&app.registry).remove(id, epoch) {
+        return false;
+    }
+    let reason = "the server drained; saved for another server".to_owned();
+    let released = app.stepper.request(|reply| Command::Release { id: id.to_owned(), reason, reply }).await;
+    let Ok(Some(row)) = released else {
+        return false;
+    };
+    match tokio::task::spawn_blocking(move || store.save_now(vec![row])).await {
+        Ok(Ok(())) => true,
+        Ok(Err(e)) => {
+            tracing::warn!("could not save a draining session: {e}");
+            false
+        }
+        Err(e) => {
+            tracing::warn!("could not save a draining session: {e}");
+            false
         }
     }
 }

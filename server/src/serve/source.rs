@@ -11,6 +11,27 @@ use touchwalker_proto::{Condition, ModelInfo, SkeletonInfo, StickSpeeds};
 use super::adapter::skeleton_info;
 use crate::runtime::{Engine, PoseFrame, Relocation, StepError, StepInput, StepTimings};
 
+/// A copy of one session's motion state, taken on the stepper thread (a clone) and encoded
+/// elsewhere (MessagePack), so saving sessions for another server costs the tick only the copy.
+pub struct Snapshot(Box<dyn FnOnce() -> Result<Vec<u8>, String> + Send>);
+
+impl Snapshot {
+    /// A snapshot of `state` (already a copy).
+    pub fn of<T: serde::Serialize + Send + 'static>(state: T) -> Self {
+        Self(Box::new(move || rmp_serde::to_vec_named(&state).map_err(|e| e.to_string())))
+    }
+
+    /// The encoded bytes.
+    pub fn encode(self) -> Result<Vec<u8>, String> {
+        (self.0)()
+    }
+
+    /// A state decoded from [`Self::encode`]'s bytes; the error says what did not fit.
+    pub fn decode<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, String> {
+        rmp_serde::from_slice(bytes).map_err(|e| format!("the saved motion state does not decode: {e}"))
+    }
+}
+
 /// What a source tells clients about itself (in the server hello).
 #[derive(Clone, Debug, PartialEq)]
 pub struct SourceInfo {
@@ -57,6 +78,18 @@ pub trait MotionSource: Send + 'static {
     /// stays.
     fn relocate(&self, state: &mut Self::State, relocation: Relocation);
 
+    /// A copy of a state to save, so another server can resume the session (`None`: this
+    /// source's sessions cannot move).
+    fn snapshot(&self, _state: &Self::State) -> Option<Snapshot> {
+        None
+    }
+
+    /// A state of `condition` from a [`Self::snapshot`]'s bytes, its step count set to `steps`;
+    /// the error says why it cannot be used.
+    fn restore(&self, _condition: Condition, _bytes: &[u8], _steps: u64) -> Result<Self::State, String> {
+        Err("this motion source cannot restore saved sessions".into())
+    }
+
     /// Steps every state with its input, in one batch where the source can; results in order.
     /// A state whose result is an error is unchanged.
     fn step(
@@ -94,6 +127,27 @@ impl MotionSource for Engine {
 
     fn relocate(&self, state: &mut Self::State, relocation: Relocation) {
         state.relocate(relocation);
+    }
+
+    fn snapshot(&self, state: &Self::State) -> Option<Snapshot> {
+        Some(Snapshot::of(state.clone()))
+    }
+
+    fn restore(&self, _condition: Condition, bytes: &[u8], steps: u64) -> Result<Self::State, String> {
+        let mut state: Self::State = Snapshot::decode(bytes)?;
+        let joints = self.model.skeleton.len();
+        if state.history().len() != touchwalker_motion::features::HISTORY
+            || state.history().iter().any(|f| f.joint_positions_m.len() != joints || f.joint_rotations.len() != joints)
+        {
+            return Err(format!(
+                "the saved motion state holds {} frames of {:?} joints; this model needs {} frames of {joints}",
+                state.history().len(),
+                state.history().front().map(|f| f.joint_positions_m.len()),
+                touchwalker_motion::features::HISTORY
+            ));
+        }
+        state.frame = steps;
+        Ok(state)
     }
 
     fn step(

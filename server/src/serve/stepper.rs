@@ -20,6 +20,7 @@ use touchwalker_motion::AvatarFrame;
 use touchwalker_proto::{Condition, EventCode, Input, Mode, Pose};
 
 use super::adapter::{step_error_event, wire_pose};
+use super::handoff::{SaveRow, SavedSession, SessionStore};
 use super::link::{SessionLink, lock};
 use super::metrics::Metrics;
 use super::source::{MotionSource, SourceInfo};
@@ -35,6 +36,25 @@ pub(crate) struct SessionLabels {
     pub client: String,
     pub participant: Option<String>,
     pub session_label: Option<String>,
+    /// The participant whose token opened it (kept with its saved state).
+    pub owner: Option<String>,
+}
+
+/// Where the stepper saves every session's motion state, and how often.
+pub(crate) struct Saving {
+    pub store: Arc<dyn SessionStore>,
+    /// Each session is saved once in this many ticks; a tick saves the sessions of one group.
+    pub every_ticks: u64,
+}
+
+/// A session saved elsewhere, to continue here.
+pub(crate) struct Restoring {
+    pub session: SavedSession,
+    pub state: Vec<u8>,
+    /// The step count it continues from.
+    pub steps: u64,
+    /// What the recording notes about where it came from.
+    pub detail: String,
 }
 
 /// A request to the stepper thread.
@@ -48,6 +68,11 @@ pub(crate) enum Command {
         link: Arc<SessionLink>,
         reply: oneshot::Sender<Pose>,
     },
+    /// Continue a session another server saved; replies with its pose, or why it cannot.
+    Restore { restoring: Box<Restoring>, link: Arc<SessionLink>, reply: oneshot::Sender<Result<Pose, String>> },
+    /// Let a session go to another server: forget it here without ending it, replying with its
+    /// last state to save (`None` if it is gone).
+    Release { id: String, reason: String, reply: oneshot::Sender<Option<SaveRow>> },
     /// The pose a session shows now (`None` if it is gone).
     Current { id: String, reply: oneshot::Sender<Option<Pose>> },
     /// Step a lockstep session once.
@@ -84,7 +109,12 @@ pub(crate) struct StepperGone;
 
 impl StepperHandle {
     /// Starts the stepper thread with `source`.
-    pub fn spawn<S: MotionSource>(source: S, metrics: Arc<Metrics>, tap: Option<Tap>) -> std::io::Result<Self> {
+    pub fn spawn<S: MotionSource>(
+        source: S,
+        metrics: Arc<Metrics>,
+        tap: Option<Tap>,
+        saving: Option<Saving>,
+    ) -> std::io::Result<Self> {
         let info = source.info();
         let offers = source.offers();
         // One slot beyond the permits, for `Stop`.
@@ -93,7 +123,7 @@ impl StepperHandle {
         // What the tap records as each condition's motion source.
         let models = offers.iter().map(|(c, i)| (*c, format!("{} {}", i.model.name, i.model.hash))).collect();
         let thread = std::thread::Builder::new().name("touchwalker-stepper".into()).spawn(move || {
-            Stepper { source, sessions: HashMap::new(), metrics, tap, models }.run(&receiver, period);
+            Stepper { source, sessions: HashMap::new(), metrics, tap, models, saving, ticks: 0 }.run(&receiver, period);
         })?;
         let slots = Arc::new(Semaphore::new(COMMAND_QUEUE));
         Ok(Self { commands, slots, thread: Mutex::new(Some(thread)), info, offers })
@@ -136,6 +166,8 @@ impl StepperHandle {
 struct Entry<St> {
     state: St,
     mode: Mode,
+    condition: Condition,
+    labels: SessionLabels,
     link: Arc<SessionLink>,
     /// Sequence number and client time of the last applied input.
     last_applied: Option<(u64, f64)>,
@@ -150,6 +182,15 @@ struct Stepper<S: MotionSource> {
     metrics: Arc<Metrics>,
     tap: Option<Tap>,
     models: Vec<(Condition, String)>,
+    saving: Option<Saving>,
+    /// Realtime ticks so far (which save group is due).
+    ticks: u64,
+}
+
+/// Which of `every` save groups a session is in (FNV-1a of its id).
+fn save_group(id: &str, every: u64) -> u64 {
+    let hash = id.bytes().fold(0xcbf2_9ce4_8422_2325_u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+    hash % every.max(1)
 }
 
 /// A realtime session due in this tick (its state and input go into the batch beside it).
@@ -173,6 +214,7 @@ impl<S: MotionSource> Stepper<S> {
             let now = Instant::now();
             if now >= next_tick {
                 self.tick();
+                self.save_due();
                 next_tick += period;
                 let after = Instant::now();
                 if next_tick <= after {
@@ -191,6 +233,53 @@ impl<S: MotionSource> Stepper<S> {
         }
         for id in self.sessions.keys() {
             self.offer(TapEvent::SessionEnded { session_id: id.clone(), reason: "shutdown".into() });
+            if let Some(saving) = &self.saving {
+                saving.store.forget(id);
+            }
+        }
+    }
+
+    /// What a session's save holds now (`None` for a source whose states cannot move).
+    fn save_row(&self, id: &str, entry: &Entry<S::State>) -> Option<SaveRow> {
+        let state = self.source.snapshot(&entry.state)?;
+        let (model_name, model_hash) = self
+            .models
+            .iter()
+            .find(|(c, _)| *c == entry.condition)
+            .and_then(|(_, m)| m.split_once(' '))
+            .map(|(n, h)| (n.to_owned(), h.to_owned()))
+            .unwrap_or_default();
+        let session = SavedSession {
+            session_id: id.to_owned(),
+            token_sha256: entry.link.resume_sha256(),
+            mode: entry.mode,
+            condition: entry.condition,
+            model_name,
+            model_hash,
+            owner: entry.labels.owner.clone(),
+            client: entry.labels.client.clone(),
+            participant: entry.labels.participant.clone(),
+            session_label: entry.labels.session_label.clone(),
+            last_seq: entry.link.last_seq(),
+            steps: self.source.steps(&entry.state),
+        };
+        Some(SaveRow { session, state })
+    }
+
+    /// Saves the sessions whose group is due this tick (each once per `every_ticks`), queued
+    /// for the store's own thread: the tick pays only for the copies.
+    fn save_due(&mut self) {
+        self.ticks += 1;
+        let Some(saving) = &self.saving else { return };
+        let group = self.ticks % saving.every_ticks.max(1);
+        let rows: Vec<SaveRow> = self
+            .sessions
+            .iter()
+            .filter(|(id, _)| save_group(id, saving.every_ticks) == group)
+            .filter_map(|(id, entry)| self.save_row(id, entry))
+            .collect();
+        if !rows.is_empty() {
+            saving.store.save(rows);
         }
     }
 
@@ -209,9 +298,9 @@ impl<S: MotionSource> Stepper<S> {
                     session_id: id.clone(),
                     mode,
                     condition,
-                    client: labels.client,
-                    participant: labels.participant,
-                    session_label: labels.session_label,
+                    client: labels.client.clone(),
+                    participant: labels.participant.clone(),
+                    session_label: labels.session_label.clone(),
                     model: self
                         .models
                         .iter()
@@ -219,8 +308,20 @@ impl<S: MotionSource> Stepper<S> {
                         .map(|(_, m)| m.clone())
                         .unwrap_or_default(),
                 });
-                self.sessions.insert(id, Entry { state, mode, link, last_applied: None, latest_applied_at: None });
+                let entry = Entry { state, mode, condition, labels, link, last_applied: None, latest_applied_at: None };
+                self.sessions.insert(id, entry);
                 let _ = reply.send(pose);
+            }
+            Command::Restore { restoring, link, reply } => {
+                let _ = reply.send(self.restore(*restoring, link));
+            }
+            Command::Release { id, reason, reply } => {
+                let row = self.sessions.remove(&id).map(|entry| {
+                    let row = self.save_row(&id, &entry);
+                    self.offer(TapEvent::SessionMoved { session_id: id.clone(), reason });
+                    row
+                });
+                let _ = reply.send(row.flatten());
             }
             Command::Current { id, reply } => {
                 let pose = self.sessions.get(&id).map(|e| {
@@ -241,11 +342,56 @@ impl<S: MotionSource> Stepper<S> {
             }
             Command::Close { id, reason } => {
                 if self.sessions.remove(&id).is_some() {
+                    if let Some(saving) = &self.saving {
+                        saving.store.forget(&id);
+                    }
                     self.offer(TapEvent::SessionEnded { session_id: id, reason });
                 }
             }
             Command::Stop => {}
         }
+    }
+
+    /// A saved session made live here (its recording goes on under the same id).
+    fn restore(&mut self, restoring: Restoring, link: Arc<SessionLink>) -> Result<Pose, String> {
+        let Restoring { session, state, steps, detail } = restoring;
+        if self.sessions.contains_key(&session.session_id) {
+            return Err(format!("session {} is already live on this server", session.session_id));
+        }
+        let state = self.source.restore(session.condition, &state, steps)?;
+        let id = session.session_id.clone();
+        self.offer(TapEvent::SessionStarted {
+            session_id: id.clone(),
+            mode: session.mode,
+            condition: session.condition,
+            client: session.client.clone(),
+            participant: session.participant.clone(),
+            session_label: session.session_label.clone(),
+            model: format!("{} {}", session.model_name, session.model_hash),
+        });
+        self.offer(TapEvent::happened(&id, "restored", detail));
+        if let Some(seq) = session.last_seq {
+            link.set_last_seq(seq);
+        }
+        let pose = wire_pose(&self.source.pose(&state), None, 0);
+        link.set_latest_tick(pose.tick);
+        let labels = SessionLabels {
+            client: session.client,
+            participant: session.participant,
+            session_label: session.session_label,
+            owner: session.owner,
+        };
+        let entry = Entry {
+            state,
+            mode: session.mode,
+            condition: session.condition,
+            labels,
+            link,
+            last_applied: None,
+            latest_applied_at: None,
+        };
+        self.sessions.insert(id, entry);
+        Ok(pose)
     }
 
     /// One lockstep step, in a batch of its own.
@@ -280,7 +426,7 @@ impl<S: MotionSource> Stepper<S> {
         let mut states = Vec::new();
         let mut inputs = Vec::new();
         for (id, entry) in &mut self.sessions {
-            let Entry { state, mode, link, last_applied, latest_applied_at } = entry;
+            let Entry { state, mode, link, last_applied, latest_applied_at, .. } = entry;
             if *mode != Mode::Realtime || !link.attached.load(Ordering::Relaxed) {
                 continue;
             }
@@ -368,9 +514,10 @@ mod tests {
 
     #[test]
     fn lockstep_steps_answer_in_order_and_realtime_sessions_tick_with_their_latest_input() {
-        let stepper = StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None).unwrap();
+        let stepper =
+            StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None, None).unwrap();
         runtime().block_on(async {
-            let labels = SessionLabels { client: "test".into(), participant: None, session_label: None };
+            let labels = SessionLabels { client: "test".into(), participant: None, session_label: None, owner: None };
             let lockstep = Arc::new(SessionLink::new());
             let (id, link) = ("a".to_string(), Arc::clone(&lockstep));
             let first = stepper
@@ -423,7 +570,8 @@ mod tests {
 
     #[test]
     fn commands_after_stop_report_the_stepper_gone() {
-        let stepper = StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None).unwrap();
+        let stepper =
+            StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None, None).unwrap();
         stepper.stop();
         let answer = runtime().block_on(stepper.request(|reply| Command::Current { id: "x".into(), reply }));
         assert!(answer.is_err());

@@ -91,6 +91,14 @@ pub enum TapEvent {
         /// Why (`"bye"`, `"resume grace expired"`, `"shutdown"`).
         reason: String,
     },
+    /// A session left this server alive (a drain saved it for another server to go on with):
+    /// its recording stays open.
+    SessionMoved {
+        /// The session.
+        session_id: String,
+        /// Why, and what was saved.
+        reason: String,
+    },
 }
 
 /// The server's clock, ms since the Unix epoch.
@@ -147,7 +155,8 @@ impl TapEvent {
             | Self::Frame { session_id, .. }
             | Self::Notice { session_id, .. }
             | Self::Mark { session_id, .. }
-            | Self::SessionEnded { session_id, .. } => session_id,
+            | Self::SessionEnded { session_id, .. }
+            | Self::SessionMoved { session_id, .. } => session_id,
         }
     }
 }

@@ -39,6 +39,7 @@ use touchwalker_proto::{Condition, ModelInfo, StickSpeeds};
 use super::clips::{ClipKind, ClipSet, LoopClip};
 use crate::runtime::{PoseFrame, Relocation, StepError, StepInput, StepTimings};
 use crate::serve::adapter::{MAX_STICK_LENGTH, skeleton_info};
+use crate::serve::source::Snapshot;
 use crate::serve::{MotionSource, SourceInfo};
 
 /// How fast the played velocity follows the asked one (s): 90 % of a change in about 2.3 of these.
@@ -127,7 +128,7 @@ impl Cycle {
 }
 
 /// One joystick session's playback.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct ClipState {
     steps: u64,
     /// The path heading the facing stick steers (world yaw, rad).
@@ -490,6 +491,24 @@ impl MotionSource for ClipSource {
 
     fn steps(&self, state: &ClipState) -> u64 {
         state.steps
+    }
+
+    fn snapshot(&self, state: &ClipState) -> Option<Snapshot> {
+        Some(Snapshot::of(state.clone()))
+    }
+
+    fn restore(&self, _condition: Condition, bytes: &[u8], steps: u64) -> Result<ClipState, String> {
+        let mut state: ClipState = Snapshot::decode(bytes)?;
+        if state.pose.local_rotations.len() != self.skeleton.len() {
+            return Err(format!(
+                "the saved joystick state poses {} joints, this server's clips {}",
+                state.pose.local_rotations.len(),
+                self.skeleton.len()
+            ));
+        }
+        state.steps = steps;
+        state.pose.frame = steps;
+        Ok(state)
     }
 
     fn relocate(&self, state: &mut ClipState, relocation: Relocation) {

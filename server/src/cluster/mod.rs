@@ -1,0 +1,618 @@
+//! Scale-out: the PostgreSQL store that instances behind one proxy share (`cluster =
+//! "postgres://..."`). It owns two tables of its own, created here: `cluster_instances` (each
+//! instance, its heartbeat and load) and `cluster_session_states` (each live session's saved
+//! motion state, resume token hash, condition and model), and implements serve's
+//! [`SessionStore`]: periodic saves are written on a thread of its own, claims and drains wait
+//! on a second connection. The recording's schema is not touched (only read: a claimed
+//! session's last recorded tick).
+//!
+//! The client is the synchronous `postgres` crate: every call here runs on a plain thread.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use postgres::{Client, NoTls, Transaction};
+use tracing::{info, warn};
+
+use crate::serve::SessionStore;
+use crate::serve::handoff::{ClaimOutcome, ClaimedState, STATE_FORMAT, SaveRow, SavedSession};
+use crate::serve::tap::now_ms;
+
+/// Rows (in batches) the writer's queue holds; beyond it saves are dropped and counted (the
+/// next save of each session brings it up to date).
+const QUEUE: usize = 1024;
+/// How often the instance's row is refreshed.
+const HEARTBEAT: Duration = Duration::from_secs(1);
+/// An instance silent for longer is shown as gone.
+const ALIVE_MS: i64 = 5_000;
+/// The advisory lock the table creation holds (instances starting together create them once).
+const CREATE_LOCK: i64 = 0x636c_7573_7465_72;
+
+const CREATE: &str = "
+CREATE TABLE IF NOT EXISTS cluster_instances (
+    instance_id TEXT PRIMARY KEY,
+    address TEXT NOT NULL,
+    host TEXT NOT NULL,
+    pid BIGINT NOT NULL,
+    server_version TEXT NOT NULL,
+    started_ms BIGINT NOT NULL,
+    heartbeat_ms BIGINT NOT NULL,
+    stopped_ms BIGINT,
+    draining BOOLEAN NOT NULL DEFAULT FALSE,
+    sessions BIGINT NOT NULL DEFAULT 0,
+    cpu_percent REAL NOT NULL DEFAULT 0
+);
+CREATE TABLE IF NOT EXISTS cluster_session_states (
+    session_id TEXT PRIMARY KEY,
+    instance_id TEXT NOT NULL,
+    token_sha256 TEXT NOT NULL,
+    state_format INTEGER NOT NULL,
+    mode TEXT NOT NULL,
+    condition TEXT NOT NULL,
+    model_name TEXT NOT NULL,
+    model_hash TEXT NOT NULL,
+    owner TEXT,
+    client TEXT NOT NULL,
+    participant TEXT,
+    session_label TEXT,
+    last_seq BIGINT,
+    steps BIGINT NOT NULL,
+    saved_ms BIGINT NOT NULL,
+    state BYTEA NOT NULL
+);
+CREATE INDEX IF NOT EXISTS cluster_session_states_by_token ON cluster_session_states (token_sha256)";
+
+/// Saves a session's state, unless another instance has claimed it since.
+const UPSERT: &str = "INSERT INTO cluster_session_states (session_id, instance_id, token_sha256, state_format, mode, \
+     condition, model_name, model_hash, owner, client, participant, session_label, last_seq, steps, saved_ms, state) \
+     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16) \
+     ON CONFLICT (session_id) DO UPDATE SET token_sha256 = EXCLUDED.token_sha256, last_seq = EXCLUDED.last_seq, \
+     steps = EXCLUDED.steps, saved_ms = EXCLUDED.saved_ms, state = EXCLUDED.state \
+     WHERE cluster_session_states.instance_id = EXCLUDED.instance_id";
+const FORGET: &str = "DELETE FROM cluster_session_states WHERE session_id = $1 AND instance_id = $2";
+/// Saved states nobody resumed within the resume grace (their instance died; the client never came).
+const EXPIRE: &str = "DELETE FROM cluster_session_states WHERE saved_ms < $1";
+const HEARTBEAT_SQL: &str = "INSERT INTO cluster_instances (instance_id, address, host, pid, server_version, started_ms, \
+     heartbeat_ms, draining, sessions, cpu_percent) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) \
+     ON CONFLICT (instance_id) DO UPDATE SET address = EXCLUDED.address, host = EXCLUDED.host, pid = EXCLUDED.pid, \
+     server_version = EXCLUDED.server_version, started_ms = EXCLUDED.started_ms, heartbeat_ms = EXCLUDED.heartbeat_ms, \
+     stopped_ms = NULL, draining = EXCLUDED.draining, sessions = EXCLUDED.sessions, cpu_percent = EXCLUDED.cpu_percent";
+
+/// What went wrong with the store, with PostgreSQL's own message.
+fn pg_error(e: &postgres::Error) -> String {
+    e.as_db_error().map_or_else(|| e.to_string(), |db| format!("{}: {}", db.code().code(), db.message()))
+}
+
+fn connect(url: &str) -> Result<Client, String> {
+    Client::connect(url, NoTls).map_err(|e| format!("cluster store: cannot connect: {}", pg_error(&e)))
+}
+
+fn mode_name(mode: touchwalker_proto::Mode) -> &'static str {
+    match mode {
+        touchwalker_proto::Mode::Realtime => "realtime",
+        touchwalker_proto::Mode::Lockstep => "lockstep",
+    }
+}
+
+fn i64_of(v: u64) -> i64 {
+    i64::try_from(v).unwrap_or(i64::MAX)
+}
+
+/// Who this instance is, for its row.
+#[derive(Clone, Debug)]
+pub struct Identity {
+    /// Its unique name in the store.
+    pub instance_id: String,
+    /// Where it listens.
+    pub address: String,
+    /// The machine (or container) it runs on.
+    pub host: String,
+}
+
+/// Counters for `/metrics`.
+#[derive(Default)]
+struct Counters {
+    saved: AtomicU64,
+    dropped: AtomicU64,
+    failed_writes: AtomicU64,
+    claimed: AtomicU64,
+    sessions: AtomicU64,
+    draining: AtomicBool,
+}
+
+enum Job {
+    Save(Vec<SaveRow>),
+    Forget(String),
+    Stop,
+}
+
+/// The PostgreSQL session-state store of one instance.
+pub struct ClusterStore {
+    jobs: SyncSender<Job>,
+    /// The connection the waiting calls share (claims, token rotations, drains, the admin view).
+    direct: Mutex<Client>,
+    url: String,
+    identity: Identity,
+    counters: Arc<Counters>,
+    writer: Mutex<Option<JoinHandle<()>>>,
+}
+
+impl ClusterStore {
+    /// Connects, creates the tables if missing, registers this instance and starts the writer.
+    /// `grace_ms`: saved states older than this are removed (nobody resumed them).
+    pub fn start(url: &str, identity: Identity, grace_ms: i64) -> Result<Self, String> {
+        let mut client = connect(url)?;
+        let mut tx = client.transaction().map_err(|e| pg_error(&e))?;
+        tx.execute("SELECT pg_advisory_xact_lock($1)", &[&CREATE_LOCK]).map_err(|e| pg_error(&e))?;
+        tx.batch_execute(CREATE).map_err(|e| format!("cluster store: cannot create its tables: {}", pg_error(&e)))?;
+        tx.commit().map_err(|e| pg_error(&e))?;
+        let counters = Arc::new(Counters::default());
+        let started_ms = i64_of(now_ms());
+        let mut writer_client = connect(url)?;
+        heartbeat(&mut writer_client, &identity, started_ms, &counters, 0.0)?;
+        let (jobs, queue) = sync_channel(QUEUE);
+        let writer = Writer {
+            client: writer_client,
+            url: url.to_owned(),
+            identity: identity.clone(),
+            counters: Arc::clone(&counters),
+            started_ms,
+            grace_ms,
+        };
+        let thread = std::thread::Builder::new()
+            .name("touchwalker-cluster".into())
+            .spawn(move || writer.run(&queue))
+            .map_err(|e| e.to_string())?;
+        info!(instance = identity.instance_id.as_str(), "registered in the cluster store");
+        Ok(Self {
+            jobs,
+            direct: Mutex::new(client),
+            url: url.to_owned(),
+            identity,
+            counters,
+            writer: Mutex::new(Some(thread)),
+        })
+    }
+
+    /// Writes what is queued, marks this instance stopped and ends the writer.
+    pub fn finish(&self) {
+        let _ = self.jobs.send(Job::Stop);
+        if let Some(thread) = self.writer.lock().unwrap_or_else(|e| e.into_inner()).take() {
+            let _ = thread.join();
+        }
+    }
+
+    /// Runs `work` on the shared direct connection, reconnecting once if it was closed.
+    fn with_direct<T>(&self, work: impl FnOnce(&mut Client) -> Result<T, String>) -> Result<T, String> {
+        let mut client = self.direct.lock().unwrap_or_else(|e| e.into_inner());
+        if client.is_closed() {
+            *client = connect(&self.url)?;
+        }
+        work(&mut client)
+    }
+}
+
+/// Refreshes the instance's row.
+fn heartbeat(
+    client: &mut Client,
+    identity: &Identity,
+    started_ms: i64,
+    counters: &Counters,
+    cpu_percent: f32,
+) -> Result<(), String> {
+    let sessions = i64_of(counters.sessions.load(Ordering::Relaxed));
+    let draining = counters.draining.load(Ordering::Relaxed);
+    client
+        .execute(
+            HEARTBEAT_SQL,
+            &[
+                &identity.instance_id,
+                &identity.address,
+                &identity.host,
+                &i64::from(std::process::id()),
+                &env!("CARGO_PKG_VERSION"),
+                &started_ms,
+                &i64_of(now_ms()),
+                &draining,
+                &sessions,
+                &cpu_percent,
+            ],
+        )
+        .map(|_| ())
+        .map_err(|e| format!("cluster store: heartbeat: {}", pg_error(&e)))
+}
+
+/// Writes rows in one transaction (encoding each state here, off the stepper thread).
+fn write_rows(tx: &mut Transaction<'_>, instance_id: &str, rows: Vec<SaveRow>) -> Result<usize, String> {
+    let statement = tx.prepare(UPSERT).map_err(|e| pg_error(&e))?;
+    let saved_ms = i64_of(now_ms());
+    let mut written = 0;
+    for SaveRow { session: s, state } in rows {
+        let state = match state.encode() {
+            Ok(bytes) => bytes,
+            Err(e) => {
+                warn!(session_id = s.session_id.as_str(), "cannot encode a motion state: {e}");
+                continue;
+            }
+        };
+        let last_seq = s.last_seq.map(i64_of);
+        tx.execute(
+            &statement,
+            &[
+                &s.session_id,
+                &instance_id,
+                &s.token_sha256,
+                &STATE_FORMAT,
+                &mode_name(s.mode),
+                &s.condition.as_str(),
+                &s.model_name,
+                &s.model_hash,
+                &s.owner,
+                &s.client,
+                &s.participant,
+                &s.session_label,
+                &last_seq,
+                &i64_of(s.steps),
+                &saved_ms,
+                &state,
+            ],
+        )
+        .map_err(|e| pg_error(&e))?;
+        written += 1;
+    }
+    Ok(written)
+}
+
+/// The writer thread: periodic saves and removals, batched, and the heartbeat.
+struct Writer {
+    client: Client,
+    url: String,
+    identity: Identity,
+    counters: Arc<Counters>,
+    started_ms: i64,
+    grace_ms: i64,
+}
+
+impl Writer {
+    fn run(mut self, queue: &Receiver<Job>) {
+        let mut next_beat = Instant::now() + HEARTBEAT;
+        let mut cpu = CpuClock::new();
+        loop {
+            let wait = next_beat.saturating_duration_since(Instant::now());
+            let mut jobs = Vec::new();
+            let mut stop = false;
+            match queue.recv_timeout(wait) {
+                Ok(job) => jobs.push(job),
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => stop = true,
+            }
+            // Everything queued meanwhile goes in the same transaction.
+            while let Ok(job) = queue.try_recv() {
+                jobs.push(job);
+            }
+            stop |= jobs.iter().any(|j| matches!(j, Job::Stop));
+            if !jobs.is_empty() {
+                self.write(jobs);
+            }
+            if Instant::now() >= next_beat || stop {
+                next_beat = Instant::now() + HEARTBEAT;
+                self.beat(cpu.percent(), stop);
+            }
+            if stop {
+                return;
+            }
+        }
+    }
+
+    fn ensure_connected(&mut self) -> Result<(), String> {
+        if self.client.is_closed() {
+            self.client = connect(&self.url)?;
+        }
+        Ok(())
+    }
+
+    fn write(&mut self, jobs: Vec<Job>) {
+        let mut rows = Vec::new();
+        let mut forget = Vec::new();
+        for job in jobs {
+            match job {
+                Job::Save(batch) => rows.extend(batch),
+                Job::Forget(id) => forget.push(id),
+                Job::Stop => {}
+            }
+        }
+        // A session saved and ended in the same round is only removed.
+        rows.retain(|r| !forget.contains(&r.session.session_id));
+        let count = rows.len();
+        let instance_id = self.identity.instance_id.clone();
+        let result = self.ensure_connected().and_then(|()| {
+            let mut tx = self.client.transaction().map_err(|e| pg_error(&e))?;
+            let written = write_rows(&mut tx, &instance_id, rows)?;
+            for id in &forget {
+                tx.execute(FORGET, &[id, &instance_id]).map_err(|e| pg_error(&e))?;
+            }
+            tx.commit().map_err(|e| pg_error(&e))?;
+            Ok(written)
+        });
+        match result {
+            Ok(written) => {
+                self.counters.saved.fetch_add(written as u64, Ordering::Relaxed);
+            }
+            Err(e) => {
+                self.counters.failed_writes.fetch_add(1, Ordering::Relaxed);
+                self.counters.dropped.fetch_add(count as u64, Ordering::Relaxed);
+                warn!("cluster store: {count} session saves lost: {e}");
+            }
+        }
+    }
+
+    fn beat(&mut self, cpu_percent: f32, stopping: bool) {
+        let result = self.ensure_connected().and_then(|()| {
+            heartbeat(&mut self.client, &self.identity, self.started_ms, &self.counters, cpu_percent)?;
+            let expired = i64_of(now_ms()) - self.grace_ms;
+            self.client.execute(EXPIRE, &[&expired]).map_err(|e| pg_error(&e))?;
+            if stopping {
+                let sql = "UPDATE cluster_instances SET stopped_ms = $2, sessions = 0 WHERE instance_id = $1";
+                self.client.execute(sql, &[&self.identity.instance_id, &i64_of(now_ms())]).map_err(|e| pg_error(&e))?;
+            }
+            Ok(())
+        });
+        if let Err(e) = result {
+            warn!("{e}");
+        }
+    }
+}
+
+/// This process's CPU use between two readings (`/proc/self/stat`; 0 where there is none).
+struct CpuClock {
+    last: Option<(Instant, f64)>,
+}
+
+impl CpuClock {
+    fn new() -> Self {
+        Self { last: Self::read().map(|t| (Instant::now(), t)) }
+    }
+
+    /// User plus system CPU seconds so far.
+    fn read() -> Option<f64> {
+        let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+        // Fields after the command name (which is in parentheses and may hold spaces).
+        let rest = stat.rsplit_once(')')?.1;
+        let fields: Vec<&str> = rest.split_whitespace().collect();
+        let ticks = |i: usize| fields.get(i).and_then(|v| v.parse::<f64>().ok());
+        // utime and stime are fields 14 and 15 of the line, 12 and 13 after the name; Linux
+        // reports them in USER_HZ, 100 on every common configuration.
+        Some((ticks(11)? + ticks(12)?) / 100.0)
+    }
+
+    /// Percent of one core since the last call.
+    fn percent(&mut self) -> f32 {
+        let Some(now_cpu) = Self::read() else { return 0.0 };
+        let now = Instant::now();
+        let percent = self.last.map_or(0.0, |(then, cpu)| {
+            let wall = now.duration_since(then).as_secs_f64();
+            if wall > 0.0 { (now_cpu - cpu) / wall * 100.0 } else { 0.0 }
+        });
+        self.last = Some((now, now_cpu));
+        percent as f32
+    }
+}
+
+impl SessionStore for ClusterStore {
+    fn save(&self, rows: Vec<SaveRow>) {
+        let count = rows.len() as u64;
+        match self.jobs.try_send(Job::Save(rows)) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
+                self.counters.dropped.fetch_add(count, Ordering::Relaxed);
+            }
+        }
+    }
+
+    fn save_now(&self, rows: Vec<SaveRow>) -> Result<(), String> {
+        let count = rows.len() as u64;
+        let instance_id = self.identity.instance_id.clone();
+        self.with_direct(|client| {
+            let mut tx = client.transaction().map_err(|e| pg_error(&e))?;
+            write_rows(&mut tx, &instance_id, rows)?;
+            tx.commit().map_err(|e| pg_error(&e))
+        })?;
+        self.counters.saved.fetch_add(count, Ordering::Relaxed);
+        Ok(())
+    }
+
+    fn claim(
+        &self,
+        token_sha256: &str,
+        new_token_sha256: &str,
+        participant: Option<&str>,
+        check: &dyn Fn(&SavedSession, i32) -> Result<(), String>,
+    ) -> Result<ClaimOutcome, String> {
+        let instance_id = self.identity.instance_id.clone();
+        let outcome = self.with_direct(|client| {
+            let mut tx = client.transaction().map_err(|e| pg_error(&e))?;
+            let select = "SELECT session_id, instance_id, state_format, mode, condition, model_name, model_hash, owner, \
+                 client, participant, session_label, last_seq, steps, saved_ms, state FROM cluster_session_states \
+                 WHERE token_sha256 = $1 FOR UPDATE";
+            let Some(row) = tx.query_opt(select, &[&token_sha256]).map_err(|e| pg_error(&e))? else {
+                return Ok(ClaimOutcome::Unknown);
+            };
+            let owner: Option<String> = row.get(7);
+            if participant.is_some_and(|p| owner.as_deref() != Some(p)) {
+                return Ok(ClaimOutcome::Unknown);
+            }
+            let mode = match row.get::<_, &str>(3) {
+                "lockstep" => touchwalker_proto::Mode::Lockstep,
+                _ => touchwalker_proto::Mode::Realtime,
+            };
+            let condition_text: String = row.get(4);
+            let Ok(condition) = condition_text.parse() else {
+                return Ok(ClaimOutcome::Incompatible(format!("its condition `{condition_text}` is unknown here")));
+            };
+            let session = SavedSession {
+                session_id: row.get(0),
+                token_sha256: new_token_sha256.to_owned(),
+                mode,
+                condition,
+                model_name: row.get(5),
+                model_hash: row.get(6),
+                owner,
+                client: row.get(8),
+                participant: row.get(9),
+                session_label: row.get(10),
+                last_seq: row.get::<_, Option<i64>>(11).and_then(|v| u64::try_from(v).ok()),
+                steps: u64::try_from(row.get::<_, i64>(12)).unwrap_or(0),
+            };
+            if let Err(why) = check(&session, row.get(2)) {
+                return Ok(ClaimOutcome::Incompatible(why));
+            }
+            // The recording, where it is in this same database: the session's last recorded tick.
+            let recorded: Option<i64> = tx
+                .query_one(
+                    "SELECT CASE WHEN to_regclass('frames') IS NULL THEN NULL \
+                     ELSE (SELECT MAX(tick) FROM frames WHERE session_id = $1) END",
+                    &[&session.session_id],
+                )
+                .map_err(|e| pg_error(&e))?
+                .get(0);
+            tx.execute(
+                "UPDATE cluster_session_states SET instance_id = $2, token_sha256 = $3 WHERE session_id = $1",
+                &[&session.session_id, &instance_id, &new_token_sha256],
+            )
+            .map_err(|e| pg_error(&e))?;
+            tx.commit().map_err(|e| pg_error(&e))?;
+            Ok(ClaimOutcome::Claimed(Box::new(ClaimedState {
+                session,
+                state: row.get(14),
+                from_instance: row.get(1),
+                saved_ms: row.get(13),
+                recorded_steps: recorded.and_then(|t| u64::try_from(t).ok()),
+            })))
+        })?;
+        if matches!(outcome, ClaimOutcome::Claimed(_)) {
+            self.counters.claimed.fetch_add(1, Ordering::Relaxed);
+        }
+        Ok(outcome)
+    }
+
+    fn rotate_token(&self, session_id: &str, token_sha256: &str) -> Result<(), String> {
+        let instance_id = self.identity.instance_id.clone();
+        self.with_direct(|client| {
+            client
+                .execute(
+                    "UPDATE cluster_session_states SET token_sha256 = $3 WHERE session_id = $1 AND instance_id = $2",
+                    &[&session_id, &instance_id, &token_sha256],
+                )
+                .map(|_| ())
+                .map_err(|e| pg_error(&e))
+        })
+    }
+
+    fn forget(&self, session_id: &str) {
+        if self.jobs.try_send(Job::Forget(session_id.to_owned())).is_err() {
+            // The row expires after the resume grace.
+            self.counters.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    fn report_load(&self, sessions: usize, draining: bool) {
+        self.counters.sessions.store(sessions as u64, Ordering::Relaxed);
+        self.counters.draining.store(draining, Ordering::Relaxed);
+    }
+
+    fn overview(&self) -> Result<serde_json::Value, String> {
+        self.with_direct(|client| {
+            let now = i64_of(now_ms());
+            let instances = client
+                .query(
+                    "SELECT instance_id, address, host, pid, server_version, started_ms, heartbeat_ms, stopped_ms, \
+                     draining, sessions, cpu_percent FROM cluster_instances ORDER BY instance_id",
+                    &[],
+                )
+                .map_err(|e| pg_error(&e))?;
+            let instances: Vec<serde_json::Value> = instances
+                .iter()
+                .map(|r| {
+                    let heartbeat: i64 = r.get(6);
+                    let stopped: Option<i64> = r.get(7);
+                    serde_json::json!({
+                        "instance": r.get::<_, String>(0),
+                        "address": r.get::<_, String>(1),
+                        "host": r.get::<_, String>(2),
+                        "pid": r.get::<_, i64>(3),
+                        "version": r.get::<_, String>(4),
+                        "started_ms": r.get::<_, i64>(5),
+                        "heartbeat_age_ms": now - heartbeat,
+                        "alive": stopped.is_none() && now - heartbeat < ALIVE_MS,
+                        "stopped_ms": stopped,
+                        "draining": r.get::<_, bool>(8),
+                        "sessions": r.get::<_, i64>(9),
+                        "cpu_percent": r.get::<_, f32>(10),
+                    })
+                })
+                .collect();
+            let sessions = client
+                .query(
+                    "SELECT session_id, instance_id, mode, condition, model_name, participant, session_label, steps, \
+                     saved_ms FROM cluster_session_states ORDER BY instance_id, session_id",
+                    &[],
+                )
+                .map_err(|e| pg_error(&e))?;
+            let sessions: Vec<serde_json::Value> = sessions
+                .iter()
+                .map(|r| {
+                    serde_json::json!({
+                        "session_id": r.get::<_, String>(0),
+                        "instance": r.get::<_, String>(1),
+                        "mode": r.get::<_, String>(2),
+                        "condition": r.get::<_, String>(3),
+                        "model": r.get::<_, String>(4),
+                        "participant": r.get::<_, Option<String>>(5),
+                        "session_label": r.get::<_, Option<String>>(6),
+                        "steps": r.get::<_, i64>(7),
+                        "saved_age_ms": now - r.get::<_, i64>(8),
+                    })
+                })
+                .collect();
+            Ok(serde_json::json!({ "this_instance": self.identity.instance_id, "instances": instances, "sessions": sessions }))
+        })
+    }
+
+    fn render_metrics(&self, out: &mut String) {
+        use std::fmt::Write;
+        let c = &self.counters;
+        let lines = [
+            (
+                "touchwalker_cluster_states_saved_total",
+                "Session states written to the cluster store.",
+                c.saved.load(Ordering::Relaxed),
+            ),
+            (
+                "touchwalker_cluster_states_dropped_total",
+                "Session saves dropped (queue full or write failed).",
+                c.dropped.load(Ordering::Relaxed),
+            ),
+            (
+                "touchwalker_cluster_write_failures_total",
+                "Cluster store transactions that failed.",
+                c.failed_writes.load(Ordering::Relaxed),
+            ),
+            (
+                "touchwalker_cluster_sessions_claimed_total",
+                "Sessions taken over from another instance's save.",
+                c.claimed.load(Ordering::Relaxed),
+            ),
+        ];
+        for (name, help, value) in lines {
+            let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {value}");
+        }
+        let draining = u8::from(c.draining.load(Ordering::Relaxed));
+        let _ = writeln!(
+            out,
+            "# HELP touchwalker_draining Whether this instance drains (1) or takes sessions (0).\n# TYPE touchwalker_draining gauge\ntouchwalker_draining {draining}"
+        );
+    }
+}
