@@ -150,6 +150,15 @@ else
     || fail "cannot install Debian's postgresql"
 fi
 
+step "nginx for the scale-out tests (tests/scale: the proxy in front of several instances)"
+if [ -x /usr/sbin/nginx ]; then
+  info "present: $(/usr/sbin/nginx -v 2>&1)"
+else
+  info "apt-get install -y nginx-light"
+  as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx-light \
+    || fail "cannot install Debian's nginx-light"
+fi
+
 # --- 5. Build the workspace and the web client ----------------------------------------------------
 if [ "${TOUCHWALKER_SKIP_CARGO_BUILD:-0}" = 1 ]; then
   step "cargo build --release --workspace (skipped: TOUCHWALKER_SKIP_CARGO_BUILD=1)"

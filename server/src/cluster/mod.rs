@@ -29,7 +29,7 @@ const HEARTBEAT: Duration = Duration::from_secs(1);
 /// An instance silent for longer is shown as gone.
 const ALIVE_MS: i64 = 5_000;
 /// The advisory lock the table creation holds (instances starting together create them once).
-const CREATE_LOCK: i64 = 0x636c_7573_7465_72;
+const CREATE_LOCK: i64 = 0x0063_6c75_7374_6572;
 
 const CREATE: &str = "
 CREATE TABLE IF NOT EXISTS cluster_instances (

@@ -134,8 +134,13 @@ impl Store for PostgresStore {
     }
 
     fn schema_version(&mut self) -> Result<i64, StoreError> {
-        self.client.batch_execute(schema::VERSION_TABLE).map_err(err)?;
-        let row = self.client.query_one("SELECT COALESCE(MAX(version), 0) FROM schema_version", &[]).map_err(err)?;
+        // Under the migration lock: servers starting together would race to create the table
+        // (PostgreSQL's `IF NOT EXISTS` does not guard concurrent creators).
+        let mut tx = self.client.transaction().map_err(err)?;
+        tx.execute("SELECT pg_advisory_xact_lock($1)", &[&MIGRATION_LOCK]).map_err(err)?;
+        tx.batch_execute(schema::VERSION_TABLE).map_err(err)?;
+        let row = tx.query_one("SELECT COALESCE(MAX(version), 0) FROM schema_version", &[]).map_err(err)?;
+        tx.commit().map_err(err)?;
         Ok(row.get(0))
     }
 
