@@ -83,6 +83,35 @@ def test_a_session_saved_by_another_model_is_refused_with_the_reason(cluster):
         f"SELECT 1 FROM cluster_session_states WHERE session_id = '{hello['session_id']}'"), 5, "the ended session forgotten")
 
 
+def test_a_session_resumed_on_another_instance_while_its_own_still_holds_it_moves_there(cluster):
+    postgres, instances, nginx, logs = cluster
+    first, second = instances[1], instances[2]
+    ws = WebSocket(f"ws://127.0.0.1:{first.port}/ws", "touchwalker.json")
+    ws.send_text(json.dumps({"type": "hello", "protocol": 1, "client": "test_failover", "mode": "realtime"}))
+    hello = json.loads(ws.recv()[1])
+    session_id = hello["session_id"]
+    topology.wait_for(lambda: postgres.sql(
+        f"SELECT 1 FROM cluster_session_states WHERE session_id = '{session_id}'"), 5, "the session saved")
+    # A client that lost its network reconnects through the proxy, and lands elsewhere.
+    again = WebSocket(f"ws://127.0.0.1:{second.port}/ws", "touchwalker.json")
+    again.send_text(json.dumps({"type": "hello", "protocol": 1, "client": "test_failover", "mode": "realtime",
+                                "resume_token": hello["resume_token"]}))
+    resumed = json.loads(again.recv()[1])
+    assert resumed["type"] == "hello" and resumed["resumed"] and resumed["session_id"] == session_id, resumed
+    # The first instance learns at its next save that the session went, and lets it go.
+    ws.sock.settimeout(3)
+    deadline = time.monotonic() + 4
+    while (message := ws.recv())[0] != "close":
+        assert time.monotonic() < deadline, "the first instance still holds the session"
+    assert message[1][0] == 4010, message
+    again.send_text(json.dumps({"type": "bye", "reason": "done"}))
+    ended = topology.wait_for(lambda: postgres.sql(
+        f"SELECT end_reason FROM sessions WHERE session_id = '{session_id}' AND ended_ms IS NOT NULL"), 5, "its end")
+    assert ended == [["bye"]], ended
+    moved = postgres.sql(f"SELECT message FROM events WHERE session_id = '{session_id}' AND kind = 'moved'")
+    assert moved == [["another server resumed it"]], moved
+
+
 def test_sessions_survive_a_killed_and_a_drained_instance_and_their_recordings_are_complete(cluster):
     postgres, instances, nginx, logs = cluster
     out = logs / "bots.json"

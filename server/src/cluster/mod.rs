@@ -119,6 +119,7 @@ struct Counters {
     dropped: AtomicU64,
     failed_writes: AtomicU64,
     claimed: AtomicU64,
+    taken: AtomicU64,
     sessions: AtomicU64,
     draining: AtomicBool,
 }
@@ -137,6 +138,8 @@ pub struct ClusterStore {
     url: String,
     identity: Identity,
     counters: Arc<Counters>,
+    /// Sessions found claimed by another instance, until serve asks.
+    taken: Arc<Mutex<Vec<String>>>,
     writer: Mutex<Option<JoinHandle<()>>>,
 }
 
@@ -154,11 +157,13 @@ impl ClusterStore {
         let mut writer_client = connect(url)?;
         heartbeat(&mut writer_client, &identity, started_ms, &counters, 0.0)?;
         let (jobs, queue) = sync_channel(QUEUE);
+        let taken = Arc::new(Mutex::new(Vec::new()));
         let writer = Writer {
             client: writer_client,
             url: url.to_owned(),
             identity: identity.clone(),
             counters: Arc::clone(&counters),
+            taken: Arc::clone(&taken),
             started_ms,
             grace_ms,
         };
@@ -173,6 +178,7 @@ impl ClusterStore {
             url: url.to_owned(),
             identity,
             counters,
+            taken,
             writer: Mutex::new(Some(thread)),
         })
     }
@@ -225,8 +231,14 @@ fn heartbeat(
         .map_err(|e| format!("cluster store: heartbeat: {}", pg_error(&e)))
 }
 
-/// Writes rows in one transaction (encoding each state here, off the stepper thread).
-fn write_rows(tx: &mut Transaction<'_>, instance_id: &str, rows: Vec<SaveRow>) -> Result<usize, String> {
+/// Writes rows in one transaction (encoding each state here, off the stepper thread); the
+/// sessions another instance has claimed meanwhile (their rows were left as they are) go to `taken`.
+fn write_rows(
+    tx: &mut Transaction<'_>,
+    instance_id: &str,
+    rows: Vec<SaveRow>,
+    taken: &mut Vec<String>,
+) -> Result<usize, String> {
     let statement = tx.prepare(UPSERT).map_err(|e| pg_error(&e))?;
     let saved_ms = i64_of(now_ms());
     let mut written = 0;
@@ -239,29 +251,34 @@ fn write_rows(tx: &mut Transaction<'_>, instance_id: &str, rows: Vec<SaveRow>) -
             }
         };
         let last_seq = s.last_seq.map(i64_of);
-        tx.execute(
-            &statement,
-            &[
-                &s.session_id,
-                &instance_id,
-                &s.token_sha256,
-                &STATE_FORMAT,
-                &mode_name(s.mode),
-                &s.condition.as_str(),
-                &s.model_name,
-                &s.model_hash,
-                &s.owner,
-                &s.client,
-                &s.participant,
-                &s.session_label,
-                &last_seq,
-                &i64_of(s.steps),
-                &saved_ms,
-                &state,
-            ],
-        )
-        .map_err(|e| pg_error(&e))?;
-        written += 1;
+        let updated = tx
+            .execute(
+                &statement,
+                &[
+                    &s.session_id,
+                    &instance_id,
+                    &s.token_sha256,
+                    &STATE_FORMAT,
+                    &mode_name(s.mode),
+                    &s.condition.as_str(),
+                    &s.model_name,
+                    &s.model_hash,
+                    &s.owner,
+                    &s.client,
+                    &s.participant,
+                    &s.session_label,
+                    &last_seq,
+                    &i64_of(s.steps),
+                    &saved_ms,
+                    &state,
+                ],
+            )
+            .map_err(|e| pg_error(&e))?;
+        if updated == 0 {
+            taken.push(s.session_id);
+        } else {
+            written += 1;
+        }
     }
     Ok(written)
 }
@@ -272,6 +289,7 @@ struct Writer {
     url: String,
     identity: Identity,
     counters: Arc<Counters>,
+    taken: Arc<Mutex<Vec<String>>>,
     started_ms: i64,
     grace_ms: i64,
 }
@@ -328,9 +346,10 @@ impl Writer {
         rows.retain(|r| !forget.contains(&r.session.session_id));
         let count = rows.len();
         let instance_id = self.identity.instance_id.clone();
+        let mut taken = Vec::new();
         let result = self.ensure_connected().and_then(|()| {
             let mut tx = self.client.transaction().map_err(|e| pg_error(&e))?;
-            let written = write_rows(&mut tx, &instance_id, rows)?;
+            let written = write_rows(&mut tx, &instance_id, rows, &mut taken)?;
             for id in &forget {
                 tx.execute(FORGET, &[id, &instance_id]).map_err(|e| pg_error(&e))?;
             }
@@ -340,6 +359,10 @@ impl Writer {
         match result {
             Ok(written) => {
                 self.counters.saved.fetch_add(written as u64, Ordering::Relaxed);
+                if !taken.is_empty() {
+                    self.counters.taken.fetch_add(taken.len() as u64, Ordering::Relaxed);
+                    self.taken.lock().unwrap_or_else(|e| e.into_inner()).extend(taken);
+                }
             }
             Err(e) => {
                 self.counters.failed_writes.fetch_add(1, Ordering::Relaxed);
@@ -415,11 +438,15 @@ impl SessionStore for ClusterStore {
     fn save_now(&self, rows: Vec<SaveRow>) -> Result<(), String> {
         let count = rows.len() as u64;
         let instance_id = self.identity.instance_id.clone();
+        let mut taken = Vec::new();
         self.with_direct(|client| {
             let mut tx = client.transaction().map_err(|e| pg_error(&e))?;
-            write_rows(&mut tx, &instance_id, rows)?;
+            write_rows(&mut tx, &instance_id, rows, &mut taken)?;
             tx.commit().map_err(|e| pg_error(&e))
         })?;
+        if !taken.is_empty() {
+            return Err(format!("session {} was claimed by another instance meanwhile", taken.join(", ")));
+        }
         self.counters.saved.fetch_add(count, Ordering::Relaxed);
         Ok(())
     }
@@ -523,6 +550,10 @@ impl SessionStore for ClusterStore {
         self.counters.draining.store(draining, Ordering::Relaxed);
     }
 
+    fn taken_elsewhere(&self) -> Vec<String> {
+        std::mem::take(&mut *self.taken.lock().unwrap_or_else(|e| e.into_inner()))
+    }
+
     fn overview(&self) -> Result<serde_json::Value, String> {
         self.with_direct(|client| {
             let now = i64_of(now_ms());
@@ -604,6 +635,11 @@ impl SessionStore for ClusterStore {
                 "touchwalker_cluster_sessions_claimed_total",
                 "Sessions taken over from another instance's save.",
                 c.claimed.load(Ordering::Relaxed),
+            ),
+            (
+                "touchwalker_cluster_sessions_taken_total",
+                "Sessions another instance took over from this one.",
+                c.taken.load(Ordering::Relaxed),
             ),
         ];
         for (name, help, value) in lines {

@@ -104,6 +104,9 @@ pub trait SessionStore: Send + Sync + 'static {
     fn report_load(&self, sessions: usize, draining: bool);
     /// Every registered server and every saved session, as JSON (the admin view).
     fn overview(&self) -> Result<serde_json::Value, String>;
+    /// Sessions this server still holds that another server has claimed since (a client that
+    /// reconnected elsewhere while this one had not noticed its drop); each is returned once.
+    fn taken_elsewhere(&self) -> Vec<String>;
     /// Appends the store's counters to the Prometheus text of `/metrics`.
     fn render_metrics(&self, out: &mut String);
 }

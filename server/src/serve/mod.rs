@@ -583,14 +583,24 @@ async fn drain(app: &Arc<App>) {
     }
 }
 
-/// Tells the session-state store this server's load, every second.
+/// Tells the session-state store this server's load, and lets go of sessions others took over,
+/// every second.
 async fn report_load(app: Arc<App>) {
     let Some(store) = app.sessions.clone() else { return };
     let mut every = tokio::time::interval(std::time::Duration::from_secs(1));
     let mut shutdown = app.shutdown.clone();
     loop {
         tokio::select! {
-            _ = every.tick() => store.report_load(lock(&app.registry).len(), app.is_draining()),
+            _ = every.tick() => {
+                store.report_load(lock(&app.registry).len(), app.is_draining());
+                for id in store.taken_elsewhere() {
+                    if lock(&app.registry).take_away(&id) {
+                        info!(session_id = id.as_str(), "another server took this session over; it goes on there");
+                        let reason = "another server resumed it".to_owned();
+                        let _ = app.stepper.request(|reply| stepper::Command::Release { id, reason, reply }).await;
+                    }
+                }
+            }
             () = lifetime::stopping(&mut shutdown) => return,
         }
     }

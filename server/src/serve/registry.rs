@@ -177,6 +177,17 @@ impl Registry {
         Some(Claimed { id: id.to_owned(), resume_token, mode, condition, link, resumed: true, epoch: 0, taken_over })
     }
 
+    /// Forgets a session another server took over, ending its connection here if it has one;
+    /// whether it was here.
+    pub fn take_away(&mut self, id: &str) -> bool {
+        let Some(record) = self.sessions.remove(id) else { return false };
+        if record.attached {
+            record.taken_over.notify_one();
+        }
+        record.link.attached.store(false, Ordering::Relaxed);
+        true
+    }
+
     /// Sessions no connection holds, with their attach epochs (a draining server moves them).
     pub fn detached(&self) -> Vec<(String, u64)> {
         self.sessions.iter().filter(|(_, r)| !r.attached).map(|(id, r)| (id.clone(), r.epoch)).collect()
