@@ -199,3 +199,9 @@ def bot_report(process, out, timeout_s):
     if process.returncode != 0:
         raise RuntimeError(f"the bot failed ({process.returncode}): {stderr[-2000:]}")
     return json.loads(Path(out).read_text())
+
+
+def nginx_version():
+    binary = shutil.which("nginx") or "/usr/sbin/nginx"
+    out = subprocess.run([binary, "-v"], capture_output=True, text=True).stderr.strip()
+    return out.rsplit("/", 1)[-1]
