@@ -497,14 +497,15 @@ impl SessionStore for ClusterStore {
                 return Ok(ClaimOutcome::Incompatible(why));
             }
             // The recording, where it is in this same database: the session's last recorded tick.
-            let recorded: Option<i64> = tx
-                .query_one(
-                    "SELECT CASE WHEN to_regclass('frames') IS NULL THEN NULL \
-                     ELSE (SELECT MAX(tick) FROM frames WHERE session_id = $1) END",
-                    &[&session.session_id],
-                )
-                .map_err(|e| pg_error(&e))?
-                .get(0);
+            let has_frames: bool =
+                tx.query_one("SELECT to_regclass('frames') IS NOT NULL", &[]).map_err(|e| pg_error(&e))?.get(0);
+            let recorded: Option<i64> = if has_frames {
+                tx.query_one("SELECT MAX(tick) FROM frames WHERE session_id = $1", &[&session.session_id])
+                    .map_err(|e| pg_error(&e))?
+                    .get(0)
+            } else {
+                None
+            };
             tx.execute(
                 "UPDATE cluster_session_states SET instance_id = $2, token_sha256 = $3 WHERE session_id = $1",
                 &[&session.session_id, &instance_id, &new_token_sha256],

@@ -280,7 +280,8 @@ async fn resume_saved(
         }
         Err(e) => {
             warn!("the session-state store failed: {e}");
-            return Ok(None);
+            let message = format!("this session cannot be looked up in the shared session store now: {e}");
+            return Err(event(EventCode::UnknownResumeToken, message, None));
         }
     };
     let ClaimedState { session, state, from_instance, saved_ms, recorded_steps } = *claimed;
