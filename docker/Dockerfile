@@ -28,7 +28,7 @@ RUN version=$(sed -n 's/^wasm-bindgen = "=\([0-9.]*\)".*/\1/p' client/web/Cargo.
 COPY models/training/requirements.txt models/training/requirements.txt
 RUN version=$(sed -n 's/^onnxruntime==\([0-9.]*\).*/\1/p' models/training/requirements.txt) \
     && test -n "$version" \
-    && pip3 download --no-deps --only-binary=:all: --dest /tmp/wheel "onnxruntime==$version" \
+    && PIP_BREAK_SYSTEM_PACKAGES=1 pip3 download --no-deps --only-binary=:all: --dest /tmp/wheel "onnxruntime==$version" \
     && python3 -m zipfile -e /tmp/wheel/onnxruntime-*.whl /tmp/wheel/x \
     && mkdir -p /ort/lib \
     && cp "/tmp/wheel/x/onnxruntime/capi/libonnxruntime.so.$version" /ort/lib/ \

@@ -55,7 +55,10 @@ class Postgres:
         self.port = free_port()
         self.as_pg = []
         if os.getuid() == 0:
-            subprocess.run(["id", "postgres"], check=True, capture_output=True)
+            # initdb refuses root: the server runs as `postgres` (created if the package did not).
+            if subprocess.run(["id", "postgres"], capture_output=True).returncode != 0:
+                subprocess.run(["useradd", "--system", "--home-dir", "/var/lib/postgresql", "--shell", "/bin/bash",
+                                "postgres"], check=True)
             shutil.chown(self.dir, "postgres")
             self.as_pg = ["runuser", "-u", "postgres", "--"]
         self.url = f"postgres://touchwalker@127.0.0.1:{self.port}/postgres"
