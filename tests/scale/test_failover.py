@@ -130,16 +130,23 @@ def test_sessions_survive_a_killed_and_a_drained_instance_and_their_recordings_a
     status, body = by_name[survivor].http("/admin/cluster")
     view = json.loads(body)
     assert status == 200 and {s["instance"] for s in view["sessions"]} <= {drained, survivor}, view
-    time.sleep(3)
+    # It restarts (as a container's restart policy would) once its sessions' new servers have
+    # recorded them: their recordings stay open, not marked interrupted with the dead run.
+    topology.wait_for(lambda: len(postgres.sql("SELECT DISTINCT session_id FROM events WHERE kind = 'restored'"))
+                      >= len(killed_sessions), 5, "the restored sessions recorded")
+    restarted = topology.Instance(killed, postgres.url, logs, port=by_name[killed].port)
+    instances.append(restarted)
+    restarted.wait_listening()
+    time.sleep(2)
     drained_sessions = holders(postgres)[drained]
     status, body = by_name[drained].http("/admin/drain", method="POST")
     assert status == 202 and json.loads(body)["sessions"] == len(drained_sessions), body
     assert by_name[drained].process.wait(15) == 0, "a drained instance exits cleanly"
     report = topology.bot_report(bots, out, SECONDS + 30)
-    # Registrations: the killed instance has gone silent, the drained one stopped, one is left.
+    # Registrations: the killed instance is back, the drained one stopped.
     status, body = by_name[survivor].http("/admin/cluster")
     alive = {i["instance"]: (i["alive"], i["stopped_ms"] is not None) for i in json.loads(body)["instances"]}
-    assert alive == {killed: (False, False), drained: (False, True), survivor: (True, False)}, alive
+    assert alive == {killed: (True, False), drained: (False, True), survivor: (True, False)}, alive
 
     per_session = {s["session_id"]: s for s in report["per_session"]}
     assert len(per_session) == SESSIONS, report["per_session"]

@@ -88,10 +88,10 @@ class Instance:
     """One `touchwalker-server serve` on a free loopback port, recording to and sharing session
     state through `store_url` (or neither, with `store_url=None`)."""
 
-    def __init__(self, name, store_url, log_dir, extra_env=None):
+    def __init__(self, name, store_url, log_dir, extra_env=None, port=None):
         self.name = name
-        self.port = free_port()
-        self.log = open(Path(log_dir) / f"{name}.log", "w")
+        self.port = port or free_port()
+        self.log = open(Path(log_dir) / f"{name}.log", "a")
         env = {**os.environ, "NO_COLOR": "1", "TOUCHWALKER_INSTANCE": name, "TOUCHWALKER_THREADS": "1",
                "TOUCHWALKER_LOG_LEVEL": "info", **(extra_env or {})}
         record = ["--no-record"]

@@ -184,10 +184,12 @@ pub fn select_frames_sql() -> String {
     format!("SELECT {} FROM frames WHERE session_id = $1 ORDER BY tick", FRAME_COLUMNS.join(", "))
 }
 
-/// Inserts a session (a second start of the same id is ignored).
+/// Inserts a session. A second start of the same id (a session another server resumed from its
+/// saved state, docs/deploy.md) keeps the row and only moves it to the new run while it is open,
+/// so a restart of the first server does not mark it interrupted.
 pub const INSERT_SESSION: &str = "INSERT INTO sessions (session_id, run_id, participant, session_label, client, \
      model_name, model_hash, mode, started_ms, condition) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) \
-     ON CONFLICT (session_id) DO NOTHING";
+     ON CONFLICT (session_id) DO UPDATE SET run_id = excluded.run_id WHERE sessions.ended_ms IS NULL";
 /// Inserts a model description (known ones are kept).
 pub const INSERT_MODEL: &str = "INSERT INTO models (name, hash, fps, max_turn_rad, skeleton_json) VALUES ($1, $2, $3, $4, $5) \
      ON CONFLICT (name, hash) DO NOTHING";
