@@ -22,7 +22,8 @@ pub async fn serve_recorded(config: Config) -> anyhow::Result<()> {
     } else {
         let identity = crate::cluster::Identity {
             instance_id: if config.instance.is_empty() {
-                format!("{}:{}", host_name(), config.listen.port())
+                // The bound port (a `:0` listen gets its own).
+                format!("{}:{}", host_name(), listener.local_addr().map_or(config.listen.port(), |a| a.port()))
             } else {
                 config.instance.clone()
             },
