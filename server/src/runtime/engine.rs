@@ -14,6 +14,7 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use glam::{Quat, Vec2, Vec3};
+use serde::{Deserialize, Serialize};
 use touchwalker_client::legs::ik_two_bone;
 use touchwalker_motion::AvatarFrame;
 use touchwalker_motion::contact::foot_point;
@@ -52,7 +53,7 @@ pub const CARRY_REUSED_STEPS: u32 = 3;
 pub const STAND_HALF_SPACING_M: f32 = 0.1;
 
 /// One frame of user input, in the avatar's current frame {t}.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct StepInput {
     /// Each touched (stance) foot's avatar-local ground position (x = left, z = forward), `None`
     /// for a foot in swing.
@@ -138,7 +139,7 @@ impl Relocation {
 }
 
 /// A pose for clients and recording.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PoseFrame {
     /// Frames stepped so far.
     pub frame: u64,
@@ -179,8 +180,9 @@ impl PoseFrame {
 /// second at 30 Hz).
 pub const RECENT_FRAMES: usize = 32;
 
-/// One session's motion: the k+1-frame history and the last input.
-#[derive(Clone, Debug)]
+/// One session's motion: the k+1-frame history and the last input. Serializable, so a session can
+/// be saved and resumed on another server (`serve::handoff`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct MotionState {
     history: VecDeque<FrameState>,
     /// The last input applied.
@@ -202,6 +204,7 @@ pub struct MotionState {
     /// Steps in a row with no finger down.
     lifted_steps: u32,
     /// Steps in a row that reused the last input (a realtime client's next one was late).
+    #[serde(default)]
     reused_steps: u32,
     /// While the avatar stands for a lifted hand: the world positions of its planted feet.
     standing_feet_m: Option<[Vec2; 2]>,
