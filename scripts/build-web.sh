@@ -26,6 +26,8 @@ wasm-bindgen --target web --no-typescript --out-dir "$OUT.tmp/pkg" \
 cp -R client/web/www/. "$OUT.tmp/"
 cp client/web/node_modules/three/build/three.module.js client/web/node_modules/three/build/three.core.js \
   client/web/node_modules/three/LICENSE "$OUT.tmp/vendor/"
+# The dashboard's QR codes of join links (MIT, Kazuhiko Arase).
+cp client/web/node_modules/qrcode-generator/dist/qrcode.mjs "$OUT.tmp/vendor/qrcode.mjs"
 rm -rf "$OUT"
 mv "$OUT.tmp" "$OUT"
 printf 'build-web.sh: %s (wasm %s KiB)\n' "$OUT" "$(( $(stat -c %s "$OUT/pkg/touchwalker_web_bg.wasm") / 1024 ))"

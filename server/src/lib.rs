@@ -7,7 +7,11 @@
 //! - [`serve`]: `serve` — the motion server: WebSocket sessions, the batched 30 Hz stepper,
 //!   limits, resume, health and metrics, and the study conditions' motion sources (MotionNet and
 //!   the virtual-joystick `baseline`).
-//! - [`service`]: the whole service the `serve` command runs: the server with its recorder.
+//! - [`study`]: a study run on the server (`serve --study`): the study file, participants and
+//!   their tokens, steps and answers (written through the recording's store), the
+//!   experimenter's dashboard API and the live view of every session.
+//! - [`service`]: the whole service the `serve` command runs: the server with its recorder
+//!   and study.
 //! - [`tools`]: the offline tools on top of the runtime, bottom-up: `clips` (BVH files, clip
 //!   names, loading, a clip frame's UI input), `drive` (the runtime stepped over clips), `eval`
 //!   (the paper's metrics; the figures themselves are [`touchwalker_motion::quality`]),
@@ -19,16 +23,17 @@ pub mod record;
 pub mod runtime;
 pub mod serve;
 pub mod service;
+pub mod study;
 pub mod tools;
 
 #[cfg(test)]
 mod layers {
     //! The top-level modules form layers, bottom-up: `runtime`, `tools`, `serve`, `record`,
-    //! `service`; a module uses only those below it.
+    //! `study`, `service`; a module uses only those below it.
 
     use std::path::Path;
 
-    const LAYERS: &[&str] = &["runtime", "tools", "serve", "record", "service"];
+    const LAYERS: &[&str] = &["runtime", "tools", "serve", "record", "study", "service"];
 
     fn sources(dir: &Path, out: &mut Vec<(String, String)>) {
         for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {

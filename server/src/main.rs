@@ -176,6 +176,9 @@ struct ServeArgs {
     /// Do not record sessions.
     #[arg(long)]
     no_record: bool,
+    /// Run a study (docs/study.md): its dashboard at /study/, participants' join links.
+    #[arg(long)]
+    study: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -226,6 +229,7 @@ fn serve_flags(args: ServeArgs) -> (Option<PathBuf>, Vec<(&'static str, toml::Va
         scenes_dir,
         record,
         no_record,
+        study,
     } = args;
     let text = |v: String| toml::Value::String(v);
     let path = |p: PathBuf| toml::Value::String(p.display().to_string());
@@ -242,6 +246,7 @@ fn serve_flags(args: ServeArgs) -> (Option<PathBuf>, Vec<(&'static str, toml::Va
     flags.extend(scenes_dir.map(|v| ("scenes_dir", path(v))));
     flags.extend(record.map(|v| ("record", text(v))));
     flags.extend(no_record.then(|| ("record", text("off".into()))));
+    flags.extend(study.map(|v| ("study", path(v))));
     if !allow_origin.is_empty() {
         flags.push(("allowed_origins", toml::Value::Array(allow_origin.into_iter().map(text).collect())));
     }

@@ -1,10 +1,14 @@
 //! The whole service the `serve` command runs: the motion server ([`crate::serve`]) with the
-//! recorder ([`crate::record`]) on its tap, until SIGINT or SIGTERM.
+//! recorder ([`crate::record`]) on its tap and, with a study file, the study
+//! ([`crate::study`]: its participants' tokens, its dashboard and API), until SIGINT or SIGTERM.
+
+use std::sync::Arc;
 
 use tokio::net::TcpListener;
 use tracing::info;
 
-use crate::serve::{self, Config, Hooks};
+use crate::serve::{self, Config, Hooks, ParticipantBook, TapObserver};
+use crate::study::Study;
 
 /// Binds the configured address and serves until SIGINT or SIGTERM, recording every session
 /// (`config.record`); after the last client's bye the recorder writes everything queued.
@@ -12,10 +16,34 @@ pub async fn serve_recorded(config: Config) -> anyhow::Result<()> {
     let listener = TcpListener::bind(config.listen)
         .await
         .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.listen))?;
+    serve_on(listener, config, serve::shutdown_signal()).await
+}
+
+/// [`serve_recorded`] on a bound listener until `shutdown` (for tests).
+pub async fn serve_on(
+    listener: TcpListener,
+    config: Config,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
     let for_recorder = config.clone();
     let recorder = tokio::task::spawn_blocking(move || crate::record::start(&for_recorder)).await??;
-    let hooks = Hooks { tap: recorder.as_ref().map(crate::record::Recorder::tap) };
-    let served = serve::run(listener, config, hooks, serve::shutdown_signal()).await;
+    let mut hooks = Hooks { tap: recorder.as_ref().map(crate::record::Recorder::tap), ..Hooks::default() };
+    if let Some(path) = config.study.clone() {
+        let (Some(tap), Some(target)) = (&hooks.tap, crate::record::target_of(&config)) else {
+            anyhow::bail!("a study ({}) needs recording on: its answers and steps go to the recording", path.display());
+        };
+        let scenes = config.scenes_dir.clone();
+        let study = Arc::new(tokio::task::spawn_blocking(move || Study::open(&path, &scenes, &target)).await??);
+        let _ = tap.shared().observer.set(Arc::clone(&study.live) as Arc<dyn TapObserver>);
+        info!(
+            study = study.file.id.as_str(),
+            participants = study.participants().len(),
+            "study loaded: dashboard at /study/"
+        );
+        hooks.participants = Some(Arc::clone(&study) as Arc<dyn ParticipantBook>);
+        hooks.routes = Some(Arc::new(move |gate| crate::study::api::routes(Arc::clone(&study), gate)));
+    }
+    let served = serve::run(listener, config, hooks, shutdown).await;
     if let Some(recorder) = recorder {
         let summary = tokio::task::spawn_blocking(move || recorder.finish()).await?;
         info!(frames = summary.frames_written, lost = summary.frames_lost, "recording complete");

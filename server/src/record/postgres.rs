@@ -10,7 +10,9 @@ use postgres::binary_copy::BinaryCopyInWriter;
 use postgres::types::{ToSql, Type};
 use postgres::{Client, NoTls, Row};
 
-use super::rows::{Batch, EventRow, FrameRow, ModelRow, RunRow, SessionRow, SessionSummary};
+use super::rows::{
+    AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, RunRow, SessionRow, SessionSummary, StepRow,
+};
 use super::schema::{self, Dialect, FRAME_COLUMNS, Migration};
 use super::store::{OpenRun, SessionFilter, Store, StoreError};
 
@@ -342,5 +344,93 @@ impl Store for PostgresStore {
             )
             .map_err(err)?;
         Ok(u64::try_from(row.get::<_, i64>(0)).unwrap_or(0))
+    }
+
+    fn put_participant(&mut self, row: &ParticipantRow) -> Result<(), StoreError> {
+        self.client
+            .execute(
+                schema::UPSERT_PARTICIPANT,
+                &[&row.participant, &row.study, &row.order_json, &row.created_ms, &row.region_scale, &row.notes],
+            )
+            .map_err(err)?;
+        Ok(())
+    }
+
+    fn participants(&mut self, study: &str) -> Result<Vec<ParticipantRow>, StoreError> {
+        let rows = self.client.query(schema::SELECT_PARTICIPANTS, &[&study]).map_err(err)?;
+        Ok(rows
+            .iter()
+            .map(|r| ParticipantRow {
+                participant: r.get(0),
+                study: r.get(1),
+                order_json: r.get(2),
+                created_ms: r.get(3),
+                region_scale: r.get(4),
+                notes: r.get(5),
+            })
+            .collect())
+    }
+
+    fn put_answers(&mut self, rows: &[AnswerRow]) -> Result<(), StoreError> {
+        let mut tx = self.client.transaction().map_err(err)?;
+        for a in rows {
+            tx.execute(schema::DELETE_ANSWER, &[&a.participant, &a.form, &a.condition, &a.item]).map_err(err)?;
+            tx.execute(
+                schema::INSERT_ANSWER,
+                &[&a.participant, &a.form, &a.condition, &a.item, &a.section, &a.value, &a.answered_ms],
+            )
+            .map_err(err)?;
+        }
+        tx.commit().map_err(err)
+    }
+
+    fn answers(&mut self, participant: &str) -> Result<Vec<AnswerRow>, StoreError> {
+        let rows = self.client.query(schema::SELECT_ANSWERS, &[&participant]).map_err(err)?;
+        Ok(rows
+            .iter()
+            .map(|r| AnswerRow {
+                participant: r.get(0),
+                form: r.get(1),
+                condition: r.get(2),
+                item: r.get(3),
+                section: r.get(4),
+                value: r.get(5),
+                answered_ms: r.get(6),
+            })
+            .collect())
+    }
+
+    fn put_step(&mut self, row: &StepRow) -> Result<(), StoreError> {
+        self.client
+            .execute(
+                schema::UPSERT_STEP,
+                &[
+                    &row.participant,
+                    &row.step_index,
+                    &row.kind,
+                    &row.condition,
+                    &row.reference,
+                    &row.started_ms,
+                    &row.ended_ms,
+                ],
+            )
+            .map_err(err)?;
+        Ok(())
+    }
+
+    fn steps(&mut self, participant: &str) -> Result<Vec<StepRow>, StoreError> {
+        let rows = self.client.query(schema::SELECT_STEPS, &[&participant]).map_err(err)?;
+        Ok(rows
+            .iter()
+            .map(|r| StepRow {
+                participant: r.get(0),
+                step_index: r.get(1),
+                kind: r.get(2),
+                condition: r.get(3),
+                reference: r.get(4),
+                started_ms: r.get(5),
+                ended_ms: r.get(6),
+            })
+            .collect())
     }
 }

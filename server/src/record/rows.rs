@@ -325,3 +325,58 @@ impl Batch {
             && self.heartbeat.is_none()
     }
 }
+
+/// A study participant (`study_participants`; `docs/study.md`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ParticipantRow {
+    /// The label, as in the sessions' `participant`.
+    pub participant: String,
+    /// The study file's id.
+    pub study: String,
+    /// The conditions in this participant's order, as a JSON array.
+    pub order_json: String,
+    /// When the participant was created (ms since the Unix epoch).
+    pub created_ms: i64,
+    /// The touch-region size chosen in the TouchWalker tutorial (0.5..1.5).
+    pub region_scale: Option<f32>,
+    /// The experimenter's notes.
+    pub notes: Option<String>,
+}
+
+/// One questionnaire answer (`study_answers`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct AnswerRow {
+    /// The participant.
+    pub participant: String,
+    /// The form's id (`demographics`, `post_task`).
+    pub form: String,
+    /// The condition a post-task form is about; `None` for demographics.
+    pub condition: Option<String>,
+    /// The item's id.
+    pub item: String,
+    /// The item's section (post-task items), if any.
+    pub section: Option<String>,
+    /// The answer as text (numbers in decimal).
+    pub value: String,
+    /// When it was answered (ms since the Unix epoch).
+    pub answered_ms: i64,
+}
+
+/// One step of a participant's study (`study_steps`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct StepRow {
+    /// The participant.
+    pub participant: String,
+    /// Its place in the participant's expanded step list.
+    pub step_index: i64,
+    /// `consent`, `form`, `tutorial`, `task`, `interview` or `thanks`.
+    pub kind: String,
+    /// The condition of a tutorial, task or post-task form step.
+    pub condition: Option<String>,
+    /// The form or task id.
+    pub reference: Option<String>,
+    /// When it started (ms since the Unix epoch).
+    pub started_ms: Option<i64>,
+    /// When it ended.
+    pub ended_ms: Option<i64>,
+}

@@ -5,7 +5,7 @@
 //! than this code's.
 
 /// The schema version this code writes.
-pub const SCHEMA_VERSION: i64 = 3;
+pub const SCHEMA_VERSION: i64 = 4;
 
 /// One step of the schema.
 pub struct Migration {
@@ -111,6 +111,39 @@ CREATE INDEX sessions_by_participant ON sessions (participant, started_ms)",
 ALTER TABLE sessions ADD COLUMN condition TEXT NOT NULL DEFAULT 'touchwalker';
 ALTER TABLE frames ADD COLUMN stick_x REAL;
 ALTER TABLE frames ADD COLUMN stick_y REAL",
+    },
+    Migration {
+        version: 4,
+        description: "studies: participants and their order, questionnaire answers, steps",
+        sql: "
+CREATE TABLE study_participants (
+    participant TEXT PRIMARY KEY,
+    study TEXT NOT NULL,
+    order_json TEXT NOT NULL,
+    created_ms BIGINT NOT NULL,
+    region_scale REAL,
+    notes TEXT
+);
+CREATE TABLE study_answers (
+    participant TEXT NOT NULL,
+    form TEXT NOT NULL,
+    condition TEXT,
+    item TEXT NOT NULL,
+    section TEXT,
+    value TEXT NOT NULL,
+    answered_ms BIGINT NOT NULL
+);
+CREATE UNIQUE INDEX study_answers_key ON study_answers (participant, form, COALESCE(condition, ''), item);
+CREATE TABLE study_steps (
+    participant TEXT NOT NULL,
+    step_index BIGINT NOT NULL,
+    kind TEXT NOT NULL,
+    condition TEXT,
+    ref TEXT,
+    started_ms BIGINT,
+    ended_ms BIGINT,
+    PRIMARY KEY (participant, step_index)
+)",
     },
 ];
 
@@ -230,3 +263,29 @@ pub const SELECT_MODEL: &str =
     "SELECT name, hash, fps, max_turn_rad, skeleton_json FROM models WHERE name = $1 AND hash = $2";
 /// A run's settings.
 pub const SELECT_RUN: &str = "SELECT run_id, smoothing_beta, config_json FROM runs WHERE run_id = $1";
+
+/// Inserts or replaces a study participant (`notes` and `region_scale` included).
+pub const UPSERT_PARTICIPANT: &str = "INSERT INTO study_participants (participant, study, order_json, created_ms, \
+     region_scale, notes) VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT (participant) DO UPDATE SET \
+     study = excluded.study, order_json = excluded.order_json, region_scale = excluded.region_scale, \
+     notes = excluded.notes";
+/// A study's participants in creation order.
+pub const SELECT_PARTICIPANTS: &str = "SELECT participant, study, order_json, created_ms, region_scale, notes \
+     FROM study_participants WHERE study = $1 ORDER BY created_ms, participant";
+/// Removes an answer before it is written again (the key holds a nullable condition).
+pub const DELETE_ANSWER: &str = "DELETE FROM study_answers WHERE participant = $1 AND form = $2 \
+     AND COALESCE(condition, '') = COALESCE(CAST($3 AS TEXT), '') AND item = $4";
+/// Inserts an answer.
+pub const INSERT_ANSWER: &str = "INSERT INTO study_answers (participant, form, condition, item, section, value, \
+     answered_ms) VALUES ($1, $2, $3, $4, $5, $6, $7)";
+/// A participant's answers in the order given.
+pub const SELECT_ANSWERS: &str = "SELECT participant, form, condition, item, section, value, answered_ms \
+     FROM study_answers WHERE participant = $1 ORDER BY answered_ms, form, item";
+/// Inserts or replaces a participant's step.
+pub const UPSERT_STEP: &str = "INSERT INTO study_steps (participant, step_index, kind, condition, ref, started_ms, \
+     ended_ms) VALUES ($1, $2, $3, $4, $5, $6, $7) ON CONFLICT (participant, step_index) DO UPDATE SET \
+     kind = excluded.kind, condition = excluded.condition, ref = excluded.ref, started_ms = excluded.started_ms, \
+     ended_ms = excluded.ended_ms";
+/// A participant's steps in order.
+pub const SELECT_STEPS: &str = "SELECT participant, step_index, kind, condition, ref, started_ms, ended_ms \
+     FROM study_steps WHERE participant = $1 ORDER BY step_index";

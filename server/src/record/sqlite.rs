@@ -6,7 +6,9 @@ use std::path::Path;
 
 use rusqlite::{Connection, OptionalExtension, params};
 
-use super::rows::{Batch, EventRow, FrameRow, ModelRow, RunRow, SessionRow, SessionSummary};
+use super::rows::{
+    AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, RunRow, SessionRow, SessionSummary, StepRow,
+};
 use super::schema::{self, Dialect, Migration};
 use super::store::{OpenRun, SessionFilter, Store, StoreError};
 
@@ -338,5 +340,99 @@ impl Store for SqliteStore {
             .with_extension(format!("{}-wal", self.path.extension().and_then(|e| e.to_str()).unwrap_or_default()));
         let size = |p: &Path| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
         Ok(size(&self.path) + size(&wal))
+    }
+
+    fn put_participant(&mut self, row: &ParticipantRow) -> Result<(), StoreError> {
+        self.connection
+            .execute(
+                &q(schema::UPSERT_PARTICIPANT),
+                params![row.participant, row.study, row.order_json, row.created_ms, row.region_scale, row.notes],
+            )
+            .map_err(err)?;
+        Ok(())
+    }
+
+    fn participants(&mut self, study: &str) -> Result<Vec<ParticipantRow>, StoreError> {
+        let mut statement = self.connection.prepare(&q(schema::SELECT_PARTICIPANTS)).map_err(err)?;
+        let rows = statement
+            .query_map(params![study], |r| {
+                Ok(ParticipantRow {
+                    participant: r.get(0)?,
+                    study: r.get(1)?,
+                    order_json: r.get(2)?,
+                    created_ms: r.get(3)?,
+                    region_scale: r.get(4)?,
+                    notes: r.get(5)?,
+                })
+            })
+            .map_err(err)?;
+        rows.collect::<Result<_, _>>().map_err(err)
+    }
+
+    fn put_answers(&mut self, rows: &[AnswerRow]) -> Result<(), StoreError> {
+        let tx = self.connection.transaction().map_err(err)?;
+        for a in rows {
+            tx.execute(&q(schema::DELETE_ANSWER), params![a.participant, a.form, a.condition, a.item]).map_err(err)?;
+            tx.execute(
+                &q(schema::INSERT_ANSWER),
+                params![a.participant, a.form, a.condition, a.item, a.section, a.value, a.answered_ms],
+            )
+            .map_err(err)?;
+        }
+        tx.commit().map_err(err)
+    }
+
+    fn answers(&mut self, participant: &str) -> Result<Vec<AnswerRow>, StoreError> {
+        let mut statement = self.connection.prepare(&q(schema::SELECT_ANSWERS)).map_err(err)?;
+        let rows = statement
+            .query_map(params![participant], |r| {
+                Ok(AnswerRow {
+                    participant: r.get(0)?,
+                    form: r.get(1)?,
+                    condition: r.get(2)?,
+                    item: r.get(3)?,
+                    section: r.get(4)?,
+                    value: r.get(5)?,
+                    answered_ms: r.get(6)?,
+                })
+            })
+            .map_err(err)?;
+        rows.collect::<Result<_, _>>().map_err(err)
+    }
+
+    fn put_step(&mut self, row: &StepRow) -> Result<(), StoreError> {
+        self.connection
+            .execute(
+                &q(schema::UPSERT_STEP),
+                params![
+                    row.participant,
+                    row.step_index,
+                    row.kind,
+                    row.condition,
+                    row.reference,
+                    row.started_ms,
+                    row.ended_ms
+                ],
+            )
+            .map_err(err)?;
+        Ok(())
+    }
+
+    fn steps(&mut self, participant: &str) -> Result<Vec<StepRow>, StoreError> {
+        let mut statement = self.connection.prepare(&q(schema::SELECT_STEPS)).map_err(err)?;
+        let rows = statement
+            .query_map(params![participant], |r| {
+                Ok(StepRow {
+                    participant: r.get(0)?,
+                    step_index: r.get(1)?,
+                    kind: r.get(2)?,
+                    condition: r.get(3)?,
+                    reference: r.get(4)?,
+                    started_ms: r.get(5)?,
+                    ended_ms: r.get(6)?,
+                })
+            })
+            .map_err(err)?;
+        rows.collect::<Result<_, _>>().map_err(err)
     }
 }

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use super::rows::{Batch, EventRow, FrameRow, ModelRow, RunRow, SessionSummary};
+use super::rows::{AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, RunRow, SessionSummary, StepRow};
 use super::schema::{MIGRATIONS, Migration, SCHEMA_VERSION};
 
 /// A storage failure, with the backend's message.
@@ -155,6 +155,24 @@ pub trait Store: Send {
 
     /// Bytes the store takes (file size; the database's tables for PostgreSQL).
     fn size_bytes(&mut self) -> Result<u64, StoreError>;
+
+    /// Writes a study participant (a new one, or its changed notes or region size).
+    fn put_participant(&mut self, row: &ParticipantRow) -> Result<(), StoreError>;
+
+    /// A study's participants in creation order.
+    fn participants(&mut self, study: &str) -> Result<Vec<ParticipantRow>, StoreError>;
+
+    /// Writes answers in one transaction; an answer given again replaces the earlier one.
+    fn put_answers(&mut self, rows: &[AnswerRow]) -> Result<(), StoreError>;
+
+    /// A participant's answers.
+    fn answers(&mut self, participant: &str) -> Result<Vec<AnswerRow>, StoreError>;
+
+    /// Writes a participant's step (its start, then its end).
+    fn put_step(&mut self, row: &StepRow) -> Result<(), StoreError>;
+
+    /// A participant's steps in order.
+    fn steps(&mut self, participant: &str) -> Result<Vec<StepRow>, StoreError>;
 }
 
 /// Brings a store to this code's schema version (or refuses a newer one).

@@ -51,11 +51,20 @@ impl Denied {
     }
 }
 
+/// Participant tokens issued while the server runs (a study's participants, `crate::study`):
+/// the label a token belongs to, if it is one of them and still valid.
+pub trait ParticipantBook: Send + Sync {
+    /// The participant whose token `token` is (compared in constant time), `None` otherwise.
+    fn participant(&self, token: &Secret) -> Option<String>;
+}
+
 /// The tokens a server was configured with.
 pub(crate) struct Tokens {
     study: Option<Secret>,
     participants: Vec<(String, Secret)>,
     admin: Option<Secret>,
+    /// Participant tokens issued at run time.
+    book: Option<std::sync::Arc<dyn ParticipantBook>>,
 }
 
 impl Tokens {
@@ -67,18 +76,28 @@ impl Tokens {
             .filter_map(|entry| entry.expose().split_once(':'))
             .map(|(label, token)| (label.to_owned(), Secret::new(token)))
             .collect();
-        Self { study: config.study_token.clone(), participants, admin: config.admin_token.clone() }
+        Self { study: config.study_token.clone(), participants, admin: config.admin_token.clone(), book: None }
+    }
+
+    /// These tokens and those `book` issues.
+    pub fn with_book(mut self, book: Option<std::sync::Arc<dyn ParticipantBook>>) -> Self {
+        self.book = book;
+        self
     }
 
     /// What `token` allows a hello naming `participant`.
     pub fn grant(&self, token: Option<&Secret>, participant: Option<&str>) -> Result<Grant, Denied> {
-        if self.study.is_none() && self.participants.is_empty() {
+        let issued = match (token, &self.book) {
+            (Some(token), Some(book)) => book.participant(token),
+            _ => None,
+        };
+        if self.study.is_none() && self.participants.is_empty() && issued.is_none() {
             return Ok(Grant::Any);
         }
         let token = token.ok_or(Denied::Missing)?;
         // Every configured token is compared (no early exit), each in constant time.
         let study = self.study.as_ref().is_some_and(|s| s.matches(token));
-        let mut label = None;
+        let mut label = issued.as_ref();
         for (name, secret) in &self.participants {
             if secret.matches(token) {
                 label = Some(name);

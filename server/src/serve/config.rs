@@ -102,6 +102,9 @@ pub struct Config {
     pub record_batch_ms: u64,
     /// Events the recorder's queue holds before the tap drops (and counts) them.
     pub record_queue: usize,
+    /// A study file (`docs/study.md`): with it the server offers the experimenter's dashboard
+    /// at `/study/` and the participants' study flow.
+    pub study: Option<PathBuf>,
 }
 
 impl Default for Config {
@@ -141,6 +144,7 @@ impl Default for Config {
             record: "recording.db".into(),
             record_batch_ms: 200,
             record_queue: 65_536,
+            study: None,
         }
     }
 }
@@ -217,6 +221,7 @@ const KEYS: &[(&str, Kind)] = &[
     ("record", Kind::Text),
     ("record_batch_ms", Kind::Integer),
     ("record_queue", Kind::Integer),
+    ("study", Kind::Text),
 ];
 
 /// The environment variable for a key: `TOUCHWALKER_` and the key in capitals.

@@ -107,7 +107,7 @@ pub(crate) fn address_limit(ip: IpAddr, limit: usize, limit_loopback: bool) -> u
 
 /// The peer's address, for handlers (`ConnectInfo<PeerAddr>`).
 #[derive(Clone, Copy, Debug)]
-pub(crate) struct PeerAddr(pub SocketAddr);
+pub struct PeerAddr(pub SocketAddr);
 
 impl Connected<IncomingStream<'_, GuardedListener>> for PeerAddr {
     fn connect_info(stream: IncomingStream<'_, GuardedListener>) -> Self {

@@ -71,11 +71,13 @@ pub use conditions::Conditions;
 pub use config::Config;
 pub use scripted::ScriptedSource;
 pub use source::{MotionSource, SourceInfo};
-pub use tap::{Tap, TapEvent};
+pub use access::ParticipantBook;
+pub use listener::PeerAddr;
+pub use tap::{Tap, TapEvent, TapObserver};
 
 use connection::Connection;
 use link::lock;
-use listener::{AddressBook, GuardedListener, PeerAddr, address_limit};
+use listener::{AddressBook, GuardedListener, address_limit};
 use metrics::Metrics;
 use registry::Registry;
 use stepper::StepperHandle;
@@ -91,6 +93,32 @@ const READ_BUFFER_BYTES: usize = 4 * 1024;
 pub struct Hooks {
     /// Where every session's frames go (the recorder).
     pub tap: Option<Tap>,
+    /// Participant tokens issued while the server runs (a study's).
+    pub participants: Option<Arc<dyn ParticipantBook>>,
+    /// More HTTP routes (a study's dashboard and API), given the server's [`AdminGate`].
+    pub routes: Option<Arc<dyn Fn(AdminGate) -> Router + Send + Sync>>,
+}
+
+/// The admin surface's check (the admin token, or a loopback peer without one) with the same
+/// failed-attempt limit `/metrics` uses, for routes added through [`Hooks::routes`].
+#[derive(Clone)]
+pub struct AdminGate(Arc<App>);
+
+impl AdminGate {
+    /// `Ok` if the request may see the admin surface; else the refusal to send (401, 403, 429).
+    pub fn check(&self, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Response> {
+        admin_check(&self.0, headers, peer)
+    }
+
+    /// Counts a failed token attempt of `peer` (another surface's wrong token).
+    pub fn failed(&self, peer: PeerAddr) {
+        self.0.failures.failed(peer.0.ip(), tokio::time::Instant::now());
+    }
+
+    /// How long `peer` must still wait after spending its failed token attempts.
+    pub fn blocked(&self, peer: PeerAddr) -> Option<std::time::Duration> {
+        self.0.failures.blocked(peer.0.ip(), tokio::time::Instant::now())
+    }
 }
 
 /// Everything a connection shares.
@@ -375,6 +403,7 @@ pub async fn run_with_source<S: MotionSource>(
     };
     let metrics = Arc::new(Metrics::default());
     let tap = hooks.tap.clone();
+    let (book, routes) = (hooks.participants.clone(), hooks.routes.clone());
     let stepper = StepperHandle::spawn(source, Arc::clone(&metrics), hooks.tap)?;
     let info = stepper.info.clone();
     if let Some(tap) = &tap {
@@ -393,7 +422,7 @@ pub async fn run_with_source<S: MotionSource>(
         },
         connections: Arc::new(Semaphore::new(config.max_connections())),
         pending: Arc::default(),
-        tokens: access::Tokens::new(&config),
+        tokens: access::Tokens::new(&config).with_book(book),
         failures: access::Failures::new(config.max_failed_tokens_per_minute),
         config,
         metrics,
@@ -440,7 +469,11 @@ pub async fn run_with_source<S: MotionSource>(
     if let Some(acceptor) = tls {
         listener = listener.with_tls(acceptor);
     }
-    let service = router(Arc::clone(&app)).into_make_service_with_connect_info::<PeerAddr>();
+    let mut http = router(Arc::clone(&app));
+    if let Some(routes) = routes {
+        http = http.merge(routes(AdminGate(Arc::clone(&app))));
+    }
+    let service = http.into_make_service_with_connect_info::<PeerAddr>();
     let served = axum::serve(listener, service).with_graceful_shutdown(signal).await;
     // Upgraded connections outlive axum's own tracking: wait for ours to finish their bye.
     lock(&app.done).take();

@@ -176,6 +176,15 @@ pub struct RecorderHealth {
     pub batches: AtomicU64,
 }
 
+/// Something that watches every tap event as it is offered (the study dashboard's live view):
+/// called on the offering thread (the stepper's, a session's), so it must only note and return.
+pub trait TapObserver: Send + Sync + std::fmt::Debug {
+    /// An event offered to the tap.
+    fn observe(&self, event: &TapEvent);
+    /// An event the tap's full queue dropped (it never reaches the recording).
+    fn dropped(&self, session_id: &str, frame: bool);
+}
+
 /// What the tap's two ends share.
 #[derive(Debug, Default)]
 pub struct TapShared {
@@ -183,6 +192,8 @@ pub struct TapShared {
     lost: Mutex<HashMap<String, Lost>>,
     /// Set by a recorder that consumes this tap.
     pub health: OnceLock<Arc<RecorderHealth>>,
+    /// Set (once) by whoever watches the events live.
+    pub observer: OnceLock<Arc<dyn TapObserver>>,
 }
 
 impl TapShared {
@@ -274,9 +285,16 @@ impl Tap {
     /// Offers an event without waiting; counts it as dropped (overall and for its session) when
     /// the queue is full. A gone receiver is not an error (the recorder may have stopped).
     pub(crate) fn offer(&self, event: TapEvent, metrics: &Arc<Metrics>) {
+        let observer = self.shared.observer.get();
+        if let Some(observer) = observer {
+            observer.observe(&event);
+        }
         if let Err(TrySendError::Full(event)) = self.sender.try_send(event) {
             metrics.tap_dropped.fetch_add(1, Ordering::Relaxed);
             let frame = matches!(event, TapEvent::Frame { .. });
+            if let Some(observer) = observer {
+                observer.dropped(event.session_id(), frame);
+            }
             if let Some(health) = self.shared.health.get()
                 && frame
             {

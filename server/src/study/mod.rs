@@ -1,0 +1,601 @@
+//! A study run on the server (`serve --study FILE`, `docs/study.md`): the study file, its
+//! participants (each with an assigned condition order and a token of their own, issued at run
+//! time and held only in memory, which stops working when the study ends), each participant's
+//! progress through the steps, their answers, and the experimenter's dashboard and API
+//! (`/study/...`). Everything lands in the recording (`study_participants`, `study_answers`,
+//! `study_steps`, schema v4) through the recorder's [`Store`].
+//!
+//! # Layout
+//! - [`file`]: the study file, checked, and each participant's expanded steps.
+//! - [`live`]: every session's live figures for the dashboard (a tap observer).
+//! - [`api`]: the HTTP routes: the admin API and dashboard, the participant's API.
+//!
+//! This layer sits above `record` (it writes through a store) and below `service`.
+
+pub mod api;
+pub mod file;
+pub mod live;
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use serde::Serialize;
+use touchwalker_proto::Secret;
+
+use crate::record::rows::{AnswerRow, ParticipantRow, StepRow};
+use crate::record::{Store, StoreError, Target};
+use crate::serve::ParticipantBook;
+use file::{Step, StepKind, StudyFile};
+pub use live::Live;
+
+/// Where a participant is.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Status {
+    /// Created; the experimenter has not started them.
+    Waiting,
+    /// On a step.
+    Running,
+    /// Paused by the experimenter.
+    Paused,
+    /// Every step done.
+    Done,
+}
+
+/// One participant, as the server holds them.
+struct Participant {
+    label: String,
+    order: Vec<String>,
+    steps: Vec<Step>,
+    times: Vec<(Option<i64>, Option<i64>)>,
+    created_ms: i64,
+    token: Secret,
+    region_scale: Option<f32>,
+    notes: Option<String>,
+    current: usize,
+    status: Status,
+}
+
+/// What the dashboard and the participant's page see of a participant.
+#[derive(Clone, Debug, Serialize)]
+pub struct ParticipantView {
+    /// The label.
+    pub participant: String,
+    /// The condition order.
+    pub order: Vec<String>,
+    /// Where they are.
+    pub status: Status,
+    /// The current step's index.
+    pub current: usize,
+    /// Every step with its times.
+    pub steps: Vec<StepView>,
+    /// When they were created.
+    pub created_ms: i64,
+    /// The touch-region size chosen.
+    pub region_scale: Option<f32>,
+    /// The experimenter's notes (admin only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub notes: Option<String>,
+    /// The join link's path and query (admin only: it carries the token).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub join: Option<String>,
+}
+
+/// A step with its times.
+#[derive(Clone, Debug, Serialize)]
+pub struct StepView {
+    /// The step.
+    #[serde(flatten)]
+    pub step: Step,
+    /// When it started.
+    pub started_ms: Option<i64>,
+    /// When it ended.
+    pub ended_ms: Option<i64>,
+}
+
+/// A refusal of a study request: the HTTP status and what the requester is told.
+#[derive(Debug)]
+pub struct Refusal {
+    /// 400, 404, 409, 500...
+    pub status: u16,
+    /// Why.
+    pub message: String,
+}
+
+impl Refusal {
+    fn new(status: u16, message: impl Into<String>) -> Self {
+        Self { status, message: message.into() }
+    }
+}
+
+impl From<StoreError> for Refusal {
+    fn from(e: StoreError) -> Self {
+        Self::new(500, format!("the recording refused the write: {e}"))
+    }
+}
+
+/// A study in progress.
+pub struct Study {
+    /// The study file.
+    pub file: StudyFile,
+    /// Which task each stage belongs to (scenes/tasks.json).
+    pub stage_tasks: HashMap<String, String>,
+    /// Every session's live figures.
+    pub live: Arc<Live>,
+    store: Mutex<Box<dyn Store>>,
+    participants: Mutex<Vec<Participant>>,
+    ended: AtomicBool,
+    /// Bumped at every change (the dashboard's stream sends when it moves).
+    pub version: AtomicU64,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A new participant token: 24 random bytes as hex.
+fn new_token() -> Secret {
+    let mut bytes = [0u8; 24];
+    if let Err(e) = getrandom::fill(&mut bytes) {
+        panic!("the operating system's random source failed: {e}");
+    }
+    Secret::new(bytes.iter().map(|b| format!("{b:02x}")).collect::<String>())
+}
+
+/// The task ids and stage names of `scenes_dir/tasks.json`, with each stage's task.
+pub fn read_tasks(scenes_dir: &Path) -> Option<(Vec<String>, HashMap<String, String>)> {
+    let text = std::fs::read_to_string(scenes_dir.join("tasks.json")).ok()?;
+    let doc: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let mut names = Vec::new();
+    let mut stage_tasks = HashMap::new();
+    for task in doc.get("tasks")?.as_array()? {
+        let id = task.get("id")?.as_str()?.to_owned();
+        for stage in task.get("stages").and_then(|s| s.as_array()).into_iter().flatten() {
+            if let Some(stage) = stage.as_str() {
+                names.push(stage.to_owned());
+                stage_tasks.insert(stage.to_owned(), id.clone());
+            }
+        }
+        names.push(id);
+    }
+    Some((names, stage_tasks))
+}
+
+/// A participant label: 1 to 32 letters, digits, `-` or `_`.
+fn check_label(label: &str) -> Result<(), Refusal> {
+    let ok = !label.is_empty() && label.len() <= 32 && label.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+    if ok { Ok(()) } else { Err(Refusal::new(400, format!("the label `{label}` must be 1 to 32 letters, digits, - or _"))) }
+}
+
+impl Study {
+    /// Loads the study file (checked against the scenes' tasks) and the participants the
+    /// recording already has for it; each gets a fresh token (links from an earlier run no
+    /// longer work).
+    pub fn open(path: &Path, scenes_dir: &Path, target: &Target) -> anyhow::Result<Self> {
+        let tasks = read_tasks(scenes_dir);
+        let file = StudyFile::load(path, tasks.as_ref().map(|(names, _)| names.as_slice()))?;
+        let mut store = target
+            .open()
+            .map_err(|e| anyhow::anyhow!("the study cannot open the recording {}: {e}", target.describe()))?;
+        let mut participants = Vec::new();
+        for row in store.participants(&file.id)? {
+            let order: Vec<String> = serde_json::from_str(&row.order_json)
+                .map_err(|e| anyhow::anyhow!("participant {} has a bad order_json: {e}", row.participant))?;
+            let steps = file.steps_for(&order);
+            let mut times = vec![(None, None); steps.len()];
+            for s in store.steps(&row.participant)? {
+                if let Some(t) = usize::try_from(s.step_index).ok().and_then(|i| times.get_mut(i)) {
+                    *t = (s.started_ms, s.ended_ms);
+                }
+            }
+            let current = times.iter().position(|(_, end)| end.is_none()).unwrap_or(steps.len());
+            let status = if current >= steps.len() {
+                Status::Done
+            } else if times[current].0.is_some() {
+                Status::Running
+            } else {
+                Status::Waiting
+            };
+            participants.push(Participant {
+                label: row.participant,
+                order,
+                steps,
+                times,
+                created_ms: row.created_ms,
+                token: new_token(),
+                region_scale: row.region_scale,
+                notes: row.notes,
+                current,
+                status,
+            });
+        }
+        Ok(Self {
+            file,
+            stage_tasks: tasks.map(|(_, s)| s).unwrap_or_default(),
+            live: Arc::default(),
+            store: Mutex::new(store),
+            participants: Mutex::new(participants),
+            ended: AtomicBool::new(false),
+            version: AtomicU64::new(1),
+        })
+    }
+
+    fn changed(&self) {
+        self.version.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Whether the experimenter ended the study (every participant token is void).
+    pub fn ended(&self) -> bool {
+        self.ended.load(Ordering::Relaxed)
+    }
+
+    /// Ends the study: from now on no participant token opens anything.
+    pub fn end(&self) {
+        self.ended.store(true, Ordering::Relaxed);
+        self.changed();
+    }
+
+    fn view(&self, p: &Participant, admin: bool) -> ParticipantView {
+        ParticipantView {
+            participant: p.label.clone(),
+            order: p.order.clone(),
+            status: p.status,
+            current: p.current,
+            steps: p
+                .steps
+                .iter()
+                .zip(&p.times)
+                .map(|(step, (started_ms, ended_ms))| StepView {
+                    step: step.clone(),
+                    started_ms: *started_ms,
+                    ended_ms: *ended_ms,
+                })
+                .collect(),
+            created_ms: p.created_ms,
+            region_scale: p.region_scale,
+            notes: if admin { p.notes.clone().or_else(|| Some(String::new())) } else { None },
+            join: admin.then(|| format!("/?study={}&token={}", url_escape(&self.file.id), p.token.expose())),
+        }
+    }
+
+    /// Every participant (for the dashboard: with notes and join links).
+    pub fn participants(&self) -> Vec<ParticipantView> {
+        lock(&self.participants).iter().map(|p| self.view(p, true)).collect()
+    }
+
+    /// One participant as their own page sees them.
+    pub fn participant_view(&self, label: &str) -> Option<ParticipantView> {
+        lock(&self.participants).iter().find(|p| p.label == label).map(|p| self.view(p, false))
+    }
+
+    /// Creates a participant (`label`, or the next free `P01`, `P02`, ...) with the order the
+    /// study's rule gives the next one. Blocking (writes the recording).
+    pub fn create(&self, label: Option<String>) -> Result<ParticipantView, Refusal> {
+        if self.ended() {
+            return Err(Refusal::new(409, "the study has ended; start the server again to run it again"));
+        }
+        let mut participants = lock(&self.participants);
+        let label = match label.filter(|l| !l.trim().is_empty()) {
+            Some(label) => {
+                check_label(&label)?;
+                if participants.iter().any(|p| p.label == label) {
+                    return Err(Refusal::new(409, format!("participant `{label}` exists already")));
+                }
+                label
+            }
+            None => (1..).map(|n| format!("P{n:02}")).find(|l| !participants.iter().any(|p| &p.label == l)).unwrap_or_default(),
+        };
+        let order = self.file.order_for(participants.len());
+        let steps = self.file.steps_for(&order);
+        let created_ms = crate::record::now_ms();
+        let row = ParticipantRow {
+            participant: label.clone(),
+            study: self.file.id.clone(),
+            order_json: serde_json::to_string(&order).unwrap_or_default(),
+            created_ms,
+            region_scale: None,
+            notes: None,
+        };
+        lock(&self.store).put_participant(&row)?;
+        let participant = Participant {
+            label,
+            times: vec![(None, None); steps.len()],
+            order,
+            steps,
+            created_ms,
+            token: new_token(),
+            region_scale: None,
+            notes: None,
+            current: 0,
+            status: Status::Waiting,
+        };
+        let view = self.view(&participant, true);
+        participants.push(participant);
+        self.changed();
+        Ok(view)
+    }
+
+    fn with_participant<R>(
+        &self,
+        label: &str,
+        f: impl FnOnce(&mut Participant, &mut dyn Store) -> Result<R, Refusal>,
+    ) -> Result<R, Refusal> {
+        let mut participants = lock(&self.participants);
+        let p = participants
+            .iter_mut()
+            .find(|p| p.label == label)
+            .ok_or_else(|| Refusal::new(404, format!("there is no participant `{label}` in this study")))?;
+        let mut store = lock(&self.store);
+        let out = f(p, store.as_mut())?;
+        self.changed();
+        Ok(out)
+    }
+
+    fn step_row(p: &Participant, index: usize) -> StepRow {
+        let step = &p.steps[index];
+        StepRow {
+            participant: p.label.clone(),
+            step_index: i64::try_from(index).unwrap_or(i64::MAX),
+            kind: step.kind.as_str().to_owned(),
+            condition: step.condition.clone(),
+            reference: step.reference.clone(),
+            started_ms: p.times[index].0,
+            ended_ms: p.times[index].1,
+        }
+    }
+
+    /// Ends the participant's current step and starts the next (or finishes them).
+    fn advance_participant(p: &mut Participant, store: &mut dyn Store) -> Result<(), Refusal> {
+        let now = crate::record::now_ms();
+        if p.current < p.steps.len() {
+            if p.times[p.current].0.is_none() {
+                p.times[p.current].0 = Some(now);
+            }
+            p.times[p.current].1 = Some(now);
+            store.put_step(&Self::step_row(p, p.current))?;
+            p.current += 1;
+        }
+        if p.current < p.steps.len() {
+            p.times[p.current].0 = Some(now);
+            store.put_step(&Self::step_row(p, p.current))?;
+            if p.status != Status::Paused {
+                p.status = Status::Running;
+            }
+        } else {
+            p.status = Status::Done;
+        }
+        Ok(())
+    }
+
+    /// The experimenter's `start`, `pause`, `resume` or `advance` of a participant. Blocking.
+    pub fn control(&self, label: &str, action: &str) -> Result<ParticipantView, Refusal> {
+        self.with_participant(label, |p, store| {
+            match action {
+                "start" => {
+                    if p.status != Status::Waiting {
+                        return Err(Refusal::new(409, format!("{} has started already", p.label)));
+                    }
+                    p.status = Status::Running;
+                    if p.current < p.steps.len() && p.times[p.current].0.is_none() {
+                        p.times[p.current].0 = Some(crate::record::now_ms());
+                        store.put_step(&Self::step_row(p, p.current))?;
+                    }
+                }
+                "pause" => {
+                    if p.status != Status::Running {
+                        return Err(Refusal::new(409, format!("{} is not running (they are {:?})", p.label, p.status)));
+                    }
+                    p.status = Status::Paused;
+                }
+                "resume" => {
+                    if p.status != Status::Paused {
+                        return Err(Refusal::new(409, format!("{} is not paused", p.label)));
+                    }
+                    p.status = Status::Running;
+                }
+                "advance" => {
+                    if p.status == Status::Done {
+                        return Err(Refusal::new(409, format!("{} has done every step", p.label)));
+                    }
+                    if p.status == Status::Waiting {
+                        p.status = Status::Running;
+                    }
+                    Self::advance_participant(p, store)?;
+                }
+                other => {
+                    return Err(Refusal::new(
+                        404,
+                        format!("`{other}` is not an action; the actions are start, pause, resume, advance"),
+                    ));
+                }
+            }
+            Ok(())
+        })?;
+        self.participant_admin(label)
+    }
+
+    fn participant_admin(&self, label: &str) -> Result<ParticipantView, Refusal> {
+        lock(&self.participants)
+            .iter()
+            .find(|p| p.label == label)
+            .map(|p| self.view(p, true))
+            .ok_or_else(|| Refusal::new(404, format!("there is no participant `{label}`")))
+    }
+
+    /// The experimenter's notes on a participant. Blocking.
+    pub fn set_notes(&self, label: &str, notes: String) -> Result<ParticipantView, Refusal> {
+        if notes.chars().count() > 20_000 {
+            return Err(Refusal::new(400, "notes are limited to 20000 characters"));
+        }
+        let study = self.file.id.clone();
+        self.with_participant(label, |p, store| {
+            p.notes = Some(notes);
+            store.put_participant(&Self::participant_row(&study, p))?;
+            Ok(())
+        })?;
+        self.participant_admin(label)
+    }
+
+    fn participant_row(study: &str, p: &Participant) -> ParticipantRow {
+        ParticipantRow {
+            participant: p.label.clone(),
+            study: study.to_owned(),
+            order_json: serde_json::to_string(&p.order).unwrap_or_default(),
+            created_ms: p.created_ms,
+            region_scale: p.region_scale,
+            notes: p.notes.clone(),
+        }
+    }
+
+    /// The participant says they finished step `index` (a step the experimenter ends, the
+    /// interview, is refused; a form step needs every item answered). Blocking.
+    pub fn finish_step(&self, label: &str, index: usize) -> Result<ParticipantView, Refusal> {
+        self.with_participant(label, |p, store| {
+            Self::check_running(p)?;
+            if index != p.current {
+                return Err(Refusal::new(409, format!("step {index} is not the current step ({})", p.current)));
+            }
+            let step = &p.steps[index];
+            if step.kind == StepKind::Interview {
+                return Err(Refusal::new(409, "the experimenter ends the interview"));
+            }
+            if step.kind == StepKind::Form {
+                let form = step.reference.clone().unwrap_or_default();
+                let answered = store.answers(&p.label)?;
+                let missing: Vec<String> = self
+                    .file
+                    .form(&form)
+                    .map(|f| f.items.iter().map(|i| i.id.clone()).collect::<Vec<_>>())
+                    .unwrap_or_default()
+                    .into_iter()
+                    .filter(|item| !answered.iter().any(|a| a.form == form && a.condition == step.condition && &a.item == item))
+                    .collect();
+                if !missing.is_empty() {
+                    return Err(Refusal::new(409, format!("form `{form}` still lacks answers to {}", missing.join(", "))));
+                }
+            }
+            Self::advance_participant(p, store)
+        })?;
+        self.participant_view(label).ok_or_else(|| Refusal::new(404, "gone"))
+    }
+
+    fn check_running(p: &Participant) -> Result<(), Refusal> {
+        match p.status {
+            Status::Running => Ok(()),
+            Status::Waiting => Err(Refusal::new(409, "the experimenter has not started your session yet")),
+            Status::Paused => Err(Refusal::new(409, "the experimenter has paused your session")),
+            Status::Done => Err(Refusal::new(409, "you have done every step")),
+        }
+    }
+
+    /// A participant's answers to the current step's form (item id → value), checked against
+    /// the study file; the condition is the step's. Blocking.
+    pub fn answer(&self, label: &str, form: &str, answers: &serde_json::Map<String, serde_json::Value>) -> Result<usize, Refusal> {
+        let definition = self
+            .file
+            .form(form)
+            .ok_or_else(|| Refusal::new(404, format!("the study has no form `{form}`")))?;
+        self.with_participant(label, |p, store| {
+            Self::check_running(p)?;
+            let step = &p.steps[p.current];
+            if step.kind != StepKind::Form || step.reference.as_deref() != Some(form) {
+                return Err(Refusal::new(409, format!("form `{form}` is not the current step (step {} is {})", p.current, step.kind.as_str())));
+            }
+            if answers.is_empty() {
+                return Err(Refusal::new(400, "`answers` is empty"));
+            }
+            let now = crate::record::now_ms();
+            let mut rows = Vec::new();
+            for (item_id, value) in answers {
+                let item = definition
+                    .items
+                    .iter()
+                    .find(|i| &i.id == item_id)
+                    .ok_or_else(|| Refusal::new(400, format!("form `{form}` has no item `{item_id}`")))?;
+                let value = item.accept(value).map_err(|m| Refusal::new(400, format!("`{item_id}`: {m}")))?;
+                rows.push(AnswerRow {
+                    participant: p.label.clone(),
+                    form: form.to_owned(),
+                    condition: step.condition.clone(),
+                    item: item_id.clone(),
+                    section: item.section.clone(),
+                    value,
+                    answered_ms: now,
+                });
+            }
+            store.put_answers(&rows)?;
+            Ok(rows.len())
+        })
+    }
+
+    /// The touch-region size the participant chose (one of the study's sizes). Blocking.
+    pub fn choose_region(&self, label: &str, scale: f32) -> Result<(), Refusal> {
+        if !self.file.region_sizes.iter().any(|s| (s - scale).abs() < 1e-4) {
+            return Err(Refusal::new(400, format!("{scale} is not one of the study's region_sizes {:?}", self.file.region_sizes)));
+        }
+        let study = self.file.id.clone();
+        self.with_participant(label, |p, store| {
+            p.region_scale = Some(scale);
+            store.put_participant(&Self::participant_row(&study, p))?;
+            Ok(())
+        })
+    }
+
+    /// Reads the recording (blocking): the answers of every participant as CSV.
+    pub fn answers_csv(&self) -> Result<String, Refusal> {
+        let labels: Vec<String> = lock(&self.participants).iter().map(|p| p.label.clone()).collect();
+        let mut store = lock(&self.store);
+        let mut out = String::from("participant,form,condition,item,section,value,answered_ms\n");
+        for label in labels {
+            for a in store.answers(&label)? {
+                let fields = [
+                    a.participant,
+                    a.form,
+                    a.condition.unwrap_or_default(),
+                    a.item,
+                    a.section.unwrap_or_default(),
+                    a.value,
+                    a.answered_ms.to_string(),
+                ];
+                out += &fields.iter().map(|f| csv_field(f)).collect::<Vec<_>>().join(",");
+                out.push('\n');
+            }
+        }
+        Ok(out)
+    }
+
+    /// Runs `f` on the recording (blocking).
+    pub fn with_store<R>(&self, f: impl FnOnce(&mut dyn Store) -> Result<R, StoreError>) -> Result<R, Refusal> {
+        Ok(f(lock(&self.store).as_mut())?)
+    }
+}
+
+impl ParticipantBook for Study {
+    fn participant(&self, token: &Secret) -> Option<String> {
+        if self.ended() {
+            return None;
+        }
+        let mut found = None;
+        // Every token compared, each in constant time.
+        for p in lock(&self.participants).iter() {
+            if p.token.matches(token) {
+                found = Some(p.label.clone());
+            }
+        }
+        found
+    }
+}
+
+/// A CSV field, quoted when it must be.
+fn csv_field(text: &str) -> String {
+    if text.contains([',', '"', '\n', '\r']) { format!("\"{}\"", text.replace('"', "\"\"")) } else { text.to_owned() }
+}
+
+/// Percent-encodes what is not unreserved in a URL query value.
+fn url_escape(text: &str) -> String {
+    text.bytes()
+        .map(|b| if b.is_ascii_alphanumeric() || b"-_.~".contains(&b) { (b as char).to_string() } else { format!("%{b:02X}") })
+        .collect()
+}
