@@ -10,12 +10,16 @@ import { Guide } from './guide.js';
 import { controlRects, fitLayout } from './layout.js';
 import { bindSettingsPanel, cssPxPerCm, loadSettings, socketUrl } from './settings.js';
 import { Tasks } from './tasks.js';
+import { Study } from './study.js';
 
 const CLIENT_NAME = 'touchwalker-web 0.1';
 /** Inputs go out on every touch change and at least this often (ms). */
 const INPUT_INTERVAL_MS = 25;
 
+// A study participant's join link (study.js): read before the settings, so its token stays out of them.
+const study = await Study.join();
 const settings = loadSettings();
+if (study) study.applyTo(settings);
 const dom = {
   region: document.getElementById('region'),
   joystick: document.getElementById('joystick'),
@@ -157,8 +161,11 @@ const tasks = new Tasks({
   view,
   send: (bytes) => link.socket?.readyState === WebSocket.OPEN && (link.socket.send(bytes), true),
   condition: () => settings.condition,
-  setRegionScale: (scale) => { settings.scale = scale; applyLayout(); },
+  setRegionScale: (scale) => { settings.scale = scale; applyLayout(); study?.regionChosen(scale); },
+  picker: !study,
+  onTaskDone: study ? () => study.taskDone() : null,
 });
+study?.start({ tasks });
 
 // --- touches ----------------------------------------------------------------------------------
 /** Region coordinates of a point: (0, 0) bottom-left, (1, 1) top-right. */
@@ -447,6 +454,8 @@ window.touchwalker = {
   },
   /** The study task's state, and its controls for tests. */
   tasks,
+  /** A study participant's steps (null outside a study). */
+  study,
 };
 
 link.connect();

@@ -18,7 +18,8 @@ function element(tag, className, text) {
 export class Tasks {
   /**
    * `hooks`: `client()` the current WebClient, `view` the View, `send(bytes)` on the session's
-   * socket (false when closed), `condition()`, `setRegionScale(scale)`.
+   * socket (false when closed), `condition()`, `setRegionScale(scale)`; in a study `picker:
+   * false` (no task picker) and `onTaskDone(id, results)` (instead of the "done" card).
    */
   constructor(hooks) {
     this.hooks = hooks;
@@ -60,7 +61,7 @@ export class Tasks {
     }
     if (taskId || sceneName) {
       await this.begin(taskId ?? sceneName);
-    } else {
+    } else if (this.hooks.picker !== false) {
       this.showPicker();
     }
   }
@@ -116,6 +117,12 @@ export class Tasks {
     if (this.index >= this.stages.length) {
       this.hud.hidden = true;
       this.sceneFile = null;
+      if (this.hooks.onTaskDone) {
+        // A study's step: the study moves on.
+        this.card.hidden = true;
+        this.hooks.onTaskDone(this.task.id, this.results);
+        return;
+      }
       this.showCard(`${this.task.title}: done.`, [['Back to the tasks', () => this.showPicker()]]);
       return;
     }

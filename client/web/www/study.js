@@ -1,0 +1,316 @@
+// The participant's side of a study (docs/study.md): joining by the link the dashboard shows
+// (`/?study=ID&token=T`; the token leaves the address bar at once and is kept for this tab
+// only), then the study's steps in order from the server (/study/api/me): consent, forms one
+// item per screen with large targets, each condition's tutorial and tasks in the page's task UI
+// (the session opened in that step's condition, under the participant's label and token), the
+// interview and the thank-you screen. Every answer is sent the moment it is given; the server
+// records it. The experimenter can start, pause and advance from the dashboard; the page follows.
+
+const TOKEN_KEY = 'touchwalker.study';
+const POLL_MS = 1500;
+
+function element(tag, className, text) {
+  const el = document.createElement(tag);
+  if (className) el.className = className;
+  if (text !== undefined) el.textContent = text;
+  return el;
+}
+
+function button(label, action, className = '') {
+  const b = element('button', className, label);
+  b.type = 'button';
+  b.addEventListener('click', action);
+  return b;
+}
+
+export class Study {
+  /**
+   * The study this page joined, or null without `?study=` in the address. Runs before the
+   * settings are read, so the token never reaches the stored settings.
+   */
+  static async join() {
+    const query = new URLSearchParams(location.search);
+    const id = query.get('study');
+    if (!id) return null;
+    let saved = {};
+    try { saved = JSON.parse(sessionStorage.getItem(TOKEN_KEY) || '{}'); } catch { saved = {}; }
+    const token = query.get('token') || (saved.id === id ? saved.token : '');
+    try { sessionStorage.setItem(TOKEN_KEY, JSON.stringify({ id, token })); } catch { /* private mode */ }
+    // The token leaves the address bar (and the history) at once.
+    history.replaceState(null, '', `${location.pathname}?study=${encodeURIComponent(id)}`);
+    const study = new Study(id, token);
+    await study.refresh();
+    return study;
+  }
+
+  constructor(id, token) {
+    this.id = id;
+    this.token = token;
+    this.info = null;
+    this.me = null;
+    this.error = '';
+    this.itemIndex = 0;
+    this.shownKey = '';
+    this.inMotionStep = false;
+    const css = element('link');
+    css.rel = 'stylesheet';
+    css.href = 'study.css';
+    document.head.append(css);
+    this.root = element('div', 'study-screen');
+    this.root.id = 'study';
+    document.body.append(this.root);
+  }
+
+  async api(path, body) {
+    const response = await fetch(`study/api/${path}`, {
+      method: body === undefined ? 'GET' : 'POST',
+      headers: { Authorization: `Bearer ${this.token}`, ...(body === undefined ? {} : { 'Content-Type': 'application/json' }) },
+      body: body === undefined ? undefined : JSON.stringify(body),
+      cache: 'no-store',
+    });
+    const text = await response.text();
+    if (!response.ok) throw new Error(text.trim() || `${response.status}`);
+    return JSON.parse(text);
+  }
+
+  async refresh() {
+    try {
+      const state = await this.api('me');
+      this.info = state.study;
+      this.me = state.me;
+      this.error = '';
+    } catch (e) {
+      this.error = e.message;
+    }
+  }
+
+  /** The current step, or null. */
+  step() {
+    return this.me && this.me.current < this.me.steps.length ? this.me.steps[this.me.current] : null;
+  }
+
+  /** Whether the current step moves the avatar (a tutorial or task in a condition). */
+  motionStep() {
+    const step = this.step();
+    return Boolean(step && (step.kind === 'tutorial' || step.kind === 'task'));
+  }
+
+  /** The session settings this step asks for (condition, participant label, token, session label). */
+  applyTo(settings) {
+    const step = this.step();
+    settings.token = this.token;
+    if (this.me) settings.participant = this.me.participant;
+    if (step?.condition) settings.condition = step.condition;
+    if (step) settings.session = `${this.id}/step${step.index}-${step.reference ?? step.kind}`;
+    if (this.me?.region_scale) settings.scale = this.me.region_scale;
+  }
+
+  /** Starts showing the steps; `hooks`: `tasks` (the Tasks UI). */
+  start(hooks) {
+    this.hooks = hooks;
+    this.render();
+    this.timer = setInterval(() => this.poll(), POLL_MS);
+  }
+
+  async poll() {
+    const before = this.me ? `${this.me.current}/${this.me.status}` : '';
+    await this.refresh();
+    const after = this.me ? `${this.me.current}/${this.me.status}` : '';
+    if (before !== after || this.error) this.onChange();
+  }
+
+  /** Progress moved (here or on the dashboard): a new motion step needs a new session. */
+  onChange() {
+    if (this.inMotionStep && this.me && this.me.current !== this.motionIndex) {
+      location.reload();
+      return;
+    }
+    this.render();
+  }
+
+  async finishStep() {
+    const step = this.step();
+    if (!step) return;
+    try {
+      this.me = await this.api('me/step', { done: step.index });
+    } catch (e) {
+      this.error = e.message;
+    }
+    this.itemIndex = 0;
+    this.onChange();
+  }
+
+  /** The task UI finished the step's task. */
+  taskDone() {
+    this.finishStep();
+  }
+
+  /** The participant chose a region size in the TouchWalker tutorial. */
+  regionChosen(scale) {
+    this.api('me/region', { scale }).catch((e) => { this.error = e.message; this.render(); });
+  }
+
+  screen(title, text, buttons = []) {
+    const box = element('div', 'study-box');
+    if (title) box.append(element('h2', '', title));
+    if (text) for (const paragraph of String(text).split('\n\n')) box.append(element('p', '', paragraph));
+    if (buttons.length) {
+      const row = element('div', 'study-buttons');
+      row.append(...buttons);
+      box.append(row);
+    }
+    this.root.replaceChildren(box);
+    this.root.hidden = false;
+  }
+
+  render() {
+    if (this.error && !this.me) {
+      this.screen('This link does not work', `${this.error}\n\nPlease ask the experimenter.`);
+      this.root.dataset.screen = 'error';
+      return;
+    }
+    const me = this.me;
+    const step = this.step();
+    const key = `${me.current}/${me.status}/${this.itemIndex}/${this.error}`;
+    if (key === this.shownKey) return;
+    this.shownKey = key;
+    if (this.inMotionStep && me.current === this.motionIndex && me.status === 'running') {
+      this.root.hidden = true;
+      return;
+    }
+    this.root.dataset.step = String(me.current);
+    const notice = this.error ? `\n\n${this.error}` : '';
+    if (me.status === 'waiting') {
+      this.root.dataset.screen = 'waiting';
+      this.screen(this.info.title, `Welcome, ${me.participant}. The experimenter will start your session in a moment.${notice}`);
+      return;
+    }
+    if (me.status === 'paused') {
+      this.root.dataset.screen = 'paused';
+      this.screen('Paused', 'The experimenter has paused the session. Please wait.');
+      return;
+    }
+    if (me.status === 'done' || !step) {
+      this.root.dataset.screen = 'done';
+      this.screen('Thank you', this.info.thanks || 'That is all. Thank you for taking part.');
+      return;
+    }
+    this.root.dataset.screen = step.kind;
+    switch (step.kind) {
+      case 'consent':
+        this.screen('Consent', `${this.info.consent || 'Do you agree to take part in this study?'}${notice}`, [
+          button('I agree', () => this.finishStep(), 'primary big'),
+          button('I do not agree', () => this.screen('Thank you', 'Please tell the experimenter; nothing more is recorded.'), 'big'),
+        ]);
+        break;
+      case 'form':
+        this.renderItem(step, notice);
+        break;
+      case 'tutorial':
+      case 'task':
+        this.renderMotionStep(step, notice);
+        break;
+      case 'interview':
+        this.screen('Interview', this.info.interview || 'The experimenter will now interview you.');
+        break;
+      case 'thanks':
+        this.screen('Thank you', this.info.thanks || 'That is all. Thank you for taking part.', [
+          button('Finish', () => this.finishStep(), 'primary big'),
+        ]);
+        break;
+      default:
+        this.screen('', `Unknown step ${step.kind}: please ask the experimenter.`);
+    }
+  }
+
+  renderMotionStep(step, notice) {
+    const condition = step.condition === 'joystick' ? 'the virtual joystick' : 'finger walking (TouchWalker)';
+    const text = `${step.instruction || ''}\n\nThis part uses ${condition}.${notice}`;
+    this.screen(step.kind === 'tutorial' ? 'Tutorial' : 'Task', text, [
+      button('Begin', async () => {
+        this.root.hidden = true;
+        this.inMotionStep = true;
+        this.motionIndex = step.index;
+        await this.hooks.tasks.ready;
+        this.hooks.tasks.begin(step.reference);
+      }, 'primary big'),
+    ]);
+  }
+
+  renderItem(step, notice) {
+    const form = this.info.forms.find((f) => f.id === step.reference);
+    if (!form) {
+      this.screen('', `The form ${step.reference} is missing from the study: please ask the experimenter.`);
+      return;
+    }
+    const items = form.items;
+    if (this.itemIndex >= items.length) {
+      this.finishStep();
+      return;
+    }
+    const item = items[this.itemIndex];
+    const box = element('div', 'study-box study-item');
+    box.dataset.item = item.id;
+    box.append(element('div', 'study-progress', `${form.title} · ${this.itemIndex + 1} of ${items.length}`));
+    box.append(element('h2', 'study-question', item.text));
+    const answer = async (value) => {
+      try {
+        await this.api('me/answers', { form: form.id, answers: { [item.id]: value } });
+        this.error = '';
+        this.itemIndex += 1;
+      } catch (e) {
+        this.error = e.message;
+      }
+      this.render();
+    };
+    const row = element('div', 'study-answers');
+    if (item.type === 'likert') {
+      const min = item.min ?? 1;
+      const max = item.max ?? 7;
+      row.classList.add('likert');
+      for (let v = min; v <= max; v++) row.append(button(String(v), () => answer(v), 'big point'));
+      box.append(row);
+      if (item.anchors) {
+        const anchors = element('div', 'study-anchors');
+        anchors.append(element('span', '', item.anchors[0]), element('span', '', item.anchors[1]));
+        box.append(anchors);
+      }
+    } else if (item.type === 'choice') {
+      for (const option of item.options) row.append(button(option, () => answer(option), 'big'));
+      box.append(row);
+    } else {
+      const input = element(item.type === 'text' ? 'textarea' : 'input', 'study-input');
+      if (item.type !== 'text') {
+        input.type = 'number';
+        input.inputMode = item.type === 'integer' ? 'numeric' : 'decimal';
+        input.step = item.type === 'integer' ? '1' : 'any';
+        if (item.min !== undefined && item.min !== null) input.min = String(item.min);
+        if (item.max !== undefined && item.max !== null) input.max = String(item.max);
+      }
+      row.append(input, button('Next', () => answer(input.value), 'primary big'));
+      box.append(row);
+      setTimeout(() => input.focus(), 0);
+    }
+    if (this.error) box.append(element('p', 'study-error', this.error));
+    else if (notice) box.append(element('p', 'study-error', notice.trim()));
+    if (this.itemIndex > 0) {
+      box.append(button('Back', () => { this.itemIndex -= 1; this.error = ''; this.render(); }, 'study-back'));
+    }
+    this.root.replaceChildren(box);
+    this.root.hidden = false;
+  }
+
+  /** For the test hook. */
+  state() {
+    return {
+      participant: this.me?.participant ?? null,
+      status: this.me?.status ?? null,
+      current: this.me?.current ?? null,
+      step: this.step(),
+      screen: this.root.hidden ? null : this.root.dataset.screen,
+      item: this.root.querySelector('.study-item')?.dataset.item ?? null,
+      error: this.error,
+      text: this.root.hidden ? '' : this.root.textContent,
+    };
+  }
+}
