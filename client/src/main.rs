@@ -104,6 +104,10 @@ mod cli {
         /// With --task: give up on a stage after this many (simulated) seconds.
         #[arg(long, default_value_t = 180.0, requires = "task")]
         max_stage_secs: f64,
+        /// With --task: the participant label in the hello [default: bot-seed-SEED]; a study
+        /// participant's token names its own.
+        #[arg(long, requires = "task")]
+        participant: Option<String>,
     }
 
     #[derive(clap::Args)]
@@ -198,6 +202,7 @@ mod cli {
                 Wire::Json => Encoding::Json,
             },
             max_stage_secs: args.max_stage_secs,
+            participant: args.participant,
         };
         let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         let report = runtime.block_on(task_bot::run(&options))?;

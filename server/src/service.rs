@@ -27,6 +27,7 @@ pub async fn serve_on(
 ) -> anyhow::Result<()> {
     let for_recorder = config.clone();
     let recorder = tokio::task::spawn_blocking(move || crate::record::start(&for_recorder)).await??;
+    let mut study_handle = None;
     let mut hooks = Hooks { tap: recorder.as_ref().map(crate::record::Recorder::tap), ..Hooks::default() };
     if let Some(path) = config.study.clone() {
         let (Some(tap), Some(target)) = (&hooks.tap, crate::record::target_of(&config)) else {
@@ -40,9 +41,17 @@ pub async fn serve_on(
             participants = study.participants().len(),
             "study loaded: dashboard at /study/"
         );
+        study_handle = Some(Arc::clone(&study));
         hooks.participants = Some(Arc::clone(&study) as Arc<dyn ParticipantBook>);
         hooks.routes = Some(Arc::new(move |gate| crate::study::api::routes(Arc::clone(&study), gate)));
     }
+    // On shutdown the dashboard's open streams end, so the server need not wait for them.
+    let shutdown = async move {
+        shutdown.await;
+        if let Some(study) = study_handle {
+            study.close();
+        }
+    };
     let served = serve::run(listener, config, hooks, shutdown).await;
     if let Some(recorder) = recorder {
         let summary = tokio::task::spawn_blocking(move || recorder.finish()).await?;

@@ -44,6 +44,8 @@ pub struct TaskBotOptions {
     pub encoding: Encoding,
     /// Give up on a stage after this long (simulated seconds).
     pub max_stage_secs: f64,
+    /// The participant label in the hello (`bot-seed-SEED` when `None`).
+    pub participant: Option<String>,
 }
 
 /// One stage as the bot played it.
@@ -153,7 +155,7 @@ pub async fn run(options: &TaskBotOptions) -> anyhow::Result<TaskReport> {
         encoding: options.encoding,
         token: options.token.clone(),
         client: format!("touchwalker-task-bot {}", env!("CARGO_PKG_VERSION")),
-        participant: Some(format!("bot-seed-{}", options.seed)),
+        participant: Some(options.participant.clone().unwrap_or_else(|| format!("bot-seed-{}", options.seed))),
         session_label: Some(format!("{}:{}", options.task, options.condition)),
         mode: Mode::Lockstep,
         condition: options.condition,

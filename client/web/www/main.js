@@ -165,7 +165,7 @@ const tasks = new Tasks({
   picker: !study,
   onTaskDone: study ? () => study.taskDone() : null,
 });
-study?.start({ tasks });
+study?.start({ tasks, leaving: () => link.socket?.readyState === WebSocket.OPEN && link.socket.send(client.bye_frame('study step done')) });
 
 // --- touches ----------------------------------------------------------------------------------
 /** Region coordinates of a point: (0, 0) bottom-left, (1, 1) top-right. */
@@ -458,6 +458,7 @@ window.touchwalker = {
   study,
 };
 
-link.connect();
+// A study's page opens a session only for a tutorial or task step.
+if (!study || study.motionStep()) link.connect();
 showConnection();
 requestAnimationFrame(frame);

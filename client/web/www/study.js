@@ -40,6 +40,8 @@ export class Study {
     history.replaceState(null, '', `${location.pathname}?study=${encodeURIComponent(id)}`);
     const study = new Study(id, token);
     await study.refresh();
+    // The page's session is this step's: a motion step's page is loaded for it alone.
+    study.loadedFor = study.motionStep() ? study.step().index : null;
     return study;
   }
 
@@ -119,9 +121,14 @@ export class Study {
     if (before !== after || this.error) this.onChange();
   }
 
-  /** Progress moved (here or on the dashboard): a new motion step needs a new session. */
+  /**
+   * Progress moved (here or on the dashboard). Entering or leaving a tutorial or task loads the
+   * page afresh, so its session opens in that step's condition (and closes after it).
+   */
   onChange() {
-    if (this.inMotionStep && this.me && this.me.current !== this.motionIndex) {
+    const wanted = this.motionStep() ? this.step().index : null;
+    if (this.me && wanted !== this.loadedFor) {
+      this.hooks?.leaving?.();
       location.reload();
       return;
     }

@@ -91,7 +91,10 @@ impl Tokens {
             (Some(token), Some(book)) => book.participant(token),
             _ => None,
         };
-        if self.study.is_none() && self.participants.is_empty() && issued.is_none() {
+        // With issued tokens about (a study), an offered token must be one: a voided link is
+        // refused, not let in as if it were no token.
+        let offered_to_book = token.is_some() && self.book.is_some();
+        if self.study.is_none() && self.participants.is_empty() && !offered_to_book {
             return Ok(Grant::Any);
         }
         let token = token.ok_or(Denied::Missing)?;
@@ -206,6 +209,26 @@ mod tests {
         assert_eq!(t.grant(Some(&Secret::new("token-of-p0")), Some("P01")), Err(Denied::Wrong));
         assert_eq!(t.grant(None, Some("P01")), Err(Denied::Missing));
         assert_eq!(tokens(None, &[], None).grant(None, None), Ok(Grant::Any), "no tokens: loopback only");
+    }
+
+    struct Issued;
+    impl ParticipantBook for Issued {
+        fn participant(&self, token: &Secret) -> Option<String> {
+            Secret::new("issued-to-p07").matches(token).then(|| "P07".to_owned())
+        }
+    }
+
+    #[test]
+    fn tokens_issued_at_run_time_open_their_participants_sessions_and_no_others() {
+        let t = tokens(None, &[], None).with_book(Some(std::sync::Arc::new(Issued)));
+        let issued = Secret::new("issued-to-p07");
+        assert_eq!(t.grant(Some(&issued), None), Ok(Grant::Participant("P07".into())));
+        assert!(matches!(t.grant(Some(&issued), Some("P08")), Err(Denied::OtherParticipant { .. })));
+        assert_eq!(t.grant(Some(&Secret::new("voided")), Some("P07")), Err(Denied::Wrong), "a voided link is refused");
+        assert_eq!(t.grant(None, Some("P07")), Ok(Grant::Any), "without tokens configured, no token is loopback's");
+        let guarded = tokens(Some("study-token"), &[], None).with_book(Some(std::sync::Arc::new(Issued)));
+        assert_eq!(guarded.grant(Some(&issued), Some("P07")), Ok(Grant::Participant("P07".into())));
+        assert_eq!(guarded.grant(None, Some("P07")), Err(Denied::Missing));
     }
 
     #[test]

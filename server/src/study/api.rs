@@ -166,6 +166,9 @@ async fn stream(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, he
         if !first {
             tokio::time::sleep(STREAM_EVERY).await;
         }
+        if study.closing() {
+            return None;
+        }
         let value = state_value(&study);
         let version = study.version.load(Ordering::Relaxed);
         let live = value["sessions"].as_array().is_some_and(|s| !s.is_empty());

@@ -127,6 +127,8 @@ pub struct Study {
     store: Mutex<Box<dyn Store>>,
     participants: Mutex<Vec<Participant>>,
     ended: AtomicBool,
+    /// The server is shutting down (the dashboard's streams end).
+    closing: AtomicBool,
     /// Bumped at every change (the dashboard's stream sends when it moves).
     pub version: AtomicU64,
 }
@@ -218,6 +220,7 @@ impl Study {
             store: Mutex::new(store),
             participants: Mutex::new(participants),
             ended: AtomicBool::new(false),
+            closing: AtomicBool::new(false),
             version: AtomicU64::new(1),
         })
     }
@@ -229,6 +232,17 @@ impl Study {
     /// Whether the experimenter ended the study (every participant token is void).
     pub fn ended(&self) -> bool {
         self.ended.load(Ordering::Relaxed)
+    }
+
+    /// The server is shutting down: open dashboard streams end (so the shutdown need not wait
+    /// for them).
+    pub fn close(&self) {
+        self.closing.store(true, Ordering::Relaxed);
+    }
+
+    /// Whether [`Study::close`] was called.
+    pub fn closing(&self) -> bool {
+        self.closing.load(Ordering::Relaxed)
     }
 
     /// Ends the study: from now on no participant token opens anything.
@@ -298,7 +312,8 @@ impl Study {
             region_scale: None,
             notes: None,
         };
-        lock(&self.store).put_participant(&row)?;
+        let mut store = lock(&self.store);
+        store.put_participant(&row)?;
         let participant = Participant {
             label,
             times: vec![(None, None); steps.len()],
@@ -311,6 +326,11 @@ impl Study {
             current: 0,
             status: Status::Waiting,
         };
+        // Every step is in the recording from the start; its times follow.
+        for index in 0..participant.steps.len() {
+            store.put_step(&Self::step_row(&participant, index))?;
+        }
+        drop(store);
         let view = self.view(&participant, true);
         participants.push(participant);
         self.changed();
