@@ -7,7 +7,7 @@ use std::sync::Arc;
 use tokio::net::TcpListener;
 use tracing::info;
 
-use crate::serve::{self, Config, Hooks, ParticipantBook, TapObserver};
+use crate::serve::{self, Config, Extensions, Hooks, ParticipantBook, TapObserver};
 use crate::study::Study;
 
 /// Binds the configured address and serves until SIGINT or SIGTERM, recording every session
@@ -28,7 +28,8 @@ pub async fn serve_on(
     let for_recorder = config.clone();
     let recorder = tokio::task::spawn_blocking(move || crate::record::start(&for_recorder)).await??;
     let mut study_handle = None;
-    let mut hooks = Hooks { tap: recorder.as_ref().map(crate::record::Recorder::tap), ..Hooks::default() };
+    let hooks = Hooks { tap: recorder.as_ref().map(crate::record::Recorder::tap) };
+    let mut extensions = Extensions::default();
     if let Some(path) = config.study.clone() {
         let (Some(tap), Some(target)) = (&hooks.tap, crate::record::target_of(&config)) else {
             anyhow::bail!("a study ({}) needs recording on: its answers and steps go to the recording", path.display());
@@ -42,8 +43,8 @@ pub async fn serve_on(
             "study loaded: dashboard at /study/"
         );
         study_handle = Some(Arc::clone(&study));
-        hooks.participants = Some(Arc::clone(&study) as Arc<dyn ParticipantBook>);
-        hooks.routes = Some(Arc::new(move |gate| crate::study::api::routes(Arc::clone(&study), gate)));
+        extensions.participants = Some(Arc::clone(&study) as Arc<dyn ParticipantBook>);
+        extensions.routes = Some(Arc::new(move |gate| crate::study::api::routes(Arc::clone(&study), gate)));
     }
     // On shutdown the dashboard's open streams end, so the server need not wait for them.
     let shutdown = async move {
@@ -52,7 +53,7 @@ pub async fn serve_on(
             study.close();
         }
     };
-    let served = serve::run(listener, config, hooks, shutdown).await;
+    let served = serve::run_extended(listener, config, hooks, extensions, shutdown).await;
     if let Some(recorder) = recorder {
         let summary = tokio::task::spawn_blocking(move || recorder.finish()).await?;
         info!(frames = summary.frames_written, lost = summary.frames_lost, "recording complete");

@@ -4,6 +4,8 @@
 //! ended, and everything back after a restart, with fresh tokens (the old links no longer work).
 //! The HTTP side, the dashboard and a whole machine-run study: client/web/tests/study.test.js.
 
+#![allow(clippy::unwrap_used)]
+
 mod common;
 
 use std::path::PathBuf;
@@ -88,7 +90,11 @@ fn run_and_restart(target: &Target) {
     assert_eq!(steps.len(), 12, "every step is recorded from the start");
     assert_eq!((steps[2].kind.as_str(), steps[2].condition.as_deref()), ("tutorial", Some("joystick")));
     let csv = again.answers_csv().unwrap();
-    assert!(csv.starts_with("participant,form,condition,item,section,value,answered_ms\n") && csv.contains("P01,demographics,,age,,31,"), "{csv}");
+    assert!(
+        csv.starts_with("participant,form,condition,item,section,value,answered_ms\n")
+            && csv.contains("P01,demographics,,age,,31,"),
+        "{csv}"
+    );
     again.end();
     assert_eq!(ParticipantBook::participant(&again, &token_of(&again, "P01")), None, "an ended study voids every link");
     assert_eq!(again.create(None).unwrap_err().status, 409);

@@ -67,12 +67,12 @@ use tokio::sync::{Semaphore, mpsc, watch};
 use touchwalker_proto::{Encoding, Limits};
 use tracing::{info, warn};
 
+pub use access::ParticipantBook;
 pub use conditions::Conditions;
 pub use config::Config;
+pub use listener::PeerAddr;
 pub use scripted::ScriptedSource;
 pub use source::{MotionSource, SourceInfo};
-pub use access::ParticipantBook;
-pub use listener::PeerAddr;
 pub use tap::{Tap, TapEvent, TapObserver};
 
 use connection::Connection;
@@ -93,6 +93,11 @@ const READ_BUFFER_BYTES: usize = 4 * 1024;
 pub struct Hooks {
     /// Where every session's frames go (the recorder).
     pub tap: Option<Tap>,
+}
+
+/// What a layer above adds to the server (a study): tokens it issues and routes it serves.
+#[derive(Clone, Default)]
+pub struct Extensions {
     /// Participant tokens issued while the server runs (a study's).
     pub participants: Option<Arc<dyn ParticipantBook>>,
     /// More HTTP routes (a study's dashboard and API), given the server's [`AdminGate`].
@@ -100,7 +105,7 @@ pub struct Hooks {
 }
 
 /// The admin surface's check (the admin token, or a loopback peer without one) with the same
-/// failed-attempt limit `/metrics` uses, for routes added through [`Hooks::routes`].
+/// failed-attempt limit `/metrics` uses, for routes added through [`Extensions::routes`].
 #[derive(Clone)]
 pub struct AdminGate(Arc<App>);
 
@@ -359,6 +364,17 @@ pub async fn run(
     hooks: Hooks,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
+    run_extended(listener, config, hooks, Extensions::default(), shutdown).await
+}
+
+/// [`run`] with a layer's [`Extensions`] (a study's tokens and routes).
+pub async fn run_extended(
+    listener: TcpListener,
+    config: Config,
+    hooks: Hooks,
+    extensions: Extensions,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
     config.validate()?;
     let (path, ort_lib, threads, beta) =
         (config.model.clone(), config.ort_lib.clone(), config.threads, config.smoothing_beta);
@@ -385,7 +401,7 @@ pub async fn run(
         );
     }
     let conditions = Conditions::new(engine, joystick)?;
-    run_with_source(listener, config, conditions, hooks, shutdown).await
+    run_with_source_extended(listener, config, conditions, hooks, extensions, shutdown).await
 }
 
 /// [`run`] with any motion source.
@@ -396,6 +412,18 @@ pub async fn run_with_source<S: MotionSource>(
     hooks: Hooks,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
+    run_with_source_extended(listener, config, source, hooks, Extensions::default(), shutdown).await
+}
+
+/// [`run_with_source`] with a layer's [`Extensions`].
+pub async fn run_with_source_extended<S: MotionSource>(
+    listener: TcpListener,
+    config: Config,
+    source: S,
+    hooks: Hooks,
+    extensions: Extensions,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
     config.validate()?;
     let tls = match (&config.tls_cert, &config.tls_key) {
         (Some(cert), Some(key)) => Some(tls::acceptor(cert, key)?),
@@ -403,7 +431,7 @@ pub async fn run_with_source<S: MotionSource>(
     };
     let metrics = Arc::new(Metrics::default());
     let tap = hooks.tap.clone();
-    let (book, routes) = (hooks.participants.clone(), hooks.routes.clone());
+    let Extensions { participants: book, routes } = extensions;
     let stepper = StepperHandle::spawn(source, Arc::clone(&metrics), hooks.tap)?;
     let info = stepper.info.clone();
     if let Some(tap) = &tap {

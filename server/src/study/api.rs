@@ -81,7 +81,8 @@ fn body_json<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, Response
     if body.len() > MAX_BODY_BYTES {
         return Err(text(StatusCode::PAYLOAD_TOO_LARGE, format!("the body is over {MAX_BODY_BYTES} bytes")));
     }
-    serde_json::from_slice(body).map_err(|e| text(StatusCode::BAD_REQUEST, format!("the body is not the JSON asked for: {e}")))
+    serde_json::from_slice(body)
+        .map_err(|e| text(StatusCode::BAD_REQUEST, format!("the body is not the JSON asked for: {e}")))
 }
 
 /// Runs blocking study work (it writes the recording) off the async threads.
@@ -116,14 +117,21 @@ fn participant_of(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<Stri
         .and_then(|v| v.strip_prefix("Bearer "))
         .map(str::trim);
     let Some(offered) = offered else {
-        return Err(text(StatusCode::UNAUTHORIZED, "this needs your participant token as `Authorization: Bearer <token>`".into()));
+        return Err(text(
+            StatusCode::UNAUTHORIZED,
+            "this needs your participant token as `Authorization: Bearer <token>`".into(),
+        ));
     };
     match ParticipantBook::participant(ctx.study.as_ref(), &Secret::new(offered)) {
         Some(label) => Ok(label),
         None => {
             ctx.gate.failed(peer);
             info!(peer = %peer.0.ip(), "study request refused: not a valid participant token");
-            let why = if ctx.study.ended() { "the study has ended: participant links no longer work" } else { "this participant token is not valid" };
+            let why = if ctx.study.ended() {
+                "the study has ended: participant links no longer work"
+            } else {
+                "this participant token is not valid"
+            };
             Err(text(StatusCode::UNAUTHORIZED, why.into()))
         }
     }
@@ -180,10 +188,7 @@ async fn stream(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, he
         };
         Some((Ok::<_, std::convert::Infallible>(Bytes::from(chunk)), (study, version, false)))
     });
-    (
-        [(header::CONTENT_TYPE, "text/event-stream"), (header::CACHE_CONTROL, "no-store")],
-        Body::from_stream(events),
-    )
+    ([(header::CONTENT_TYPE, "text/event-stream"), (header::CACHE_CONTROL, "no-store")], Body::from_stream(events))
         .into_response()
 }
 
@@ -201,7 +206,12 @@ struct CreateBody {
     label: Option<String>,
 }
 
-async fn create(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, headers: HeaderMap, body: Bytes) -> Response {
+async fn create(
+    State(ctx): Shared,
+    ConnectInfo(peer): ConnectInfo<PeerAddr>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Response {
     if let Err(r) = admin(&ctx, &headers, peer) {
         return r;
     }
@@ -301,7 +311,9 @@ async fn export_session(
     }
     let format = match export::Format::parse(&format) {
         Ok(f) => f,
-        Err(_) => return text(StatusCode::NOT_FOUND, format!("`{format}` is not an export format; use bvh, csv or jsonl")),
+        Err(_) => {
+            return text(StatusCode::NOT_FOUND, format!("`{format}` is not an export format; use bvh, csv or jsonl"));
+        }
     };
     let id = session.clone();
     let exported = blocking(&ctx, move |s| {
@@ -312,11 +324,14 @@ async fn export_session(
             Ok((frames, model))
         })
         .and_then(|(frames, model)| {
-            let model = model.ok_or_else(|| Refusal::new(500, "the recording lacks this session's model description"))?;
+            let model =
+                model.ok_or_else(|| Refusal::new(500, "the recording lacks this session's model description"))?;
             let bad = |m: String| Refusal::new(500, m);
             Ok(match format {
                 export::Format::Bvh => export::to_bvh(&model, &frames).map_err(bad)?,
-                export::Format::Csv => export::to_csv(&model.skeleton().map_err(|e| bad(e.to_string()))?.names, &frames),
+                export::Format::Csv => {
+                    export::to_csv(&model.skeleton().map_err(|e| bad(e.to_string()))?.names, &frames)
+                }
                 export::Format::Jsonl => export::to_touch_trace(&frames, model.fps, model.max_turn_rad),
             })
         })
@@ -375,7 +390,12 @@ struct AnswersBody {
     answers: serde_json::Map<String, serde_json::Value>,
 }
 
-async fn me_answers(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, headers: HeaderMap, body: Bytes) -> Response {
+async fn me_answers(
+    State(ctx): Shared,
+    ConnectInfo(peer): ConnectInfo<PeerAddr>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Response {
     let label = match participant_of(&ctx, &headers, peer) {
         Ok(l) => l,
         Err(r) => return r,
@@ -397,7 +417,12 @@ struct StepBody {
     done: usize,
 }
 
-async fn me_step(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, headers: HeaderMap, body: Bytes) -> Response {
+async fn me_step(
+    State(ctx): Shared,
+    ConnectInfo(peer): ConnectInfo<PeerAddr>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Response {
     let label = match participant_of(&ctx, &headers, peer) {
         Ok(l) => l,
         Err(r) => return r,
@@ -418,7 +443,12 @@ struct RegionBody {
     scale: f32,
 }
 
-async fn me_region(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, headers: HeaderMap, body: Bytes) -> Response {
+async fn me_region(
+    State(ctx): Shared,
+    ConnectInfo(peer): ConnectInfo<PeerAddr>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Response {
     let label = match participant_of(&ctx, &headers, peer) {
         Ok(l) => l,
         Err(r) => return r,

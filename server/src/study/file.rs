@@ -259,7 +259,8 @@ impl StudyFile {
         if self.per_condition.is_empty() {
             return Err("`per_condition` is empty; list the steps each condition runs (tutorial, tasks, a form)".into());
         }
-        for (list, steps) in [("before", &self.before), ("per_condition", &self.per_condition), ("after", &self.after)] {
+        for (list, steps) in [("before", &self.before), ("per_condition", &self.per_condition), ("after", &self.after)]
+        {
             for (i, step) in steps.iter().enumerate() {
                 let at = format!("`{list}[{i}]` ({})", step.kind.as_str());
                 match step.kind {
@@ -273,10 +274,14 @@ impl StudyFile {
                     }
                     StepKind::Tutorial | StepKind::Task => {
                         if list != "per_condition" {
-                            return Err(format!("{at}: tutorials and tasks belong in `per_condition` (they need a condition)"));
+                            return Err(format!(
+                                "{at}: tutorials and tasks belong in `per_condition` (they need a condition)"
+                            ));
                         }
                         let Some(task) = &step.task else {
-                            return Err(format!("{at} needs `task`, a task id from scenes/tasks.json (tutorial, t1, t2)"));
+                            return Err(format!(
+                                "{at} needs `task`, a task id from scenes/tasks.json (tutorial, t1, t2)"
+                            ));
                         };
                         if let Some(known) = tasks
                             && !known.contains(task)
@@ -445,7 +450,17 @@ mod tests {
         assert_eq!(
             kinds,
             [
-                "consent", "form", "tutorial", "task", "task", "form", "tutorial", "task", "task", "form", "interview",
+                "consent",
+                "form",
+                "tutorial",
+                "task",
+                "task",
+                "form",
+                "tutorial",
+                "task",
+                "task",
+                "form",
+                "interview",
                 "thanks"
             ]
         );
@@ -463,8 +478,8 @@ mod tests {
 
     #[test]
     fn mistakes_are_named_by_their_field() {
-        let good = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../studies/example.toml"))
-            .unwrap();
+        let good =
+            std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../studies/example.toml")).unwrap();
         let tasks: Vec<String> = ["tutorial", "t1", "t2"].map(String::from).to_vec();
         let refused = |from: &str, to: &str| {
             assert!(good.contains(from), "{from}");

@@ -183,7 +183,8 @@ impl TapObserver for Live {
                 watched.participant.clone_from(participant);
                 watched.session_label.clone_from(session_label);
                 watched.condition = condition_name(*condition);
-                watched.mode = serde_json::to_value(mode).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default();
+                watched.mode =
+                    serde_json::to_value(mode).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default();
                 watched.started_ms = now;
                 watched.ended_ms = None;
             }
@@ -215,7 +216,8 @@ impl TapObserver for Live {
                 w.last_mark = Some(label.clone());
                 if label.starts_with("task:") {
                     let data: Option<serde_json::Value> = data.as_deref().and_then(|d| serde_json::from_str(d).ok());
-                    let field = |key: &str| data.as_ref().and_then(|d| d.get(key)).and_then(|v| v.as_str()).map(str::to_owned);
+                    let field =
+                        |key: &str| data.as_ref().and_then(|d| d.get(key)).and_then(|v| v.as_str()).map(str::to_owned);
                     if let Some(stage) = field("stage") {
                         w.stage = Some(stage);
                     }

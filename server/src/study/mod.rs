@@ -167,8 +167,14 @@ pub fn read_tasks(scenes_dir: &Path) -> Option<(Vec<String>, HashMap<String, Str
 
 /// A participant label: 1 to 32 letters, digits, `-` or `_`.
 fn check_label(label: &str) -> Result<(), Refusal> {
-    let ok = !label.is_empty() && label.len() <= 32 && label.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-    if ok { Ok(()) } else { Err(Refusal::new(400, format!("the label `{label}` must be 1 to 32 letters, digits, - or _"))) }
+    let ok = !label.is_empty()
+        && label.len() <= 32
+        && label.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+    if ok {
+        Ok(())
+    } else {
+        Err(Refusal::new(400, format!("the label `{label}` must be 1 to 32 letters, digits, - or _")))
+    }
 }
 
 impl Study {
@@ -299,7 +305,10 @@ impl Study {
                 }
                 label
             }
-            None => (1..).map(|n| format!("P{n:02}")).find(|l| !participants.iter().any(|p| &p.label == l)).unwrap_or_default(),
+            None => (1..)
+                .map(|n| format!("P{n:02}"))
+                .find(|l| !participants.iter().any(|p| &p.label == l))
+                .unwrap_or_default(),
         };
         let order = self.file.order_for(participants.len());
         let steps = self.file.steps_for(&order);
@@ -490,10 +499,15 @@ impl Study {
                     .map(|f| f.items.iter().map(|i| i.id.clone()).collect::<Vec<_>>())
                     .unwrap_or_default()
                     .into_iter()
-                    .filter(|item| !answered.iter().any(|a| a.form == form && a.condition == step.condition && &a.item == item))
+                    .filter(|item| {
+                        !answered.iter().any(|a| a.form == form && a.condition == step.condition && &a.item == item)
+                    })
                     .collect();
                 if !missing.is_empty() {
-                    return Err(Refusal::new(409, format!("form `{form}` still lacks answers to {}", missing.join(", "))));
+                    return Err(Refusal::new(
+                        409,
+                        format!("form `{form}` still lacks answers to {}", missing.join(", ")),
+                    ));
                 }
             }
             Self::advance_participant(p, store)
@@ -512,16 +526,22 @@ impl Study {
 
     /// A participant's answers to the current step's form (item id → value), checked against
     /// the study file; the condition is the step's. Blocking.
-    pub fn answer(&self, label: &str, form: &str, answers: &serde_json::Map<String, serde_json::Value>) -> Result<usize, Refusal> {
-        let definition = self
-            .file
-            .form(form)
-            .ok_or_else(|| Refusal::new(404, format!("the study has no form `{form}`")))?;
+    pub fn answer(
+        &self,
+        label: &str,
+        form: &str,
+        answers: &serde_json::Map<String, serde_json::Value>,
+    ) -> Result<usize, Refusal> {
+        let definition =
+            self.file.form(form).ok_or_else(|| Refusal::new(404, format!("the study has no form `{form}`")))?;
         self.with_participant(label, |p, store| {
             Self::check_running(p)?;
             let step = &p.steps[p.current];
             if step.kind != StepKind::Form || step.reference.as_deref() != Some(form) {
-                return Err(Refusal::new(409, format!("form `{form}` is not the current step (step {} is {})", p.current, step.kind.as_str())));
+                return Err(Refusal::new(
+                    409,
+                    format!("form `{form}` is not the current step (step {} is {})", p.current, step.kind.as_str()),
+                ));
             }
             if answers.is_empty() {
                 return Err(Refusal::new(400, "`answers` is empty"));
@@ -553,7 +573,10 @@ impl Study {
     /// The touch-region size the participant chose (one of the study's sizes). Blocking.
     pub fn choose_region(&self, label: &str, scale: f32) -> Result<(), Refusal> {
         if !self.file.region_sizes.iter().any(|s| (s - scale).abs() < 1e-4) {
-            return Err(Refusal::new(400, format!("{scale} is not one of the study's region_sizes {:?}", self.file.region_sizes)));
+            return Err(Refusal::new(
+                400,
+                format!("{scale} is not one of the study's region_sizes {:?}", self.file.region_sizes),
+            ));
         }
         let study = self.file.id.clone();
         self.with_participant(label, |p, store| {
@@ -616,6 +639,12 @@ fn csv_field(text: &str) -> String {
 /// Percent-encodes what is not unreserved in a URL query value.
 fn url_escape(text: &str) -> String {
     text.bytes()
-        .map(|b| if b.is_ascii_alphanumeric() || b"-_.~".contains(&b) { (b as char).to_string() } else { format!("%{b:02X}") })
+        .map(|b| {
+            if b.is_ascii_alphanumeric() || b"-_.~".contains(&b) {
+                (b as char).to_string()
+            } else {
+                format!("%{b:02X}")
+            }
+        })
         .collect()
 }
