@@ -163,6 +163,7 @@ const tasks = new Tasks({
   condition: () => settings.condition,
   setRegionScale: (scale) => { settings.scale = scale; applyLayout(); study?.regionChosen(scale); },
   picker: !study,
+  regionScales: () => study?.info?.region_sizes ?? null,
   onTaskDone: study ? () => study.taskDone() : null,
 });
 study?.start({ tasks, leaving: () => link.socket?.readyState === WebSocket.OPEN && link.socket.send(client.bye_frame('study step done')) });

@@ -19,7 +19,8 @@ export class Tasks {
   /**
    * `hooks`: `client()` the current WebClient, `view` the View, `send(bytes)` on the session's
    * socket (false when closed), `condition()`, `setRegionScale(scale)`; in a study `picker:
-   * false` (no task picker) and `onTaskDone(id, results)` (instead of the "done" card).
+   * false` (no task picker), `regionScales()` (the study's sizes) and `onTaskDone(id, results)`
+   * (instead of the "done" card).
    */
   constructor(hooks) {
     this.hooks = hooks;
@@ -103,7 +104,8 @@ export class Tasks {
     this.results = [];
     this.index = -1;
     if (this.task.region_size_step && this.hooks.condition() === 'touchwalker') {
-      this.showCard('Pick the touch-region size that suits your fingers.', REGION_SCALES.map((s) => [`×${s}`, () => {
+      const scales = this.hooks.regionScales?.() ?? REGION_SCALES;
+      this.showCard('Pick the touch-region size that suits your fingers.', scales.map((s) => [`×${s}`, () => {
         this.hooks.setRegionScale(s);
         this.nextStage();
       }]));
