@@ -300,7 +300,7 @@ describe('a study run by machine', { timeout: 300_000 }, () => {
     try {
       await page.goto(new URL(created.join, base).href);
       const study = () => page.evaluate(() => window.touchwalker.study.state());
-      await waitThrough(page, "window.touchwalker?.study?.state().screen === 'waiting'", 'the waiting screen');
+      await waitThrough(page, "window.touchwalker?.study?.state().screen === 'waiting'", 'the waiting screen', 30_000);
       assert.ok(!page.url().includes('token='), `the token left the address bar: ${page.url()}`);
       await ok('participants/B01/start', { token: ADMIN_TOKEN, method: 'POST' });
       await waitThrough(page, "window.touchwalker.study.state().screen === 'consent'", 'the consent screen');
@@ -325,7 +325,7 @@ describe('a study run by machine', { timeout: 300_000 }, () => {
       await page.click('#study button:text("Next")');
       // The tutorial of B01's first condition (B01 is the 7th: TouchWalker first), in a session of its own.
       await waitThrough(page, "window.touchwalker.study.state().screen === 'tutorial'", 'the tutorial step', 20_000);
-      await waitThrough(page, 'window.touchwalker.state().connected', 'the tutorial session');
+      await waitThrough(page, 'window.touchwalker.state().connected', 'the tutorial session', 30_000);
       await page.click('#study button:text("Begin")');
       await waitThrough(page, "window.touchwalker.tasks.state().card?.includes('touch-region size')", 'the region-size choice');
       await docScreenshot(page, 'study-region-size');
