@@ -11,14 +11,14 @@
 // per screen; and the access rules: a participant token reaches neither the dashboard's API nor
 // another participant's data, no token no data, an ended study voids every link, and no token
 // appears in the server's log. Screenshots: build/test-artifacts/web/study-*.jpg (docs/images/
-// with TOUCHWALKER_UPDATE_DOC_IMAGES=1).
+// with TOUCHWALKER_UPDATE_DOC_IMAGES=1); the analysis report: build/test-artifacts/web/study-report/.
 import assert from 'node:assert/strict';
 import { spawn, spawnSync } from 'node:child_process';
 import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
 import { after, before, describe, it } from 'node:test';
-import { REPO, docScreenshot, startBrowser, startServer, waitFor } from './harness.js';
+import { ARTIFACTS, REPO, docScreenshot, startBrowser, startServer, waitFor } from './harness.js';
 
 const ADMIN_TOKEN = 'admin-token-for-the-study-test-0123';
 const BOT_PARTICIPANTS = 6;
@@ -89,7 +89,9 @@ function postTask(form, i, condition) {
   const answers = {};
   form.items.forEach((item, k) => {
     const centre = base[item.section][condition === 'touchwalker' ? 0 : 1];
-    answers[item.id] = Math.min(7, Math.max(1, centre + ((i * 7 + k * 3) % 3) - 1));
+    // The two conditions vary differently, so the TW − VJ differences vary across participants.
+    const spread = condition === 'touchwalker' ? (i * 7 + k * 3) % 3 : (i * 2 + k) % 3;
+    answers[item.id] = Math.min(7, Math.max(1, centre + spread - 1));
   });
   return answers;
 }
@@ -285,7 +287,9 @@ describe('a study run by machine', { timeout: 300_000 }, () => {
       t.skip('the analysis package touchwalker_study is not in this tree (issue 18 item 4 is built on its own branch): not run');
       return;
     }
-    const out = path.join(work, 'report');
+    // Kept after the run, to be read.
+    const out = path.join(ARTIFACTS, 'study-report');
+    fs.rmSync(out, { recursive: true, force: true });
     const run = spawnSync('python3', ['-m', 'touchwalker_study', 'analyze', DB, '--out', out], { env, encoding: 'utf8', timeout: 240_000 });
     assert.equal(run.status, 0, `${run.stdout}\n${run.stderr}`);
     const files = fs.readdirSync(out, { recursive: true }).map(String);
