@@ -126,6 +126,9 @@ pub struct Study {
     pub live: Arc<Live>,
     store: Mutex<Box<dyn Store>>,
     participants: Mutex<Vec<Participant>>,
+    /// Each participant's token, apart from the participants (whose lock is held across
+    /// recording writes), so a hello never waits on storage.
+    tokens: Mutex<Vec<(String, Secret)>>,
     ended: AtomicBool,
     /// The server is shutting down (the dashboard's streams end).
     closing: AtomicBool,
@@ -219,7 +222,9 @@ impl Study {
                 status,
             });
         }
+        let tokens = participants.iter().map(|p| (p.label.clone(), p.token.clone())).collect();
         Ok(Self {
+            tokens: Mutex::new(tokens),
             file,
             stage_tasks: tasks.map(|(_, s)| s).unwrap_or_default(),
             live: Arc::default(),
@@ -341,6 +346,7 @@ impl Study {
         }
         drop(store);
         let view = self.view(&participant, true);
+        lock(&self.tokens).push((participant.label.clone(), participant.token.clone()));
         participants.push(participant);
         self.changed();
         Ok(view)
@@ -622,9 +628,9 @@ impl ParticipantBook for Study {
         }
         let mut found = None;
         // Every token compared, each in constant time.
-        for p in lock(&self.participants).iter() {
-            if p.token.matches(token) {
-                found = Some(p.label.clone());
+        for (label, secret) in lock(&self.tokens).iter() {
+            if secret.matches(token) {
+                found = Some(label.clone());
             }
         }
         found
