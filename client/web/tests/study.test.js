@@ -214,6 +214,14 @@ describe('a study run by machine', { timeout: 300_000 }, () => {
     for (const p of participants) tokens[p.participant] = new URL(p.join, base).searchParams.get('token');
     assert.equal(new Set(Object.values(tokens)).size, BOT_PARTICIPANTS, 'each participant has a token of their own');
     assert.equal(await page.locator('#participants img.qr').count(), BOT_PARTICIPANTS, 'a QR code of each join link');
+    // Opened as 127.0.0.1, the dashboard says tablets need another address; given one, the links use it.
+    assert.match(await page.textContent('#join-hint'), /localhost/);
+    await page.fill('#join-base', 'http://lab-pc:8620');
+    await page.press('#join-base', 'Enter');
+    await waitFor(page, `[...document.querySelectorAll('#participants a.join')].every((a) => a.href.startsWith('http://lab-pc:8620/?study='))`, 'join links for lab-pc');
+    assert.equal(await page.textContent('#join-hint'), '');
+    await page.fill('#join-base', base);
+    await page.press('#join-base', 'Enter');
     assert.deepEqual(sql('SELECT participant, order_json FROM study_participants ORDER BY participant').map((r) => r[0]), participants.map((p) => p.participant));
   });
 

@@ -89,8 +89,31 @@ async function control(label, action) {
   }
 }
 
+// Where the tablets reach this server (the dashboard may be open as localhost).
+const JOIN_BASE_KEY = 'touchwalker.joinBase';
+let joinBase = location.origin;
+try { joinBase = localStorage.getItem(JOIN_BASE_KEY) || location.origin; } catch { /* private mode */ }
+function showJoinBase() {
+  $('join-base').value = joinBase;
+  const host = new URL(joinBase).hostname;
+  $('join-hint').textContent = ['localhost', '127.0.0.1', '::1', '[::1]'].includes(host)
+    ? 'tablets cannot reach localhost: put the address they use for this machine' : '';
+}
+$('join-base').addEventListener('change', () => {
+  try {
+    joinBase = new URL($('join-base').value.trim()).origin;
+    localStorage.setItem(JOIN_BASE_KEY, joinBase);
+  } catch {
+    showError(`"${$('join-base').value}" is not an address like http://lab-pc:8620`);
+  }
+  showJoinBase();
+  rowKeys.clear();
+  render();
+});
+showJoinBase();
+
 function joinUrl(p) {
-  return new URL(p.join, location.origin).href;
+  return new URL(p.join, joinBase).href;
 }
 
 function qrImage(text) {
