@@ -303,6 +303,27 @@ describe('a study run by machine', { timeout: 300_000 }, () => {
     const files = fs.readdirSync(out, { recursive: true }).map(String);
     assert.ok(files.some((f) => /report\.(md|html)$/.test(f)), `a report in ${files.join(', ')}`);
     assert.ok(files.some((f) => /\.(png|svg)$/.test(f)), `figures in ${files.join(', ')}`);
+    // Its statistics against SciPy computed directly on this recording's tables, by the analysis
+    // branch's independent check (tests/study/independent.py), where the tree has it.
+    const independent = path.join(REPO, 'tests/study/independent.py');
+    if (!fs.existsSync(independent)) {
+      t.diagnostic('tests/study/independent.py is not in this tree: the report was not checked against SciPy');
+      return;
+    }
+    const check = [
+      'import json, sqlite3, sys', 'from pathlib import Path', `sys.path.insert(0, ${JSON.stringify(path.dirname(independent))})`,
+      'from independent import check_agrees, check_report_files, expected_stats',
+      'db, out = sys.argv[1], Path(sys.argv[2])',
+      'results = json.loads((out / "results.json").read_text())',
+      'report = check_report_files(out, results)',
+      'expected = expected_stats(lambda sql: sqlite3.connect(db).execute(sql).fetchall())',
+      'print(check_agrees(results, report, expected))',
+    ].join('\n');
+    const agreed = spawnSync('python3', ['-c', check, DB, out], { env, encoding: 'utf8', timeout: 120_000 });
+    assert.equal(agreed.status, 0, `${agreed.stdout}\n${agreed.stderr}`);
+    const checked = Number(agreed.stdout.trim().split('\n').pop());
+    assert.ok(checked >= 9 + 1, `only ${checked} statistics agreed with SciPy`);
+    console.log(`# the report's statistics agree with SciPy on the recording: ${checked} checked`);
   });
 
   it('a participant in the browser: consent, the form one item per screen, the region size, the questionnaire, thanks', async () => {
