@@ -51,6 +51,7 @@ export class Study {
     this.info = null;
     this.me = null;
     this.error = '';
+    this.linkError = '';
     this.itemIndex = 0;
     this.shownKey = '';
     this.inMotionStep = false;
@@ -80,9 +81,10 @@ export class Study {
       const state = await this.api('me');
       this.info = state.study;
       this.me = state.me;
-      this.error = '';
+      this.linkError = '';
     } catch (e) {
-      this.error = e.message;
+      // The link itself failing (ended study, server gone); a refused answer is `error`.
+      this.linkError = e.message;
     }
   }
 
@@ -118,7 +120,7 @@ export class Study {
     const before = this.me ? `${this.me.current}/${this.me.status}` : '';
     await this.refresh();
     const after = this.me ? `${this.me.current}/${this.me.status}` : '';
-    if (before !== after || this.error) this.onChange();
+    if (before !== after || this.linkError) this.onChange();
   }
 
   /**
@@ -140,6 +142,7 @@ export class Study {
     if (!step) return;
     try {
       this.me = await this.api('me/step', { done: step.index });
+      this.error = '';
     } catch (e) {
       this.error = e.message;
     }
@@ -171,14 +174,14 @@ export class Study {
   }
 
   render() {
-    if (this.error && !this.me) {
-      this.screen('This link does not work', `${this.error}\n\nPlease ask the experimenter.`);
+    if (this.linkError && !this.me) {
+      this.screen('This link does not work', `${this.linkError}\n\nPlease ask the experimenter.`);
       this.root.dataset.screen = 'error';
       return;
     }
     const me = this.me;
     const step = this.step();
-    const key = `${me.current}/${me.status}/${this.itemIndex}/${this.error}`;
+    const key = `${me.current}/${me.status}/${this.itemIndex}/${this.error}/${this.linkError}`;
     if (key === this.shownKey) return;
     this.shownKey = key;
     if (this.inMotionStep && me.current === this.motionIndex && me.status === 'running') {
@@ -186,7 +189,8 @@ export class Study {
       return;
     }
     this.root.dataset.step = String(me.current);
-    const notice = this.error ? `\n\n${this.error}` : '';
+    const problem = this.error || this.linkError;
+    const notice = problem ? `\n\n${problem}` : '';
     if (me.status === 'waiting') {
       this.root.dataset.screen = 'waiting';
       this.screen(this.info.title, `Welcome, ${me.participant}. The experimenter will start your session in a moment.${notice}`);
