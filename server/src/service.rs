@@ -1,13 +1,15 @@
 //! The whole service the `serve` command runs: the motion server ([`crate::serve`]) with the
-//! recorder ([`crate::record`]) on its tap and, when `cluster` names one, the shared
-//! session-state store ([`crate::cluster`]), until SIGINT or SIGTERM (or a finished drain).
+//! recorder ([`crate::record`]) on its tap, when `cluster` names one the shared session-state
+//! store ([`crate::cluster`]), and with a study file the study ([`crate::study`]: its
+//! participants' tokens, its dashboard and API), until SIGINT or SIGTERM (or a finished drain).
 
 use std::sync::Arc;
 
 use tokio::net::TcpListener;
 use tracing::info;
 
-use crate::serve::{self, Config, Hooks};
+use crate::serve::{self, Config, Extensions, Hooks, ParticipantBook, TapObserver};
+use crate::study::Study;
 
 /// Binds the configured address and serves until SIGINT or SIGTERM, recording every session
 /// (`config.record`); after the last client's bye the recorder writes everything queued.
@@ -15,6 +17,15 @@ pub async fn serve_recorded(config: Config) -> anyhow::Result<()> {
     let listener = TcpListener::bind(config.listen)
         .await
         .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.listen))?;
+    serve_on(listener, config, serve::shutdown_signal()).await
+}
+
+/// [`serve_recorded`] on a bound listener until `shutdown` (for tests).
+pub async fn serve_on(
+    listener: TcpListener,
+    config: Config,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
     let for_recorder = config.clone();
     let recorder = tokio::task::spawn_blocking(move || crate::record::start(&for_recorder)).await??;
     let cluster = if config.cluster == "off" {
@@ -35,9 +46,34 @@ pub async fn serve_recorded(config: Config) -> anyhow::Result<()> {
             tokio::task::spawn_blocking(move || crate::cluster::ClusterStore::start(&url, identity, grace_ms)).await?;
         Some(Arc::new(store.map_err(|e| anyhow::anyhow!("{e}"))?))
     };
+    let mut study_handle = None;
     let hooks = Hooks { tap: recorder.as_ref().map(crate::record::Recorder::tap) };
-    let sessions = cluster.clone().map(|c| c as Arc<dyn serve::SessionStore>);
-    let served = serve::run_clustered(listener, config, hooks, sessions, serve::shutdown_signal()).await;
+    let mut extensions =
+        Extensions { sessions: cluster.clone().map(|c| c as Arc<dyn serve::SessionStore>), ..Extensions::default() };
+    if let Some(path) = config.study.clone() {
+        let (Some(tap), Some(target)) = (&hooks.tap, crate::record::target_of(&config)) else {
+            anyhow::bail!("a study ({}) needs recording on: its answers and steps go to the recording", path.display());
+        };
+        let scenes = config.scenes_dir.clone();
+        let study = Arc::new(tokio::task::spawn_blocking(move || Study::open(&path, &scenes, &target)).await??);
+        let _ = tap.shared().observer.set(Arc::clone(&study.live) as Arc<dyn TapObserver>);
+        info!(
+            study = study.file.id.as_str(),
+            participants = study.participants().len(),
+            "study loaded: dashboard at /study/"
+        );
+        study_handle = Some(Arc::clone(&study));
+        extensions.participants = Some(Arc::clone(&study) as Arc<dyn ParticipantBook>);
+        extensions.routes = Some(Arc::new(move |gate| crate::study::api::routes(Arc::clone(&study), gate)));
+    }
+    // On shutdown the dashboard's open streams end, so the server need not wait for them.
+    let shutdown = async move {
+        shutdown.await;
+        if let Some(study) = study_handle {
+            study.close();
+        }
+    };
+    let served = serve::run_extended(listener, config, hooks, extensions, shutdown).await;
     if let Some(cluster) = cluster {
         tokio::task::spawn_blocking(move || cluster.finish()).await?;
     }

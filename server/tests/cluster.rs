@@ -17,7 +17,7 @@ use tokio::sync::oneshot;
 use touchwalker_proto::{Bye, ClientMessage, Encoding, EventCode, Mode, ServerMessage, close};
 use touchwalker_server::cluster::{ClusterStore, Identity};
 use touchwalker_server::runtime::synthetic::SyntheticWalk;
-use touchwalker_server::serve::{self, Config, Hooks, SessionStore};
+use touchwalker_server::serve::{self, Config, Extensions, Hooks, SessionStore};
 use ws::{Client, HANG_GUARD, config, hello, repo, walk_input};
 
 /// A fresh database on the test PostgreSQL server, if there is one.
@@ -57,8 +57,9 @@ impl Server {
         };
         let config = Config { model: repo().join(model), record: "off".into(), ..config() };
         let (stop, stopped) = oneshot::channel::<()>();
-        let sessions = store.clone().map(|s| s as Arc<dyn SessionStore>);
-        let handle = tokio::spawn(serve::run_clustered(listener, config, Hooks::default(), sessions, async {
+        let extensions =
+            Extensions { sessions: store.clone().map(|s| s as Arc<dyn SessionStore>), ..Extensions::default() };
+        let handle = tokio::spawn(serve::run_extended(listener, config, Hooks::default(), extensions, async {
             let _ = stopped.await;
         }));
         Self { address, stop: Some(stop), handle, store }

@@ -18,7 +18,9 @@ function element(tag, className, text) {
 export class Tasks {
   /**
    * `hooks`: `client()` the current WebClient, `view` the View, `send(bytes)` on the session's
-   * socket (false when closed), `condition()`, `setRegionScale(scale)`.
+   * socket (false when closed), `condition()`, `setRegionScale(scale)`; in a study `picker:
+   * false` (no task picker), `regionScales()` (the study's sizes) and `onTaskDone(id, results)`
+   * (instead of the "done" card).
    */
   constructor(hooks) {
     this.hooks = hooks;
@@ -60,7 +62,7 @@ export class Tasks {
     }
     if (taskId || sceneName) {
       await this.begin(taskId ?? sceneName);
-    } else {
+    } else if (this.hooks.picker !== false) {
       this.showPicker();
     }
   }
@@ -102,7 +104,8 @@ export class Tasks {
     this.results = [];
     this.index = -1;
     if (this.task.region_size_step && this.hooks.condition() === 'touchwalker') {
-      this.showCard('Pick the touch-region size that suits your fingers.', REGION_SCALES.map((s) => [`×${s}`, () => {
+      const scales = this.hooks.regionScales?.() ?? REGION_SCALES;
+      this.showCard('Pick the touch-region size that suits your fingers.', scales.map((s) => [`×${s}`, () => {
         this.hooks.setRegionScale(s);
         this.nextStage();
       }]));
@@ -116,6 +119,12 @@ export class Tasks {
     if (this.index >= this.stages.length) {
       this.hud.hidden = true;
       this.sceneFile = null;
+      if (this.hooks.onTaskDone) {
+        // A study's step: the study moves on.
+        this.card.hidden = true;
+        this.hooks.onTaskDone(this.task.id, this.results);
+        return;
+      }
       this.showCard(`${this.task.title}: done.`, [['Back to the tasks', () => this.showPicker()]]);
       return;
     }

@@ -51,11 +51,20 @@ impl Denied {
     }
 }
 
+/// Participant tokens issued while the server runs (a study's participants, `crate::study`):
+/// the label a token belongs to, if it is one of them and still valid.
+pub trait ParticipantBook: Send + Sync {
+    /// The participant whose token `token` is (compared in constant time), `None` otherwise.
+    fn participant(&self, token: &Secret) -> Option<String>;
+}
+
 /// The tokens a server was configured with.
 pub(crate) struct Tokens {
     study: Option<Secret>,
     participants: Vec<(String, Secret)>,
     admin: Option<Secret>,
+    /// Participant tokens issued at run time.
+    book: Option<std::sync::Arc<dyn ParticipantBook>>,
 }
 
 impl Tokens {
@@ -67,18 +76,31 @@ impl Tokens {
             .filter_map(|entry| entry.expose().split_once(':'))
             .map(|(label, token)| (label.to_owned(), Secret::new(token)))
             .collect();
-        Self { study: config.study_token.clone(), participants, admin: config.admin_token.clone() }
+        Self { study: config.study_token.clone(), participants, admin: config.admin_token.clone(), book: None }
+    }
+
+    /// These tokens and those `book` issues.
+    pub fn with_book(mut self, book: Option<std::sync::Arc<dyn ParticipantBook>>) -> Self {
+        self.book = book;
+        self
     }
 
     /// What `token` allows a hello naming `participant`.
     pub fn grant(&self, token: Option<&Secret>, participant: Option<&str>) -> Result<Grant, Denied> {
-        if self.study.is_none() && self.participants.is_empty() {
+        let issued = match (token, &self.book) {
+            (Some(token), Some(book)) => book.participant(token),
+            _ => None,
+        };
+        // With issued tokens about (a study), an offered token must be one: a voided link is
+        // refused, not let in as if it were no token.
+        let offered_to_book = token.is_some() && self.book.is_some();
+        if self.study.is_none() && self.participants.is_empty() && !offered_to_book {
             return Ok(Grant::Any);
         }
         let token = token.ok_or(Denied::Missing)?;
         // Every configured token is compared (no early exit), each in constant time.
         let study = self.study.as_ref().is_some_and(|s| s.matches(token));
-        let mut label = None;
+        let mut label = issued.as_ref();
         for (name, secret) in &self.participants {
             if secret.matches(token) {
                 label = Some(name);
@@ -187,6 +209,26 @@ mod tests {
         assert_eq!(t.grant(Some(&Secret::new("token-of-p0")), Some("P01")), Err(Denied::Wrong));
         assert_eq!(t.grant(None, Some("P01")), Err(Denied::Missing));
         assert_eq!(tokens(None, &[], None).grant(None, None), Ok(Grant::Any), "no tokens: loopback only");
+    }
+
+    struct Issued;
+    impl ParticipantBook for Issued {
+        fn participant(&self, token: &Secret) -> Option<String> {
+            Secret::new("issued-to-p07").matches(token).then(|| "P07".to_owned())
+        }
+    }
+
+    #[test]
+    fn tokens_issued_at_run_time_open_their_participants_sessions_and_no_others() {
+        let t = tokens(None, &[], None).with_book(Some(std::sync::Arc::new(Issued)));
+        let issued = Secret::new("issued-to-p07");
+        assert_eq!(t.grant(Some(&issued), None), Ok(Grant::Participant("P07".into())));
+        assert!(matches!(t.grant(Some(&issued), Some("P08")), Err(Denied::OtherParticipant { .. })));
+        assert_eq!(t.grant(Some(&Secret::new("voided")), Some("P07")), Err(Denied::Wrong), "a voided link is refused");
+        assert_eq!(t.grant(None, Some("P07")), Ok(Grant::Any), "without tokens configured, no token is loopback's");
+        let guarded = tokens(Some("study-token"), &[], None).with_book(Some(std::sync::Arc::new(Issued)));
+        assert_eq!(guarded.grant(Some(&issued), Some("P07")), Ok(Grant::Participant("P07".into())));
+        assert_eq!(guarded.grant(None, Some("P07")), Err(Denied::Missing));
     }
 
     #[test]

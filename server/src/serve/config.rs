@@ -120,6 +120,9 @@ pub struct Config {
     /// How often each live session's motion state is saved to the cluster store (ms): at most
     /// this much motion is lost when an instance dies.
     pub state_save_ms: u64,
+    /// A study file (`docs/study.md`): with it the server offers the experimenter's dashboard
+    /// at `/study/` and the participants' study flow.
+    pub study: Option<PathBuf>,
 }
 
 impl Default for Config {
@@ -163,6 +166,7 @@ impl Default for Config {
             cluster: "off".into(),
             instance: String::new(),
             state_save_ms: 500,
+            study: None,
         }
     }
 }
@@ -243,6 +247,7 @@ const KEYS: &[(&str, Kind)] = &[
     ("cluster", Kind::Text),
     ("instance", Kind::Text),
     ("state_save_ms", Kind::Integer),
+    ("study", Kind::Text),
 ];
 
 /// The environment variable for a key: `TOUCHWALKER_` and the key in capitals.

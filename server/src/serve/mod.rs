@@ -71,16 +71,18 @@ use tokio::sync::{Semaphore, mpsc, watch};
 use touchwalker_proto::{Encoding, Limits};
 use tracing::{info, warn};
 
+pub use access::ParticipantBook;
 pub use conditions::Conditions;
 pub use config::Config;
 pub use handoff::SessionStore;
+pub use listener::PeerAddr;
 pub use scripted::ScriptedSource;
 pub use source::{MotionSource, SourceInfo};
-pub use tap::{Tap, TapEvent};
+pub use tap::{Tap, TapEvent, TapObserver};
 
 use connection::Connection;
 use link::lock;
-use listener::{AddressBook, GuardedListener, PeerAddr, address_limit};
+use listener::{AddressBook, GuardedListener, address_limit};
 use metrics::Metrics;
 use registry::Registry;
 use stepper::StepperHandle;
@@ -96,6 +98,40 @@ const READ_BUFFER_BYTES: usize = 4 * 1024;
 pub struct Hooks {
     /// Where every session's frames go (the recorder).
     pub tap: Option<Tap>,
+}
+
+/// What layers above add to the server: a study's tokens and routes, the cluster's store.
+#[derive(Clone, Default)]
+pub struct Extensions {
+    /// Participant tokens issued while the server runs (a study's).
+    pub participants: Option<Arc<dyn ParticipantBook>>,
+    /// More HTTP routes (a study's dashboard and API), given the server's [`AdminGate`].
+    pub routes: Option<Arc<dyn Fn(AdminGate) -> Router + Send + Sync>>,
+    /// The shared store every live session's motion state is saved to, so another server
+    /// sharing it can resume it, and sessions others saved are taken over (the cluster's).
+    pub sessions: Option<Arc<dyn SessionStore>>,
+}
+
+/// The admin surface's check (the admin token, or a loopback peer without one) with the same
+/// failed-attempt limit `/metrics` uses, for routes added through [`Extensions::routes`].
+#[derive(Clone)]
+pub struct AdminGate(Arc<App>);
+
+impl AdminGate {
+    /// `Ok` if the request may see the admin surface; else the refusal to send (401, 403, 429).
+    pub fn check(&self, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Response> {
+        admin_check(&self.0, headers, peer)
+    }
+
+    /// Counts a failed token attempt of `peer` (another surface's wrong token).
+    pub fn failed(&self, peer: PeerAddr) {
+        self.0.failures.failed(peer.0.ip(), tokio::time::Instant::now());
+    }
+
+    /// How long `peer` must still wait after spending its failed token attempts.
+    pub fn blocked(&self, peer: PeerAddr) -> Option<std::time::Duration> {
+        self.0.failures.blocked(peer.0.ip(), tokio::time::Instant::now())
+    }
 }
 
 /// Everything a connection shares.
@@ -398,16 +434,16 @@ pub async fn run(
     hooks: Hooks,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    run_clustered(listener, config, hooks, None, shutdown).await
+    run_extended(listener, config, hooks, Extensions::default(), shutdown).await
 }
 
-/// [`run`], saving every session's motion state to `sessions` (when given) so that another
-/// server sharing the store can resume it, and taking over sessions others saved.
-pub async fn run_clustered(
+/// [`run`] with a layer's [`Extensions`] (a study's tokens and routes, the cluster's session
+/// store).
+pub async fn run_extended(
     listener: TcpListener,
     config: Config,
     hooks: Hooks,
-    sessions: Option<Arc<dyn SessionStore>>,
+    extensions: Extensions,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     config.validate()?;
@@ -436,7 +472,7 @@ pub async fn run_clustered(
         );
     }
     let conditions = Conditions::new(engine, joystick)?;
-    serve_source(listener, config, conditions, hooks, sessions, shutdown).await
+    run_with_source_extended(listener, config, conditions, hooks, extensions, shutdown).await
 }
 
 /// [`run`] with any motion source.
@@ -447,16 +483,16 @@ pub async fn run_with_source<S: MotionSource>(
     hooks: Hooks,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    serve_source(listener, config, source, hooks, None, shutdown).await
+    run_with_source_extended(listener, config, source, hooks, Extensions::default(), shutdown).await
 }
 
-/// [`run_clustered`] with any motion source.
-pub async fn serve_source<S: MotionSource>(
+/// [`run_with_source`] with a layer's [`Extensions`].
+pub async fn run_with_source_extended<S: MotionSource>(
     listener: TcpListener,
     config: Config,
     source: S,
     hooks: Hooks,
-    sessions: Option<Arc<dyn SessionStore>>,
+    extensions: Extensions,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     config.validate()?;
@@ -466,6 +502,7 @@ pub async fn serve_source<S: MotionSource>(
     };
     let metrics = Arc::new(Metrics::default());
     let tap = hooks.tap.clone();
+    let Extensions { participants: book, routes, sessions } = extensions;
     let saving = sessions.clone().map(|store| stepper::Saving {
         store,
         every_ticks: (f64::from(source.info().fps) * config.state_save_ms as f64 / 1e3).round().max(1.0) as u64,
@@ -488,7 +525,7 @@ pub async fn serve_source<S: MotionSource>(
         },
         connections: Arc::new(Semaphore::new(config.max_connections())),
         pending: Arc::default(),
-        tokens: access::Tokens::new(&config),
+        tokens: access::Tokens::new(&config).with_book(book),
         failures: access::Failures::new(config.max_failed_tokens_per_minute),
         config,
         metrics,
@@ -544,7 +581,11 @@ pub async fn serve_source<S: MotionSource>(
     if let Some(acceptor) = tls {
         listener = listener.with_tls(acceptor);
     }
-    let service = router(Arc::clone(&app)).into_make_service_with_connect_info::<PeerAddr>();
+    let mut http = router(Arc::clone(&app));
+    if let Some(routes) = routes {
+        http = http.merge(routes(AdminGate(Arc::clone(&app))));
+    }
+    let service = http.into_make_service_with_connect_info::<PeerAddr>();
     let served = axum::serve(listener, service).with_graceful_shutdown(signal).await;
     if app.is_draining() {
         drain(&app).await;
