@@ -342,7 +342,11 @@ async fn a_recorded_joystick_session_keeps_its_condition_and_sticks_and_replays_
     let summary = store::find_session(store.as_mut(), &id).unwrap();
     assert_eq!(summary.session.condition, "joystick");
     assert!(summary.session.model_name.starts_with("joystick-clips"), "{:?}", summary.session);
+    let model = store.model(&summary.session.model_name, &summary.session.model_hash).unwrap();
+    let model = model.expect("the recording describes the clips' skeleton, so the session exports");
     let frames = store.frames(&id).unwrap();
+    let bvh = touchwalker_server::record::export::to_bvh(&model, &frames).expect("a joystick session exports as BVH");
+    assert!(bvh.starts_with("HIERARCHY") && bvh.contains("Frames: 80"), "{}", &bvh[..bvh.len().min(200)]);
     assert_eq!(frames.len(), 80);
     assert_eq!(frames[25].stick, Some([0.7, 0.2]), "the stick as the source applied it (avatar frame: x left)");
     let set = ClipSet::load(&repo().join("models/joystick-clips.json.gz")).unwrap();

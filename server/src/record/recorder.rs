@@ -215,9 +215,8 @@ impl Writer {
         let Some(source) = self.shared.source() else {
             return;
         };
-        if source.model.name != name || source.model.hash != hash {
-            return;
-        }
+        // A joystick session names its clips, not the model; the clips pose the model's skeleton
+        // at its rate (checked when the server loads them), so the row describes both.
         batch.models.push(ModelRow {
             name: name.to_owned(),
             hash: hash.to_owned(),
