@@ -1,8 +1,8 @@
 //! Loading MotionNet: ONNX Runtime found and loaded dynamically (never a panic when it is missing
 //! or wrong), the ONNX graph, and its JSON sidecar checked against this build's feature layout.
-//! Running it: a batch runs on the caller's thread, each inference thread with a single-threaded
-//! ort session of its own (no thread pool that wakes per graph node, nothing running between
-//! steps); one that thread would take longer than [`SPLIT_ABOVE`] over is split across them.
+//! Running it: each inference thread has a single-threaded ort session of its own (no thread pool
+//! that wakes per graph node, nothing running between steps); a batch runs on the caller's thread
+//! alone unless one thread would take longer than [`SPLIT_ABOVE`], then it is split across them.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
