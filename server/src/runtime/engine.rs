@@ -552,16 +552,19 @@ impl Engine {
             (Some(before), Some(now)) if before.distance(now) > MAX_STANCE_MOVE_M => None,
             (_, now) => now,
         });
-        // Foot locking reads the fingers against the body as it is now: inputs in the current
-        // frame (lockstep, and a realtime tick's fresh input). A tick that reuses the last input
-        // (the next one is late) carries the last step on, the planted feet held, for a few
-        // ticks. An input a client gave in an earlier frame (answering a late pose) is left to the
-        // model alone: reading it against the body now, or correcting a delayed error, both failed
-        // the network tests (a client whose feet stay put in the world fell 17-60 % short, a
-        // sliding finger walked 23 % fast); see docs/evaluation.md.
-        let in_current_frame = input.frame_tick.is_none_or(|t| t == state.frame);
-        let reused =
-            !in_current_frame && input.frame_tick == state.last_input.frame_tick && input.feet == state.last_input.feet;
+        // Foot locking reads the fingers against the body as it is now: inputs that name no frame
+        // (lockstep, and a realtime tick's fresh input). A tick that reuses such an input (the
+        // next one is late; the stepper then names the frame it was applied in) carries the last
+        // step on, the planted feet held, for a few ticks. An input a client gave in a frame of
+        // its own (answering the newest pose it has) is left to the model alone: reading it
+        // against the body now, or correcting a delayed error, both failed the network tests (a
+        // client whose feet stay put in the world fell 17-60 % short, a sliding finger walked
+        // 23 % fast); see docs/evaluation.md.
+        let in_current_frame = input.frame_tick.is_none();
+        let reused = input.frame_tick.is_some()
+            && input.feet == state.last_input.feet
+            && (state.last_input.frame_tick.is_none()
+                || (state.reused_steps > 0 && input.frame_tick == state.last_input.frame_tick));
         state.reused_steps = if reused { state.reused_steps.saturating_add(1) } else { 0 };
         if lock == 0.0 || !(in_current_frame || reused) {
             return (feet, Plan { root: RootPlan::Model, hold: [None; 2] });

@@ -437,7 +437,9 @@ impl<S: MotionSource> Stepper<S> {
             if taken.fresh.is_some() {
                 *latest_applied_at = Some(self.source.steps(state));
             }
-            if step.frame_tick.is_none() {
+            // A fresh input without a frame is in the current one; a reused one names the frame
+            // it was first applied in, so its feet stay where they were put.
+            if taken.fresh.is_none() && step.frame_tick.is_none() {
                 step.frame_tick = *latest_applied_at;
             }
             due.push(Due { id, link, last_applied, fresh: taken.fresh });
