@@ -85,6 +85,17 @@ fn body_json<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, Response
         .map_err(|e| text(StatusCode::BAD_REQUEST, format!("the body is not the JSON asked for: {e}")))
 }
 
+/// A participant's request: the participant its token names and its JSON body.
+fn participant_request<T: serde::de::DeserializeOwned>(
+    ctx: &Ctx,
+    headers: &HeaderMap,
+    peer: PeerAddr,
+    body: &Bytes,
+) -> Result<(String, T), Response> {
+    let label = participant_of(ctx, headers, peer)?;
+    Ok((label, body_json(body)?))
+}
+
 /// Runs blocking study work (it writes the recording) off the async threads.
 async fn blocking<R: Send + 'static>(
     ctx: &Arc<Ctx>,
@@ -396,12 +407,8 @@ async fn me_answers(
     headers: HeaderMap,
     body: Bytes,
 ) -> Response {
-    let label = match participant_of(&ctx, &headers, peer) {
-        Ok(l) => l,
-        Err(r) => return r,
-    };
-    let request: AnswersBody = match body_json(&body) {
-        Ok(b) => b,
+    let (label, request): (String, AnswersBody) = match participant_request(&ctx, &headers, peer, &body) {
+        Ok(r) => r,
         Err(r) => return r,
     };
     match blocking(&ctx, move |s| s.answer(&label, &request.form, &request.answers)).await {
@@ -423,12 +430,8 @@ async fn me_step(
     headers: HeaderMap,
     body: Bytes,
 ) -> Response {
-    let label = match participant_of(&ctx, &headers, peer) {
-        Ok(l) => l,
-        Err(r) => return r,
-    };
-    let request: StepBody = match body_json(&body) {
-        Ok(b) => b,
+    let (label, request): (String, StepBody) = match participant_request(&ctx, &headers, peer, &body) {
+        Ok(r) => r,
         Err(r) => return r,
     };
     match blocking(&ctx, move |s| s.finish_step(&label, request.done)).await {
@@ -449,12 +452,8 @@ async fn me_region(
     headers: HeaderMap,
     body: Bytes,
 ) -> Response {
-    let label = match participant_of(&ctx, &headers, peer) {
-        Ok(l) => l,
-        Err(r) => return r,
-    };
-    let request: RegionBody = match body_json(&body) {
-        Ok(b) => b,
+    let (label, request): (String, RegionBody) = match participant_request(&ctx, &headers, peer, &body) {
+        Ok(r) => r,
         Err(r) => return r,
     };
     match blocking(&ctx, move |s| s.choose_region(&label, request.scale)).await {
