@@ -26,9 +26,9 @@ x-server: &server
     # /metrics and /admin/* are reached on each instance (not through the proxy) with this token.
     TOUCHWALKER_ADMIN_TOKEN: ${TOUCHWALKER_ADMIN_TOKEN:?set TOUCHWALKER_ADMIN_TOKEN (docs/deploy.md)}
     TOUCHWALKER_ALLOWED_HOSTS: ${TOUCHWALKER_PUBLIC_HOST:-localhost}
-    # Every connection comes from the proxy's address: the per-address limits are the proxy's.
-    TOUCHWALKER_MAX_CONNECTIONS_PER_ADDRESS: "4096"
-    TOUCHWALKER_MAX_PENDING_PER_ADDRESS: "512"
+    # Every connection comes from nginx, on one of Docker's private networks: its X-Forwarded-For
+    # names the client, whom the per-address and failed-token limits then count.
+    TOUCHWALKER_TRUSTED_PROXIES: ${TOUCHWALKER_TRUSTED_PROXIES:-172.16.0.0/12}
     TOUCHWALKER_MAX_SESSIONS: ${TOUCHWALKER_MAX_SESSIONS:-64}
     TOUCHWALKER_THREADS: ${TOUCHWALKER_THREADS:-2}
     TOUCHWALKER_STATE_SAVE_MS: "500"

@@ -1,8 +1,8 @@
 //! What a client written from docs/protocol.md alone ran into, each pinned by a test, on the
 //! model-free scripted source (no ONNX Runtime, no model file): sequence numbers at the end of
 //! their range, transport violations and their close codes, version values that are not numbers,
-//! fields that must be present, DNS rebinding, connections that never speak, and back-pressure
-//! for slow readers in both modes.
+//! fields that must be present, DNS rebinding, connections that never speak, requests a reverse
+//! proxy forwarded, and back-pressure for slow readers in both modes.
 
 #![allow(clippy::unwrap_used)]
 
@@ -153,6 +153,47 @@ async fn silent_connections_are_closed_and_pending_hellos_are_capped_per_address
     let mut client = server.connect(Encoding::Json).await;
     client.hello(Mode::Lockstep).await;
     server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_an_unknown_proxy_forwarded_is_not_local() {
+    let server = TestServer::start_scripted(scripted(), Hooks::default()).await;
+    assert!(server.get("/metrics").await.0.contains("200"), "loopback, no admin token: the admin surface");
+    let (head, body) = server.get_with_headers("/metrics", &[("X-Forwarded-For", "203.0.113.9")]).await;
+    assert!(head.starts_with("HTTP/1.1 403"), "a proxy on this machine forwarded it: {head}\n{body}");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn behind_a_trusted_proxy_the_forwarded_client_is_counted() {
+    let config = Config { trusted_proxies: vec!["127.0.0.1".into()], max_pending_per_address: 2, ..scripted() };
+    let server = TestServer::start_scripted(config, Hooks::default()).await;
+    let from = |client: &'static str| [("X-Forwarded-For", client)];
+    let connect = async |client: &'static str| {
+        Client::connect_with_headers(server.address, Some(Encoding::Json), &from(client)).await
+    };
+    // Two tablets behind the proxy wait with their hellos; the same one's third is refused...
+    let quiet = [connect("203.0.113.9").await.unwrap(), connect("203.0.113.9").await.unwrap()];
+    let Err(third) = connect("203.0.113.9").await else { panic!("a third pending connection of one client") };
+    assert!(third.to_string().contains("429"), "{third}");
+    // ...another tablet behind the same proxy is not affected, and the proxy itself is not limited.
+    let mut other = connect("203.0.113.10").await.unwrap();
+    other.hello(Mode::Lockstep).await;
+    let mut direct = server.connect(Encoding::Json).await;
+    direct.hello(Mode::Lockstep).await;
+    drop(quiet);
+    let (head, _) = server.get_with_headers("/metrics", &from("203.0.113.9")).await;
+    assert!(head.starts_with("HTTP/1.1 403"), "a remote client through the proxy is not local: {head}");
+    let (head, _) = server.get_with_headers("/metrics", &from("127.0.0.1")).await;
+    assert!(head.starts_with("HTTP/1.1 200"), "forwarded for this machine: {head}");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_trusted_proxy_that_is_not_an_address_is_refused_by_name() {
+    let config = Config { trusted_proxies: vec!["lab-proxy".into()], ..scripted() };
+    let error = config.validate().unwrap_err().to_string();
+    assert!(error.contains("trusted_proxies") && error.contains("lab-proxy"), "{error}");
 }
 
 /// A client whose socket buffers little (as a busy tablet's does once full).

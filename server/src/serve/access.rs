@@ -118,11 +118,12 @@ impl Tokens {
         }
     }
 
-    /// Whether a request with these `Authorization` header value and peer may see the admin
-    /// surface: the admin token as a bearer token, or without an admin token a loopback peer.
-    pub fn admin(&self, authorization: Option<&str>, peer: IpAddr) -> Result<(), AdminDenied> {
+    /// Whether a request with this `Authorization` header value may see the admin surface: the
+    /// admin token as a bearer token, or without an admin token a `local` request (from this
+    /// machine, not forwarded by an unknown proxy).
+    pub fn admin(&self, authorization: Option<&str>, local: bool) -> Result<(), AdminDenied> {
         let Some(admin) = &self.admin else {
-            return if peer.is_loopback() { Ok(()) } else { Err(AdminDenied::NotLoopback) };
+            return if local { Ok(()) } else { Err(AdminDenied::NotLoopback) };
         };
         let offered = authorization.and_then(|v| v.strip_prefix("Bearer ")).map(str::trim);
         match offered {
@@ -232,9 +233,8 @@ mod tests {
     }
 
     #[test]
-    fn the_admin_surface_wants_its_token_or_a_loopback_peer() {
-        let remote: IpAddr = [10, 0, 0, 9].into();
-        let local: IpAddr = [127, 0, 0, 1].into();
+    fn the_admin_surface_wants_its_token_or_a_local_request() {
+        let (remote, local) = (false, true);
         let open = tokens(Some("study-token"), &[], None);
         assert_eq!(open.admin(None, local), Ok(()));
         assert_eq!(open.admin(None, remote), Err(AdminDenied::NotLoopback));

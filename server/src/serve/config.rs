@@ -80,6 +80,11 @@ pub struct Config {
     /// Whether the per-address limits also hold for loopback peers (bots, load tests and a reverse
     /// proxy on this machine are not limited by default).
     pub address_limits_on_loopback: bool,
+    /// Reverse proxies (IP addresses and ranges, e.g. `"10.0.0.0/8"`) whose `X-Forwarded-For`
+    /// names the client: the per-address limits, the failed-token limit and the logs then count
+    /// the client, and the proxies themselves are not limited. A request that any other peer
+    /// forwarded is never a local one (the admin surface wants its token).
+    pub trusted_proxies: Vec<String>,
     /// Most sessions held at once (connected or awaiting resume).
     pub max_sessions: usize,
     /// Largest accepted client message (bytes).
@@ -148,6 +153,7 @@ impl Default for Config {
             request_timeout_secs: 5.0,
             max_pending_per_address: 8,
             address_limits_on_loopback: false,
+            trusted_proxies: Vec::new(),
             max_sessions: 64,
             max_message_bytes: 16 * 1024,
             max_foot_distance_m: 1.5,
@@ -229,6 +235,7 @@ const KEYS: &[(&str, Kind)] = &[
     ("request_timeout_secs", Kind::Float),
     ("max_pending_per_address", Kind::Integer),
     ("address_limits_on_loopback", Kind::Bool),
+    ("trusted_proxies", Kind::List),
     ("max_sessions", Kind::Integer),
     ("max_message_bytes", Kind::Integer),
     ("max_foot_distance_m", Kind::Float),
@@ -407,6 +414,9 @@ impl Config {
                 self.listen,
                 env_name("study_token")
             ));
+        }
+        if let Err(message) = super::forwarded::TrustedProxies::parse(&self.trusted_proxies) {
+            return invalid(message);
         }
         for (key, token) in [("study_token", &self.study_token), ("admin_token", &self.admin_token)] {
             if let Some(token) = token {

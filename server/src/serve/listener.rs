@@ -21,6 +21,7 @@ use tokio::net::TcpListener;
 use tokio::time::{Instant, Sleep, sleep_until};
 use tracing::debug;
 
+use super::forwarded::TrustedProxies;
 use super::link::lock;
 use super::tls::Transport;
 
@@ -86,12 +87,20 @@ pub(crate) struct GuardedListener {
     limit_loopback: bool,
     request_timeout: Duration,
     tls: Option<tokio_rustls::TlsAcceptor>,
+    /// Reverse proxies: every client behind one shares its address, so it is not limited.
+    proxies: TrustedProxies,
 }
 
 impl GuardedListener {
     /// `per_address` connections at most per IP address (loopback ones only if `limit_loopback`).
     pub fn new(inner: TcpListener, per_address: usize, limit_loopback: bool, request_timeout: Duration) -> Self {
-        Self { inner, book: Arc::default(), per_address, limit_loopback, request_timeout, tls: None }
+        let proxies = TrustedProxies::default();
+        Self { inner, book: Arc::default(), per_address, limit_loopback, request_timeout, tls: None, proxies }
+    }
+
+    /// Connections from these proxies are not limited per address.
+    pub fn with_proxies(self, proxies: TrustedProxies) -> Self {
+        Self { proxies, ..self }
     }
 
     /// Every connection speaks TLS with `acceptor`.
@@ -130,7 +139,11 @@ impl Listener for GuardedListener {
                     continue;
                 }
             };
-            let limit = address_limit(peer.ip(), self.per_address, self.limit_loopback);
+            let limit = if self.proxies.contains(peer.ip()) {
+                usize::MAX
+            } else {
+                address_limit(peer.ip(), self.per_address, self.limit_loopback)
+            };
             let Some(guard) = self.book.admit(peer.ip(), limit) else {
                 debug!(%peer, "closed at accept: {} connections from this address already", self.per_address);
                 continue;

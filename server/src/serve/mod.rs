@@ -40,6 +40,7 @@ pub mod baseline;
 pub mod conditions;
 pub mod config;
 mod connection;
+mod forwarded;
 pub mod handoff;
 mod handshake;
 mod lifetime;
@@ -123,14 +124,19 @@ impl AdminGate {
         admin_check(&self.0, headers, peer)
     }
 
-    /// Counts a failed token attempt of `peer` (another surface's wrong token).
-    pub fn failed(&self, peer: PeerAddr) {
-        self.0.failures.failed(peer.0.ip(), tokio::time::Instant::now());
+    /// Counts a failed token attempt of a request's client (another surface's wrong token).
+    pub fn failed(&self, headers: &HeaderMap, peer: PeerAddr) {
+        self.0.failures.failed(self.client_ip(headers, peer), tokio::time::Instant::now());
     }
 
-    /// How long `peer` must still wait after spending its failed token attempts.
-    pub fn blocked(&self, peer: PeerAddr) -> Option<std::time::Duration> {
-        self.0.failures.blocked(peer.0.ip(), tokio::time::Instant::now())
+    /// How long a request's client must still wait after spending its failed token attempts.
+    pub fn blocked(&self, headers: &HeaderMap, peer: PeerAddr) -> Option<std::time::Duration> {
+        self.0.failures.blocked(self.client_ip(headers, peer), tokio::time::Instant::now())
+    }
+
+    /// The address a request comes from: its peer's, or the client a trusted proxy names.
+    pub fn client_ip(&self, headers: &HeaderMap, peer: PeerAddr) -> std::net::IpAddr {
+        self.0.proxies.client(peer.0.ip(), headers).ip
     }
 }
 
@@ -155,6 +161,8 @@ pub(crate) struct App {
     tokens: access::Tokens,
     /// Failed token attempts per address.
     failures: access::Failures,
+    /// The reverse proxies whose `X-Forwarded-For` names the client.
+    proxies: forwarded::TrustedProxies,
     /// Each connection holds a clone; shutdown waits until all are dropped. `None` once
     /// shutting down.
     done: Mutex<Option<mpsc::Sender<()>>>,
@@ -272,14 +280,15 @@ async fn metrics_text(
 /// Whether a request may see the admin surface (`/metrics`); the refusal otherwise (401, 403, or
 /// 429 for an address that spent its failed token attempts).
 fn admin_check(app: &App, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Response> {
-    let ip = peer.0.ip();
+    let client = app.proxies.client(peer.0.ip(), headers);
+    let ip = client.ip;
     let now = tokio::time::Instant::now();
     if let Some(wait) = app.failures.blocked(ip, now) {
         let message = format!("too many failed token attempts from this address; try again in {} s\n", wait.as_secs());
         return Err((StatusCode::TOO_MANY_REQUESTS, message).into_response());
     }
     let authorization = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
-    app.tokens.admin(authorization, ip).map_err(|denied| {
+    app.tokens.admin(authorization, client.is_local()).map_err(|denied| {
         let status = match denied {
             access::AdminDenied::NotLoopback => StatusCode::FORBIDDEN,
             access::AdminDenied::Missing => StatusCode::UNAUTHORIZED,
@@ -375,12 +384,12 @@ async fn upgrade(
         Ok(chosen) => chosen,
         Err(message) => return refuse(StatusCode::BAD_REQUEST, message),
     };
-    let limit = address_limit(peer.0.ip(), app.config.max_pending_per_address, app.config.address_limits_on_loopback);
-    let Some(pending) = app.pending.admit(peer.0.ip(), limit) else {
+    let client = app.proxies.client(peer.0.ip(), &headers).ip;
+    let limit = address_limit(client, app.config.max_pending_per_address, app.config.address_limits_on_loopback);
+    let Some(pending) = app.pending.admit(client, limit) else {
         let message = format!(
-            "{} connections from {} have not sent their hello yet; try again later",
+            "{} connections from {client} have not sent their hello yet; try again later",
             app.config.max_pending_per_address,
-            peer.0.ip()
         );
         return refuse(StatusCode::TOO_MANY_REQUESTS, message);
     };
@@ -527,6 +536,7 @@ pub async fn run_with_source_extended<S: MotionSource>(
         pending: Arc::default(),
         tokens: access::Tokens::new(&config).with_book(book),
         failures: access::Failures::new(config.max_failed_tokens_per_minute),
+        proxies: forwarded::TrustedProxies::parse(&config.trusted_proxies).map_err(anyhow::Error::msg)?,
         config,
         metrics,
         tap,
@@ -577,7 +587,8 @@ pub async fn run_with_source_extended<S: MotionSource>(
         app.config.max_connections_per_address,
         app.config.address_limits_on_loopback,
         Config::secs(app.config.request_timeout_secs),
-    );
+    )
+    .with_proxies(app.proxies.clone());
     if let Some(acceptor) = tls {
         listener = listener.with_tls(acceptor);
     }

@@ -118,7 +118,7 @@ fn admin(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Response>
 
 /// The participant a request's bearer token belongs to, or the refusal.
 fn participant_of(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<String, Response> {
-    if let Some(wait) = ctx.gate.blocked(peer) {
+    if let Some(wait) = ctx.gate.blocked(headers, peer) {
         let message = format!("too many failed token attempts from this address; try again in {} s", wait.as_secs());
         return Err(text(StatusCode::TOO_MANY_REQUESTS, message));
     }
@@ -136,8 +136,8 @@ fn participant_of(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<Stri
     match ParticipantBook::participant(ctx.study.as_ref(), &Secret::new(offered)) {
         Some(label) => Ok(label),
         None => {
-            ctx.gate.failed(peer);
-            info!(peer = %peer.0.ip(), "study request refused: not a valid participant token");
+            ctx.gate.failed(headers, peer);
+            info!(client = %ctx.gate.client_ip(headers, peer), "study request refused: not a valid participant token");
             let why = if ctx.study.ended() {
                 "the study has ended: participant links no longer work"
             } else {

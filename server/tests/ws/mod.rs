@@ -88,8 +88,14 @@ impl TestServer {
 
     /// A raw HTTP GET: the whole head (status line and headers) and the body.
     pub async fn get_with_head(&self, path: &str) -> (String, String) {
+        self.get_with_headers(path, &[]).await
+    }
+
+    /// A raw HTTP GET with more request headers: the whole head and the body.
+    pub async fn get_with_headers(&self, path: &str, headers: &[(&str, &str)]) -> (String, String) {
         let mut stream = TcpStream::connect(self.address).await.unwrap();
-        let request = format!("GET {path} HTTP/1.1\r\nHost: {}\r\nConnection: close\r\n\r\n", self.address);
+        let extra: String = headers.iter().map(|(name, value)| format!("{name}: {value}\r\n")).collect();
+        let request = format!("GET {path} HTTP/1.1\r\nHost: {}\r\n{extra}Connection: close\r\n\r\n", self.address);
         stream.write_all(request.as_bytes()).await.unwrap();
         let mut response = String::new();
         tokio::time::timeout(HANG_GUARD, stream.read_to_string(&mut response)).await.unwrap().unwrap();
@@ -118,12 +124,23 @@ impl Client {
         encoding: Option<Encoding>,
         origin: Option<&str>,
     ) -> Result<Client, tungstenite::Error> {
+        let origin: Vec<_> = origin.map(|o| ("Origin", o)).into_iter().collect();
+        Self::connect_with_headers(address, encoding, &origin).await
+    }
+
+    /// Connects sending these request headers too.
+    pub async fn connect_with_headers(
+        address: SocketAddr,
+        encoding: Option<Encoding>,
+        headers: &[(&str, &str)],
+    ) -> Result<Client, tungstenite::Error> {
         let mut request = format!("ws://{address}/ws").into_client_request().unwrap();
         if let Some(e) = encoding {
             request.headers_mut().insert("Sec-WebSocket-Protocol", e.subprotocol().parse().unwrap());
         }
-        if let Some(origin) = origin {
-            request.headers_mut().insert("Origin", origin.parse().unwrap());
+        for (name, value) in headers {
+            let name = tungstenite::http::HeaderName::from_bytes(name.as_bytes()).unwrap();
+            request.headers_mut().insert(name, value.parse().unwrap());
         }
         let (ws, _) = tokio_tungstenite::connect_async(request).await?;
         Ok(Client { ws, encoding: encoding.unwrap_or(Encoding::Json), pings: 0 })
