@@ -3,8 +3,9 @@
 machine. It measures input-to-pose latency at 1, 10 and 100 realtime sessions, then ramps the
 session count to find the most sessions the server holds at 30 Hz with p99 tick duration under
 one period (33.3 ms) and no missed ticks. Every run also reports the server's own CPU time per
-session-tick (from /proc, over the run) and the bot's (its rusage), so the server's cost does not
-depend on the bot sharing the machine. Prints a table, writes JSON reports and plots.
+session-tick and the bot's (from /proc), so the server's cost does not depend on the bot sharing
+the machine: over the part of the run when every session is live, and over the whole run with
+the sessions' connecting and closing. Prints a table, writes JSON reports and plots.
 
     python3 scripts/bench-load.py [--seconds 10] [--out build/bench-load] [--plots docs/images]
         [--model models/motionnet.onnx] [--threads 2] [--network-threads 1] [--network-coalesce-us 0]
@@ -83,31 +84,80 @@ def children_cpu_secs() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
+def connected_sessions(address: str) -> int:
+    text = urllib.request.urlopen(f"http://{address}/metrics", timeout=10).read().decode()
+    return int(re.search(r'touchwalker_sessions\{state="connected"\} (\d+)', text).group(1))
+
+
+def usage(server, address: str, bot) -> tuple[float, int, float, int]:
+    """Server CPU seconds, realtime steps, the bot's CPU seconds and the server's context switches now."""
+    return (process_cpu_secs(server.pid), realtime_steps(address), process_cpu_secs(bot.pid),
+            context_switches(server.pid))
+
+
+def per_session_tick(report: dict, key: str, start: tuple, end: tuple) -> None:
+    steps = max(1, end[1] - start[1])
+    report[f"server_cpu_us_per_session_tick{key}"] = 1e6 * (end[0] - start[0]) / steps
+    report[f"bot_cpu_us_per_session_tick{key}"] = 1e6 * (end[2] - start[2]) / steps
+    report[f"server_switches_per_session_tick{key}"] = (end[3] - start[3]) / steps
+    report[f"steps{key}"] = steps
+
+
+def steady_window(address: str, bot, sessions: int, seconds: float, ramp: float):
+    """Waits until every session is connected, then samples over the part of the run when all are
+    live (the connections' own work, handshakes and hellos, falls outside it); None if too short."""
+    deadline = time.monotonic() + ramp + 10.0
+    while bot.poll() is None and time.monotonic() < deadline and connected_sessions(address) < sessions:
+        time.sleep(0.05)
+    window = seconds - ramp - 1.5
+    if bot.poll() is not None or window < 2.0:
+        return None
+    time.sleep(0.5)
+    return window
+
+
 def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool, server=None) -> dict:
+    """One bot run. With `server`, the server's (and bot's) CPU per session-tick twice: over the
+    steady part of the run, all sessions live (`server_cpu_us_per_session_tick`, the figure the
+    tables show), and over the whole run, connecting and closing included (`..._whole_run`)."""
     json_path = out / f"bot-{sessions}.json"
+    ramp = min(3.0, sessions / 100.0)
     command = [*BOT_PREFIX, str(TARGET / "touchwalker-client"), "bot", "--url", url, "--gait", "mixed",
                "--sessions", str(sessions), "--seconds", str(seconds),
-               "--ramp-secs", str(min(3.0, sessions / 100.0)), "--json", str(json_path)]
+               "--ramp-secs", str(ramp), "--json", str(json_path)]
     if samples:
         command.append("--samples")
     print(f"\n--- {sessions} session(s), {seconds:g} s", flush=True)
     address = url.split("//", 1)[1].split("/", 1)[0]
     before = (process_cpu_secs(server.pid), realtime_steps(address), children_cpu_secs(),
               context_switches(server.pid)) if server else None
-    result = subprocess.run(command, cwd=ROOT, stdout=subprocess.PIPE, text=True)
-    lines = result.stdout.splitlines()
+    bot = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    steady = None
+    if server:
+        window = steady_window(address, bot, sessions, seconds, ramp)
+        if window is not None:
+            start = usage(server, address, bot)
+            time.sleep(window)
+            steady = (start, usage(server, address, bot)) if bot.poll() is None else None
+    stdout, _ = bot.communicate()
+    lines = stdout.splitlines()
     print("\n".join(line for line in lines if line.startswith(("overall", "server"))), flush=True)
-    if result.returncode != 0:
+    if bot.returncode != 0:
         raise SystemExit(f"bench-load: the bot failed at {sessions} sessions")
     report = json.loads(json_path.read_text())
     if before:
-        steps = max(1, realtime_steps(address) - before[1])
-        report["server_cpu_us_per_session_tick"] = 1e6 * (process_cpu_secs(server.pid) - before[0]) / steps
-        report["bot_cpu_us_per_session_tick"] = 1e6 * (children_cpu_secs() - before[2]) / steps
-        report["server_switches_per_session_tick"] = (context_switches(server.pid) - before[3]) / steps
-        print(f"CPU per session-tick: server {report['server_cpu_us_per_session_tick']:.1f} µs, "
-              f"bot {report['bot_cpu_us_per_session_tick']:.1f} µs ({steps} steps); "
-              f"server context switches per session-tick {report['server_switches_per_session_tick']:.2f}", flush=True)
+        after = (process_cpu_secs(server.pid), realtime_steps(address), children_cpu_secs(), context_switches(server.pid))
+        per_session_tick(report, "_whole_run", before, after)
+        if steady:
+            per_session_tick(report, "", *steady)
+        else:  # too short a run for a steady window: the whole run stands in
+            for key in ("server_cpu_us_per_session_tick", "bot_cpu_us_per_session_tick", "server_switches_per_session_tick"):
+                report[key] = report[f"{key}_whole_run"]
+        print(f"CPU per session-tick, all sessions live: server {report['server_cpu_us_per_session_tick']:.1f} µs, "
+              f"bot {report['bot_cpu_us_per_session_tick']:.1f} µs ({report.get('steps', report['steps_whole_run'])} steps); "
+              f"server context switches per session-tick {report['server_switches_per_session_tick']:.2f}; "
+              f"whole run (connecting and closing included): server "
+              f"{report['server_cpu_us_per_session_tick_whole_run']:.1f} µs", flush=True)
     return report
 
 
@@ -247,8 +297,8 @@ def main() -> None:
     print(f"\nLoad benchmark on {label} (bot and server sharing it), {args.seconds:g} s per run, gait `mixed`;"
           f" server: {setting}; {bot}")
     print(f"One idle connected session: server CPU {idle_share:.2f} % of a core")
-    print("\n| sessions | latency p50 (ms) | p95 | p99 | poses received | server tick p50 / p99 (ms, bucket bound) | ticks skipped | clients missed | server CPU µs/session-tick | bot CPU µs/session-tick | server switches/session-tick |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("\n| sessions | latency p50 (ms) | p95 | p99 | poses received | server tick p50 / p99 (ms, bucket bound) | ticks skipped | clients missed | server CPU µs/session-tick | bot CPU µs/session-tick | server switches/session-tick | server CPU µs/session-tick, whole run |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows = sorted({**{n: r for n, r in ramp}, **latency_runs}.items())
     for n, r in rows:
         s = r.get("server") or {}
@@ -256,7 +306,8 @@ def main() -> None:
               f"| {100 * r['pose_ratio']:.1f} % | {bound(s.get('tick_p50_ms_at_most'))} / {bound(s.get('tick_p99_ms_at_most'))} "
               f"| {s.get('ticks_skipped')} | {r['missed_ticks']} "
               f"| {r.get('server_cpu_us_per_session_tick', float('nan')):.1f} | {r.get('bot_cpu_us_per_session_tick', float('nan')):.1f} "
-              f"| {r.get('server_switches_per_session_tick', float('nan')):.2f} |")
+              f"| {r.get('server_switches_per_session_tick', float('nan')):.2f} "
+              f"| {r.get('server_cpu_us_per_session_tick_whole_run', float('nan')):.1f} |")
     runs = {**dict(ramp), **latency_runs}
     limit = f"at least {low}" if high is None else f"{low} (fails at {high}: {holds(runs[high])[1]})"
     print(f"\nMost realtime sessions held at 30 Hz (p99 tick < 33.3 ms, no missed ticks): {limit}")
