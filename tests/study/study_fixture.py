@@ -1,14 +1,10 @@
 """A real study recording for the analysis tests: the real server records bot participants playing
-the tasks in both conditions in their assigned (counterbalanced) order; the study tables are then
-filled with seeded, scripted answers as the study flow would write them (docs/study-analysis.md).
-
-UNTIL RECORDING SCHEMA v4 LANDS (the study branch, server/src/record/schema.rs): the server does not
-create the three study tables yet, so `ensure_study_tables` creates them here with exactly the data
-contract's DDL when they are absent. Once v4 lands the server creates them and this is a no-op.
+the tasks in both conditions in their assigned (counterbalanced) order; the study tables (which the
+server's recording schema creates) are then filled with seeded, scripted answers as the study flow
+would write them (docs/study-analysis.md).
 
 Participant labels are the bot's own (`bot-seed-N`: `touchwalker-client bot --task` names its hello's
-participant after its seed and has no --participant flag yet), one seed per participant, used in both
-conditions.
+participant after its seed), one seed per participant, used in both conditions.
 """
 
 from __future__ import annotations
@@ -27,38 +23,6 @@ import harness  # noqa: E402
 
 TW, VJ = "touchwalker", "joystick"
 STUDY_ID = "touchwalker-vs-joystick-example"  # studies/example.toml's id
-
-# The data contract's DDL (/work/notes/study-contract.md; schema v4), for SQLite and PostgreSQL alike.
-CONTRACT_DDL = [
-    """CREATE TABLE IF NOT EXISTS study_participants (
-        participant TEXT PRIMARY KEY,
-        study TEXT NOT NULL,
-        order_json TEXT NOT NULL,
-        created_ms BIGINT NOT NULL,
-        region_scale REAL,
-        notes TEXT
-    )""",
-    """CREATE TABLE IF NOT EXISTS study_answers (
-        participant TEXT NOT NULL,
-        form TEXT NOT NULL,
-        condition TEXT,
-        item TEXT NOT NULL,
-        section TEXT,
-        value TEXT NOT NULL,
-        answered_ms BIGINT NOT NULL,
-        PRIMARY KEY (participant, form, condition, item)
-    )""",
-    """CREATE TABLE IF NOT EXISTS study_steps (
-        participant TEXT NOT NULL,
-        step_index BIGINT NOT NULL,
-        kind TEXT NOT NULL,
-        condition TEXT,
-        ref TEXT,
-        started_ms BIGINT,
-        ended_ms BIGINT,
-        PRIMARY KEY (participant, step_index)
-    )""",
-]
 
 # The post-task form: 11 Likert items 1..7 in three sections (the example study's ids).
 ITEMS = {"emb1": "embodiment", "emb2": "embodiment", "emb3": "embodiment", "emb4": "embodiment",
@@ -103,18 +67,9 @@ def record_study(server: "harness.Server", seeds: list[int], tasks: list[str], t
     return times
 
 
-def ensure_study_tables(execute) -> None:
-    """Creates the study tables with the contract's DDL where the server (before v4) has not."""
-    for ddl in CONTRACT_DDL:
-        execute(ddl)
-
-
-def scripted_answers(seeds: list[int], familiarity: list[int], rng_seed: int = 18, no_condition=None) -> list[tuple]:
-    """study_answers rows: demographics (condition `no_condition`) and one post-task form per condition.
-
-    `no_condition`: NULL in SQLite; '' in PostgreSQL, where the contract's DDL (a primary key over the
-    nullable `condition`) makes the column NOT NULL. (The study branch's v4 keys the table by a unique
-    index on COALESCE(condition, '') instead, which takes either.)
+def scripted_answers(seeds: list[int], familiarity: list[int], rng_seed: int = 18) -> list[tuple]:
+    """study_answers rows: demographics (no condition: NULL, as the server writes them) and one
+    post-task form per condition.
 
     Seeded: each item is a participant's base level plus noise; TouchWalker gets an advantage that
     shrinks with joystick familiarity, so the familiarity tests have something to find.
@@ -128,7 +83,7 @@ def scripted_answers(seeds: list[int], familiarity: list[int], rng_seed: int = 1
                         "dominant_hand": rng.choice(["right", "right", "left"]), "vj_familiarity": str(fam),
                         "hand_length_cm": f"{rng.uniform(16.5, 20.5):.1f}"}
         for item, value in demographics.items():
-            rows.append((who, "demographics", no_condition, item, None, value, now + index))
+            rows.append((who, "demographics", None, item, None, value, now + index))
         base = rng.randint(3, 5)
         for condition in (TW, VJ):
             lift = (3 - fam) * 0.6 + 0.8 if condition == TW else 0.0

@@ -44,7 +44,6 @@ def export(source: str, out: Path):
 
 
 def fill_study_tables(execute, times, placeholder="?"):
-    fx.ensure_study_tables(execute)
     fx.insert(execute, "study_participants", fx.participant_rows(SEEDS), placeholder)
     fx.insert(execute, "study_answers", fx.scripted_answers(SEEDS, FAMILIARITY), placeholder)
     fx.insert(execute, "study_steps", fx.step_rows(SEEDS, TASKS, times), placeholder)
@@ -223,10 +222,8 @@ def test_a_postgresql_recording_agrees_with_scipy(tmp_path):
         finally:
             assert server.stop() == 0, server.log_text()
         with psycopg.connect(pg.url, autocommit=True) as conn:
-            fx.ensure_study_tables(conn.execute)
             fx.insert(conn.execute, "study_participants", fx.participant_rows(seeds), "%s")
-            fx.insert(conn.execute, "study_answers", fx.scripted_answers(seeds, FAMILIARITY[:4], no_condition=""),
-                      "%s")
+            fx.insert(conn.execute, "study_answers", fx.scripted_answers(seeds, FAMILIARITY[:4]), "%s")
             fx.insert(conn.execute, "study_steps", fx.step_rows(seeds, ["s1"], times), "%s")
         out = tmp_path / "report"
         done = analyze(pg.url, out)
