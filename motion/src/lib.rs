@@ -9,6 +9,7 @@
 //! - [`clip`]: a motion clip prepared for learning: world positions, avatar frames, contacts.
 //! - [`avatar`]: the avatar frame {t} (the one definition of it).
 //! - [`contact`]: foot-contact labels.
+//! - [`ik`]: two-joint leg IK.
 //! - [`mirror`]: left/right mirroring of a motion.
 //! - [`features`]: the MotionNet input/output layout x_t, y_t and the code that fills it.
 //! - [`contract`]: the typed, versioned dataset manifest and model sidecar (the Rust/Python contract).
@@ -20,6 +21,7 @@ pub mod clip;
 pub mod contact;
 pub mod contract;
 pub mod features;
+pub mod ik;
 pub mod mirror;
 pub mod profile;
 pub mod quality;

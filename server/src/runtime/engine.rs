@@ -15,10 +15,10 @@ use std::time::{Duration, Instant};
 
 use glam::{Quat, Vec2, Vec3};
 use serde::{Deserialize, Serialize};
-use touchwalker_client::legs::ik_two_bone;
 use touchwalker_motion::AvatarFrame;
 use touchwalker_motion::contact::foot_point;
 use touchwalker_motion::features::{self, FrameState, HISTORY, K, Prediction};
+use touchwalker_motion::ik::ik_two_bone;
 use touchwalker_motion::profile::JointRoles;
 use touchwalker_motion::rotation::{nlerp, wrap_angle};
 use touchwalker_motion::skeleton::{Skeleton, fk_rigid};
