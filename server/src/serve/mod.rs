@@ -63,7 +63,8 @@ use std::sync::{Arc, Mutex};
 
 use axum::Router;
 use axum::extract::ws::WebSocketUpgrade;
-use axum::extract::{ConnectInfo, State};
+use axum::extract::{ConnectInfo, FromRequestParts, State};
+use axum::http::request::Parts;
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
@@ -215,14 +216,7 @@ impl App {
 }
 
 /// `POST /admin/drain`: starts draining (admin only); 202 with the sessions to move.
-async fn drain_request(
-    State(app): State<Arc<App>>,
-    ConnectInfo(peer): ConnectInfo<PeerAddr>,
-    headers: HeaderMap,
-) -> Response {
-    if let Err(refusal) = admin_check(&app, &headers, peer) {
-        return refusal;
-    }
+async fn drain_request(State(app): State<Arc<App>>, _: Admin) -> Response {
     let sessions = lock(&app.registry).len();
     if app.sessions.is_none() {
         warn!("drain asked without a session-state store: sessions end instead of moving");
@@ -234,14 +228,7 @@ async fn drain_request(
 }
 
 /// `GET /admin/cluster`: every instance and every saved session in the shared store (admin only).
-async fn cluster_view(
-    State(app): State<Arc<App>>,
-    ConnectInfo(peer): ConnectInfo<PeerAddr>,
-    headers: HeaderMap,
-) -> Response {
-    if let Err(refusal) = admin_check(&app, &headers, peer) {
-        return refusal;
-    }
+async fn cluster_view(State(app): State<Arc<App>>, _: Admin) -> Response {
     let Some(store) = app.sessions.clone() else {
         return (StatusCode::NOT_FOUND, "this server has no session-state store (the `cluster` setting is off)\n")
             .into_response();
@@ -258,14 +245,7 @@ async fn cluster_view(
     }
 }
 
-async fn metrics_text(
-    State(app): State<Arc<App>>,
-    ConnectInfo(peer): ConnectInfo<PeerAddr>,
-    headers: HeaderMap,
-) -> Response {
-    if let Err(refusal) = admin_check(&app, &headers, peer) {
-        return refusal;
-    }
+async fn metrics_text(State(app): State<Arc<App>>, _: Admin) -> Response {
     let counts = lock(&app.registry).counts();
     let mut text = app.metrics.render(counts);
     if let Some(tap) = &app.tap {
@@ -275,6 +255,22 @@ async fn metrics_text(
         store.render_metrics(&mut text);
     }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
+}
+
+/// A request that passed [`admin_check`]: as a handler's argument, the admin surface's gate.
+struct Admin;
+
+impl FromRequestParts<Arc<App>> for Admin {
+    type Rejection = Response;
+
+    async fn from_request_parts(parts: &mut Parts, app: &Arc<App>) -> Result<Self, Response> {
+        let peer = parts
+            .extensions
+            .get::<ConnectInfo<PeerAddr>>()
+            .map(|info| info.0)
+            .ok_or_else(|| (StatusCode::INTERNAL_SERVER_ERROR, "no peer address\n").into_response())?;
+        admin_check(app, &parts.headers, peer).map(|()| Admin)
+    }
 }
 
 /// Whether a request may see the admin surface (`/metrics`); the refusal otherwise (401, 403, or
