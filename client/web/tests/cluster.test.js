@@ -9,7 +9,7 @@ import net from 'node:net';
 import os from 'node:os';
 import path from 'node:path';
 import { after, before, describe, it } from 'node:test';
-import { startBrowser, startProxy, startServer, waitFor } from './harness.js';
+import { startBrowser, startProxy, startServer, touchSteps, waitFor } from './harness.js';
 
 const state = (page) => page.evaluate(() => window.touchwalker.state());
 
@@ -45,20 +45,6 @@ async function startPostgres() {
   };
 }
 
-/** A few real (DevTools) touch steps in the region, so the session has moved and taken input. */
-async function step(browser) {
-  const r = await browser.page.evaluate(() => {
-    const b = document.getElementById('region').getBoundingClientRect();
-    return { left: b.left, top: b.top, width: b.width };
-  });
-  const at = (x, y) => ({ x: r.left + x * r.width, y: r.top + (1 - y) * r.width });
-  for (let i = 0; i < 3; i++) {
-    await browser.touch.set(new Map([[1, at(0.45, 0.65)]]));
-    await browser.touch.set(new Map([[1, at(0.45, 0.4)]]));
-    await browser.touch.release();
-  }
-}
-
 describe('a drained server in Chromium', () => {
   let postgres;
   let servers = [];
@@ -84,7 +70,7 @@ describe('a drained server in Chromium', () => {
 
   it('moves the session to the other server at once and says it resumed', async () => {
     const { page } = browser;
-    await step(browser);
+    await touchSteps(browser);
     const before = await state(page);
     // The load balancer sends new connections to the other server; the page's server drains.
     proxy.retarget(servers[1]);
@@ -99,7 +85,7 @@ describe('a drained server in Chromium', () => {
     assert.equal(back.notice, 'resumed');
     assert.match(back.banner, /reconnected/i);
     assert.equal(back.new_sessions ?? 1, before.new_sessions ?? 1, 'no new session');
-    await step(browser);
+    await touchSteps(browser);
     assert.equal((await state(page)).session_id, before.session_id);
     assert.deepEqual(browser.errors.filter((e) => !/WebSocket|ERR_|net::/.test(e)), []);
   });

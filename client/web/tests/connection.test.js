@@ -6,23 +6,9 @@
 // build/test-artifacts/web/ (and docs/images/ with TOUCHWALKER_UPDATE_DOC_IMAGES=1).
 import assert from 'node:assert/strict';
 import { after, before, describe, it } from 'node:test';
-import { docScreenshot, sleep, startBrowser, startProxy, startServer, waitFor } from './harness.js';
+import { docScreenshot, sleep, startBrowser, startProxy, startServer, touchSteps, waitFor } from './harness.js';
 
 const state = (page) => page.evaluate(() => window.touchwalker.state());
-
-/** A few real (DevTools) touch steps in the region, so the session has moved and taken input. */
-async function step(browser) {
-  const r = await browser.page.evaluate(() => {
-    const b = document.getElementById('region').getBoundingClientRect();
-    return { left: b.left, top: b.top, width: b.width };
-  });
-  const at = (x, y) => ({ x: r.left + x * r.width, y: r.top + (1 - y) * r.width });
-  for (let i = 0; i < 3; i++) {
-    await browser.touch.set(new Map([[1, at(0.45, 0.65)]]));
-    await browser.touch.set(new Map([[1, at(0.45, 0.4)]]));
-    await browser.touch.release();
-  }
-}
 
 describe('connection states in Chromium', () => {
   let server;
@@ -45,7 +31,7 @@ describe('connection states in Chromium', () => {
 
   it('a network drop shows reconnecting, then resumes the same session and says so', async () => {
     const { page } = browser;
-    await step(browser);
+    await touchSteps(browser);
     const before = await state(page);
     proxy.cut();
     const lost = await waitFor(page, () => {
@@ -93,13 +79,13 @@ describe('connection states in Chromium', () => {
     assert.match(back.banner, /stopped/i, `the notice says why: ${back.banner}`);
     await docScreenshot(page, 'connection-new-session');
     // And it walks: input reaches the new session.
-    await step(browser);
+    await touchSteps(browser);
     await waitFor(page, () => window.touchwalker.state().input !== null, 'input in the new session');
   });
 
   it('a crash shows reconnecting; after the restart the server no longer has the session: a new one, said so', async () => {
     const { page } = browser;
-    await step(browser);
+    await touchSteps(browser);
     const before = await state(page);
     await server.kill();
     const lost = await waitFor(page, () => {

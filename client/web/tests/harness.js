@@ -202,6 +202,20 @@ export class Touchscreen {
   }
 }
 
+/** A few real (DevTools) touch steps in the region, so the session has moved and taken input. */
+export async function touchSteps(browser) {
+  const r = await browser.page.evaluate(() => {
+    const b = document.getElementById('region').getBoundingClientRect();
+    return { left: b.left, top: b.top, width: b.width };
+  });
+  const at = (x, y) => ({ x: r.left + x * r.width, y: r.top + (1 - y) * r.width });
+  for (let i = 0; i < 3; i++) {
+    await browser.touch.set(new Map([[1, at(0.45, 0.65)]]));
+    await browser.touch.set(new Map([[1, at(0.45, 0.4)]]));
+    await browser.touch.release();
+  }
+}
+
 export const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
 
 /** Polls `probe` (a page function) until it returns something truthy. */
