@@ -137,7 +137,8 @@ impl Tokens {
 /// Why the admin surface refused a request.
 #[derive(Debug, PartialEq, Eq)]
 pub(crate) enum AdminDenied {
-    /// No admin token is configured and the peer is not on this machine.
+    /// No admin token is configured and the request is not from this machine (or an unknown
+    /// proxy forwarded it).
     NotLoopback,
     /// No `Authorization: Bearer` header.
     Missing,

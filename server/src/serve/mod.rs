@@ -114,7 +114,7 @@ pub struct Extensions {
     pub sessions: Option<Arc<dyn SessionStore>>,
 }
 
-/// The admin surface's check (the admin token, or a loopback peer without one) with the same
+/// The admin surface's check (the admin token, or a local request without one) with the same
 /// failed-attempt limit `/metrics` uses, for routes added through [`Extensions::routes`].
 #[derive(Clone)]
 pub struct AdminGate(Arc<App>);
