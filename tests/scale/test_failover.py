@@ -124,6 +124,7 @@ def test_sessions_survive_a_killed_and_a_drained_instance_and_their_recordings_a
     killed, drained, survivor = sorted(spread, key=lambda name: -len(spread[name]))
     time.sleep(3)
     killed_sessions = holders(postgres)[killed]
+    killed_pid = by_name[killed].process.pid
     by_name[killed].kill()
     # The cluster view (any live instance) shows the sessions moving off the killed one.
     topology.wait_for(lambda: killed not in holders(postgres), 5, "the killed instance's sessions claimed elsewhere")
@@ -131,9 +132,11 @@ def test_sessions_survive_a_killed_and_a_drained_instance_and_their_recordings_a
     view = json.loads(body)
     assert status == 200 and {s["instance"] for s in view["sessions"]} <= {drained, survivor}, view
     # It restarts (as a container's restart policy would) once its sessions' new servers have
-    # recorded them: their recordings stay open, not marked interrupted with the dead run.
-    topology.wait_for(lambda: len(postgres.sql("SELECT DISTINCT session_id FROM events WHERE kind = 'restored'"))
-                      >= len(killed_sessions), 5, "the restored sessions recorded")
+    # recorded them: their recordings stay open, not marked interrupted with the dead run. (One it
+    # marked before its resume was written would be opened again by the resume.)
+    on_dead_run = (f"SELECT s.session_id FROM sessions s JOIN runs r ON r.run_id = s.run_id "
+                   f"WHERE r.pid = {killed_pid} AND s.ended_ms IS NULL")
+    topology.wait_for(lambda: not postgres.sql(on_dead_run), 5, "the killed instance's sessions recorded elsewhere")
     restarted = topology.Instance(killed, postgres.url, logs, port=by_name[killed].port)
     instances.append(restarted)
     restarted.wait_listening()

@@ -218,11 +218,13 @@ pub fn select_frames_sql() -> String {
 }
 
 /// Inserts a session. A second start of the same id (a session another server resumed from its
-/// saved state, docs/deploy.md) keeps the row and only moves it to the new run while it is open,
-/// so a restart of the first server does not mark it interrupted.
+/// saved state, docs/deploy.md) keeps the row and moves it to the new run, so a restart of the
+/// first server does not mark it interrupted; a row that restart marked interrupted before the
+/// resume was written is open again (the session was not cut: it went on elsewhere).
 pub const INSERT_SESSION: &str = "INSERT INTO sessions (session_id, run_id, participant, session_label, client, \
      model_name, model_hash, mode, started_ms, condition) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) \
-     ON CONFLICT (session_id) DO UPDATE SET run_id = excluded.run_id WHERE sessions.ended_ms IS NULL";
+     ON CONFLICT (session_id) DO UPDATE SET run_id = excluded.run_id, ended_ms = NULL, end_reason = NULL \
+     WHERE sessions.ended_ms IS NULL OR sessions.end_reason = 'interrupted'";
 /// Inserts a model description (known ones are kept).
 pub const INSERT_MODEL: &str = "INSERT INTO models (name, hash, fps, max_turn_rad, skeleton_json) VALUES ($1, $2, $3, $4, $5) \
      ON CONFLICT (name, hash) DO NOTHING";

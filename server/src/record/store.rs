@@ -203,7 +203,7 @@ pub fn find_session(store: &mut dyn Store, session_id: &str) -> Result<SessionSu
 
 #[cfg(test)]
 mod tests {
-    use super::super::rows::SessionRow;
+    use super::super::rows::{EndRow, SessionRow};
     use super::super::sqlite::SqliteStore;
     use super::*;
 
@@ -255,6 +255,52 @@ mod tests {
         connection.execute("INSERT INTO schema_version VALUES (99, 0, 'from the future')", []).unwrap();
         let err = Target::Sqlite(path).open().err().expect("refused");
         assert!(err.to_string().contains("99") && err.to_string().contains("newer"), "{err}");
+    }
+
+    #[test]
+    fn a_session_resumed_after_its_dead_server_restarted_is_open_again_and_a_finished_one_stays_ended() {
+        let path = temp("reopen");
+        let mut store = Target::Sqlite(path.clone()).open().unwrap();
+        let run = |run_id: &str| RunRow {
+            run_id: run_id.into(),
+            started_ms: 1,
+            host: "here".into(),
+            pid: 1,
+            server_version: "test".into(),
+            smoothing_beta: 0.7,
+            config_json: "{}".into(),
+        };
+        let session = |id: &str, run_id: &str| SessionRow {
+            session_id: id.into(),
+            run_id: run_id.into(),
+            participant: None,
+            session_label: None,
+            client: "bot".into(),
+            model_name: "m.onnx".into(),
+            model_hash: "h".into(),
+            mode: "realtime".into(),
+            started_ms: 5,
+            condition: "touchwalker".into(),
+        };
+        let write = |store: &mut Box<dyn Store>, sessions: Vec<SessionRow>, ended: Vec<EndRow>| {
+            store.write(&Batch { sessions, ended, ..Batch::default() }).unwrap();
+        };
+        let end_of = |store: &mut Box<dyn Store>, id: &str| {
+            let all = store.sessions(&SessionFilter::default()).unwrap();
+            let found = all.into_iter().find(|s| s.session.session_id == id).unwrap();
+            (found.session.run_id, found.end_reason)
+        };
+        store.begin_run(&run("dead"), &[]).unwrap();
+        write(&mut store, vec![session("moving", "dead"), session("done", "dead")], Vec::new());
+        write(&mut store, Vec::new(), vec![EndRow { session_id: "done".into(), ended_ms: 9, reason: "bye".into() }]);
+        // The dead server restarts before the session's new server has written its resume.
+        assert_eq!(store.begin_run(&run("restarted"), &["dead".into()]).unwrap(), 1);
+        assert_eq!(end_of(&mut store, "moving"), ("dead".into(), Some("interrupted".into())));
+        write(&mut store, vec![session("moving", "elsewhere"), session("done", "elsewhere")], Vec::new());
+        assert_eq!(end_of(&mut store, "moving"), ("elsewhere".into(), None), "open again, on its new run");
+        assert_eq!(end_of(&mut store, "done"), ("dead".into(), Some("bye".into())), "a finished session stays so");
+        write(&mut store, Vec::new(), vec![EndRow { session_id: "moving".into(), ended_ms: 20, reason: "bye".into() }]);
+        assert_eq!(end_of(&mut store, "moving"), ("elsewhere".into(), Some("bye".into())));
     }
 
     #[test]
