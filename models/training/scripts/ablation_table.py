@@ -70,7 +70,7 @@ def plot(path: Path) -> None:
             values = [(load(root / v / name) or {}).get("overall", {}).get(key, float("nan")) for v in variants]
             axis.barh([r + offset for r in rows], values, height=0.38, label=label)
         if key in shipped:
-            axis.axvline(shipped[key], color="grey", linestyle=":", label="the shipped model alone (5x the budget)")
+            axis.axvline(shipped[key], color="grey", linestyle=":", label="the shipped model alone (its whole budget)")
         axis.set_title(title)
     axes[0].invert_yaxis()
     axes[0].set_yticks(list(rows), [LABELS.get(v, v) for v in variants])
