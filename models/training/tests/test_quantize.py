@@ -47,6 +47,23 @@ def test_outputs_stay_close_to_the_float_graph(int8):
     assert difference.max() < 0.2
 
 
+def test_the_blend_and_the_folded_shapes_compute_what_the_plain_int8_graph_does(int8, tmp_path, monkeypatch):
+    import onnx
+
+    src, dst, _ = int8
+    plain = onnx.load(str(src))
+    monkeypatch.setattr(quantize, "_mixture_after", lambda *_: None)
+    quantize.quantize_graph(plain)
+    path = tmp_path / "plain.onnx"
+    onnx.save(plain, str(path))
+    fused = onnx.load(str(dst)).graph.node
+    assert len(fused) < 0.6 * len(onnx.load(str(src)).graph.node), "the shape arithmetic is left"
+    assert not any(n.op_type == "ReduceSum" for n in fused), "the export's blend is left"
+    for batch in (1, 5, 40):
+        x = quantize.check_rows(plain, batch, seed=batch)
+        np.testing.assert_allclose(run(dst, x), run(path, x), rtol=0, atol=1e-4)
+
+
 def test_a_row_does_not_depend_on_the_others_in_its_batch(int8):
     src, dst, _ = int8
     x = quantize.check_rows(__import__("onnx").load(str(src)), 8, seed=9)
