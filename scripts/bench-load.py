@@ -5,7 +5,8 @@ session count to find the most sessions the server holds at 30 Hz with p99 tick 
 one period (33.3 ms) and no missed ticks. Every run also reports the server's own CPU time per
 session-tick and the bot's (from /proc), so the server's cost does not depend on the bot sharing
 the machine: over the part of the run when every session is live, and over the whole run with
-the sessions' connecting and closing. Prints a table, writes JSON reports and plots.
+the sessions' connecting and closing; beside it the stepper thread's share and the time a row
+spends in the model in the server (its inference histogram), to tell inference from the rest. Prints a table, writes JSON reports and plots.
 
     python3 scripts/bench-load.py [--seconds 10] [--out build/bench-load] [--plots docs/images]
         [--model models/motionnet.onnx] [--threads 2] [--network-threads 1] [--network-coalesce-us 0]
@@ -89,17 +90,40 @@ def connected_sessions(address: str) -> int:
     return int(re.search(r'touchwalker_sessions\{state="connected"\} (\d+)', text).group(1))
 
 
-def usage(server, address: str, bot) -> tuple[float, int, float, int]:
-    """Server CPU seconds, realtime steps, the bot's CPU seconds and the server's context switches now."""
-    return (process_cpu_secs(server.pid), realtime_steps(address), process_cpu_secs(bot.pid),
-            context_switches(server.pid))
+def stepper_cpu_secs(pid: int) -> float:
+    """CPU seconds of the server's stepper thread (features, inference, decoding), from /proc."""
+    for stat in Path(f"/proc/{pid}/task").glob("*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:  # the thread ended
+            continue
+        if "(touchwalker-ste" in text:
+            fields = text.rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return 0.0
 
 
-def per_session_tick(report: dict, key: str, start: tuple, end: tuple) -> None:
-    steps = max(1, end[1] - start[1])
-    report[f"server_cpu_us_per_session_tick{key}"] = 1e6 * (end[0] - start[0]) / steps
-    report[f"bot_cpu_us_per_session_tick{key}"] = 1e6 * (end[2] - start[2]) / steps
-    report[f"server_switches_per_session_tick{key}"] = (end[3] - start[3]) / steps
+def inference_secs(address: str) -> float:
+    """Seconds the server has spent inside the model so far (its inference histogram's sum)."""
+    text = urllib.request.urlopen(f"http://{address}/metrics", timeout=10).read().decode()
+    return float(re.search(r"touchwalker_inference_duration_seconds_sum (\S+)", text).group(1))
+
+
+def usage(server, address: str, bot_secs: float) -> dict:
+    """The server's CPU seconds (all threads, and the stepper's), realtime steps, seconds in the
+    model and context switches now, beside the bot's CPU seconds `bot_secs`."""
+    return {"server": process_cpu_secs(server.pid), "stepper": stepper_cpu_secs(server.pid),
+            "steps": realtime_steps(address), "inference": inference_secs(address),
+            "bot": bot_secs, "switches": context_switches(server.pid)}
+
+
+def per_session_tick(report: dict, key: str, start: dict, end: dict) -> None:
+    steps = max(1, end["steps"] - start["steps"])
+    report[f"server_cpu_us_per_session_tick{key}"] = 1e6 * (end["server"] - start["server"]) / steps
+    report[f"stepper_cpu_us_per_session_tick{key}"] = 1e6 * (end["stepper"] - start["stepper"]) / steps
+    report[f"inference_us_per_row{key}"] = 1e6 * (end["inference"] - start["inference"]) / steps
+    report[f"bot_cpu_us_per_session_tick{key}"] = 1e6 * (end["bot"] - start["bot"]) / steps
+    report[f"server_switches_per_session_tick{key}"] = (end["switches"] - start["switches"]) / steps
     report[f"steps{key}"] = steps
 
 
@@ -129,16 +153,15 @@ def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool, s
         command.append("--samples")
     print(f"\n--- {sessions} session(s), {seconds:g} s", flush=True)
     address = url.split("//", 1)[1].split("/", 1)[0]
-    before = (process_cpu_secs(server.pid), realtime_steps(address), children_cpu_secs(),
-              context_switches(server.pid)) if server else None
+    before = usage(server, address, children_cpu_secs()) if server else None
     bot = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, text=True)
     steady = None
     if server:
         window = steady_window(address, bot, sessions, seconds, ramp)
         if window is not None:
-            start = usage(server, address, bot)
+            start = usage(server, address, process_cpu_secs(bot.pid))
             time.sleep(window)
-            steady = (start, usage(server, address, bot)) if bot.poll() is None else None
+            steady = (start, usage(server, address, process_cpu_secs(bot.pid))) if bot.poll() is None else None
     stdout, _ = bot.communicate()
     lines = stdout.splitlines()
     print("\n".join(line for line in lines if line.startswith(("overall", "server"))), flush=True)
@@ -146,14 +169,16 @@ def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool, s
         raise SystemExit(f"bench-load: the bot failed at {sessions} sessions")
     report = json.loads(json_path.read_text())
     if before:
-        after = (process_cpu_secs(server.pid), realtime_steps(address), children_cpu_secs(), context_switches(server.pid))
-        per_session_tick(report, "_whole_run", before, after)
+        per_session_tick(report, "_whole_run", before, usage(server, address, children_cpu_secs()))
         if steady:
             per_session_tick(report, "", *steady)
         else:  # too short a run for a steady window: the whole run stands in
-            for key in ("server_cpu_us_per_session_tick", "bot_cpu_us_per_session_tick", "server_switches_per_session_tick"):
+            for key in ("server_cpu_us_per_session_tick", "stepper_cpu_us_per_session_tick", "inference_us_per_row",
+                        "bot_cpu_us_per_session_tick", "server_switches_per_session_tick"):
                 report[key] = report[f"{key}_whole_run"]
         print(f"CPU per session-tick, all sessions live: server {report['server_cpu_us_per_session_tick']:.1f} µs, "
+              f"(stepper thread {report['stepper_cpu_us_per_session_tick']:.1f}, inference "
+              f"{report['inference_us_per_row']:.1f} µs a row), "
               f"bot {report['bot_cpu_us_per_session_tick']:.1f} µs ({report.get('steps', report['steps_whole_run'])} steps); "
               f"server context switches per session-tick {report['server_switches_per_session_tick']:.2f}; "
               f"whole run (connecting and closing included): server "
@@ -297,15 +322,17 @@ def main() -> None:
     print(f"\nLoad benchmark on {label} (bot and server sharing it), {args.seconds:g} s per run, gait `mixed`;"
           f" server: {setting}; {bot}")
     print(f"One idle connected session: server CPU {idle_share:.2f} % of a core")
-    print("\n| sessions | latency p50 (ms) | p95 | p99 | poses received | server tick p50 / p99 (ms, bucket bound) | ticks skipped | clients missed | server CPU µs/session-tick | bot CPU µs/session-tick | server switches/session-tick | server CPU µs/session-tick, whole run |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("\n| sessions | latency p50 (ms) | p95 | p99 | poses received | server tick p50 / p99 (ms, bucket bound) | ticks skipped | clients missed | server CPU µs/session-tick | of it the stepper thread | inference µs/row in the server | bot CPU µs/session-tick | server switches/session-tick | server CPU µs/session-tick, whole run |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows = sorted({**{n: r for n, r in ramp}, **latency_runs}.items())
     for n, r in rows:
         s = r.get("server") or {}
         print(f"| {n} | {r['latency_ms']['p50']:.1f} | {r['latency_ms']['p95']:.1f} | {r['latency_ms']['p99']:.1f} "
               f"| {100 * r['pose_ratio']:.1f} % | {bound(s.get('tick_p50_ms_at_most'))} / {bound(s.get('tick_p99_ms_at_most'))} "
               f"| {s.get('ticks_skipped')} | {r['missed_ticks']} "
-              f"| {r.get('server_cpu_us_per_session_tick', float('nan')):.1f} | {r.get('bot_cpu_us_per_session_tick', float('nan')):.1f} "
+              f"| {r.get('server_cpu_us_per_session_tick', float('nan')):.1f} "
+              f"| {r.get('stepper_cpu_us_per_session_tick', float('nan')):.1f} | {r.get('inference_us_per_row', float('nan')):.1f} "
+              f"| {r.get('bot_cpu_us_per_session_tick', float('nan')):.1f} "
               f"| {r.get('server_switches_per_session_tick', float('nan')):.2f} "
               f"| {r.get('server_cpu_us_per_session_tick_whole_run', float('nan')):.1f} |")
     runs = {**dict(ramp), **latency_runs}
