@@ -6,7 +6,8 @@ one period (33.3 ms) and no missed ticks. Every run also reports the server's ow
 session-tick and the bot's (from /proc), so the server's cost does not depend on the bot sharing
 the machine: over the part of the run when every session is live, and over the whole run with
 the sessions' connecting and closing; beside it the stepper thread's share and the time a row
-spends in the model in the server (its inference histogram), to tell inference from the rest. Prints a table, writes JSON reports and plots.
+spends in the model in the server (its inference histogram), to tell inference from the rest.
+Prints a table, writes JSON reports and plots.
 
     python3 scripts/bench-load.py [--seconds 10] [--out build/bench-load] [--plots docs/images]
         [--model models/motionnet.onnx] [--threads 2] [--network-threads 1] [--network-coalesce-us 0]
@@ -56,10 +57,15 @@ def launch_server(max_sessions: int, extra: list[str] = ()):
     raise SystemExit("bench-load: the server exited before listening (is .ort/lib set up?)")
 
 
+def stat_cpu_secs(stat: str) -> float:
+    """User + system CPU seconds from a /proc `stat` line (a process's or a thread's)."""
+    fields = stat.rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def process_cpu_secs(pid: int) -> float:
     """User + system CPU seconds of a running process, from /proc."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return stat_cpu_secs(Path(f"/proc/{pid}/stat").read_text())
 
 
 def context_switches(pid: int) -> int:
@@ -98,8 +104,7 @@ def stepper_cpu_secs(pid: int) -> float:
         except OSError:  # the thread ended
             continue
         if "(touchwalker-ste" in text:
-            fields = text.rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            return stat_cpu_secs(text)
     return 0.0
 
 
@@ -176,7 +181,7 @@ def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool, s
             for key in ("server_cpu_us_per_session_tick", "stepper_cpu_us_per_session_tick", "inference_us_per_row",
                         "bot_cpu_us_per_session_tick", "server_switches_per_session_tick"):
                 report[key] = report[f"{key}_whole_run"]
-        print(f"CPU per session-tick, all sessions live: server {report['server_cpu_us_per_session_tick']:.1f} µs, "
+        print(f"CPU per session-tick, all sessions live: server {report['server_cpu_us_per_session_tick']:.1f} µs "
               f"(stepper thread {report['stepper_cpu_us_per_session_tick']:.1f}, inference "
               f"{report['inference_us_per_row']:.1f} µs a row), "
               f"bot {report['bot_cpu_us_per_session_tick']:.1f} µs ({report.get('steps', report['steps_whole_run'])} steps); "

@@ -12,7 +12,7 @@ figures).
 Two rewrites then make the graph cheaper to run without changing what it computes (outputs
 within 1e-5 of the plain int8 graph): each mixture layer blends its experts with one batched
 product, the row's scale folded into the gates and the experts' biases into one product of the
-gates (`fuse_mixtures`); and the shape arithmetic the export wrote out (each GRU step slicing its
+gates (`_blend_experts`); and the shape arithmetic the export wrote out (each GRU step slicing its
 gates by sizes computed from the batch's shape) becomes constants (`fold_shape_arithmetic`),
 halving the graph's nodes.
 
