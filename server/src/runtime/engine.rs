@@ -509,7 +509,7 @@ impl Engine {
                         let outcome =
                             features::decode_output(&self.model.layout, y).map_err(StepError::BadOutput).map(|p| {
                                 states[i].target_heading_rad = next_targets[row];
-                                self.advance(states[i], &p, next_feet[row], plans[row], inputs[i])
+                                self.advance(states[i], p, next_feet[row], plans[row], inputs[i])
                             });
                         results[i] = Some(outcome);
                     }
@@ -625,27 +625,29 @@ impl Engine {
     fn advance(
         &self,
         state: &mut MotionState,
-        prediction: &Prediction,
+        prediction: Prediction,
         feet: [Option<Vec2>; 2],
         plan: Plan,
         input: StepInput,
     ) -> PoseFrame {
         let m = &self.model;
-        let current = state.current().clone();
         let beta = self.options.smoothing_beta;
-        let mut smoothed = prediction.clone();
+        let current = state.current();
+        let mut smoothed = prediction;
         let previous_root = current.avatar.rotation().inverse() * current.joint_rotations[0];
         for (j, q) in smoothed.rotations.iter_mut().enumerate() {
             let before = if j == 0 { previous_root } else { current.joint_rotations[j] };
             *q = nlerp(before, *q, beta);
         }
-        smoothed.root_height_m =
-            current.joint_positions_m[0].y + beta * (prediction.root_height_m - current.joint_positions_m[0].y);
+        let height_before = current.joint_positions_m[0].y;
+        smoothed.root_height_m = height_before + beta * (smoothed.root_height_m - height_before);
         let mut next = features::frame_from_prediction(&current.avatar, &smoothed, &m.skeleton, m.roles, feet);
+        // Frame t's avatar (a copy): the borrow of the history ends here, before `state` changes.
+        let current = current.avatar;
         let lock = self.options.foot_lock.clamp(0.0, 1.0);
         let shift = match plan.root {
             RootPlan::Model => None,
-            RootPlan::Step(step) => Some(lock * (step - (next.avatar.origin_m - current.avatar.origin_m))),
+            RootPlan::Step(step) => Some(lock * (step - (next.avatar.origin_m - current.origin_m))),
             RootPlan::Correct(error) => Some(lock * error),
         };
         if let Some(shift) = shift {
@@ -658,8 +660,8 @@ impl Engine {
         if lock > 0.0 && plan.hold.iter().any(Option::is_some) {
             hold_feet(&mut next, &m.skeleton, m.roles, plan.hold, lock);
         }
-        let final_step = next.avatar.origin_m - current.avatar.origin_m;
-        state.last_step_local_m = current.avatar.local_from_world_ground(current.avatar.origin_m + final_step);
+        let final_step = next.avatar.origin_m - current.origin_m;
+        state.last_step_local_m = current.local_from_world_ground(current.origin_m + final_step);
         state.lifted_steps =
             if input.feet.iter().all(Option::is_none) { state.lifted_steps.saturating_add(1) } else { 0 };
         let points = [0, 1]
