@@ -12,9 +12,14 @@ Prints a table, writes JSON reports and plots.
     python3 scripts/bench-load.py [--seconds 10] [--out build/bench-load] [--plots docs/images]
         [--model models/motionnet.onnx] [--threads 2] [--network-threads 1] [--network-coalesce-us 0]
         [--bot-nice 10] [--bot-cpus 1] [--counts 1 10 100 1000]
+        [--alternate "--model OLD.onnx" "" --rounds 3 --counts 200]
 
 Before the ramp it measures the server's CPU with one connected session that sends nothing (as
-a share of one core). `--bot-nice` runs the bot at a lower priority and `--bot-cpus` pins it to
+a share of one core). `--alternate "A" "B"` instead compares two sets of server flags (e.g.
+`--model models/motionnet.onnx` against none): each round runs every `--counts` count on a
+fresh server with A, then with B, for `--rounds` rounds, and prints every run and the medians.
+On a shared virtual machine the host's own load moves all figures from minute to minute (the
+bot's CPU too), so only runs taken in turn compare fairly. `--bot-nice` runs the bot at a lower priority and `--bot-cpus` pins it to
 those CPUs (taskset), to keep it from taking the server's time when both share the machine;
 `--counts` runs exactly those session counts instead of the ramp.
 
@@ -257,6 +262,47 @@ def plot(latency_runs: dict, ramp: list, plots: Path, label: str) -> None:
     print(f"plot: {plots / 'load-latency.svg'}")
 
 
+ALTERNATE_FIGURES = (("server", "server_cpu_us_per_session_tick"), ("stepper", "stepper_cpu_us_per_session_tick"),
+                     ("inference a row", "inference_us_per_row"), ("bot", "bot_cpu_us_per_session_tick"))
+
+
+def alternate(args, extra: list[str]) -> None:
+    """`--alternate`: the two flag sets in turn, `--rounds` times, each on a fresh server."""
+    import shlex
+    import statistics
+
+    settings = [shlex.split(a) for a in args.alternate]
+    names = [a or "(none)" for a in args.alternate]
+    results: dict = {}
+    for round_number in range(1, args.rounds + 1):
+        for name, flags in zip(names, settings):
+            print(f"\n=== round {round_number}/{args.rounds}: {name}", flush=True)
+            server, address = launch_server(max(args.counts), [*extra, *flags])
+            try:
+                for n in args.counts:
+                    report = run_bot(f"ws://{address}/ws", n, args.seconds, args.out, samples=False, server=server)
+                    results.setdefault((n, name), []).append(report)
+            finally:
+                server.terminate()
+                server.wait()
+    print(f"\nAlternated runs, {args.rounds} rounds, {args.seconds:g} s each; µs per session-tick (inference: a row)")
+    print("\n| sessions | flags | " + " | ".join(f"{label}: runs / median" for label, _ in ALTERNATE_FIGURES)
+          + " | ticks skipped |")
+    print("|---:|---|" + "---:|" * (len(ALTERNATE_FIGURES) + 1))
+    summary = {}
+    for (n, name), reports in sorted(results.items(), key=lambda item: (item[0][0], names.index(item[0][1]))):
+        cells, figures = [], {}
+        for label, key in ALTERNATE_FIGURES:
+            values = [r[key] for r in reports]
+            figures[key] = {"runs": values, "median": statistics.median(values)}
+            cells.append(" / ".join(f"{v:.1f}" for v in values) + f" — **{statistics.median(values):.1f}**")
+        skipped = [(r.get("server") or {}).get("ticks_skipped") for r in reports]
+        print(f"| {n} | `{name}` | " + " | ".join(cells) + f" | {' / '.join(str(k) for k in skipped)} |")
+        summary[f"{n} {name}"] = {**figures, "ticks_skipped": skipped}
+    (args.out / "alternate.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"\nwrote {args.out / 'alternate.json'}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="seconds per run")
@@ -271,6 +317,9 @@ def main() -> None:
                         help="the server's network_coalesce_us (TOUCHWALKER_NETWORK_COALESCE_US; 0: off)")
     parser.add_argument("--bot-nice", type=int, default=0, help="run the bot at this niceness")
     parser.add_argument("--bot-cpus", help="pin the bot to these CPUs (taskset list, e.g. 1)")
+    parser.add_argument("--alternate", nargs=2, metavar=("A", "B"),
+                        help="compare two sets of extra server flags, run in turn (needs --counts)")
+    parser.add_argument("--rounds", type=int, default=3, help="with --alternate: rounds of A then B")
     args = parser.parse_args()
     if args.network_coalesce_us is not None:
         os.environ["TOUCHWALKER_NETWORK_COALESCE_US"] = str(args.network_coalesce_us)
@@ -288,6 +337,11 @@ def main() -> None:
     # Each session is a socket on both sides: let the children open enough files.
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+    if args.alternate:
+        if not args.counts:
+            raise SystemExit("bench-load: --alternate needs --counts")
+        alternate(args, extra)
+        return
     server, address = launch_server(max(args.max, *(args.counts or [0])), extra)
     url = f"ws://{address}/ws"
     try:
