@@ -73,22 +73,24 @@ def process_cpu_secs(pid: int) -> float:
     return stat_cpu_secs(Path(f"/proc/{pid}/stat").read_text())
 
 
+def thread_files(pid: int, name: str):
+    """The text of /proc/<pid>/task/*/<name> for each of a process's threads still alive."""
+    for path in Path(f"/proc/{pid}/task").glob(f"*/{name}"):
+        try:
+            yield path.read_text()
+        except OSError:  # the thread ended
+            continue
+
+
 def context_switches(pid: int) -> int:
     """Context switches (voluntary + involuntary) of all a process's threads, from /proc: each is a
     wake-up or a preemption, the cost the network path pays per message when it sleeps between them."""
-    total = 0
-    for status in Path(f"/proc/{pid}/task").glob("*/status"):
-        try:
-            text = status.read_text()
-        except OSError:  # the thread ended
-            continue
-        total += sum(int(n) for n in re.findall(r"ctxt_switches:\s+(\d+)", text))
-    return total
+    return sum(int(n) for text in thread_files(pid, "status") for n in re.findall(r"ctxt_switches:\s+(\d+)", text))
 
 
-def realtime_steps(address: str) -> int:
-    text = urllib.request.urlopen(f"http://{address}/metrics", timeout=10).read().decode()
-    return int(re.search(r'touchwalker_steps_total\{mode="realtime"\} (\d+)', text).group(1))
+def metrics(address: str) -> str:
+    """The server's /metrics text."""
+    return urllib.request.urlopen(f"http://{address}/metrics", timeout=10).read().decode()
 
 
 def children_cpu_secs() -> float:
@@ -97,33 +99,22 @@ def children_cpu_secs() -> float:
 
 
 def connected_sessions(address: str) -> int:
-    text = urllib.request.urlopen(f"http://{address}/metrics", timeout=10).read().decode()
-    return int(re.search(r'touchwalker_sessions\{state="connected"\} (\d+)', text).group(1))
+    return int(re.search(r'touchwalker_sessions\{state="connected"\} (\d+)', metrics(address)).group(1))
 
 
 def stepper_cpu_secs(pid: int) -> float:
     """CPU seconds of the server's stepper thread (features, inference, decoding), from /proc."""
-    for stat in Path(f"/proc/{pid}/task").glob("*/stat"):
-        try:
-            text = stat.read_text()
-        except OSError:  # the thread ended
-            continue
-        if "(touchwalker-ste" in text:
-            return stat_cpu_secs(text)
-    return 0.0
-
-
-def inference_secs(address: str) -> float:
-    """Seconds the server has spent inside the model so far (its inference histogram's sum)."""
-    text = urllib.request.urlopen(f"http://{address}/metrics", timeout=10).read().decode()
-    return float(re.search(r"touchwalker_inference_duration_seconds_sum (\S+)", text).group(1))
+    return next((stat_cpu_secs(text) for text in thread_files(pid, "stat") if "(touchwalker-ste" in text), 0.0)
 
 
 def usage(server, address: str, bot_secs: float) -> dict:
-    """The server's CPU seconds (all threads, and the stepper's), realtime steps, seconds in the
-    model and context switches now, beside the bot's CPU seconds `bot_secs`."""
+    """The server's CPU seconds (all threads, and the stepper's), realtime steps and seconds in the
+    model (one reading of /metrics: its inference histogram's sum) and context switches now,
+    beside the bot's CPU seconds `bot_secs`."""
+    text = metrics(address)
     return {"server": process_cpu_secs(server.pid), "stepper": stepper_cpu_secs(server.pid),
-            "steps": realtime_steps(address), "inference": inference_secs(address),
+            "steps": int(re.search(r'touchwalker_steps_total\{mode="realtime"\} (\d+)', text).group(1)),
+            "inference": float(re.search(r"touchwalker_inference_duration_seconds_sum (\S+)", text).group(1)),
             "bot": bot_secs, "switches": context_switches(server.pid)}
 
 
