@@ -13,11 +13,14 @@ Prints a table, writes JSON reports and plots.
         [--model models/motionnet.onnx] [--threads 2] [--network-threads 1] [--network-coalesce-us 0]
         [--bot-nice 10] [--bot-cpus 1] [--counts 1 10 100 1000]
         [--alternate "--model OLD.onnx" "" --rounds 3 --counts 200]
+        [--alternate "@/tmp/old-touchwalker-server" "" --rounds 3 --counts 200]
 
 Before the ramp it measures the server's CPU with one connected session that sends nothing (as
 a share of one core). `--alternate "A" "B"` instead compares two sets of server flags (e.g.
 `--model models/motionnet.onnx` against none): each round runs every `--counts` count on a
 fresh server with A, then with B, for `--rounds` rounds, and prints every run and the medians.
+A set that starts with `@PATH` runs the server binary at PATH (an older build, to measure a code
+change the same way).
 On a shared virtual machine the host's own load moves all figures from minute to minute (the
 bot's CPU too), so only runs taken in turn compare fairly. `--bot-nice` runs the bot at a lower priority and `--bot-cpus` pins it to
 those CPUs (taskset), to keep it from taking the server's time when both share the machine;
@@ -48,9 +51,9 @@ PERIOD_MS = 1000.0 / 30.0
 BOT_PREFIX: list[str] = []
 
 
-def launch_server(max_sessions: int, extra: list[str] = ()):
+def launch_server(max_sessions: int, extra: list[str] = (), binary: Path = TARGET / "touchwalker-server"):
     server = subprocess.Popen(
-        [str(TARGET / "touchwalker-server"), "serve", "--listen", "127.0.0.1:0", "--no-record",
+        [str(binary), "serve", "--listen", "127.0.0.1:0", "--no-record",
          "--max-sessions", str(max_sessions), "--log-level", "info", *extra],
         cwd=ROOT, stderr=subprocess.PIPE, text=True, env={**os.environ, "NO_COLOR": "1"})
     for line in server.stderr:
@@ -268,7 +271,10 @@ def alternate(args, extra: list[str]) -> None:
     for round_number in range(1, args.rounds + 1):
         for name, flags in zip(names, settings):
             print(f"\n=== round {round_number}/{args.rounds}: {name}", flush=True)
-            server, address = launch_server(max(args.counts), [*extra, *flags])
+            binary = TARGET / "touchwalker-server"
+            if flags and flags[0].startswith("@"):
+                binary, flags = Path(flags[0][1:]), flags[1:]
+            server, address = launch_server(max(args.counts), [*extra, *flags], binary)
             try:
                 for n in args.counts:
                     report = run_bot(f"ws://{address}/ws", n, args.seconds, args.out, samples=False, server=server)
@@ -309,7 +315,8 @@ def main() -> None:
     parser.add_argument("--bot-nice", type=int, default=0, help="run the bot at this niceness")
     parser.add_argument("--bot-cpus", help="pin the bot to these CPUs (taskset list, e.g. 1)")
     parser.add_argument("--alternate", nargs=2, metavar=("A", "B"),
-                        help="compare two sets of extra server flags, run in turn (needs --counts)")
+                        help="compare two sets of extra server flags, run in turn (needs --counts); "
+                             "a set starting with @PATH runs the server binary at PATH")
     parser.add_argument("--rounds", type=int, default=3, help="with --alternate: rounds of A then B")
     args = parser.parse_args()
     if args.network_coalesce_us is not None:

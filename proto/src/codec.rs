@@ -83,11 +83,18 @@ pub enum CodecError {
     MessagePackEncode(#[from] rmp_serde::encode::Error),
 }
 
+/// The buffer an encoding starts with: a pose (the message sent most) fits without regrowing.
+const ENCODE_CAPACITY: usize = 1024;
+
 /// Encodes a message as the frame `encoding` uses.
 pub fn encode<T: Serialize>(message: &T, encoding: Encoding) -> Result<WireFrame, CodecError> {
     Ok(match encoding {
         Encoding::Json => WireFrame::Text(serde_json::to_string(message)?),
-        Encoding::MessagePack => WireFrame::Binary(rmp_serde::to_vec_named(message)?),
+        Encoding::MessagePack => {
+            let mut bytes = Vec::with_capacity(ENCODE_CAPACITY);
+            message.serialize(&mut rmp_serde::Serializer::new(&mut bytes).with_struct_map())?;
+            WireFrame::Binary(bytes)
+        }
     })
 }
 

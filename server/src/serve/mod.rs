@@ -8,7 +8,8 @@
 //! - [`connection`]: the one type owning a socket and its codec.
 //! - [`adapter`]: every proto <-> runtime conversion (input validation, poses, step errors).
 //! - [`handshake`]: a connection's hello, turned into a new or resumed session or a refusal.
-//! - [`session`]: a session's message loop and send task.
+//! - [`session`]: a session's message loop and send task; [`gate`]: the future wrapper that keeps
+//!   their quiet branches from being polled on every wake-up.
 //! - [`lifetime`]: what happens to a session whose connection goes (resume grace).
 //! - [`listener`]: TCP accept: per-address limits, the request-head timeout, socket options;
 //!   [`tls`]: TLS served directly from a configured certificate and key.
@@ -41,6 +42,7 @@ pub mod conditions;
 pub mod config;
 mod connection;
 mod forwarded;
+mod gate;
 pub mod handoff;
 mod handshake;
 mod lifetime;

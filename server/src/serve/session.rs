@@ -8,7 +8,7 @@
 //! Every await that can wait long (a lockstep reply, a full outgoing queue) sits in a `select!`
 //! beside shutdown, the idle timeout and takeover ([`Watch::guard`]).
 
-use std::future::Future;
+use std::future::{Future, poll_fn};
 use std::pin::Pin;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -23,6 +23,7 @@ use super::App;
 use super::adapter::{InputCheck, event, input_from_wire, loggable, relocation_from_wire, step_error_event};
 use super::config::Config;
 use super::connection::{Connection, Reader, Received, Writer};
+use super::gate::Gated;
 use super::handshake::{FLUSH_TIMEOUT, admit};
 use super::lifetime::{detach, stopping};
 use super::link::{SessionLink, lock};
@@ -59,7 +60,7 @@ enum End {
 /// future watches all three (no timer or waiter registered anew per message); the loop only
 /// notes when it last heard from the client.
 struct Watch {
-    ends: Pin<Box<dyn Future<Output = End> + Send>>,
+    ends: Gated<Pin<Box<dyn Future<Output = End> + Send>>>,
     heard: Arc<Heard>,
 }
 
@@ -98,7 +99,7 @@ impl Watch {
                 } => End::Idle,
             }
         });
-        Self { ends, heard }
+        Self { ends: Gated::new(ends), heard }
     }
 
     /// The client was heard from now (the idle deadline moves).
@@ -137,7 +138,8 @@ pub(crate) async fn run(connection: Connection, app: Arc<App>, pending: AddressG
 async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, writer: Writer) {
     let (out, queue) = mpsc::channel(app.config.outgoing_queue);
     let heartbeat = Config::secs(app.config.heartbeat_secs);
-    let mut sender = tokio::spawn(send_loop(writer, queue, Arc::clone(&claimed.link), heartbeat).in_current_span());
+    let mut sender =
+        Gated::new(tokio::spawn(send_loop(writer, queue, Arc::clone(&claimed.link), heartbeat).in_current_span()));
     let idle = Config::secs(app.config.idle_timeout_secs);
     let mut watch = Watch::new(app.shutdown.clone(), app.draining.subscribe(), Arc::clone(&claimed.taken_over), idle);
     let mut sender_finished = false;
@@ -175,7 +177,7 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
         return;
     }
     if timeout(FLUSH_TIMEOUT, &mut sender).await.is_err() {
-        sender.abort();
+        sender.get_mut().abort();
     } else if handshake {
         finish_keeping_marks(app, &claimed.id, &mut reader).await;
     }
@@ -401,19 +403,19 @@ async fn apply_input(
 
 /// Sends queued messages, the realtime outbox and heartbeat pings until the queue closes or a
 /// write fails.
-async fn send_loop(
-    mut writer: Writer,
-    mut queue: mpsc::Receiver<Outgoing>,
-    link: Arc<SessionLink>,
-    heartbeat: Duration,
-) {
+async fn send_loop(mut writer: Writer, queue: mpsc::Receiver<Outgoing>, link: Arc<SessionLink>, heartbeat: Duration) {
     let mut ping = tokio::time::interval_at(Instant::now() + heartbeat, heartbeat);
+    // The queue and the heartbeat are polled only when they woke the task (most wake-ups are the
+    // outbox's, once a tick).
+    let mut queue = queue;
+    let mut next_item = Gated::new(poll_fn(move |cx| queue.poll_recv(cx)));
+    let mut next_ping = Gated::new(poll_fn(move |cx| ping.poll_tick(cx).map(drop)));
     // One waiter on the outbox, kept registered across loop turns (renewed once it fires).
     let mut ready = std::pin::pin!(link.ready.notified());
     loop {
         let result = tokio::select! {
             biased;
-            item = queue.recv() => match item {
+            item = &mut next_item => match item {
                 None => return,
                 Some(Outgoing::Message(message)) => writer.send(&message).await,
                 Some(Outgoing::Close { last, code, reason }) => {
@@ -438,7 +440,7 @@ async fn send_loop(
                 }
                 result
             }
-            _ = ping.tick() => writer.ping().await,
+            () = &mut next_ping => writer.ping().await,
         };
         if let Err(e) = result {
             debug!("{e}");
