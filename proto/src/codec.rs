@@ -6,7 +6,9 @@
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use crate::messages::{ClientMessage, ServerMessage};
+use rmp::encode::ValueWriteError;
+
+use crate::messages::{ClientMessage, Pose, ServerMessage};
 
 /// A message encoding.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -96,6 +98,92 @@ pub fn encode<T: Serialize>(message: &T, encoding: Encoding) -> Result<WireFrame
             WireFrame::Binary(bytes)
         }
     })
+}
+
+/// Encodes a server message as the frame `encoding` uses; a pose in MessagePack (the message the
+/// server sends most: one per session per tick) is written field by field ([`write_pose`]).
+pub fn encode_server_message(message: &ServerMessage, encoding: Encoding) -> Result<WireFrame, CodecError> {
+    match (message, encoding) {
+        (ServerMessage::Pose(pose), Encoding::MessagePack) => {
+            let mut bytes = Vec::with_capacity(ENCODE_CAPACITY);
+            write_pose(pose, &mut bytes).map_err(rmp_serde::encode::Error::InvalidValueWrite)?;
+            Ok(WireFrame::Binary(bytes))
+        }
+        _ => encode(message, encoding),
+    }
+}
+
+/// `ServerMessage::Pose(pose)` as MessagePack: the bytes [`encode`] makes of it (a map with the
+/// `type` tag first, then the fields in declaration order, each value in its shortest form; a
+/// test holds them equal), written directly instead of through serde, at a fraction of the cost.
+fn write_pose(pose: &Pose, out: &mut Vec<u8>) -> Result<(), ValueWriteError> {
+    use rmp::encode::{
+        write_array_len, write_bool, write_f32, write_f64, write_map_len, write_nil, write_str, write_uint,
+    };
+
+    fn floats(out: &mut Vec<u8>, values: &[f32]) -> Result<(), ValueWriteError> {
+        write_array_len(out, len(values.len()))?;
+        values.iter().try_for_each(|v| write_f32(out, *v))
+    }
+    fn len(n: usize) -> u32 {
+        u32::try_from(n).unwrap_or(u32::MAX)
+    }
+    let Pose {
+        tick,
+        input_seq,
+        client_time_ms,
+        server_time_ms,
+        root_position_m,
+        root_rotation,
+        local_rotations,
+        avatar,
+        contacts,
+        foot_heights_m,
+        dropped_poses,
+    } = pose;
+    let nil = |out: &mut Vec<u8>| write_nil(out).map_err(ValueWriteError::InvalidMarkerWrite);
+    write_map_len(out, 12)?;
+    write_str(out, "type")?;
+    write_str(out, "pose")?;
+    write_str(out, "tick")?;
+    write_uint(out, *tick)?;
+    write_str(out, "input_seq")?;
+    match input_seq {
+        Some(seq) => write_uint(out, *seq).map(drop)?,
+        None => nil(out)?,
+    }
+    write_str(out, "client_time_ms")?;
+    match client_time_ms {
+        Some(ms) => write_f64(out, *ms)?,
+        None => nil(out)?,
+    }
+    write_str(out, "server_time_ms")?;
+    write_uint(out, *server_time_ms)?;
+    write_str(out, "root_position_m")?;
+    floats(out, root_position_m)?;
+    write_str(out, "root_rotation")?;
+    floats(out, root_rotation)?;
+    write_str(out, "local_rotations")?;
+    write_array_len(out, len(local_rotations.len()))?;
+    for rotation in local_rotations {
+        floats(out, rotation)?;
+    }
+    write_str(out, "avatar")?;
+    write_map_len(out, 2)?;
+    write_str(out, "origin_m")?;
+    floats(out, &avatar.origin_m)?;
+    write_str(out, "heading_rad")?;
+    write_f32(out, avatar.heading_rad)?;
+    write_str(out, "contacts")?;
+    write_array_len(out, len(contacts.len()))?;
+    for contact in contacts {
+        write_bool(out, *contact).map_err(ValueWriteError::InvalidMarkerWrite)?;
+    }
+    write_str(out, "foot_heights_m")?;
+    floats(out, foot_heights_m)?;
+    write_str(out, "dropped_poses")?;
+    write_uint(out, *dropped_poses)?;
+    Ok(())
 }
 
 /// Decodes a frame of a session using `encoding`.
@@ -256,6 +344,42 @@ mod tests {
                 let frame = encode(m, encoding).unwrap();
                 assert_eq!(&decode::<ServerMessage>(&frame, encoding).unwrap(), m);
             }
+        }
+    }
+
+    #[test]
+    fn a_pose_written_field_by_field_is_the_bytes_serde_makes() {
+        let mut poses = vec![pose()];
+        let mut other = pose();
+        other.input_seq = None;
+        other.client_time_ms = None;
+        other.local_rotations = vec![[0.5, -0.5, 0.5, -0.5]; 21];
+        other.contacts = [false, true];
+        poses.push(other);
+        for (i, number) in
+            [0, 1, 127, 128, 255, 256, 65_535, 65_536, u64::from(u32::MAX), u64::MAX].into_iter().enumerate()
+        {
+            let mut p = pose();
+            p.tick = number;
+            p.input_seq = Some(number);
+            p.server_time_ms = number;
+            p.dropped_poses = number;
+            p.client_time_ms = Some(-0.0);
+            p.root_position_m = [f32::MAX, f32::MIN_POSITIVE, -1e-30];
+            p.avatar.heading_rad = f32::NAN;
+            p.local_rotations = vec![[i as f32, 0.25, -2.0, 1e9]; [0, 1, 15, 16, 70][i % 5]];
+            poses.push(p);
+        }
+        for p in poses {
+            let message = ServerMessage::Pose(p);
+            let WireFrame::Binary(fast) = encode_server_message(&message, Encoding::MessagePack).unwrap() else {
+                panic!("MessagePack is binary")
+            };
+            assert_eq!(fast, rmp_serde::to_vec_named(&message).unwrap());
+            assert_eq!(
+                encode_server_message(&message, Encoding::Json).unwrap(),
+                encode(&message, Encoding::Json).unwrap()
+            );
         }
     }
 

@@ -10,7 +10,7 @@
 pub mod codec;
 pub mod messages;
 
-pub use codec::{CodecError, Encoding, WireFrame, decode, encode};
+pub use codec::{CodecError, Encoding, WireFrame, decode, encode, encode_server_message};
 pub use messages::*;
 
 /// The protocol version a client states in its hello; the server refuses any other.

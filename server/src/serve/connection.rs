@@ -142,7 +142,7 @@ fn close_reason(reason: &str) -> String {
 impl Writer {
     /// Sends one message.
     pub async fn send(&mut self, message: &ServerMessage) -> Result<(), WriteError> {
-        let frame = touchwalker_proto::encode(message, self.encoding)
+        let frame = touchwalker_proto::encode_server_message(message, self.encoding)
             .map_err(|e| WriteError(format!("cannot encode a message: {e}")))?;
         let message = match frame {
             WireFrame::Text(text) => Message::Text(text.into()),
