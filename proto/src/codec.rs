@@ -128,6 +128,7 @@ fn write_pose(pose: &Pose, out: &mut Vec<u8>) -> Result<(), ValueWriteError> {
     fn len(n: usize) -> u32 {
         u32::try_from(n).unwrap_or(u32::MAX)
     }
+    // Every field by name: a field added to `Pose` does not compile here until it is written.
     let Pose {
         tick,
         input_seq,
