@@ -32,6 +32,14 @@ from walk_client import GUID, WebSocket, finger_walk  # noqa: E402,F401
 class Server:
     """`touchwalker-server serve` on a free loopback port; `env` adds TOUCHWALKER_* settings."""
 
+    # Every server started, for `still_running` (conftest stops those a failed test left).
+    started: list["Server"] = []
+
+    @classmethod
+    def still_running(cls) -> list["Server"]:
+        cls.started = [s for s in cls.started if s.process.poll() is None]
+        return list(cls.started)
+
     def __init__(self, tmp: Path, *args: str, env: dict | None = None, wait: bool = True):
         if not SERVER.exists():
             raise RuntimeError(f"{SERVER} missing: cargo build --release -p touchwalker-server")
@@ -42,6 +50,7 @@ class Server:
             [str(SERVER), "serve", "--listen", "127.0.0.1:0", "--threads", "1", *args],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
             env={**os.environ, "NO_COLOR": "1", **(env or {})})
+        Server.started.append(self)
         self.listening = threading.Event()
         self.reader = threading.Thread(target=self._read, daemon=True)
         self.reader.start()

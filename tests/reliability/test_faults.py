@@ -233,11 +233,12 @@ def test_a_full_disk_degrades_the_recording_and_sessions_go_on(tmp, small_disk):
     filler = small_disk / "filler"
 
     def fill():
-        with open(filler, "wb") as f:
+        # Unbuffered: a buffered file keeps what a short write left over and raises ENOSPC again
+        # when it is closed, after the disk is already full.
+        with open(filler, "wb", buffering=0) as f:
             try:
                 while True:
                     f.write(b"\0" * 65536)
-                    f.flush()
             except OSError:
                 pass
 
