@@ -18,6 +18,9 @@ pub(crate) struct Gated<F> {
     signal: Arc<Signal>,
     /// The waker handed to `inner`, made once.
     waker: Waker,
+    /// The task waker last registered with `signal` (registered again only when it changes, or
+    /// after a wake-up, which takes it out).
+    registered: Option<Waker>,
 }
 
 /// What `inner`'s waker does: note the wake-up, then wake the task polling the gate.
@@ -42,7 +45,7 @@ impl<F> Gated<F> {
     pub fn new(inner: F) -> Self {
         let signal = Arc::new(Signal { fired: AtomicBool::new(true), task: AtomicWaker::new() });
         let waker = Waker::from(Arc::clone(&signal));
-        Self { inner, signal, waker }
+        Self { inner, signal, waker, registered: None }
     }
 
     /// The future inside.
@@ -56,10 +59,16 @@ impl<F: Future + Unpin> Future for Gated<F> {
 
     fn poll(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<F::Output> {
         let this = &mut *self;
-        this.signal.task.register(cx.waker());
+        if !this.registered.as_ref().is_some_and(|w| w.will_wake(cx.waker())) {
+            this.signal.task.register(cx.waker());
+            this.registered = Some(cx.waker().clone());
+        }
+        // Not fired: no wake-up took the registered waker out since it was registered (each one
+        // taken is registered again below), so the common poll touches only the flag.
         if !this.signal.fired.swap(false, Ordering::AcqRel) {
             return Poll::Pending;
         }
+        this.signal.task.register(cx.waker());
         let polled = Pin::new(&mut this.inner).poll(&mut Context::from_waker(&this.waker));
         if polled.is_ready() {
             this.signal.fired.store(true, Ordering::Release);
