@@ -403,11 +403,15 @@ async fn apply_input(
 
 /// Sends queued messages, the realtime outbox and heartbeat pings until the queue closes or a
 /// write fails.
-async fn send_loop(mut writer: Writer, queue: mpsc::Receiver<Outgoing>, link: Arc<SessionLink>, heartbeat: Duration) {
+async fn send_loop(
+    mut writer: Writer,
+    mut queue: mpsc::Receiver<Outgoing>,
+    link: Arc<SessionLink>,
+    heartbeat: Duration,
+) {
     let mut ping = tokio::time::interval_at(Instant::now() + heartbeat, heartbeat);
     // The queue and the heartbeat are polled only when they woke the task (most wake-ups are the
     // outbox's, once a tick).
-    let mut queue = queue;
     let mut next_item = Gated::new(poll_fn(move |cx| queue.poll_recv(cx)));
     let mut next_ping = Gated::new(poll_fn(move |cx| ping.poll_tick(cx).map(drop)));
     // One waiter on the outbox, kept registered across loop turns (renewed once it fires).
