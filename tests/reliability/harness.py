@@ -1,7 +1,8 @@
 """What the reliability tests share: the real server started as a process (its log kept in a
 file, for the checks that read it), a small WebSocket client over plain TCP or TLS (the framing
 of docs/examples/walk_client.py), the bot, and a throwaway PostgreSQL that can be stopped and
-started again. Standard library only.
+started again. Standard library only, but for `stop_leftover_servers`, a pytest fixture the
+test modules import.
 """
 
 import base64
@@ -20,6 +21,8 @@ import urllib.request
 from pathlib import Path
 from urllib.parse import urlparse
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 TARGET = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release"
 SERVER = Path(os.environ.get("TOUCHWALKER_SERVER", TARGET / "touchwalker-server"))
@@ -32,7 +35,7 @@ from walk_client import GUID, WebSocket, finger_walk  # noqa: E402,F401
 class Server:
     """`touchwalker-server serve` on a free loopback port; `env` adds TOUCHWALKER_* settings."""
 
-    # Every server started, for `still_running` (conftest stops those a failed test left).
+    # Every server started, for `still_running` (`stop_leftover_servers` stops what a test left).
     started: list["Server"] = []
 
     @classmethod
@@ -112,6 +115,16 @@ class Server:
                 self.process.wait()
         self.reader.join(5)
         return self.process.returncode
+
+
+@pytest.fixture(autouse=True)
+def stop_leftover_servers():
+    """After each test, a server it started and left running (a failed assertion skips its `stop`)
+    is stopped, so it does not load the machine for the tests after it. Autouse in every test
+    module that imports it (a conftest.py here would shadow the trainer tests' `conftest`)."""
+    yield
+    for server in Server.still_running():
+        server.stop()
 
 
 def wait_for(condition, timeout: float, what: str, every=0.2):

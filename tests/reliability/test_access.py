@@ -15,7 +15,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import harness  # noqa: E402
-from harness import Client, Server  # noqa: E402
+from harness import Client, Server, stop_leftover_servers  # noqa: E402,F401
 
 STUDY = "study-token-7f3a9c"
 P01, P02 = "p01-token-2b8e41", "p02-token-93c0d7"

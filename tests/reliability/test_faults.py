@@ -19,7 +19,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import harness  # noqa: E402
-from harness import Client, Server, run_bot, start_bot, wait_for  # noqa: E402
+from harness import Client, Server, run_bot, start_bot, stop_leftover_servers, wait_for  # noqa: E402,F401
 
 
 @pytest.fixture
