@@ -22,9 +22,10 @@ fresh server with A, then with B, for `--rounds` rounds, and prints every run an
 A set that starts with `@PATH` runs the server binary at PATH (an older build, to measure a code
 change the same way).
 On a shared virtual machine the host's own load moves all figures from minute to minute (the
-bot's CPU too), so only runs taken in turn compare fairly. `--bot-nice` runs the bot at a lower priority and `--bot-cpus` pins it to
-those CPUs (taskset), to keep it from taking the server's time when both share the machine;
-`--counts` runs exactly those session counts instead of the ramp.
+bot's CPU too), so only runs taken in turn compare fairly. `--bot-nice` runs the bot at a lower
+priority and `--bot-cpus` pins it to those CPUs (taskset), to keep it from taking the server's
+time when both share the machine; `--counts` runs exactly those session counts instead of the
+ramp.
 
 Needs the release binaries (`cargo build --release -p touchwalker-server -p touchwalker-client`)
 and ONNX Runtime in .ort/lib (scripts/setup.sh).
@@ -44,6 +45,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 TARGET = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release"
+SERVER_BINARY = TARGET / "touchwalker-server"
 PERIOD_MS = 1000.0 / 30.0
 
 
@@ -51,7 +53,7 @@ PERIOD_MS = 1000.0 / 30.0
 BOT_PREFIX: list[str] = []
 
 
-def launch_server(max_sessions: int, extra: list[str] = (), binary: Path = TARGET / "touchwalker-server"):
+def launch_server(max_sessions: int, extra: list[str] = (), binary: Path = SERVER_BINARY):
     server = subprocess.Popen(
         [str(binary), "serve", "--listen", "127.0.0.1:0", "--no-record",
          "--max-sessions", str(max_sessions), "--log-level", "info", *extra],
@@ -271,7 +273,7 @@ def alternate(args, extra: list[str]) -> None:
     for round_number in range(1, args.rounds + 1):
         for name, flags in zip(names, settings):
             print(f"\n=== round {round_number}/{args.rounds}: {name}", flush=True)
-            binary = TARGET / "touchwalker-server"
+            binary = SERVER_BINARY
             if flags and flags[0].startswith("@"):
                 binary, flags = Path(flags[0][1:]), flags[1:]
             server, address = launch_server(max(args.counts), [*extra, *flags], binary)
