@@ -14,13 +14,17 @@ Prints a table, writes JSON reports and plots.
         [--bot-nice 10] [--bot-cpus 1] [--counts 1 10 100 1000]
         [--alternate "--model OLD.onnx" "" --rounds 3 --counts 200]
         [--alternate "@/tmp/old-touchwalker-server" "" --rounds 3 --counts 200]
+        [--keep-awake-sessions 0] [--alternate "TOUCHWALKER_KEEP_AWAKE_SESSIONS=0" "" --counts 200]
 
 Before the ramp it measures the server's CPU with one connected session that sends nothing (as
 a share of one core). `--alternate "A" "B"` instead compares two sets of server flags (e.g.
 `--model models/motionnet.onnx` against none): each round runs every `--counts` count on a
 fresh server with A, then with B, for `--rounds` rounds, and prints every run and the medians.
 A set that starts with `@PATH` runs the server binary at PATH (an older build, to measure a code
-change the same way).
+change the same way), and a set's `NAME=VALUE` words are the server's environment (any
+`TOUCHWALKER_*` setting). Every run says whether the server kept the processors awake
+(`keep_awake_sessions`, on from 64 sessions a tick by default where /dev/cpu_dma_latency is
+writable): compare only runs that agree on it, or alternate it on purpose.
 On a shared virtual machine the host's own load moves all figures from minute to minute (the
 bot's CPU too), so only runs taken in turn compare fairly. `--bot-nice` runs the bot at a lower
 priority and `--bot-cpus` pins it to those CPUs (taskset), to keep it from taking the server's
@@ -53,11 +57,11 @@ PERIOD_MS = 1000.0 / 30.0
 BOT_PREFIX: list[str] = []
 
 
-def launch_server(max_sessions: int, extra: list[str] = (), binary: Path = SERVER_BINARY):
+def launch_server(max_sessions: int, extra: list[str] = (), binary: Path = SERVER_BINARY, env: dict = None):
     server = subprocess.Popen(
         [str(binary), "serve", "--listen", "127.0.0.1:0", "--no-record",
          "--max-sessions", str(max_sessions), "--log-level", "info", *extra],
-        cwd=ROOT, stderr=subprocess.PIPE, text=True, env={**os.environ, "NO_COLOR": "1"})
+        cwd=ROOT, stderr=subprocess.PIPE, text=True, env={**os.environ, "NO_COLOR": "1", **(env or {})})
     for line in server.stderr:
         match = re.search(r"address=(\S+)", line)
         if match:
@@ -120,6 +124,7 @@ def usage(server, address: str, bot_secs: float) -> dict:
     return {"server": process_cpu_secs(server.pid), "stepper": stepper_cpu_secs(server.pid),
             "steps": int(re.search(r'touchwalker_steps_total\{mode="realtime"\} (\d+)', text).group(1)),
             "inference": float(re.search(r"touchwalker_inference_duration_seconds_sum (\S+)", text).group(1)),
+            "awake": re.search(r"^touchwalker_processors_kept_awake (\d+)", text, re.M).group(1) == "1",
             "bot": bot_secs, "switches": context_switches(server.pid)}
 
 
@@ -131,6 +136,7 @@ def per_session_tick(report: dict, key: str, start: dict, end: dict) -> None:
     report[f"bot_cpu_us_per_session_tick{key}"] = 1e6 * (end["bot"] - start["bot"]) / steps
     report[f"server_switches_per_session_tick{key}"] = (end["switches"] - start["switches"]) / steps
     report[f"steps{key}"] = steps
+    report[f"kept_awake{key}"] = end["awake"]
 
 
 def steady_window(address: str, bot, sessions: int, seconds: float, ramp: float):
@@ -180,13 +186,14 @@ def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool, s
             per_session_tick(report, "", *steady)
         else:  # too short a run for a steady window: the whole run stands in
             for key in ("server_cpu_us_per_session_tick", "stepper_cpu_us_per_session_tick", "inference_us_per_row",
-                        "bot_cpu_us_per_session_tick", "server_switches_per_session_tick"):
+                        "bot_cpu_us_per_session_tick", "server_switches_per_session_tick", "kept_awake"):
                 report[key] = report[f"{key}_whole_run"]
         print(f"CPU per session-tick, all sessions live: server {report['server_cpu_us_per_session_tick']:.1f} µs "
               f"(stepper thread {report['stepper_cpu_us_per_session_tick']:.1f}, inference "
               f"{report['inference_us_per_row']:.1f} µs a row), "
               f"bot {report['bot_cpu_us_per_session_tick']:.1f} µs ({report.get('steps', report['steps_whole_run'])} steps); "
               f"server context switches per session-tick {report['server_switches_per_session_tick']:.2f}; "
+              f"processors kept awake: {'yes' if report['kept_awake'] else 'no'}; "
               f"whole run (connecting and closing included): server "
               f"{report['server_cpu_us_per_session_tick_whole_run']:.1f} µs", flush=True)
     return report
@@ -267,16 +274,18 @@ def alternate(args, extra: list[str]) -> None:
     import shlex
     import statistics
 
-    settings = [shlex.split(a) for a in args.alternate]
+    # A set's NAME=VALUE words are the server's environment (TOUCHWALKER_* settings), the rest flags.
+    settings = [([w for w in shlex.split(a) if "=" not in w],
+                 dict(w.split("=", 1) for w in shlex.split(a) if "=" in w)) for a in args.alternate]
     names = [a or "(none)" for a in args.alternate]
     results: dict = {}
     for round_number in range(1, args.rounds + 1):
-        for name, flags in zip(names, settings):
+        for name, (flags, env) in zip(names, settings):
             print(f"\n=== round {round_number}/{args.rounds}: {name}", flush=True)
             binary = SERVER_BINARY
             if flags and flags[0].startswith("@"):
                 binary, flags = Path(flags[0][1:]), flags[1:]
-            server, address = launch_server(max(args.counts), [*extra, *flags], binary)
+            server, address = launch_server(max(args.counts), [*extra, *flags], binary, env)
             try:
                 for n in args.counts:
                     report = run_bot(f"ws://{address}/ws", n, args.seconds, args.out, samples=False, server=server)
@@ -314,15 +323,20 @@ def main() -> None:
     parser.add_argument("--network-threads", type=int, help="the server's network threads")
     parser.add_argument("--network-coalesce-us", type=int,
                         help="the server's network_coalesce_us (TOUCHWALKER_NETWORK_COALESCE_US; 0: off)")
+    parser.add_argument("--keep-awake-sessions", type=int,
+                        help="the server's keep_awake_sessions (TOUCHWALKER_KEEP_AWAKE_SESSIONS; 0: never)")
     parser.add_argument("--bot-nice", type=int, default=0, help="run the bot at this niceness")
     parser.add_argument("--bot-cpus", help="pin the bot to these CPUs (taskset list, e.g. 1)")
     parser.add_argument("--alternate", nargs=2, metavar=("A", "B"),
                         help="compare two sets of extra server flags, run in turn (needs --counts); "
-                             "a set starting with @PATH runs the server binary at PATH")
+                             "a set starting with @PATH runs the server binary at PATH, and its NAME=VALUE "
+                             "words are the server's environment (e.g. TOUCHWALKER_KEEP_AWAKE_SESSIONS=0)")
     parser.add_argument("--rounds", type=int, default=3, help="with --alternate: rounds of A then B")
     args = parser.parse_args()
     if args.network_coalesce_us is not None:
         os.environ["TOUCHWALKER_NETWORK_COALESCE_US"] = str(args.network_coalesce_us)
+    if args.keep_awake_sessions is not None:
+        os.environ["TOUCHWALKER_KEEP_AWAKE_SESSIONS"] = str(args.keep_awake_sessions)
     if args.bot_nice:
         BOT_PREFIX.extend(["nice", "-n", str(args.bot_nice)])
     if args.bot_cpus:
@@ -376,13 +390,15 @@ def main() -> None:
         server.wait()
     ramp.sort(key=lambda r: r[0])
     setting = " ".join([*extra, *([f"network_coalesce_us={args.network_coalesce_us}"]
-                                  if args.network_coalesce_us is not None else [])]) or "default settings"
+                                  if args.network_coalesce_us is not None else []),
+                        *([f"keep_awake_sessions={args.keep_awake_sessions}"]
+                          if args.keep_awake_sessions is not None else [])]) or "default settings"
     bot = " ".join(BOT_PREFIX) or "the bot at normal priority"
     print(f"\nLoad benchmark on {label} (bot and server sharing it), {args.seconds:g} s per run, gait `mixed`;"
           f" server: {setting}; {bot}")
     print(f"One idle connected session: server CPU {idle_share:.2f} % of a core")
-    print("\n| sessions | latency p50 (ms) | p95 | p99 | poses received | server tick p50 / p99 (ms, bucket bound) | ticks skipped | clients missed | server CPU µs/session-tick | of it the stepper thread | inference µs/row in the server | bot CPU µs/session-tick | server switches/session-tick | server CPU µs/session-tick, whole run |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("\n| sessions | latency p50 (ms) | p95 | p99 | poses received | server tick p50 / p99 (ms, bucket bound) | ticks skipped | clients missed | server CPU µs/session-tick | of it the stepper thread | inference µs/row in the server | bot CPU µs/session-tick | server switches/session-tick | server CPU µs/session-tick, whole run | processors kept awake |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     rows = sorted({**{n: r for n, r in ramp}, **latency_runs}.items())
     for n, r in rows:
         s = r.get("server") or {}
@@ -393,7 +409,8 @@ def main() -> None:
               f"| {r.get('stepper_cpu_us_per_session_tick', float('nan')):.1f} | {r.get('inference_us_per_row', float('nan')):.1f} "
               f"| {r.get('bot_cpu_us_per_session_tick', float('nan')):.1f} "
               f"| {r.get('server_switches_per_session_tick', float('nan')):.2f} "
-              f"| {r.get('server_cpu_us_per_session_tick_whole_run', float('nan')):.1f} |")
+              f"| {r.get('server_cpu_us_per_session_tick_whole_run', float('nan')):.1f} "
+              f"| {'yes' if r.get('kept_awake') else 'no'} |")
     runs = {**dict(ramp), **latency_runs}
     limit = f"at least {low}" if high is None else f"{low} (fails at {high}: {holds(runs[high])[1]})"
     print(f"\nMost realtime sessions held at 30 Hz (p99 tick < 33.3 ms, no missed ticks): {limit}")

@@ -44,6 +44,10 @@ pub struct Config {
     /// How long a network thread out of work waits before it sleeps (µs; 0: not at all): what
     /// arrives meanwhile is handled in the same wake-up, not one wake-up per message.
     pub network_coalesce_us: u64,
+    /// From this many realtime sessions stepped in one tick, the processors are kept from deep
+    /// sleep while the load lasts (a Linux PM QoS request: idle processors poll, each session-tick
+    /// costs less CPU, the machine draws more power; `docs/performance.md`); 0: never.
+    pub keep_awake_sessions: usize,
     /// Weight of the new prediction in pose smoothing (1 = none).
     pub smoothing_beta: f32,
     /// The study token every hello must carry; `None` admits any client (loopback only).
@@ -140,6 +144,7 @@ impl Default for Config {
             threads: 2,
             network_threads: 1,
             network_coalesce_us: 1000,
+            keep_awake_sessions: 64,
             smoothing_beta: 0.7,
             study_token: None,
             participant_tokens: Vec::new(),
@@ -222,6 +227,7 @@ const KEYS: &[(&str, Kind)] = &[
     ("threads", Kind::Integer),
     ("network_threads", Kind::Integer),
     ("network_coalesce_us", Kind::Integer),
+    ("keep_awake_sessions", Kind::Integer),
     ("smoothing_beta", Kind::Float),
     ("study_token", Kind::Text),
     ("participant_tokens", Kind::List),

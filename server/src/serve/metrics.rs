@@ -103,6 +103,8 @@ pub struct Metrics {
     pub tap_dropped: AtomicU64,
     /// Connections refused before the upgrade (origin, subprotocol, connection cap).
     pub upgrades_refused: AtomicU64,
+    /// 1 while the processors are kept awake under load ([`awake`](super::awake)), else 0.
+    pub kept_awake: AtomicU64,
     errors: Mutex<BTreeMap<&'static str, u64>>,
 }
 
@@ -118,6 +120,7 @@ impl Default for Metrics {
             dropped_poses: AtomicU64::new(0),
             tap_dropped: AtomicU64::new(0),
             upgrades_refused: AtomicU64::new(0),
+            kept_awake: AtomicU64::new(0),
             errors: Mutex::new(BTreeMap::new()),
         }
     }
@@ -186,6 +189,13 @@ impl Metrics {
         ] {
             gauge(&mut out, name, help, "counter", &[(String::new(), load(value))]);
         }
+        gauge(
+            &mut out,
+            "touchwalker_processors_kept_awake",
+            "Whether the server keeps the processors from deep sleep now (keep_awake_sessions): 1 or 0.",
+            "gauge",
+            &[(String::new(), load(&self.kept_awake))],
+        );
         let errors: Vec<(String, u64)> = self
             .errors
             .lock()

@@ -20,7 +20,7 @@
 //! - [`link`]: what a session's connection and the stepper share (inputs, outbox);
 //!   [`playout`]: the buffer that applies realtime inputs at their sampling cadence.
 //! - [`stepper`]: the thread owning the motion source; the 30 Hz batched realtime tick and
-//!   lockstep steps.
+//!   lockstep steps; [`awake`]: the processors kept from deep sleep while the tick is large.
 //! - [`source`]: the [`MotionSource`] trait and its MotionNet implementation;
 //!   [`conditions`]: one source per study condition (MotionNet, the joystick baseline's
 //!   [`ClipSource`](crate::serve::baseline::ClipSource)) behind one; [`scripted`]: a model-free source
@@ -37,6 +37,7 @@
 
 mod access;
 pub(crate) mod adapter;
+mod awake;
 pub mod baseline;
 pub mod conditions;
 pub mod config;
@@ -514,7 +515,8 @@ pub async fn run_with_source_extended<S: MotionSource>(
         store,
         every_ticks: (f64::from(source.info().fps) * config.state_save_ms as f64 / 1e3).round().max(1.0) as u64,
     });
-    let stepper = StepperHandle::spawn(source, Arc::clone(&metrics), hooks.tap, saving)?;
+    let awake = awake::KeepAwake::new(config.keep_awake_sessions);
+    let stepper = StepperHandle::spawn(source, Arc::clone(&metrics), hooks.tap, saving, awake)?;
     let info = stepper.info.clone();
     if let Some(tap) = &tap {
         tap.set_source(&info);

@@ -20,6 +20,7 @@ use touchwalker_motion::AvatarFrame;
 use touchwalker_proto::{Condition, EventCode, Input, Mode, Pose};
 
 use super::adapter::{step_error_event, wire_pose};
+use super::awake::KeepAwake;
 use super::handoff::{SaveRow, SavedSession, SessionStore};
 use super::link::{SessionLink, lock};
 use super::metrics::Metrics;
@@ -114,6 +115,7 @@ impl StepperHandle {
         metrics: Arc<Metrics>,
         tap: Option<Tap>,
         saving: Option<Saving>,
+        awake: KeepAwake,
     ) -> std::io::Result<Self> {
         let info = source.info();
         let offers = source.offers();
@@ -123,7 +125,8 @@ impl StepperHandle {
         // What the tap records as each condition's motion source.
         let models = offers.iter().map(|(c, i)| (*c, format!("{} {}", i.model.name, i.model.hash))).collect();
         let thread = std::thread::Builder::new().name("touchwalker-stepper".into()).spawn(move || {
-            Stepper { source, sessions: HashMap::new(), metrics, tap, models, saving, ticks: 0 }.run(&receiver, period);
+            let stepper = Stepper { source, sessions: HashMap::new(), metrics, tap, models, saving, awake, ticks: 0 };
+            stepper.run(&receiver, period);
         })?;
         let slots = Arc::new(Semaphore::new(COMMAND_QUEUE));
         Ok(Self { commands, slots, thread: Mutex::new(Some(thread)), info, offers })
@@ -183,6 +186,7 @@ struct Stepper<S: MotionSource> {
     tap: Option<Tap>,
     models: Vec<(Condition, String)>,
     saving: Option<Saving>,
+    awake: KeepAwake,
     /// Realtime ticks so far (which save group is due).
     ticks: u64,
 }
@@ -446,6 +450,8 @@ impl<S: MotionSource> Stepper<S> {
             inputs.push(step);
             states.push(state);
         }
+        self.awake.observe(states.len(), started);
+        self.metrics.kept_awake.store(u64::from(self.awake.is_held()), Ordering::Relaxed);
         if states.is_empty() {
             return;
         }
@@ -517,7 +523,7 @@ mod tests {
     #[test]
     fn lockstep_steps_answer_in_order_and_realtime_sessions_tick_with_their_latest_input() {
         let stepper =
-            StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None, None).unwrap();
+            StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None, None, KeepAwake::new(0)).unwrap();
         runtime().block_on(async {
             let labels = SessionLabels { client: "test".into(), participant: None, session_label: None, owner: None };
             let lockstep = Arc::new(SessionLink::new());
@@ -573,7 +579,7 @@ mod tests {
     #[test]
     fn commands_after_stop_report_the_stepper_gone() {
         let stepper =
-            StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None, None).unwrap();
+            StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None, None, KeepAwake::new(0)).unwrap();
         stepper.stop();
         let answer = runtime().block_on(stepper.request(|reply| Command::Current { id: "x".into(), reply }));
         assert!(answer.is_err());
