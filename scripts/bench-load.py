@@ -141,12 +141,13 @@ def per_session_tick(report: dict, key: str, start: dict, end: dict) -> None:
 
 def steady_window(address: str, bot, sessions: int, seconds: float, ramp: float):
     """Waits until every session is connected, then samples over the part of the run when all are
-    live (the connections' own work, handshakes and hellos, falls outside it); None if too short."""
+    live (the connections' own work, handshakes and hellos, falls outside it); None if too short
+    or if not every session connected in time."""
     deadline = time.monotonic() + ramp + 10.0
     while bot.poll() is None and time.monotonic() < deadline and connected_sessions(address) < sessions:
         time.sleep(0.05)
     window = seconds - ramp - 1.5
-    if bot.poll() is not None or window < 2.0:
+    if bot.poll() is not None or window < 2.0 or connected_sessions(address) < sessions:
         return None
     time.sleep(0.5)
     return window

@@ -586,6 +586,26 @@ async fn health_and_metrics_report_sessions_steps_and_batches() {
     assert!(value("touchwalker_batch_size_count") >= 17.0);
     assert!(value("touchwalker_inference_duration_seconds_count") >= 17.0);
     value("touchwalker_dropped_poses_total");
+    assert_eq!(value("touchwalker_processors_kept_awake"), 0.0, "one session is below keep_awake_sessions");
+    server.shutdown().await.unwrap();
+}
+
+/// From `keep_awake_sessions` sessions a tick the server holds the kernel's CPU latency request:
+/// where this process may write the request file, the gauge says it is held; elsewhere the server
+/// goes on without it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_busy_tick_keeps_the_processors_awake_where_the_kernel_allows() {
+    let server = TestServer::start(Config { keep_awake_sessions: 1, ..config() }, Hooks::default()).await;
+    let mut client = server.connect(Encoding::MessagePack).await;
+    let welcome = client.hello(Mode::Realtime).await;
+    let poses = walk_session(&mut client, Mode::Realtime, &welcome.pose, 5, 0).await;
+    let (_, text) = server.get("/metrics").await;
+    let allowed = std::fs::File::options().write(true).open("/dev/cpu_dma_latency").is_ok();
+    let expected = format!("touchwalker_processors_kept_awake {}\n", u8::from(allowed));
+    assert!(text.contains(&expected), "request file writable: {allowed}\n{text}");
+    let last = poses.last().unwrap();
+    let more = walk_session(&mut client, Mode::Realtime, last, 5, 100).await;
+    assert!(more.last().unwrap().tick >= last.tick + 5, "the session goes on either way");
     server.shutdown().await.unwrap();
 }
 
