@@ -60,7 +60,11 @@ impl KeepAwake {
             }
         } else if self.request.is_some() && self.last_busy.is_none_or(|busy| now.duration_since(busy) >= HOLD) {
             self.request = None;
-            info!("fewer than {} sessions a tick for {} s: the processors may sleep again", self.from_sessions, HOLD.as_secs());
+            info!(
+                "fewer than {} sessions a tick for {} s: the processors may sleep again",
+                self.from_sessions,
+                HOLD.as_secs()
+            );
         }
     }
 
@@ -69,7 +73,10 @@ impl KeepAwake {
         match opened.and_then(|mut file| file.write_all(&0_i32.to_ne_bytes()).map(|()| file)) {
             Ok(file) => {
                 self.request = Some(file);
-                info!("{sessions} sessions a tick: keeping the processors awake while the load lasts ({})", self.device.display());
+                info!(
+                    "{sessions} sessions a tick: keeping the processors awake while the load lasts ({})",
+                    self.device.display()
+                );
             }
             Err(e) => {
                 self.unavailable = true;

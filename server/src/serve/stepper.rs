@@ -522,8 +522,14 @@ mod tests {
 
     #[test]
     fn lockstep_steps_answer_in_order_and_realtime_sessions_tick_with_their_latest_input() {
-        let stepper =
-            StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None, None, KeepAwake::new(0)).unwrap();
+        let stepper = StepperHandle::spawn(
+            ScriptedSource::default(),
+            Arc::new(Metrics::default()),
+            None,
+            None,
+            KeepAwake::new(0),
+        )
+        .unwrap();
         runtime().block_on(async {
             let labels = SessionLabels { client: "test".into(), participant: None, session_label: None, owner: None };
             let lockstep = Arc::new(SessionLink::new());
@@ -578,8 +584,14 @@ mod tests {
 
     #[test]
     fn commands_after_stop_report_the_stepper_gone() {
-        let stepper =
-            StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None, None, KeepAwake::new(0)).unwrap();
+        let stepper = StepperHandle::spawn(
+            ScriptedSource::default(),
+            Arc::new(Metrics::default()),
+            None,
+            None,
+            KeepAwake::new(0),
+        )
+        .unwrap();
         stepper.stop();
         let answer = runtime().block_on(stepper.request(|reply| Command::Current { id: "x".into(), reply }));
         assert!(answer.is_err());
