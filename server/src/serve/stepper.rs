@@ -520,16 +520,15 @@ mod tests {
         tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
     }
 
+    /// A stepper over the scripted source, with no tap, saving or latency request.
+    fn scripted_stepper() -> StepperHandle {
+        StepperHandle::spawn(ScriptedSource::default(), Arc::new(Metrics::default()), None, None, KeepAwake::new(0))
+            .unwrap()
+    }
+
     #[test]
     fn lockstep_steps_answer_in_order_and_realtime_sessions_tick_with_their_latest_input() {
-        let stepper = StepperHandle::spawn(
-            ScriptedSource::default(),
-            Arc::new(Metrics::default()),
-            None,
-            None,
-            KeepAwake::new(0),
-        )
-        .unwrap();
+        let stepper = scripted_stepper();
         runtime().block_on(async {
             let labels = SessionLabels { client: "test".into(), participant: None, session_label: None, owner: None };
             let lockstep = Arc::new(SessionLink::new());
@@ -584,14 +583,7 @@ mod tests {
 
     #[test]
     fn commands_after_stop_report_the_stepper_gone() {
-        let stepper = StepperHandle::spawn(
-            ScriptedSource::default(),
-            Arc::new(Metrics::default()),
-            None,
-            None,
-            KeepAwake::new(0),
-        )
-        .unwrap();
+        let stepper = scripted_stepper();
         stepper.stop();
         let answer = runtime().block_on(stepper.request(|reply| Command::Current { id: "x".into(), reply }));
         assert!(answer.is_err());
