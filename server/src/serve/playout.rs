@@ -40,6 +40,8 @@ pub struct Playout<T> {
     fastest_offset_ms: Option<f64>,
     /// How late (ms after the fastest path) each recent input arrived.
     lateness_ms: VecDeque<f64>,
+    /// The latest of `lateness_ms` (worked out anew only when that one leaves the window).
+    latest_ms: f64,
     allowance_ms: f64,
 }
 
@@ -50,6 +52,7 @@ impl<T> Default for Playout<T> {
             current: None,
             fastest_offset_ms: None,
             lateness_ms: VecDeque::new(),
+            latest_ms: 0.0,
             allowance_ms: 0.0,
         }
     }
@@ -64,11 +67,17 @@ impl<T: Clone> Playout<T> {
             None => offset,
         };
         self.fastest_offset_ms = Some(fastest);
-        if self.lateness_ms.len() == LATENESS_WINDOW {
-            self.lateness_ms.pop_front();
-        }
-        self.lateness_ms.push_back(offset - fastest);
-        let latest = self.lateness_ms.iter().copied().fold(0.0, f64::max);
+        let lateness = offset - fastest;
+        let gone = if self.lateness_ms.len() == LATENESS_WINDOW { self.lateness_ms.pop_front() } else { None };
+        self.lateness_ms.push_back(lateness);
+        self.latest_ms = if lateness >= self.latest_ms {
+            lateness
+        } else if gone == Some(self.latest_ms) {
+            self.lateness_ms.iter().copied().fold(0.0, f64::max)
+        } else {
+            self.latest_ms
+        };
+        let latest = self.latest_ms;
         self.allowance_ms = if latest > 0.0 { (latest + MARGIN_MS).min(MAX_ALLOWANCE_MS) } else { 0.0 };
         if self.queue.len() == MAX_QUEUED {
             self.queue.pop_front();
@@ -150,6 +159,25 @@ mod tests {
         assert!(steps.iter().all(|&d| d == 1), "{steps:?}");
         assert!(fresh_ticks >= 290, "{fresh_ticks}");
         assert!(playout.allowance_ms() < MAX_ALLOWANCE_MS);
+    }
+
+    #[test]
+    fn the_allowance_shrinks_once_a_late_arrival_leaves_the_window() {
+        let mut playout = Playout::default();
+        playout.arrive(40.0, 0.0, 0);
+        playout.arrive(33.3 + 40.0 + 50.0, 33.3, 1);
+        assert!((playout.allowance_ms() - (50.0 + MARGIN_MS)).abs() < 0.1);
+        for i in 2..(2 + LATENESS_WINDOW as u32) {
+            let sampled = f64::from(i) * 33.3;
+            playout.arrive(sampled + 40.0 + f64::from(i % 3), sampled, i);
+            // Input 1 (50 ms late) is in the window until input 65 pushes it out.
+            let expected = if i <= LATENESS_WINDOW as u32 { 50.0 } else { 2.0 };
+            assert!(
+                (playout.allowance_ms() - (expected + MARGIN_MS)).abs() < 0.1,
+                "input {i}: {}",
+                playout.allowance_ms()
+            );
+        }
     }
 
     #[test]
