@@ -554,7 +554,6 @@ fn a_full_disk_degrades_health_and_counts_the_losses_while_sessions_go_on() {
         4096,
     )
     .unwrap();
-    let shared = recorder.shared();
     let (session, health, metrics) = runtime().block_on(async {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let address = listener.local_addr().unwrap();
@@ -562,11 +561,27 @@ fn a_full_disk_degrades_health_and_counts_the_losses_while_sessions_go_on() {
         let server = tokio::spawn(serve::run(listener, config(), Hooks { tap: Some(recorder.tap()) }, async {
             let _ = stopped.await;
         }));
+        // Health and metrics as soon as the recording is degraded, watched while the session
+        // walks: a later, smaller batch may fit the full file again and recover it.
+        let watcher = tokio::spawn(async move {
+            let deadline = std::time::Instant::now() + Duration::from_secs(60);
+            let (mut health, mut metrics) = (None, None);
+            while (health.is_none() || metrics.is_none()) && std::time::Instant::now() < deadline {
+                let now = get(address, "/healthz").await;
+                if now.1.contains("\"degraded\"") {
+                    health.get_or_insert(now);
+                }
+                let now = get(address, "/metrics").await.1;
+                if now.contains("touchwalker_recorder_healthy 0\n") {
+                    metrics.get_or_insert(now);
+                }
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+            (health.expect("the health check said degraded"), metrics.expect("the metrics said unhealthy"))
+        });
         let walked = walk(address, Mode::Lockstep, "P01".into(), Some(400)).await;
         assert_eq!(walked.poses.len(), 400, "every input got its pose though the disk is full");
-        tokio::time::sleep(Duration::from_millis(200)).await;
-        let health = get(address, "/healthz").await;
-        let metrics = get(address, "/metrics").await.1;
+        let (health, metrics) = watcher.await.unwrap();
         let _ = stop.send(());
         server.await.unwrap().unwrap();
         (walked.session_id, health, metrics)
@@ -575,9 +590,7 @@ fn a_full_disk_degrades_health_and_counts_the_losses_while_sessions_go_on() {
     let body: serde_json::Value = serde_json::from_str(&health.1).unwrap();
     assert_eq!(body["status"], "degraded", "{body}");
     assert!(body["recording"].as_str().unwrap().contains("full"), "{body}");
-    assert!(metrics.contains("touchwalker_recorder_healthy 0\n"), "{metrics}");
     assert!(!metrics.contains("touchwalker_recorder_write_errors_total 0\n"), "{metrics}");
-    assert!(shared.degraded().is_some());
     let summary = recorder.finish();
     assert!(summary.write_errors > 0 && summary.frames_lost > 0, "{summary:?}");
     // What made it to the file plus what was counted lost is everything.
