@@ -600,9 +600,11 @@ async fn a_busy_tick_keeps_the_processors_awake_where_the_kernel_allows() {
     let welcome = client.hello(Mode::Realtime).await;
     let poses = walk_session(&mut client, Mode::Realtime, &welcome.pose, 5, 0).await;
     let (_, text) = server.get("/metrics").await;
-    let allowed = std::fs::File::options().write(true).open("/dev/cpu_dma_latency").is_ok();
+    let writable = std::fs::File::options().write(true).open("/dev/cpu_dma_latency").is_ok();
+    let driver = std::fs::read_to_string("/sys/devices/system/cpu/cpuidle/current_driver").unwrap_or_default();
+    let allowed = writable && !matches!(driver.trim(), "" | "none");
     let expected = format!("touchwalker_processors_kept_awake {}\n", u8::from(allowed));
-    assert!(text.contains(&expected), "request file writable: {allowed}\n{text}");
+    assert!(text.contains(&expected), "request file writable: {writable}, idle driver {driver:?}\n{text}");
     let last = poses.last().unwrap();
     let more = walk_session(&mut client, Mode::Realtime, last, 5, 100).await;
     assert!(more.last().unwrap().tick >= last.tick + 5, "the session goes on either way");
