@@ -80,3 +80,19 @@ def test_a_quantized_model_is_not_quantized_again_and_the_float_one_is_not_overw
         quantize.quantize(dst, dst.with_name("twice.onnx"))
     with pytest.raises(SystemExit, match="overwrite"):
         quantize.quantize(src, src)
+
+
+def test_no_pair_of_products_can_saturate_int16_on_processors_without_vnni(int8):
+    """Without VNNI, ONNX Runtime adds two uint8 x int8 products in 16 bits (`vpmaddubsw`): the
+    weights of a fresh quantization and of the shipped model stay small enough that no pair
+    overflows, so the model computes the same on every x86 processor."""
+    import onnx
+    from onnx import numpy_helper
+
+    _, dst, _ = int8
+    for path in (dst, REPO / "models" / "motionnet-int8.onnx"):
+        weights = [numpy_helper.to_array(i) for i in onnx.load(str(path)).graph.initializer
+                   if i.data_type == onnx.TensorProto.INT8]
+        assert len(weights) == 3, path
+        largest = max(int(np.abs(w.astype(np.int32)).max()) for w in weights)
+        assert 2 * 255 * largest <= 32767, f"{path.name}: weights up to {largest} can saturate"

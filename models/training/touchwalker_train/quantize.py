@@ -2,7 +2,12 @@
 
 Every matrix product with a constant weight of at least `MIN_WEIGHTS` values (the experts'
 three layers: 94 % of the multiply-adds) becomes ONNX Runtime's `DynamicQuantizeMatMul`: int8
-weights with one scale per output column, uint8 activations. Activations are quantized per row:
+weights with one scale per output column, uint8 activations. The weights use seven bits
+(`WEIGHT_LEVELS`): on x86 processors without VNNI, ONNX Runtime multiplies uint8 by int8 with
+`vpmaddubsw`, which adds each pair of products in 16 bits and saturates at 32,767; with weights
+up to 127 and activations around their zero point of 128 the pairs overflow, and the same model
+walked differently on an AVX2 machine than on an AVX-512 VNNI one. With weights up to 63 no pair
+can overflow (2 x 255 x 63 = 32,130), so every x86 processor computes the same products. Activations are quantized per row:
 each row is first scaled to max |a| = 1 and the product scaled back, so a session's precision
 does not depend on what else is in the batch (with one range for the whole batch, one session's
 large input would coarsen every other's). The sidecar is copied with a `quantization` record;
@@ -33,7 +38,9 @@ from . import contract
 
 # Weights smaller than this stay float (the GRUs' small products gain nothing from int8).
 MIN_WEIGHTS = 64 * 1024
-METHOD = ("int8 weights per output column, uint8 activations per row (rows scaled to max |a| = 1), "
+# The largest quantized weight: two uint8 x int8 products stay inside int16 (module doc).
+WEIGHT_LEVELS = 63
+METHOD = ("int8 weights (7 bits, |q| <= 63: no int16 saturation without VNNI) per output column, uint8 activations per row (rows scaled to max |a| = 1), "
           "ONNX Runtime DynamicQuantizeMatMul; experts blended by one batched product, shape arithmetic folded")
 
 
@@ -53,9 +60,9 @@ def quantize_graph(model: onnx.ModelProto) -> int:
             nodes.append(node)
             continue
         w = numpy_helper.to_array(weight).astype(np.float32)
-        scale = np.abs(w).max(axis=0) / 127.0
+        scale = np.abs(w).max(axis=0) / WEIGHT_LEVELS
         scale[scale == 0] = 1.0
-        q = np.clip(np.round(w / scale), -127, 127).astype(np.int8)
+        q = np.clip(np.round(w / scale), -WEIGHT_LEVELS, WEIGHT_LEVELS).astype(np.int8)
         model.graph.initializer.remove(weight)
         name, a, p = weight.name, node.input[0], node.name or f"matmul{replaced}"
         model.graph.initializer.extend([numpy_helper.from_array(q, f"{name}_int8"),
