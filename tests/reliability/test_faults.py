@@ -320,7 +320,12 @@ def test_a_clock_jump_neither_bursts_nor_stalls_the_ticks(tmp):
 
     def read():
         while not done.is_set():
-            message = client.next_json()
+            try:
+                message = client.next_json()
+            except OSError:
+                if done.is_set():
+                    return  # the test closed the socket under it
+                raise
             if message["type"] == "pose":
                 arrivals.append((time.monotonic(), message["tick"]))
 
