@@ -7,10 +7,10 @@ weights with one scale per output column, uint8 activations. The weights use sev
 `vpmaddubsw`, which adds each pair of products in 16 bits and saturates at 32,767; with weights
 up to 127 and activations around their zero point of 128 the pairs overflow, and the same model
 walked differently on an AVX2 machine than on an AVX-512 VNNI one. With weights up to 63 no pair
-can overflow (2 x 255 x 63 = 32,130), so every x86 processor computes the same products. Activations are quantized per row:
-each row is first scaled to max |a| = 1 and the product scaled back, so a session's precision
-does not depend on what else is in the batch (with one range for the whole batch, one session's
-large input would coarsen every other's). The sidecar is copied with a `quantization` record;
+can overflow (2 x 255 x 63 = 32,130), so every x86 processor computes the same products.
+Activations are quantized per row: each row is first scaled to max |a| = 1 and the product
+scaled back, so a session's precision does not depend on what else is in the batch (with one
+range for the whole batch, one session's large input would coarsen every other's). The sidecar is copied with a `quantization` record;
 the quantized model must still pass `touchwalker-server eval` (docs/performance.md has its
 figures).
 
@@ -40,7 +40,8 @@ from . import contract
 MIN_WEIGHTS = 64 * 1024
 # The largest quantized weight: two uint8 x int8 products stay inside int16 (module doc).
 WEIGHT_LEVELS = 63
-METHOD = ("int8 weights (7 bits, |q| <= 63: no int16 saturation without VNNI) per output column, uint8 activations per row (rows scaled to max |a| = 1), "
+METHOD = ("int8 weights (7 bits, |q| <= 63: no int16 saturation without VNNI) per output column, "
+          "uint8 activations per row (rows scaled to max |a| = 1), "
           "ONNX Runtime DynamicQuantizeMatMul; experts blended by one batched product, shape arithmetic folded")
 
 
