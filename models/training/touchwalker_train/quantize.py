@@ -10,9 +10,9 @@ walked differently on an AVX2 machine than on an AVX-512 VNNI one. With weights 
 can overflow (2 x 255 x 63 = 32,130), so every x86 processor computes the same products.
 Activations are quantized per row: each row is first scaled to max |a| = 1 and the product
 scaled back, so a session's precision does not depend on what else is in the batch (with one
-range for the whole batch, one session's large input would coarsen every other's). The sidecar is copied with a `quantization` record;
-the quantized model must still pass `touchwalker-server eval` (docs/performance.md has its
-figures).
+range for the whole batch, one session's large input would coarsen every other's). The sidecar
+is copied with a `quantization` record; the quantized model must still pass `touchwalker-server
+eval` (docs/performance.md has its figures).
 
 Two rewrites then make the graph cheaper to run without changing what it computes (outputs
 within 1e-5 of the plain int8 graph): each mixture layer blends its experts with one batched

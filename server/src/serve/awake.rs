@@ -33,7 +33,7 @@ pub(crate) struct KeepAwake {
     idle_driver: PathBuf,
     request: Option<File>,
     last_busy: Option<Instant>,
-    /// The device could not be opened: not tried again.
+    /// The device could not be opened, or no cpuidle driver would heed it: not tried again.
     unavailable: bool,
 }
 
