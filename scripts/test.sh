@@ -10,8 +10,17 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 ROOT=$(pwd)
 PYTHON=${PYTHON:-python3}
 
-step() { printf '\n==> %s\n' "$*"; }
-trap 'status=$?; [ $status -eq 0 ] || printf "\ntest.sh: FAILED (exit %s) in: %s\n" "$status" "${CURRENT:-setup}" >&2' EXIT
+# Each stage's wall time, printed as it ends and again as a table at the end (and on failure).
+STARTED=$SECONDS STAGE_STARTED=$SECONDS STAGE="" TIMES=()
+stage_done() {
+  [ -n "$STAGE" ] || return 0
+  TIMES+=("$(printf '%6ds  %s' $((SECONDS - STAGE_STARTED)) "$STAGE")")
+  printf '    (%ds)\n' $((SECONDS - STAGE_STARTED))
+  STAGE=""
+}
+step() { stage_done; STAGE_STARTED=$SECONDS STAGE="$*"; printf '\n==> %s\n' "$*"; }
+stage_times() { printf '\nstage times:\n'; printf '%s\n' "${TIMES[@]}"; printf '%6ds  total\n' $((SECONDS - STARTED)); }
+trap 'status=$?; if [ $status -ne 0 ]; then stage_done; stage_times; printf "\ntest.sh: FAILED (exit %s) in: %s\n" "$status" "${CURRENT:-setup}" >&2; fi' EXIT
 
 CURRENT="scripts/setup.sh"
 step "$CURRENT"
@@ -49,5 +58,7 @@ CURRENT="$PYTHON -m pytest -q models/training/tests tests (TOUCHWALKER_SERVER=$T
 step "$CURRENT"
 "$PYTHON" -m pytest -q models/training/tests tests
 
+stage_done
 CURRENT=""
-step "all tests passed"
+stage_times
+printf '\n==> all tests passed\n'
