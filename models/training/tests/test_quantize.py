@@ -1,5 +1,5 @@
 """The int8 copy of the shipped model: it runs in onnxruntime, stays close to the float graph,
-and quantizes each row on its own (a session's output does not depend on its batch)."""
+and quantizes each row on its own (a row computes the same bits alone as in any batch)."""
 from __future__ import annotations
 
 import json
@@ -33,6 +33,9 @@ def run(path, x):
 def test_the_experts_products_are_int8_and_the_sidecar_says_so(int8):
     src, dst, record = int8
     assert record["matmuls"] == 3
+    for path in (dst, REPO / "models" / "motionnet-int8.onnx"):
+        ops = [n.op_type for n in __import__("onnx").load(str(path)).graph.node]
+        assert ops.count("MatMulIntegerToFloat") == 3 and "DynamicQuantizeMatMul" not in ops, path
     sidecar = json.loads(dst.with_suffix(".json").read_text())
     assert sidecar["quantization"] == record
     assert "autoregressive" not in sidecar["metrics"], "the float model's eval figures must not carry over"
@@ -64,14 +67,30 @@ def test_the_blend_and_the_folded_shapes_compute_what_the_plain_int8_graph_does(
         np.testing.assert_allclose(run(dst, x), run(path, x), rtol=0, atol=1e-4)
 
 
-def test_a_row_does_not_depend_on_the_others_in_its_batch(int8):
+@pytest.mark.parametrize("which", ["fresh", "shipped"])
+def test_a_row_computes_the_same_bits_whatever_else_is_in_its_batch(int8, which):
+    """A session's output must not depend on who else is in the tick's batch: each row alone,
+    then beside few, many, quiet (inputs at the normalisation's mean) and loud other rows."""
+    import onnx
+
     src, dst, _ = int8
-    x = quantize.check_rows(__import__("onnx").load(str(src)), 8, seed=9)
-    alone = run(dst, x[:1])
-    loud = x.copy()
-    loud[1:] *= 50.0  # other sessions with far larger inputs
-    together = run(dst, loud)[:1]
-    np.testing.assert_allclose(together, alone, rtol=0, atol=1e-5)
+    path = dst if which == "fresh" else REPO / "models" / "motionnet-int8.onnx"
+    graph = onnx.load(str(src))
+    rows = quantize.check_rows(graph, 4, seed=9)
+    others = quantize.check_rows(graph, 64, seed=10)
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    alone = np.concatenate([session.run(["y"], {"x": rows[i:i + 1]})[0] for i in range(len(rows))])
+    batches = {"one other": others[:1], "three others": others[:3], "64 others": others,
+               "quiet others": np.repeat(others.mean(axis=0, keepdims=True), 3, axis=0),
+               "loud others": others[:3] * 50.0}
+    for name, rest in batches.items():
+        for first in (True, False):
+            together = np.concatenate([rows, rest] if first else [rest, rows]).astype(np.float32)
+            y = session.run(["y"], {"x": together})[0]
+            mine = y[:len(rows)] if first else y[len(rest):]
+            assert np.array_equal(mine, alone), (
+                f"{path.name}, {name} {'after' if first else 'before'} them: the rows differ from their "
+                f"batch-of-one outputs by up to {float(np.abs(mine - alone).max())}")
 
 
 def test_a_quantized_model_is_not_quantized_again_and_the_float_one_is_not_overwritten(int8):

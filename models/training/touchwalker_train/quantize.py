@@ -1,18 +1,21 @@
 """An int8 copy of an exported MotionNet for serving many sessions on a CPU.
 
 Every matrix product with a constant weight of at least `MIN_WEIGHTS` values (the experts'
-three layers: 94 % of the multiply-adds) becomes ONNX Runtime's `DynamicQuantizeMatMul`: int8
+three layers: 94 % of the multiply-adds) becomes ONNX Runtime's `MatMulIntegerToFloat`: int8
 weights with one scale per output column, uint8 activations. The weights use seven bits
 (`WEIGHT_LEVELS`): on x86 processors without VNNI, ONNX Runtime multiplies uint8 by int8 with
 `vpmaddubsw`, which adds each pair of products in 16 bits and saturates at 32,767; with weights
 up to 127 and activations around their zero point of 128 the pairs overflow, and the same model
 walked differently on an AVX2 machine than on an AVX-512 VNNI one. With weights up to 63 no pair
 can overflow (2 x 255 x 63 = 32,130), so every x86 processor computes the same products.
-Activations are quantized per row: each row is first scaled to max |a| = 1 and the product
-scaled back, so a session's precision does not depend on what else is in the batch (with one
-range for the whole batch, one session's large input would coarsen every other's). The sidecar
-is copied with a `quantization` record; the quantized model must still pass `touchwalker-server
-eval` (docs/performance.md has its figures).
+Activations are quantized per row, so a row's result does not depend on the other rows of its
+batch: each row is first scaled to max |a| = 1 and the product scaled back, and the unit row is
+quantized with one fixed scale and zero point written into the graph (`ACTIVATION_LEVELS`,
+`QuantizeLinear`). (`DynamicQuantizeMatMul`, used before, takes its range from the whole batch:
+a session's poses then changed with whoever else was in the tick's batch, and a realtime
+session's replay was 0.05-0.11 rad off.) The integer products are exact, so a row computes the
+same bits alone as in any batch. The sidecar is copied with a `quantization` record; the
+quantized model must still pass `touchwalker-server eval` (docs/performance.md has its figures).
 
 Two rewrites then make the graph cheaper to run without changing what it computes (outputs
 within 1e-5 of the plain int8 graph): each mixture layer blends its experts with one batched
@@ -40,9 +43,14 @@ from . import contract
 MIN_WEIGHTS = 64 * 1024
 # The largest quantized weight: two uint8 x int8 products stay inside int16 (module doc).
 WEIGHT_LEVELS = 63
+# A unit row (max |a| = 1) is quantized as round(a x 127) + 128: uint8 1..255, whatever the batch.
+ACTIVATION_LEVELS = 127
+ACTIVATION_ZERO_POINT = 128
 METHOD = ("int8 weights (7 bits, |q| <= 63: no int16 saturation without VNNI) per output column, "
-          "uint8 activations per row (rows scaled to max |a| = 1), "
-          "ONNX Runtime DynamicQuantizeMatMul; experts blended by one batched product, shape arithmetic folded")
+          "uint8 activations per row (rows scaled to max |a| = 1, then one fixed scale 1/127 and zero point 128: "
+          "no row depends on the others in its batch), "
+          "ONNX Runtime QuantizeLinear + MatMulIntegerToFloat; experts blended by one batched product, "
+          "shape arithmetic folded")
 
 
 def quantize_graph(model: onnx.ModelProto) -> int:
@@ -73,7 +81,9 @@ def quantize_graph(model: onnx.ModelProto) -> int:
             helper.make_node("ReduceMax", [f"{p}_abs"], [f"{p}_rowmax"], axes=[1], keepdims=1),
             helper.make_node("Max", [f"{p}_rowmax", "quantize_eps"], [f"{p}_rowscale"]),
             helper.make_node("Div", [a, f"{p}_rowscale"], [f"{p}_unit"]),
-            helper.make_node("DynamicQuantizeMatMul", [f"{p}_unit", f"{name}_int8", f"{name}_scale"],
+            helper.make_node("QuantizeLinear", [f"{p}_unit", "unit_scale", "unit_zero_point"], [f"{p}_unit_q"]),
+            helper.make_node("MatMulIntegerToFloat",
+                             [f"{p}_unit_q", f"{name}_int8", "unit_scale", f"{name}_scale", "unit_zero_point"],
                              [f"{p}_unit_y"], domain="com.microsoft"),
         ]
         mixture = _mixture_after(node, consumers, producers, weights)
@@ -84,7 +94,11 @@ def quantize_graph(model: onnx.ModelProto) -> int:
             fused.update(id(n) for n in mixture.nodes)
         replaced += 1
     if replaced:
-        model.graph.initializer.append(numpy_helper.from_array(np.array(1e-12, np.float32), "quantize_eps"))
+        model.graph.initializer.extend([
+            numpy_helper.from_array(np.array(1e-12, np.float32), "quantize_eps"),
+            numpy_helper.from_array(np.array(1.0 / ACTIVATION_LEVELS, np.float32), "unit_scale"),
+            numpy_helper.from_array(np.array(ACTIVATION_ZERO_POINT, np.uint8), "unit_zero_point"),
+        ])
         del model.graph.node[:]
         model.graph.node.extend(nodes)
         _drop_unused(model.graph)
