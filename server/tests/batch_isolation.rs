@@ -76,10 +76,8 @@ fn realtime_sessions_stepped_in_one_batch_replay_alone_to_their_recorded_poses()
 
     // They were stepped together: every session has ticks that each of the others shares.
     let mut store = target.open().unwrap();
-    let times: Vec<HashSet<i64>> = sessions
-        .iter()
-        .map(|id| store.frames(id).unwrap().iter().map(|f| f.server_time_ms).collect())
-        .collect();
+    let times: Vec<HashSet<i64>> =
+        sessions.iter().map(|id| store.frames(id).unwrap().iter().map(|f| f.server_time_ms).collect()).collect();
     drop(store);
     let shared = times.iter().skip(1).fold(times[0].clone(), |all, t| all.intersection(t).copied().collect());
     assert!(shared.len() >= POSES / 2, "the four sessions shared only {} ticks", shared.len());
