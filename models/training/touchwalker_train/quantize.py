@@ -11,11 +11,11 @@ can overflow (2 x 255 x 63 = 32,130), so every x86 processor computes the same p
 Activations are quantized per row, so a row's result does not depend on the other rows of its
 batch: each row is first scaled to max |a| = 1 and the product scaled back, and the unit row is
 quantized with one fixed scale and zero point written into the graph (`ACTIVATION_LEVELS`,
-`QuantizeLinear`). (`DynamicQuantizeMatMul`, used before, takes its range from the whole batch:
-a session's poses then changed with whoever else was in the tick's batch, and a realtime
-session's replay was 0.05-0.11 rad off.) The integer products are exact, so a row computes the
-same bits alone as in any batch. The sidecar is copied with a `quantization` record; the
-quantized model must still pass `touchwalker-server eval` (docs/performance.md has its figures).
+`QuantizeLinear`). (ONNX Runtime's `DynamicQuantizeMatMul` takes its range from the whole batch
+instead, so a session's poses would change with whoever else is in the tick's batch.) The
+integer products are exact: a row computes the same bits alone as in any batch (a test checks
+it). The sidecar is copied with a `quantization` record; the quantized model must still pass
+`touchwalker-server eval` (docs/evaluation.md has its figures).
 
 Two rewrites then make the graph cheaper to run without changing what it computes (outputs
 within 1e-5 of the plain int8 graph): each mixture layer blends its experts with one batched
