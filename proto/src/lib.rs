@@ -6,8 +6,10 @@
 //!   codes.
 //! - [`codec`]: the encodings (JSON text frames, MessagePack binary frames), chosen by WebSocket
 //!   subprotocol, and turning messages into frames and back.
+//! - `finite`: a mark's data read with every number finite (MessagePack's NaN refused, not nulled).
 
 pub mod codec;
+mod finite;
 pub mod messages;
 
 pub use codec::{CodecError, Encoding, WireFrame, decode, encode, encode_server_message};

@@ -349,8 +349,8 @@ pub struct Mark {
     /// (e.g. `"task:start"`, `"stage/2"`, `"sus.q3"`).
     pub label: String,
     /// Any JSON value (a number, a string, an object of answers), at most [`MARK_DATA_MAX`]
-    /// bytes as JSON; optional.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// bytes as JSON, every number finite (a MessagePack NaN or infinity is refused); optional.
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "crate::finite::optional_data")]
     pub data: Option<serde_json::Value>,
     /// The client's clock when it was made (ms, the same clock as inputs' `client_time_ms`);
     /// optional, must be finite.

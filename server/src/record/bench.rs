@@ -150,7 +150,7 @@ pub fn run(target: &Target, sessions: usize, seconds: f64, paced: bool, queue: u
     }
     let offered_secs = started.elapsed().as_secs_f64();
     for id in &ids {
-        tap.offer(TapEvent::SessionEnded { session_id: id.clone(), reason: "bench".into() }, &metrics);
+        tap.offer(TapEvent::SessionEnded { session_id: id.clone(), reason: "bench".into(), ended_ms: None }, &metrics);
     }
     let last_offer = Instant::now();
     drop(tap);

@@ -121,6 +121,20 @@ fn time_of(ms: i64) -> String {
     format!("{year:04}-{month:02}-{day:02} {:02}:{:02}:{:02}", rest / 3600, rest / 60 % 60, rest % 60)
 }
 
+/// Client-supplied text as a terminal shows it safely: control characters (escape sequences,
+/// carriage returns, newlines that would forge rows) and bidirectional overrides written as
+/// `\u{..}` escapes, cut to `width` characters.
+fn terminal_safe(text: &str, width: usize) -> String {
+    let bidi = |c: char| matches!(c, '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}' | '\u{200e}' | '\u{200f}');
+    text.chars()
+        .flat_map(|c| {
+            let escaped: Vec<char> = if c.is_control() || bidi(c) { c.escape_unicode().collect() } else { vec![c] };
+            escaped
+        })
+        .take(width)
+        .collect()
+}
+
 /// The sessions as a table.
 pub fn table(sessions: &[SessionSummary]) -> String {
     let mut out = String::from(
@@ -128,20 +142,20 @@ pub fn table(sessions: &[SessionSummary]) -> String {
     );
     for s in sessions {
         let r = &s.session;
-        let cut = |v: &Option<String>, n: usize| v.as_deref().unwrap_or("-").chars().take(n).collect::<String>();
+        let cut = |v: &Option<String>, n: usize| terminal_safe(v.as_deref().unwrap_or("-"), n);
         out.push_str(&format!(
             "{:<17} {:<12} {:<13} {:<9} {:<21} {:<20} {:>10.1} {:>7} {:>5} {:>6}  {}\n",
-            r.session_id,
+            terminal_safe(&r.session_id, 17),
             cut(&r.participant, 12),
             cut(&r.session_label, 13),
             r.mode,
-            r.client.chars().take(21).collect::<String>(),
+            terminal_safe(&r.client, 21),
             time_of(r.started_ms),
             s.duration_secs(),
             s.frames,
             s.frames_lost + s.events_lost,
             s.marks,
-            s.end_reason.as_deref().unwrap_or("(running)")
+            terminal_safe(s.end_reason.as_deref().unwrap_or("(running)"), 200)
         ));
     }
     out.push_str(&format!("{} sessions\n", sessions.len()));
@@ -284,5 +298,16 @@ mod tests {
     fn times_are_shown_in_utc() {
         assert_eq!(time_of(0), "1970-01-01 00:00:00");
         assert_eq!(time_of(1_797_115_150_446), "2026-12-12 22:39:10");
+    }
+
+    #[test]
+    fn client_supplied_names_cannot_drive_the_terminal() {
+        assert_eq!(terminal_safe("P01", 12), "P01");
+        assert_eq!(terminal_safe("\u{1b}[2J\u{1b}]0;x\u{7}", 40), "\\u{1b}[2J\\u{1b}]0;x\\u{7}");
+        assert_eq!(terminal_safe("a\nforged row\r", 40), "a\\u{a}forged row\\u{d}");
+        assert_eq!(terminal_safe("\u{202e}txt.exe", 40), "\\u{202e}txt.exe");
+        assert_eq!(terminal_safe("\u{9b}31m", 40), "\\u{9b}31m", "a C1 control introducer too");
+        assert_eq!(terminal_safe("Zoë 🙂", 12), "Zoë 🙂", "ordinary text is left alone");
+        assert_eq!(terminal_safe("\u{1b}\u{1b}", 5).chars().count(), 5, "cut after escaping");
     }
 }

@@ -300,10 +300,11 @@ impl Writer {
                     client_time_ms: None,
                 });
             }
-            TapEvent::SessionEnded { session_id, reason } => {
+            TapEvent::SessionEnded { session_id, reason, ended_ms } => {
                 self.ensure_session(&session_id, now, batch);
                 self.open.remove(&session_id);
-                batch.ended.push(EndRow { session_id, ended_ms: now, reason });
+                let ended_ms = ended_ms.and_then(|t| i64::try_from(t).ok()).map_or(now, |t| t.min(now));
+                batch.ended.push(EndRow { session_id, ended_ms, reason });
             }
         }
     }
@@ -433,7 +434,7 @@ mod tests {
             tap.offer(event, &metrics);
         }
         std::thread::sleep(Duration::from_millis(100));
-        tap.offer(TapEvent::SessionEnded { session_id: "s1".into(), reason: "bye".into() }, &metrics);
+        tap.offer(TapEvent::SessionEnded { session_id: "s1".into(), reason: "bye".into(), ended_ms: None }, &metrics);
         let summary = recorder.finish();
         let dropped = metrics.tap_dropped.load(Ordering::Relaxed);
         assert!(dropped > 0, "the queue overflowed");

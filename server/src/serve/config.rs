@@ -89,8 +89,14 @@ pub struct Config {
     /// the client, and the proxies themselves are not limited. A request that any other peer
     /// forwarded is never a local one (the admin surface wants its token).
     pub trusted_proxies: Vec<String>,
-    /// Most sessions held at once (connected or awaiting resume).
+    /// Most sessions held at once (connected or awaiting resume); when full, a new session evicts
+    /// the one detached longest, and is refused only if every one is connected.
     pub max_sessions: usize,
+    /// Most sessions opened from one IP address held at once (loopback as the other per-address
+    /// limits), the address's oldest detached one evicted first.
+    pub max_sessions_per_address: usize,
+    /// Most sessions one participant token holds at once, its oldest detached one evicted first.
+    pub max_sessions_per_token: usize,
     /// Largest accepted client message (bytes).
     pub max_message_bytes: usize,
     /// Largest accepted distance of a foot from the avatar (m), at most the runtime's limit.
@@ -160,6 +166,8 @@ impl Default for Config {
             address_limits_on_loopback: false,
             trusted_proxies: Vec::new(),
             max_sessions: 64,
+            max_sessions_per_address: 16,
+            max_sessions_per_token: 4,
             max_message_bytes: 16 * 1024,
             max_foot_distance_m: 1.5,
             heartbeat_secs: 5.0,
@@ -243,6 +251,8 @@ const KEYS: &[(&str, Kind)] = &[
     ("address_limits_on_loopback", Kind::Bool),
     ("trusted_proxies", Kind::List),
     ("max_sessions", Kind::Integer),
+    ("max_sessions_per_address", Kind::Integer),
+    ("max_sessions_per_token", Kind::Integer),
     ("max_message_bytes", Kind::Integer),
     ("max_foot_distance_m", Kind::Float),
     ("heartbeat_secs", Kind::Float),
@@ -337,8 +347,8 @@ impl Config {
     /// Checks values against each other and the runtime's limits.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let invalid = |m: String| Err(ConfigError::Invalid(m));
-        if self.max_sessions == 0 {
-            return invalid("max_sessions must be at least 1".into());
+        if self.max_sessions == 0 || self.max_sessions_per_address == 0 || self.max_sessions_per_token == 0 {
+            return invalid("max_sessions, max_sessions_per_address and max_sessions_per_token must be at least 1".into());
         }
         if self.threads == 0 {
             return invalid("threads must be at least 1".into());
@@ -464,6 +474,13 @@ impl Config {
     /// saying hello, being refused or closing.
     pub fn max_connections(&self) -> usize {
         self.max_sessions.saturating_add(self.max_sessions.max(16))
+    }
+
+    /// Most WebSocket connections waiting for their hello at once, the rest of
+    /// [`max_connections`](Self::max_connections) beside the sessions (a new one beyond evicts
+    /// the one waiting longest).
+    pub fn max_pending(&self) -> usize {
+        self.max_connections().saturating_sub(self.max_sessions).max(1)
     }
 
     /// The transport's hard message limit: larger messages drop the connection. Messages between

@@ -1,6 +1,8 @@
 //! Who a request is from when a reverse proxy forwards it: the `trusted_proxies` ranges, the
-//! client address a trusted proxy names in `X-Forwarded-For`, and whether a request came through
-//! a proxy this server does not know (then it is never a local request, whatever its peer).
+//! client address a trusted proxy names in `X-Forwarded-For` (the one forwarding header read:
+//! `Forwarded` and `X-Real-IP` are not), and whether this server can vouch for that address. A
+//! request is local only when it can: a loopback peer with no forwarding header, or a loopback
+//! client a trusted proxy named in `X-Forwarded-For`; anything else is never local.
 
 use std::net::IpAddr;
 
@@ -56,18 +58,21 @@ pub struct TrustedProxies(Vec<IpRange>);
 /// Where a request comes from, as far as this server can tell.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Client {
-    /// The client's address: the peer's, or the one a trusted proxy forwarded for.
+    /// The client's address: the one a trusted proxy named in `X-Forwarded-For`, else the peer's.
     pub ip: IpAddr,
-    /// A forwarding header came from a peer that is not a trusted proxy: someone forwarded it
-    /// whom this server does not know.
-    pub forwarded_by_unknown: bool,
+    /// Whether `ip` is known to be the client's: the peer's own, with no forwarding header, or
+    /// the client a trusted proxy named. Not when a peer that is no trusted proxy sent a
+    /// forwarding header, nor when a trusted proxy named no client in a readable
+    /// `X-Forwarded-For` (none, an empty one, only `Forwarded` or `X-Real-IP`): then `ip` is
+    /// the peer's, standing for a client this server does not know.
+    pub vouched: bool,
 }
 
 impl Client {
-    /// A request from this machine itself (a loopback client, not forwarded by an unknown proxy):
-    /// what the admin surface allows without a token.
+    /// A request from this machine itself (a loopback client this server can vouch for): what
+    /// the admin surface allows without a token.
     pub fn is_local(&self) -> bool {
-        self.ip.is_loopback() && !self.forwarded_by_unknown
+        self.ip.is_loopback() && self.vouched
     }
 }
 
@@ -84,33 +89,38 @@ impl TrustedProxies {
 
     /// The client of a request from `peer` with these headers. A trusted proxy's
     /// `X-Forwarded-For` is read from the right (the hop nearest this server first): the first
-    /// address that is not itself a trusted proxy is the client. A header that cannot be read
-    /// leaves the peer as the client, marked as forwarded by an unknown party.
+    /// address that is not itself a trusted proxy is the client. A trusted proxy's request that
+    /// names no client there (no header, an empty or unreadable one) leaves the peer standing
+    /// for an unknown client, as does any forwarding header from another peer.
     pub fn client(&self, peer: IpAddr, headers: &HeaderMap) -> Client {
-        let forwarded = FORWARDING_HEADERS.iter().any(|name| headers.contains_key(*name));
+        let unknown = Client { ip: peer, vouched: false };
         if !self.contains(peer) {
-            return Client { ip: peer, forwarded_by_unknown: forwarded };
+            let forwarded = FORWARDING_HEADERS.iter().any(|name| headers.contains_key(*name));
+            return Client { ip: peer, vouched: !forwarded };
         }
         let mut hops = Vec::new();
         for value in headers.get_all("x-forwarded-for") {
             let Some(list) = value.to_str().ok() else {
-                return Client { ip: peer, forwarded_by_unknown: true };
+                return unknown;
             };
             for hop in list.split(',').map(str::trim).filter(|h| !h.is_empty()) {
                 match hop.parse::<IpAddr>() {
                     Ok(ip) => hops.push(ip),
-                    Err(_) => return Client { ip: peer, forwarded_by_unknown: true },
+                    Err(_) => return unknown,
                 }
             }
         }
-        let mut client = peer;
+        let Some(&nearest) = hops.last() else {
+            return unknown;
+        };
+        let mut client = nearest;
         for &hop in hops.iter().rev() {
             client = hop;
             if !self.contains(hop) {
                 break;
             }
         }
-        Client { ip: client, forwarded_by_unknown: false }
+        Client { ip: client, vouched: true }
     }
 }
 
@@ -148,18 +158,20 @@ mod tests {
     fn a_trusted_proxy_names_the_client_and_others_do_not() {
         let trusted = TrustedProxies::parse(&["127.0.0.1".into(), "10.0.0.0/8".into()]).unwrap();
         let from = |peer: &str, xff: &[&str]| trusted.client(ip(peer), &headers(xff));
-        let client = |text: &str| Client { ip: ip(text), forwarded_by_unknown: false };
+        let client = |text: &str| Client { ip: ip(text), vouched: true };
+        let unknown = |text: &str| Client { ip: ip(text), vouched: false };
         assert_eq!(from("127.0.0.1", &["203.0.113.9"]), client("203.0.113.9"));
         // The nearest untrusted hop: an address the client wrote itself further left is not believed.
         assert_eq!(from("127.0.0.1", &["1.2.3.4, 203.0.113.9, 10.0.0.7"]), client("203.0.113.9"));
         assert_eq!(from("127.0.0.1", &["1.2.3.4", "203.0.113.9"]), client("203.0.113.9"), "headers in order");
         assert_eq!(from("127.0.0.1", &["10.0.0.2"]), client("10.0.0.2"), "only proxies: the farthest");
-        assert_eq!(from("127.0.0.1", &[]), client("127.0.0.1"), "not forwarded: the proxy itself");
+        assert_eq!(from("127.0.0.1", &[]), unknown("127.0.0.1"), "no client named: not the proxy's own");
+        assert_eq!(from("127.0.0.1", &[""]), unknown("127.0.0.1"), "an empty header names no one");
         let garbled = from("127.0.0.1", &["203.0.113.9, not-an-address"]);
-        assert_eq!(garbled, Client { ip: ip("127.0.0.1"), forwarded_by_unknown: true });
+        assert_eq!(garbled, unknown("127.0.0.1"));
         assert!(!garbled.is_local());
         let untrusted = from("192.0.2.1", &["127.0.0.1"]);
-        assert_eq!(untrusted, Client { ip: ip("192.0.2.1"), forwarded_by_unknown: true });
+        assert_eq!(untrusted, unknown("192.0.2.1"));
         assert!(!untrusted.is_local());
     }
 
@@ -174,5 +186,25 @@ mod tests {
         let trusted = TrustedProxies::parse(&["127.0.0.1".into()]).unwrap();
         assert!(!trusted.client(ip("127.0.0.1"), &headers(&["203.0.113.9"])).is_local());
         assert!(trusted.client(ip("127.0.0.1"), &headers(&["127.0.0.1"])).is_local(), "forwarded for this machine");
+    }
+
+    #[test]
+    fn behind_a_trusted_proxy_only_its_x_forwarded_for_makes_a_request_local() {
+        let trusted = TrustedProxies::parse(&["127.0.0.1".into()]).unwrap();
+        let local = |pairs: &[(&'static str, &'static str)]| {
+            let mut map = HeaderMap::new();
+            for (name, value) in pairs {
+                map.append(*name, value.parse().unwrap());
+            }
+            trusted.client(ip("127.0.0.1"), &map).is_local()
+        };
+        assert!(!local(&[]), "the proxy named no client");
+        assert!(!local(&[("x-forwarded-for", "")]));
+        assert!(!local(&[("x-forwarded-for", " , ")]));
+        assert!(!local(&[("x-real-ip", "127.0.0.1")]), "X-Real-IP is not read");
+        assert!(!local(&[("forwarded", "for=127.0.0.1")]), "Forwarded is not read");
+        assert!(!local(&[("x-real-ip", "203.0.113.9")]));
+        assert!(local(&[("x-forwarded-for", "127.0.0.1"), ("x-real-ip", "127.0.0.1")]), "nginx sends both");
+        assert!(!local(&[("x-forwarded-for", "203.0.113.9"), ("x-real-ip", "127.0.0.1")]), "XFF decides");
     }
 }

@@ -20,10 +20,11 @@ use super::adapter::{event, loggable};
 use super::config::Config;
 use super::connection::{Reader, Received, Writer};
 use super::handoff::{ClaimOutcome, ClaimedState, SavedSession, SessionStore, check_compatible, token_sha256};
-use super::lifetime::{detach, stopping};
+use super::lifetime::{detach, end_evicted, stopping};
+use super::listener::address_limit;
 use super::link::SessionLink;
 use super::link::lock;
-use super::registry::{ClaimError, Claimed, random_hex};
+use super::registry::{Caps, ClaimError, Claimed, random_hex};
 use super::stepper::{Command, Restoring, SessionLabels};
 use super::tap::TapEvent;
 
@@ -133,13 +134,16 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
         let mut registry = lock(&app.registry);
         match &hello.resume_token {
             Some(token) => registry.resume(token, owner.as_deref()),
-            None => registry.open(hello.mode, asked, app.config.max_sessions, owner.clone()),
+            None => registry.open(hello.mode, asked, session_caps(app, peer), owner.clone(), peer).map(|opened| {
+                end_evicted(app, opened.evicted);
+                opened.claimed
+            }),
         }
     };
     let mut restored = None;
     let claim = match (claim, &hello.resume_token, &app.sessions) {
         (Err(ClaimError::UnknownToken), Some(token), Some(store)) => {
-            match resume_saved(app, store, token, owner.clone()).await {
+            match resume_saved(app, store, token, owner.clone(), peer).await {
                 Ok(Some((claimed, pose))) => {
                     restored = Some(pose);
                     Ok(claimed)
@@ -165,19 +169,17 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
     };
     let claimed = match claim {
         Ok(claimed) => claimed,
-        Err(ClaimError::Full(n)) => {
-            let message = format!("the server holds its maximum of {n} sessions; try again later");
-            refuse(app, reader, writer, event(EventCode::ServerFull, message, None)).await;
+        Err(full @ (ClaimError::Full(_) | ClaimError::AddressFull { .. } | ClaimError::TokenFull { .. })) => {
+            refuse(app, reader, writer, event(EventCode::ServerFull, full.message(), None)).await;
             return None;
         }
-        Err(ClaimError::UnknownToken) => {
+        Err(unknown @ ClaimError::UnknownToken) => {
             // Guessing resume tokens counts where tokens guard the server (without any, a client
             // coming back after its grace is no attacker, and there is nothing to guess).
             if app.config.requires_tokens() {
                 app.failures.failed(peer, Instant::now());
             }
-            let message = "no session has this resume token (unknown, expired, or replaced by a newer one)";
-            refuse(app, reader, writer, event(EventCode::UnknownResumeToken, message, None)).await;
+            refuse(app, reader, writer, event(EventCode::UnknownResumeToken, unknown.message(), None)).await;
             return None;
         }
     };
@@ -255,10 +257,12 @@ async fn resume_saved(
     store: &Arc<dyn SessionStore>,
     token: &Secret,
     owner: Option<String>,
+    peer: IpAddr,
 ) -> Result<Option<(Claimed, Pose)>, Event> {
-    if lock(&app.registry).len() >= app.config.max_sessions {
-        let message = format!("the server holds its maximum of {} sessions; try again later", app.config.max_sessions);
-        return Err(event(EventCode::ServerFull, message, None));
+    let room = lock(&app.registry).room_for_one(app.config.max_sessions);
+    match room {
+        Ok(evicted) => end_evicted(app, evicted),
+        Err(full) => return Err(event(EventCode::ServerFull, full.message(), None)),
     }
     let fresh = Secret::new(random_hex(16));
     let (old_hash, new_hash) = (token_sha256(token), token_sha256(&fresh));
@@ -315,11 +319,22 @@ async fn resume_saved(
         }
         Err(_) => return Err(event(EventCode::ServerFull, "the server is stopping", None)),
     };
-    let adopted = lock(&app.registry).adopt(&id, mode, condition, owner, fresh, link);
+    let adopted = lock(&app.registry).adopt(&id, mode, condition, owner, fresh, link, peer);
     match adopted {
         Some(claimed) => Ok(Some((claimed, pose))),
         None => Err(event(EventCode::UnknownResumeToken, format!("session {id} is already live on this server"), None)),
     }
+}
+
+/// The session caps for a new session from `peer` (a loopback or proxy address is not limited
+/// per address unless `address_limits_on_loopback`, as at accept).
+fn session_caps(app: &App, peer: IpAddr) -> Caps {
+    let per_address = if app.proxies.contains(peer) {
+        usize::MAX
+    } else {
+        address_limit(peer, app.config.max_sessions_per_address, app.config.address_limits_on_loopback)
+    };
+    Caps { total: app.config.max_sessions, per_address, per_token: app.config.max_sessions_per_token }
 }
 
 /// Version and token; what the token allows. A wrong token counts against `peer`, and an

@@ -1,7 +1,9 @@
 //! The server's TCP listener, which owns what happens to a connection before HTTP sees it: at most
 //! `max_connections_per_address` connections per IP address (more are closed at accept; loopback
-//! peers are not limited unless `address_limits_on_loopback`), a first
-//! request head within `request_timeout_secs` (a connection that sends none is closed), no Nagle
+//! peers are not limited unless `address_limits_on_loopback`), every request head whole within
+//! `request_timeout_secs` of the connection opening or of the last write of the response before
+//! it (so a silent connection, an idle keep-alive one and a head trickled a byte at a time are all
+//! closed; an upgraded WebSocket has its session's own timeouts), no Nagle
 //! delay on small pose messages, a small kernel send buffer so that what a slow reader has in
 //! flight stays bounded (the newest pose is what it gets, not a backlog), and TLS when configured
 //! ([`super::tls`]).
@@ -60,13 +62,6 @@ pub(crate) struct AddressGuard {
     ip: IpAddr,
 }
 
-impl AddressGuard {
-    /// The address counted.
-    pub fn ip(&self) -> IpAddr {
-        self.ip
-    }
-}
-
 impl Drop for AddressGuard {
     fn drop(&mut self) {
         let mut open = lock(&self.book.open);
@@ -74,6 +69,91 @@ impl Drop for AddressGuard {
             *count = count.saturating_sub(1);
             if *count == 0 {
                 open.remove(&self.ip);
+            }
+        }
+    }
+}
+
+/// WebSocket connections that have not said hello yet: at most `per_address` from one address
+/// (more are refused), and at most `total` in all, where a new one evicts the one waiting longest
+/// (so that addresses holding their connections silent cannot take every slot for the hello
+/// timeout: a real client says hello within milliseconds).
+#[derive(Default)]
+pub(crate) struct HelloQueue {
+    inner: Mutex<HelloWaiters>,
+}
+
+#[derive(Default)]
+struct HelloWaiters {
+    per_address: HashMap<IpAddr, usize>,
+    /// Each waiting connection by arrival, with what tells it it was evicted.
+    waiting: std::collections::BTreeMap<u64, Arc<tokio::sync::Notify>>,
+    next: u64,
+}
+
+/// Why a connection could not wait for its hello.
+#[derive(Debug, PartialEq, Eq)]
+pub(crate) struct AddressWaiting(pub usize);
+
+impl HelloQueue {
+    /// One more connection from `ip` waiting for its hello, if `ip` has fewer than `per_address`
+    /// waiting; with `total` waiting already the oldest is evicted. The guard, and whether one was.
+    pub fn admit(self: &Arc<Self>, ip: IpAddr, per_address: usize, total: usize) -> Result<(HelloGuard, bool), AddressWaiting> {
+        let mut inner = lock(&self.inner);
+        let count = inner.per_address.get(&ip).copied().unwrap_or(0);
+        if count >= per_address {
+            return Err(AddressWaiting(per_address));
+        }
+        let mut evicted = false;
+        while inner.waiting.len() >= total.max(1) {
+            let Some((_, oldest)) = inner.waiting.pop_first() else { break };
+            oldest.notify_one();
+            evicted = true;
+        }
+        *inner.per_address.entry(ip).or_insert(0) += 1;
+        let seq = inner.next;
+        inner.next += 1;
+        let evict = Arc::new(tokio::sync::Notify::new());
+        inner.waiting.insert(seq, Arc::clone(&evict));
+        Ok((HelloGuard { queue: Arc::clone(self), ip, seq, evict }, evicted))
+    }
+
+    /// Connections waiting for their hello.
+    #[cfg(test)]
+    pub fn len(&self) -> usize {
+        lock(&self.inner).waiting.len()
+    }
+}
+
+/// A connection waiting for its hello; dropping it (hello said, or the connection gone) frees
+/// its place.
+pub(crate) struct HelloGuard {
+    queue: Arc<HelloQueue>,
+    ip: IpAddr,
+    seq: u64,
+    evict: Arc<tokio::sync::Notify>,
+}
+
+impl HelloGuard {
+    /// The client's address.
+    pub fn ip(&self) -> IpAddr {
+        self.ip
+    }
+
+    /// Completes when a newer connection evicted this one.
+    pub async fn evicted(&self) {
+        self.evict.notified().await;
+    }
+}
+
+impl Drop for HelloGuard {
+    fn drop(&mut self) {
+        let mut inner = lock(&self.queue.inner);
+        inner.waiting.remove(&self.seq);
+        if let Some(count) = inner.per_address.get_mut(&self.ip) {
+            *count = count.saturating_sub(1);
+            if *count == 0 {
+                inner.per_address.remove(&self.ip);
             }
         }
     }
@@ -150,9 +230,9 @@ impl Listener for GuardedListener {
             };
             let _ = stream.set_nodelay(true);
             let _ = socket2::SockRef::from(&stream).set_send_buffer_size(SEND_BUFFER_BYTES);
-            let deadline = Box::pin(sleep_until(Instant::now() + self.request_timeout));
+            let exchange = Exchange::new(self.request_timeout);
             let stream = Transport::new(stream, self.tls.as_ref());
-            let stream = GuardedStream { stream, _guard: guard, head: HeadWatch::Waiting { deadline, tail: 0 } };
+            let stream = GuardedStream { stream, _guard: guard, exchange };
             return (stream, peer);
         }
     }
@@ -162,21 +242,43 @@ impl Listener for GuardedListener {
     }
 }
 
-/// Whether the first request head has arrived.
-enum HeadWatch {
-    /// Not yet: the deadline, and how many bytes of `\r\n\r\n` the data read so far ends with.
-    Waiting {
-        deadline: Pin<Box<Sleep>>,
-        tail: usize,
-    },
-    Arrived,
+/// Where a connection is in its HTTP exchange, for its request timeout.
+#[derive(Debug, PartialEq, Eq)]
+enum Phase {
+    /// Waiting for a request head, which must be whole by the deadline; how many bytes of
+    /// `\r\n\r\n` the data read so far ends with.
+    Head { tail: usize },
+    /// A head arrived; its response has not started (no deadline: the handler takes its time).
+    Handling,
+    /// The response is being written; the deadline moves with each write, and the next data
+    /// read starts the next head.
+    Responding,
+    /// Switched protocols (a WebSocket): no deadline here.
+    Upgraded,
 }
 
-impl HeadWatch {
+/// A connection's phase and deadline.
+struct Exchange {
+    phase: Phase,
+    deadline: Pin<Box<Sleep>>,
+    timeout: Duration,
+}
+
+impl Exchange {
+    fn new(timeout: Duration) -> Self {
+        Self { phase: Phase::Head { tail: 0 }, deadline: Box::pin(sleep_until(Instant::now() + timeout)), timeout }
+    }
+
     /// Follows `data` as it is read.
-    fn saw(&mut self, data: &[u8]) {
+    fn read(&mut self, data: &[u8]) {
         const END: &[u8] = b"\r\n\r\n";
-        let HeadWatch::Waiting { tail, .. } = self else {
+        if data.is_empty() {
+            return;
+        }
+        if self.phase == Phase::Responding {
+            self.phase = Phase::Head { tail: 0 };
+        }
+        let Phase::Head { tail } = &mut self.phase else {
             return;
         };
         for &byte in data {
@@ -188,18 +290,39 @@ impl HeadWatch {
                 0
             };
             if *tail == END.len() {
-                *self = HeadWatch::Arrived;
+                self.phase = Phase::Handling;
                 return;
             }
         }
     }
+
+    /// Follows `data` as it is written: the first write of a response starts with its status line.
+    fn wrote(&mut self, data: &[u8]) {
+        if data.is_empty() {
+            return;
+        }
+        match self.phase {
+            Phase::Handling if data.starts_with(b"HTTP/1.1 101") => self.phase = Phase::Upgraded,
+            Phase::Handling if data.starts_with(b"HTTP/1.1 100") => {}
+            Phase::Handling | Phase::Responding => {
+                self.phase = Phase::Responding;
+                self.deadline.as_mut().reset(Instant::now() + self.timeout);
+            }
+            Phase::Head { .. } | Phase::Upgraded => {}
+        }
+    }
+
+    /// Whether the deadline passed while it counts (registers the waker otherwise).
+    fn late(&mut self, cx: &mut Context<'_>) -> bool {
+        matches!(self.phase, Phase::Head { .. } | Phase::Responding) && self.deadline.as_mut().poll(cx).is_ready()
+    }
 }
 
-/// A connection with its address count and its request-head deadline.
+/// A connection with its address count and its request timeout.
 pub(crate) struct GuardedStream {
     stream: Transport,
     _guard: AddressGuard,
-    head: HeadWatch,
+    exchange: Exchange,
 }
 
 impl AsyncRead for GuardedStream {
@@ -208,17 +331,13 @@ impl AsyncRead for GuardedStream {
         let before = buf.filled().len();
         match Pin::new(&mut this.stream).poll_read(cx, buf) {
             Poll::Ready(Ok(())) => {
-                this.head.saw(&buf.filled()[before..]);
+                this.exchange.read(&buf.filled()[before..]);
                 Poll::Ready(Ok(()))
             }
             Poll::Ready(Err(e)) => Poll::Ready(Err(e)),
             Poll::Pending => {
-                let late = match &mut this.head {
-                    HeadWatch::Waiting { deadline, .. } => deadline.as_mut().poll(cx).is_ready(),
-                    HeadWatch::Arrived => false,
-                };
-                if late {
-                    let message = "no HTTP request head within the request timeout";
+                if this.exchange.late(cx) {
+                    let message = "no whole HTTP request head within the request timeout";
                     return Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, message)));
                 }
                 Poll::Pending
@@ -229,7 +348,12 @@ impl AsyncRead for GuardedStream {
 
 impl AsyncWrite for GuardedStream {
     fn poll_write(mut self: Pin<&mut Self>, cx: &mut Context<'_>, data: &[u8]) -> Poll<io::Result<usize>> {
-        Pin::new(&mut self.stream).poll_write(cx, data)
+        let this = &mut *self;
+        let written = Pin::new(&mut this.stream).poll_write(cx, data);
+        if let Poll::Ready(Ok(n)) = written {
+            this.exchange.wrote(&data[..n]);
+        }
+        written
     }
 
     fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
@@ -245,7 +369,15 @@ impl AsyncWrite for GuardedStream {
         cx: &mut Context<'_>,
         bufs: &[io::IoSlice<'_>],
     ) -> Poll<io::Result<usize>> {
-        Pin::new(&mut self.stream).poll_write_vectored(cx, bufs)
+        let this = &mut *self;
+        let written = Pin::new(&mut this.stream).poll_write_vectored(cx, bufs);
+        if let Poll::Ready(Ok(n)) = written
+            && n > 0
+            && let Some(first) = bufs.iter().find(|b| !b.is_empty())
+        {
+            this.exchange.wrote(&first[..first.len().min(n)]);
+        }
+        written
     }
 
     fn is_write_vectored(&self) -> bool {
@@ -258,12 +390,39 @@ mod tests {
     use super::*;
 
     #[tokio::test]
-    async fn the_head_ends_at_the_first_blank_line_even_across_reads() {
-        let mut watch = HeadWatch::Waiting { deadline: Box::pin(sleep_until(Instant::now())), tail: 0 };
-        watch.saw(b"GET / HTTP/1.1\r\nHost: x\r\n\r");
-        assert!(matches!(watch, HeadWatch::Waiting { tail: 3, .. }));
-        watch.saw(b"\n");
-        assert!(matches!(watch, HeadWatch::Arrived));
+    async fn each_head_has_a_deadline_from_the_last_response_and_an_upgrade_has_none() {
+        let mut exchange = Exchange::new(Duration::from_secs(5));
+        exchange.read(b"GET / HTTP/1.1\r\nHost: x\r\n\r");
+        assert_eq!(exchange.phase, Phase::Head { tail: 3 });
+        exchange.read(b"\n");
+        assert_eq!(exchange.phase, Phase::Handling, "the head ends at the first blank line, even across reads");
+        exchange.wrote(b"HTTP/1.1 200 OK\r\n");
+        assert_eq!(exchange.phase, Phase::Responding, "a keep-alive connection's idle time counts");
+        exchange.read(b"G");
+        assert_eq!(exchange.phase, Phase::Head { tail: 0 }, "the next head has the same deadline");
+        exchange.read(b"ET /ws HTTP/1.1\r\n\r\n");
+        exchange.wrote(b"HTTP/1.1 100 Continue\r\n\r\n");
+        assert_eq!(exchange.phase, Phase::Handling, "an interim response is not the response");
+        exchange.wrote(b"HTTP/1.1 101 Switching Protocols\r\n");
+        assert_eq!(exchange.phase, Phase::Upgraded);
+        exchange.read(b"\r\n\r\n");
+        assert_eq!(exchange.phase, Phase::Upgraded, "WebSocket frames are no heads");
+    }
+
+    #[tokio::test]
+    async fn a_full_hello_queue_evicts_its_oldest_and_an_address_gets_its_share() {
+        let queue = Arc::new(HelloQueue::default());
+        let ip = |last: u8| IpAddr::from([10, 0, 0, last]);
+        let (first, evicted) = queue.admit(ip(1), 2, 3).unwrap();
+        assert!(!evicted);
+        let _second = queue.admit(ip(1), 2, 3).unwrap();
+        assert_eq!(queue.admit(ip(1), 2, 3).err(), Some(AddressWaiting(2)), "its share is 2");
+        let _third = queue.admit(ip(2), 2, 3).unwrap();
+        let (_fourth, evicted) = queue.admit(ip(3), 2, 3).unwrap();
+        assert!(evicted && queue.len() == 3);
+        tokio::time::timeout(Duration::from_secs(1), first.evicted()).await.expect("the oldest is told");
+        drop(first);
+        assert!(queue.admit(ip(1), 2, 4).is_ok(), "its place is free once it is gone");
     }
 
     #[test]

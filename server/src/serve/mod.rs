@@ -87,7 +87,7 @@ pub use tap::{Tap, TapEvent, TapObserver};
 
 use connection::Connection;
 use link::lock;
-use listener::{AddressBook, GuardedListener, address_limit};
+use listener::{GuardedListener, HelloQueue, address_limit};
 use metrics::Metrics;
 use registry::Registry;
 use stepper::StepperHandle;
@@ -97,6 +97,10 @@ use crate::serve::baseline::{ClipSet, ClipSource};
 
 /// Each connection's WebSocket read buffer (a frame larger than it still arrives whole).
 const READ_BUFFER_BYTES: usize = 4 * 1024;
+
+/// How long an upgrade that evicted a connection still waiting for its hello waits for the slot
+/// that one frees.
+const EVICTED_SLOT_WAIT: std::time::Duration = std::time::Duration::from_secs(1);
 
 /// Optional attachments to a running server.
 #[derive(Clone, Default)]
@@ -159,8 +163,8 @@ pub(crate) struct App {
     /// `true` once the server drains (no new sessions; live ones move).
     draining: watch::Sender<bool>,
     connections: Arc<Semaphore>,
-    /// WebSocket connections per address that have not said hello yet.
-    pending: Arc<AddressBook>,
+    /// WebSocket connections that have not said hello yet.
+    pending: Arc<HelloQueue>,
     /// The configured tokens.
     tokens: access::Tokens,
     /// Failed token attempts per address.
@@ -276,10 +280,16 @@ impl FromRequestParts<Arc<App>> for Admin {
     }
 }
 
-/// Whether a request may see the admin surface (`/metrics`); the refusal otherwise (401, 403, or
-/// 429 for an address that spent its failed token attempts).
+/// Whether a request may see the admin surface (`/metrics`, `/admin/*`, the study's experimenter
+/// routes); the refusal otherwise (403 for a page elsewhere ([`check_browser`]: with or without
+/// the admin token) or a remote client without it, 401, or 429 for an address that spent its
+/// failed token attempts).
 fn admin_check(app: &App, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Response> {
     let client = app.proxies.client(peer.0.ip(), headers);
+    if let Err(message) = check_browser(headers, &app.config, app.config.admin_token.is_some()) {
+        info!(peer = %client.ip, "admin request refused: {message}");
+        return Err((StatusCode::FORBIDDEN, message + "\n").into_response());
+    }
     let ip = client.ip;
     let now = tokio::time::Instant::now();
     if let Some(wait) = app.failures.blocked(ip, now) {
@@ -301,32 +311,57 @@ fn admin_check(app: &App, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Res
     })
 }
 
-/// Whether a browser `Origin` may connect: no header (not a browser), `*` or an exact entry in
-/// `allowed_origins`, or the same origin as a trusted `Host` ([`host_is_trusted`]).
-fn check_origin(headers: &HeaderMap, config: &Config) -> Result<(), String> {
-    let Some(origin) = headers.get(header::ORIGIN) else {
-        return Ok(());
-    };
-    let origin = origin.to_str().unwrap_or_default();
-    if config.allowed_origins.iter().any(|a| a == "*" || a == origin) {
+/// Refuses a request that changes state (any method but `GET`, `HEAD` and `OPTIONS`) from a page
+/// elsewhere, whatever its content type ([`check_browser`]; its own token guards the route).
+async fn refuse_cross_site_writes(
+    State(app): State<Arc<App>>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let method = request.method();
+    let reads = [axum::http::Method::GET, axum::http::Method::HEAD, axum::http::Method::OPTIONS];
+    if !reads.contains(method)
+        && let Err(message) = check_browser(request.headers(), &app.config, true)
+    {
+        info!("{method} {} refused: {message}", adapter::loggable(request.uri().path()));
+        return (StatusCode::FORBIDDEN, message + "\n").into_response();
+    }
+    next.run(request).await
+}
+
+/// Whether a browser page may make this request (`/ws`, the admin surface, any request that
+/// changes state): its `Origin`, if it sends one, is `*` or an exact entry of `allowed_origins`,
+/// or the same origin as the `Host` it asked for; its `Sec-Fetch-Site`, if sent, is not another
+/// site's (unless its origin is listed); and unless a token `guarded` the surface, that `Host` is
+/// one the server answers to ([`host_is_trusted`]), so a DNS-rebinding page is refused even
+/// where it sends no `Origin` (a same-origin `GET`). No `Host` and no `Origin`: not a browser.
+fn check_browser(headers: &HeaderMap, config: &Config, guarded: bool) -> Result<(), String> {
+    let origin = headers.get(header::ORIGIN).map(|o| o.to_str().unwrap_or_default());
+    if origin.is_some_and(|origin| config.allowed_origins.iter().any(|a| a == "*" || a == origin)) {
         return Ok(());
     }
-    let host = headers.get(header::HOST).and_then(|h| h.to_str().ok());
-    let origin_host = origin.split_once("://").map(|(_, rest)| rest);
+    let host = headers.get(header::HOST).map(|h| h.to_str().unwrap_or_default());
+    if let Some(origin) = origin {
+        let origin_host = origin.split_once("://").map(|(_, rest)| rest);
+        if host.is_none() || origin_host != host {
+            return Err(format!(
+                "origin `{}` is not allowed to reach this server; add it to allowed_origins",
+                adapter::loggable(origin)
+            ));
+        }
+    }
+    let site = headers.get("sec-fetch-site").and_then(|v| v.to_str().ok());
+    if let Some(site @ ("cross-site" | "same-site")) = site {
+        return Err(format!(
+            "a request from another site's page (Sec-Fetch-Site: {site}) is refused; add its origin to allowed_origins"
+        ));
+    }
     match host {
-        Some(host) if origin_host == Some(host) => {
-            if config.requires_tokens() || host_is_trusted(host, &config.allowed_hosts) {
-                Ok(())
-            } else {
-                Err(format!(
-                    "host `{}` is not a name this server answers to without a study token; add it to allowed_hosts",
-                    adapter::loggable(host)
-                ))
-            }
-        }
-        _ => {
-            Err(format!("origin `{}` is not allowed to connect; add it to allowed_origins", adapter::loggable(origin)))
-        }
+        Some(host) if !guarded && !host_is_trusted(host, &config.allowed_hosts) => Err(format!(
+            "host `{}` is not a name this server answers to without a token; add it to allowed_hosts",
+            adapter::loggable(host)
+        )),
+        _ => Ok(()),
     }
 }
 
@@ -376,7 +411,7 @@ async fn upgrade(
         info!("upgrade refused: {message}");
         (status, message + "\n").into_response()
     };
-    if let Err(message) = check_origin(&headers, &app.config) {
+    if let Err(message) = check_browser(&headers, &app.config, app.config.requires_tokens()) {
         return refuse(StatusCode::FORBIDDEN, message);
     }
     let (encoding, echo) = match choose_encoding(&headers) {
@@ -385,14 +420,23 @@ async fn upgrade(
     };
     let client = app.proxies.client(peer.0.ip(), &headers).ip;
     let limit = address_limit(client, app.config.max_pending_per_address, app.config.address_limits_on_loopback);
-    let Some(pending) = app.pending.admit(client, limit) else {
-        let message = format!(
-            "{} connections from {client} have not sent their hello yet; try again later",
-            app.config.max_pending_per_address,
-        );
-        return refuse(StatusCode::TOO_MANY_REQUESTS, message);
+    let (pending, evicted) = match app.pending.admit(client, limit, app.config.max_pending()) {
+        Ok(admitted) => admitted,
+        Err(listener::AddressWaiting(limit)) => {
+            let message = format!("{limit} connections from {client} have not sent their hello yet; try again later");
+            return refuse(StatusCode::TOO_MANY_REQUESTS, message);
+        }
     };
-    let Ok(permit) = Arc::clone(&app.connections).try_acquire_owned() else {
+    let permit = match Arc::clone(&app.connections).try_acquire_owned() {
+        Ok(permit) => Some(permit),
+        // The connection just evicted frees its slot in a moment.
+        Err(_) if evicted => {
+            let freed = Arc::clone(&app.connections).acquire_owned();
+            tokio::time::timeout(EVICTED_SLOT_WAIT, freed).await.ok().and_then(Result::ok)
+        }
+        Err(_) => None,
+    };
+    let Some(permit) = permit else {
         let message =
             format!("the server has its maximum of {} connections; try again later", app.config.max_connections());
         return refuse(StatusCode::SERVICE_UNAVAILABLE, message);
@@ -596,6 +640,7 @@ pub async fn run_with_source_extended<S: MotionSource>(
     if let Some(routes) = routes {
         http = http.merge(routes(AdminGate(Arc::clone(&app))));
     }
+    let http = http.layer(axum::middleware::from_fn_with_state(Arc::clone(&app), refuse_cross_site_writes));
     let service = http.into_make_service_with_connect_info::<PeerAddr>();
     let served = axum::serve(listener, service).with_graceful_shutdown(signal).await;
     if app.is_draining() {
@@ -709,33 +754,65 @@ mod tests {
         h
     }
 
+    /// `/ws`'s check: a study token guards it.
+    fn ws_check(headers: &HeaderMap, config: &Config) -> Result<(), String> {
+        check_browser(headers, config, config.requires_tokens())
+    }
+
     #[test]
     fn origins_are_checked_against_the_allow_list_and_the_host() {
         let config = Config { allowed_origins: vec!["http://lab:8080".to_string()], ..Config::default() };
-        assert!(check_origin(&headers(&[]), &config).is_ok(), "no Origin: not a browser");
-        assert!(check_origin(&headers(&[(header::ORIGIN, "http://lab:8080")]), &config).is_ok());
+        assert!(ws_check(&headers(&[]), &config).is_ok(), "no Origin: not a browser");
+        assert!(ws_check(&headers(&[(header::ORIGIN, "http://lab:8080")]), &config).is_ok());
         let same = headers(&[(header::ORIGIN, "http://127.0.0.1:8620"), (header::HOST, "127.0.0.1:8620")]);
-        assert!(check_origin(&same, &config).is_ok(), "same origin");
-        let err = check_origin(&headers(&[(header::ORIGIN, "http://evil.example")]), &config).unwrap_err();
+        assert!(ws_check(&same, &config).is_ok(), "same origin");
+        let err = ws_check(&headers(&[(header::ORIGIN, "http://evil.example")]), &config).unwrap_err();
         assert!(err.contains("http://evil.example"), "{err}");
         let any = Config { allowed_origins: vec!["*".into()], ..Config::default() };
-        assert!(check_origin(&headers(&[(header::ORIGIN, "http://x")]), &any).is_ok());
+        assert!(ws_check(&headers(&[(header::ORIGIN, "http://x")]), &any).is_ok());
     }
 
     #[test]
     fn a_dns_rebinding_page_is_refused_without_a_token() {
         let rebound = headers(&[(header::ORIGIN, "http://evil.example:8620"), (header::HOST, "evil.example:8620")]);
-        let err = check_origin(&rebound, &Config::default()).unwrap_err();
+        let err = ws_check(&rebound, &Config::default()).unwrap_err();
         assert!(err.contains("evil.example") && err.contains("allowed_hosts"), "{err}");
         let named = Config { allowed_hosts: vec!["evil.example".into()], ..Config::default() };
-        assert!(check_origin(&rebound, &named).is_ok(), "a listed name is trusted");
+        assert!(ws_check(&rebound, &named).is_ok(), "a listed name is trusted");
         let tokened =
             Config { study_token: Some(touchwalker_proto::Secret::new("lab-token-123")), ..Config::default() };
-        assert!(check_origin(&rebound, &tokened).is_ok(), "with a token the token guards the session");
+        assert!(ws_check(&rebound, &tokened).is_ok(), "with a token the token guards the session");
         for host in ["localhost:8620", "[::1]:8620", "10.0.0.7:8620", "LOCALHOST"] {
             assert!(host_is_trusted(host, &[]), "{host}");
         }
         assert!(!host_is_trusted("lab-pc:8620", &[]));
+    }
+
+    #[test]
+    fn a_page_elsewhere_cannot_reach_the_admin_surface_even_without_an_origin() {
+        let open = Config::default();
+        let admin = |h: &HeaderMap| check_browser(h, &open, open.admin_token.is_some());
+        // DNS rebinding: a same-origin GET sends no Origin, only the Host the page was loaded from.
+        let err = admin(&headers(&[(header::HOST, "evil.example:8620")])).unwrap_err();
+        assert!(err.contains("evil.example") && err.contains("allowed_hosts"), "{err}");
+        // A "simple request" from another page: its Origin or its Sec-Fetch-Site gives it away.
+        let simple = headers(&[(header::HOST, "127.0.0.1:8620"), (header::ORIGIN, "http://evil.example")]);
+        assert!(admin(&simple).unwrap_err().contains("allowed_origins"));
+        let fetched = headers(&[(header::HOST, "127.0.0.1:8620"), (header::HeaderName::from_static("sec-fetch-site"), "cross-site")]);
+        assert!(admin(&fetched).unwrap_err().contains("cross-site"));
+        let guarded = Config { admin_token: Some(touchwalker_proto::Secret::new("admin-token-123")), ..Config::default() };
+        assert!(check_browser(&simple, &guarded, true).is_err(), "a token does not let another page in");
+        // The dashboard on this machine, and curl.
+        for host in ["127.0.0.1:8620", "localhost:8620"] {
+            let page = headers(&[
+                (header::HOST, host),
+                (header::ORIGIN, if host.starts_with('l') { "http://localhost:8620" } else { "http://127.0.0.1:8620" }),
+                (header::HeaderName::from_static("sec-fetch-site"), "same-origin"),
+            ]);
+            assert!(admin(&page).is_ok(), "{host}");
+        }
+        assert!(admin(&headers(&[(header::HOST, "127.0.0.1:8620")])).is_ok(), "curl");
+        assert!(admin(&headers(&[])).is_ok(), "no Host, no Origin: not a browser");
     }
 
     #[test]

@@ -27,7 +27,7 @@ use super::gate::Gated;
 use super::handshake::{FLUSH_TIMEOUT, admit};
 use super::lifetime::{detach, stopping};
 use super::link::{SessionLink, lock};
-use super::listener::AddressGuard;
+use super::listener::HelloGuard;
 use super::registry::Claimed;
 use super::stepper::Command;
 use super::tap::TapEvent;
@@ -118,13 +118,26 @@ impl Watch {
     }
 }
 
-/// Serves one upgraded connection until it ends; `pending` counts it among its address's
-/// connections that have not said hello until the handshake is over.
-pub(crate) async fn run(connection: Connection, app: Arc<App>, pending: AddressGuard) {
+/// Serves one upgraded connection until it ends; `pending` counts it among the connections that
+/// have not said hello until the handshake is over (or a newer one evicts it).
+pub(crate) async fn run(connection: Connection, app: Arc<App>, pending: HelloGuard) {
     let span = tracing::info_span!("session", id = tracing::field::Empty);
     async move {
         let (mut reader, mut writer) = connection.split();
-        let admitted = admit(&app, &mut reader, &mut writer, pending.ip()).await;
+        let admitted = tokio::select! {
+            admitted = admit(&app, &mut reader, &mut writer, pending.ip()) => admitted,
+            () = pending.evicted() => {
+                // No flush wait: its slot is what the newer connection waits for.
+                let message = "too many connections are waiting to say hello and this one waited longest; connect again";
+                info!("refused: {message}");
+                app.metrics.count_event(EventCode::ServerFull);
+                let refusal = ServerMessage::Event(event(EventCode::ServerFull, message, None));
+                if writer.send(&refusal).await.is_ok() {
+                    let _ = writer.close(close::SERVER_FULL, message).await;
+                }
+                None
+            }
+        };
         drop(pending);
         let Some(claimed) = admitted else {
             return;
@@ -208,7 +221,7 @@ async fn closing(app: &Arc<App>, claimed: &Claimed, end: End) -> Option<Outgoing
     match end {
         End::ClientBye => {
             if lock(&app.registry).remove(&claimed.id, claimed.epoch) {
-                let close = app.stepper.send(Command::Close { id: claimed.id.clone(), reason: "bye".into() });
+                let close = app.stepper.send(Command::Close { id: claimed.id.clone(), reason: "bye".into(), ended_ms: None });
                 let _ = timeout(FLUSH_TIMEOUT, close).await;
             }
             info!("session ended: client bye");
@@ -264,7 +277,7 @@ async fn closing(app: &Arc<App>, claimed: &Claimed, end: End) -> Option<Outgoing
 pub(crate) async fn move_session(app: &Arc<App>, id: &str, epoch: u64) -> bool {
     let Some(store) = app.sessions.clone() else {
         if lock(&app.registry).remove(id, epoch) {
-            let close = app.stepper.send(Command::Close { id: id.to_owned(), reason: "shutdown".into() });
+            let close = app.stepper.send(Command::Close { id: id.to_owned(), reason: "shutdown".into(), ended_ms: None });
             let _ = timeout(FLUSH_TIMEOUT, close).await;
         }
         return false;

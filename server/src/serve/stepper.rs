@@ -81,7 +81,7 @@ pub(crate) enum Command {
     /// Move a session's avatar where a scene asks (recorded as a `moved` notice).
     Move { id: String, relocation: Relocation, wire: touchwalker_proto::Move },
     /// Forget a session.
-    Close { id: String, reason: String },
+    Close { id: String, reason: String, ended_ms: Option<u64> },
     /// End the thread (every session ends with reason `shutdown`).
     Stop,
 }
@@ -236,7 +236,7 @@ impl<S: MotionSource> Stepper<S> {
             }
         }
         for id in self.sessions.keys() {
-            self.offer(TapEvent::SessionEnded { session_id: id.clone(), reason: "shutdown".into() });
+            self.offer(TapEvent::SessionEnded { session_id: id.clone(), reason: "shutdown".into(), ended_ms: None });
             if let Some(saving) = &self.saving {
                 saving.store.forget(id);
             }
@@ -339,17 +339,33 @@ impl<S: MotionSource> Stepper<S> {
             }
             Command::Move { id, relocation, wire } => {
                 if let Some(entry) = self.sessions.get_mut(&id) {
+                    // Shifts add up: where they lead is held to the limit `to` has.
+                    let target = relocation.target(self.source.pose(&entry.state).avatar).origin_m;
+                    if target.length() > touchwalker_proto::MOVE_TO_MAX_M {
+                        let message = format!(
+                            "move by_m would put the avatar {:.0} m from the origin, the limit is {} m; the avatar was not moved",
+                            target.length(),
+                            touchwalker_proto::MOVE_TO_MAX_M
+                        );
+                        self.metrics.count_event(EventCode::BadMessage);
+                        let event = super::adapter::event(EventCode::BadMessage, message, None);
+                        if let Some(tap) = &self.tap {
+                            tap.offer(TapEvent::notice(&id, &event), &self.metrics);
+                        }
+                        entry.link.put_event(event);
+                        return;
+                    }
                     self.source.relocate(&mut entry.state, relocation);
                     let detail = serde_json::to_string(&wire).unwrap_or_default();
                     self.offer(TapEvent::happened(&id, "moved", detail));
                 }
             }
-            Command::Close { id, reason } => {
+            Command::Close { id, reason, ended_ms } => {
                 if self.sessions.remove(&id).is_some() {
                     if let Some(saving) = &self.saving {
                         saving.store.forget(&id);
                     }
-                    self.offer(TapEvent::SessionEnded { session_id: id, reason });
+                    self.offer(TapEvent::SessionEnded { session_id: id, reason, ended_ms });
                 }
             }
             Command::Stop => {}

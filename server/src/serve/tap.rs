@@ -90,6 +90,9 @@ pub enum TapEvent {
         session_id: String,
         /// Why (`"bye"`, `"resume grace expired"`, `"shutdown"`).
         reason: String,
+        /// When it ended (ms since the Unix epoch) if not when this is taken: a session whose
+        /// connection went ends when it went, not after its resume grace.
+        ended_ms: Option<u64>,
     },
     /// A session left this server alive (a drain saved it for another server to go on with):
     /// its recording stays open.

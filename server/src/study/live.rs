@@ -230,7 +230,7 @@ impl TapObserver for Live {
                 }
             }
             // Moved to another server (a drain): it ends here.
-            TapEvent::SessionEnded { session_id, reason } | TapEvent::SessionMoved { session_id, reason } => {
+            TapEvent::SessionEnded { session_id, reason, .. } | TapEvent::SessionMoved { session_id, reason } => {
                 if let Some(w) = sessions.get_mut(session_id) {
                     w.ended_ms = Some(now);
                     w.end_reason = Some(reason.clone());
