@@ -297,7 +297,8 @@ impl Exchange {
     }
 
     /// Follows `data` as it is written: the first write of a response starts with its status line.
-    fn wrote(&mut self, data: &[u8]) {
+    /// The deadline is polled here too, as the reader may not be polled again before it passes.
+    fn wrote(&mut self, data: &[u8], cx: &mut Context<'_>) {
         if data.is_empty() {
             return;
         }
@@ -307,6 +308,7 @@ impl Exchange {
             Phase::Handling | Phase::Responding => {
                 self.phase = Phase::Responding;
                 self.deadline.as_mut().reset(Instant::now() + self.timeout);
+                let _ = self.deadline.as_mut().poll(cx);
             }
             Phase::Head { .. } | Phase::Upgraded => {}
         }
@@ -351,7 +353,7 @@ impl AsyncWrite for GuardedStream {
         let this = &mut *self;
         let written = Pin::new(&mut this.stream).poll_write(cx, data);
         if let Poll::Ready(Ok(n)) = written {
-            this.exchange.wrote(&data[..n]);
+            this.exchange.wrote(&data[..n], cx);
         }
         written
     }
@@ -375,7 +377,7 @@ impl AsyncWrite for GuardedStream {
             && n > 0
             && let Some(first) = bufs.iter().find(|b| !b.is_empty())
         {
-            this.exchange.wrote(&first[..first.len().min(n)]);
+            this.exchange.wrote(&first[..first.len().min(n)], cx);
         }
         written
     }
@@ -391,19 +393,21 @@ mod tests {
 
     #[tokio::test]
     async fn each_head_has_a_deadline_from_the_last_response_and_an_upgrade_has_none() {
+        let waker = futures_util::task::noop_waker();
+        let cx = &mut Context::from_waker(&waker);
         let mut exchange = Exchange::new(Duration::from_secs(5));
         exchange.read(b"GET / HTTP/1.1\r\nHost: x\r\n\r");
         assert_eq!(exchange.phase, Phase::Head { tail: 3 });
         exchange.read(b"\n");
         assert_eq!(exchange.phase, Phase::Handling, "the head ends at the first blank line, even across reads");
-        exchange.wrote(b"HTTP/1.1 200 OK\r\n");
+        exchange.wrote(b"HTTP/1.1 200 OK\r\n", cx);
         assert_eq!(exchange.phase, Phase::Responding, "a keep-alive connection's idle time counts");
         exchange.read(b"G");
         assert_eq!(exchange.phase, Phase::Head { tail: 0 }, "the next head has the same deadline");
         exchange.read(b"ET /ws HTTP/1.1\r\n\r\n");
-        exchange.wrote(b"HTTP/1.1 100 Continue\r\n\r\n");
+        exchange.wrote(b"HTTP/1.1 100 Continue\r\n\r\n", cx);
         assert_eq!(exchange.phase, Phase::Handling, "an interim response is not the response");
-        exchange.wrote(b"HTTP/1.1 101 Switching Protocols\r\n");
+        exchange.wrote(b"HTTP/1.1 101 Switching Protocols\r\n", cx);
         assert_eq!(exchange.phase, Phase::Upgraded);
         exchange.read(b"\r\n\r\n");
         assert_eq!(exchange.phase, Phase::Upgraded, "WebSocket frames are no heads");
