@@ -109,33 +109,48 @@ def test_behind_a_trusted_proxy_a_request_that_names_no_local_client_is_not_loca
     server.stop()
 
 
-def test_one_address_cannot_fill_the_server_and_detached_sessions_never_keep_it_full(tmp_path):
-    server = Server(tmp_path, "--no-record", env={
+def capped_server(tmp_path):
+    return Server(tmp_path, "--no-record", env={
         "TOUCHWALKER_MAX_SESSIONS": "8", "TOUCHWALKER_MAX_SESSIONS_PER_ADDRESS": "4",
         "TOUCHWALKER_ADDRESS_LIMITS_ON_LOOPBACK": "true", "TOUCHWALKER_RESUME_GRACE_SECS": "60"})
+
+
+def test_one_address_cannot_fill_the_server(tmp_path):
+    server = capped_server(tmp_path)
     attacker = [Client(server.url(), source="127.0.0.2") for _ in range(4)]
-    hellos = [c.hello() for c in attacker]
-    assert all(h["type"] == "hello" for h in hellos), hellos
+    assert all(c.hello()["type"] == "hello" for c in attacker)
     fifth = Client(server.url(), source="127.0.0.2").hello()
     assert fifth["type"] == "event" and fifth["code"] == "server_full", fifth
     assert "max_sessions_per_address" in fifth["message"] and "127.0.0.2" in fifth["message"], fifth
-    others = [Client(server.url(), source=f"127.0.0.{3 + i // 4}") for i in range(4)]
-    assert all(c.hello()["type"] == "hello" for c in others)
-    full = Client(server.url(), source="127.0.0.9").hello()
+    assert Client(server.url(), source="127.0.0.3").hello()["type"] == "hello", "other addresses get in"
+    server.stop()
+
+
+def test_a_full_server_is_freed_from_detached_sessions_at_once(tmp_path):
+    server = capped_server(tmp_path)
+    clients = [Client(server.url(), source=f"127.0.0.{2 + i}") for i in range(8)]
+    hellos = [c.hello() for c in clients]
+    assert all(h["type"] == "hello" for h in hellos), hellos
+    full = Client(server.url(), source="127.0.0.20").hello()
     assert full["type"] == "event" and full["code"] == "server_full", "eight connected sessions: full"
-    # The attacker drops every connection: its sessions wait out their 60 s grace, detached...
-    for c in attacker:
+    # Four clients drop their connections: their sessions wait out their 60 s grace, detached...
+    for c in clients[:4]:
         c.abort()
+        time.sleep(0.05)
     harness.wait_for(lambda: 'state="detached"} 4' in server.get("/metrics")[1], 10, "four detached sessions")
-    # ...and a new client gets in at once, evicting the one detached longest; then the next.
+    # ...and new clients get in at once, each evicting the one detached longest.
     started = time.monotonic()
-    for i in range(4):
-        newcomer = Client(server.url(), source=f"127.0.0.{10 + i}").hello()
-        assert newcomer["type"] == "hello", (i, newcomer)
+    newcomers = [Client(server.url(), source=f"127.0.0.{30 + i}") for i in range(4)]
+    for i, newcomer in enumerate(newcomers):
+        reply = newcomer.hello()
+        assert reply["type"] == "hello", (i, reply)
     assert time.monotonic() - started < 5
     gone = Client(server.url(), source="127.0.0.2").hello(resume_token=hellos[0]["resume_token"])
     assert gone["type"] == "event" and gone["code"] == "unknown_resume_token", gone
-    assert "detached session evicted" in server.log_text()
+    # Connected sessions are never evicted: now full again.
+    again = Client(server.url(), source="127.0.0.21").hello()
+    assert again["type"] == "event" and again["code"] == "server_full", again
+    assert server.log_text().count("detached session evicted") == 4
     server.stop()
 
 
