@@ -77,7 +77,8 @@ pub struct Config {
     /// Most connections from one IP address at once (HTTP and WebSocket); more are closed at
     /// accept.
     pub max_connections_per_address: usize,
-    /// How long a new TCP connection has to send its first HTTP request head (seconds).
+    /// How long each HTTP request head has to arrive whole, from the connection's start or the
+    /// previous response's last write (seconds): idle keep-alive connections are closed too.
     pub request_timeout_secs: f32,
     /// Most WebSocket connections from one IP address that have not said hello yet.
     pub max_pending_per_address: usize,
