@@ -50,9 +50,9 @@ impl<'de> Visitor<'de> for Finite<'_> {
     }
 
     fn visit_f64<E: de::Error>(self, v: f64) -> Result<Value, E> {
-        Number::from_f64(v)
-            .map(Value::Number)
-            .ok_or_else(|| E::custom(format!("{} is {v}, not a finite number (JSON has no NaN or infinity)", self.path)))
+        Number::from_f64(v).map(Value::Number).ok_or_else(|| {
+            E::custom(format!("{} is {v}, not a finite number (JSON has no NaN or infinity)", self.path))
+        })
     }
 
     fn visit_str<E>(self, v: &str) -> Result<Value, E> {
@@ -126,7 +126,8 @@ mod tests {
         };
         assert_eq!(mark.data, Some(serde_json::json!({ "score": [1.0, 2.5] })));
         let json = r#"{"type":"mark","label":"q","data":null}"#;
-        let Ok(ClientMessage::Mark(mark)) = decode::<ClientMessage>(&WireFrame::Text(json.into()), Encoding::Json) else {
+        let Ok(ClientMessage::Mark(mark)) = decode::<ClientMessage>(&WireFrame::Text(json.into()), Encoding::Json)
+        else {
             panic!("null data is no data")
         };
         assert_eq!(mark.data, None);

@@ -349,7 +349,9 @@ impl Config {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let invalid = |m: String| Err(ConfigError::Invalid(m));
         if self.max_sessions == 0 || self.max_sessions_per_address == 0 || self.max_sessions_per_token == 0 {
-            return invalid("max_sessions, max_sessions_per_address and max_sessions_per_token must be at least 1".into());
+            return invalid(
+                "max_sessions, max_sessions_per_address and max_sessions_per_token must be at least 1".into(),
+            );
         }
         if self.threads == 0 {
             return invalid("threads must be at least 1".into());

@@ -98,7 +98,12 @@ pub(crate) struct AddressWaiting(pub usize);
 impl HelloQueue {
     /// One more connection from `ip` waiting for its hello, if `ip` has fewer than `per_address`
     /// waiting; with `total` waiting already the oldest is evicted. The guard, and whether one was.
-    pub fn admit(self: &Arc<Self>, ip: IpAddr, per_address: usize, total: usize) -> Result<(HelloGuard, bool), AddressWaiting> {
+    pub fn admit(
+        self: &Arc<Self>,
+        ip: IpAddr,
+        per_address: usize,
+        total: usize,
+    ) -> Result<(HelloGuard, bool), AddressWaiting> {
         let mut inner = lock(&self.inner);
         let count = inner.per_address.get(&ip).copied().unwrap_or(0);
         if count >= per_address {

@@ -798,9 +798,13 @@ mod tests {
         // A "simple request" from another page: its Origin or its Sec-Fetch-Site gives it away.
         let simple = headers(&[(header::HOST, "127.0.0.1:8620"), (header::ORIGIN, "http://evil.example")]);
         assert!(admin(&simple).unwrap_err().contains("allowed_origins"));
-        let fetched = headers(&[(header::HOST, "127.0.0.1:8620"), (header::HeaderName::from_static("sec-fetch-site"), "cross-site")]);
+        let fetched = headers(&[
+            (header::HOST, "127.0.0.1:8620"),
+            (header::HeaderName::from_static("sec-fetch-site"), "cross-site"),
+        ]);
         assert!(admin(&fetched).unwrap_err().contains("cross-site"));
-        let guarded = Config { admin_token: Some(touchwalker_proto::Secret::new("admin-token-123")), ..Config::default() };
+        let guarded =
+            Config { admin_token: Some(touchwalker_proto::Secret::new("admin-token-123")), ..Config::default() };
         assert!(check_browser(&simple, &guarded, true).is_err(), "a token does not let another page in");
         // The dashboard on this machine, and curl.
         for host in ["127.0.0.1:8620", "localhost:8620"] {

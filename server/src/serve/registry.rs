@@ -85,7 +85,9 @@ impl ClaimError {
                 "participant {participant}'s token holds its maximum of {limit} connected sessions \
                  (max_sessions_per_token); end one first"
             ),
-            Self::UnknownToken => "no session has this resume token (unknown, expired, or replaced by a newer one)".into(),
+            Self::UnknownToken => {
+                "no session has this resume token (unknown, expired, or replaced by a newer one)".into()
+            }
         }
     }
 }
@@ -172,7 +174,12 @@ impl Registry {
 
     /// Evicts the oldest detached sessions `counted` counts until fewer than `limit` are held
     /// (their ids go to `evicted`); `Err` when the rest are all connected.
-    fn make_room(&mut self, limit: usize, counted: impl Fn(&Record) -> bool, evicted: &mut Vec<Evicted>) -> Result<(), ()> {
+    fn make_room(
+        &mut self,
+        limit: usize,
+        counted: impl Fn(&Record) -> bool,
+        evicted: &mut Vec<Evicted>,
+    ) -> Result<(), ()> {
         while self.sessions.values().filter(|r| counted(r)).count() >= limit {
             let oldest = self
                 .sessions
@@ -392,7 +399,10 @@ mod tests {
         assert_eq!(ids(open(&mut registry, caps, None, HERE).unwrap()), [second.id], "its own detached one goes");
         let p01 = open(&mut registry, caps, Some("P01"), other).unwrap().claimed;
         let refused = open(&mut registry, caps, Some("P01"), [10, 0, 0, 9].into()).unwrap_err();
-        assert!(refused.message().contains("P01") && refused.message().contains("max_sessions_per_token"), "{refused:?}");
+        assert!(
+            refused.message().contains("P01") && refused.message().contains("max_sessions_per_token"),
+            "{refused:?}"
+        );
         registry.detach(&p01.id, p01.epoch);
         assert_eq!(ids(open(&mut registry, caps, Some("P01"), [10, 0, 0, 9].into()).unwrap()), [p01.id]);
     }

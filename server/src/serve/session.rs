@@ -221,7 +221,8 @@ async fn closing(app: &Arc<App>, claimed: &Claimed, end: End) -> Option<Outgoing
     match end {
         End::ClientBye => {
             if lock(&app.registry).remove(&claimed.id, claimed.epoch) {
-                let close = app.stepper.send(Command::Close { id: claimed.id.clone(), reason: "bye".into(), ended_ms: None });
+                let close =
+                    app.stepper.send(Command::Close { id: claimed.id.clone(), reason: "bye".into(), ended_ms: None });
                 let _ = timeout(FLUSH_TIMEOUT, close).await;
             }
             info!("session ended: client bye");
@@ -277,7 +278,8 @@ async fn closing(app: &Arc<App>, claimed: &Claimed, end: End) -> Option<Outgoing
 pub(crate) async fn move_session(app: &Arc<App>, id: &str, epoch: u64) -> bool {
     let Some(store) = app.sessions.clone() else {
         if lock(&app.registry).remove(id, epoch) {
-            let close = app.stepper.send(Command::Close { id: id.to_owned(), reason: "shutdown".into(), ended_ms: None });
+            let close =
+                app.stepper.send(Command::Close { id: id.to_owned(), reason: "shutdown".into(), ended_ms: None });
             let _ = timeout(FLUSH_TIMEOUT, close).await;
         }
         return false;
