@@ -24,7 +24,7 @@ use super::lifetime::{detach, end_evicted, stopping};
 use super::link::SessionLink;
 use super::link::lock;
 use super::listener::address_limit;
-use super::registry::{Caps, ClaimError, Claimed, random_hex};
+use super::registry::{Caps, ClaimError, Claimed, OpenedBy, random_hex};
 use super::stepper::{Command, Restoring, SessionLabels};
 use super::tap::TapEvent;
 
@@ -319,7 +319,7 @@ async fn resume_saved(
         }
         Err(_) => return Err(event(EventCode::ServerFull, "the server is stopping", None)),
     };
-    let adopted = lock(&app.registry).adopt(&id, mode, condition, owner, fresh, link, peer);
+    let adopted = lock(&app.registry).adopt(&id, mode, condition, OpenedBy { owner, ip: peer }, fresh, link);
     match adopted {
         Some(claimed) => Ok(Some((claimed, pose))),
         None => Err(event(EventCode::UnknownResumeToken, format!("session {id} is already live on this server"), None)),

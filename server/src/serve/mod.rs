@@ -4,16 +4,18 @@
 //!
 //! # Layout
 //! - [`config`]: settings from defaults, a TOML file, the environment and flags.
-//! - [`access`]: tokens (study, participant, admin) and the failed-attempt limit.
+//! - [`access`]: tokens (study, participant, admin) and the failed-attempt limit; [`check_browser`]
+//!   (here): the `Host`, `Origin` and `Sec-Fetch-Site` check of `/ws`, the admin surface and writes.
 //! - [`connection`]: the one type owning a socket and its codec.
 //! - [`adapter`]: every proto <-> runtime conversion (input validation, poses, step errors).
 //! - [`handshake`]: a connection's hello, turned into a new or resumed session or a refusal.
 //! - [`session`]: a session's message loop and send task; [`gate`]: the future wrapper that keeps
 //!   their quiet branches from being polled on every wake-up.
 //! - [`lifetime`]: what happens to a session whose connection goes (resume grace).
-//! - [`listener`]: TCP accept: per-address limits, the request-head timeout, socket options;
+//! - [`listener`]: TCP accept: per-address limits, every request head's deadline, socket options,
+//!   the queue of connections waiting for their hello;
 //!   [`tls`]: TLS served directly from a configured certificate and key.
-//! - [`registry`]: which sessions exist, their resume tokens and attaches.
+//! - [`registry`]: which sessions exist, their resume tokens and attaches, the session caps.
 //! - [`handoff`]: sessions that move between servers: what is saved of each, the
 //!   [`SessionStore`] it goes to, the model check on resume; draining (`POST /admin/drain`,
 //!   SIGUSR1) and the all-instances view (`GET /admin/cluster`).

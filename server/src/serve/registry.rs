@@ -92,6 +92,14 @@ impl ClaimError {
     }
 }
 
+/// Who holds a session: the participant whose token opened it (`None` for the study token) and
+/// the address it came from.
+#[derive(Clone, Debug)]
+pub(crate) struct OpenedBy {
+    pub owner: Option<String>,
+    pub ip: IpAddr,
+}
+
 /// How many sessions may be held at once: in all, per opening address, per participant token
 /// (`usize::MAX`: no limit).
 #[derive(Clone, Copy, Debug)]
@@ -249,10 +257,9 @@ impl Registry {
         id: &str,
         mode: Mode,
         condition: Condition,
-        owner: Option<String>,
+        OpenedBy { owner, ip }: OpenedBy,
         resume_token: Secret,
         link: Arc<SessionLink>,
-        ip: IpAddr,
     ) -> Option<Claimed> {
         if self.sessions.contains_key(id) {
             return None;
