@@ -213,21 +213,22 @@ def closed_within(sock, seconds, trickle: bytes = b"") -> float | None:
 
 
 def test_http_connections_that_idle_or_trickle_their_next_head_are_closed(tmp_path):
-    server = Server(tmp_path, "--no-record", env={"TOUCHWALKER_REQUEST_TIMEOUT_SECS": "1"})
+    server = Server(tmp_path, "--no-record", env={"TOUCHWALKER_REQUEST_TIMEOUT_SECS": "1",
+                                                   "TOUCHWALKER_KEEP_ALIVE_SECS": "2"})
     get = f"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n\r\n".encode()
     # Idle after one request on a keep-alive connection.
     idle = socket.create_connection(("127.0.0.1", server.port))
     idle.sendall(get)
     assert b" 200 " in read_response(idle)
-    after = closed_within(idle, 6)
-    assert after is not None and after < 3, f"an idle keep-alive connection stayed open ({after})"
+    after = closed_within(idle, 8)
+    assert after is not None and 1.5 < after < 4, f"an idle keep-alive connection stayed open ({after})"
     # The second head trickled a byte at a time (each byte well within any per-read timeout).
     slow = socket.create_connection(("127.0.0.1", server.port))
     slow.sendall(get)
     read_response(slow)
-    after = closed_within(slow, 6, trickle=get)
+    after = closed_within(slow, 8, trickle=get)
     assert after is not None and after < 3, f"a trickled head kept the connection open ({after})"
-    # A WebSocket session outlives the request timeout: its own heartbeat and idle timeout hold.
+    # A WebSocket session outlives both: its own heartbeat and idle timeout hold.
     client = Client(server.url())
     assert client.hello()["type"] == "hello"
     time.sleep(2.5)

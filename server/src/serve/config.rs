@@ -78,8 +78,10 @@ pub struct Config {
     /// accept.
     pub max_connections_per_address: usize,
     /// How long each HTTP request head has to arrive whole, from the connection's start or the
-    /// previous response's last write (seconds): idle keep-alive connections are closed too.
+    /// head's first byte (seconds).
     pub request_timeout_secs: f32,
+    /// How long an HTTP keep-alive connection may wait for its next request (seconds).
+    pub keep_alive_secs: f32,
     /// Most WebSocket connections from one IP address that have not said hello yet.
     pub max_pending_per_address: usize,
     /// Whether the per-address limits also hold for loopback peers (bots, load tests and a reverse
@@ -163,6 +165,7 @@ impl Default for Config {
             allowed_hosts: Vec::new(),
             max_connections_per_address: 256,
             request_timeout_secs: 5.0,
+            keep_alive_secs: 75.0,
             max_pending_per_address: 8,
             address_limits_on_loopback: false,
             trusted_proxies: Vec::new(),
@@ -248,6 +251,7 @@ const KEYS: &[(&str, Kind)] = &[
     ("allowed_hosts", Kind::List),
     ("max_connections_per_address", Kind::Integer),
     ("request_timeout_secs", Kind::Float),
+    ("keep_alive_secs", Kind::Float),
     ("max_pending_per_address", Kind::Integer),
     ("address_limits_on_loopback", Kind::Bool),
     ("trusted_proxies", Kind::List),
@@ -389,6 +393,7 @@ impl Config {
             ("resume_grace_secs", self.resume_grace_secs),
             ("hello_timeout_secs", self.hello_timeout_secs),
             ("request_timeout_secs", self.request_timeout_secs),
+            ("keep_alive_secs", self.keep_alive_secs),
             ("shutdown_grace_secs", self.shutdown_grace_secs),
         ] {
             if !(secs.is_finite() && secs > 0.0 && secs < 86_400.0) {

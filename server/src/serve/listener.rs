@@ -1,9 +1,10 @@
 //! The server's TCP listener, which owns what happens to a connection before HTTP sees it: at most
 //! `max_connections_per_address` connections per IP address (more are closed at accept; loopback
 //! peers are not limited unless `address_limits_on_loopback`), every request head whole within
-//! `request_timeout_secs` of the connection opening or of the last write of the response before
-//! it (so a silent connection, an idle keep-alive one and a head trickled a byte at a time are all
-//! closed; an upgraded WebSocket has its session's own timeouts), no Nagle
+//! `request_timeout_secs` of the connection opening or of its own first byte (so a silent
+//! connection and a head trickled a byte at a time are closed), a keep-alive connection closed
+//! after `keep_alive_secs` without a request (an upgraded WebSocket has its session's own
+//! heartbeat and idle timeout instead), no Nagle
 //! delay on small pose messages, a small kernel send buffer so that what a slow reader has in
 //! flight stays bounded (the newest pose is what it gets, not a backlog), and TLS when configured
 //! ([`super::tls`]).
@@ -170,7 +171,7 @@ pub(crate) struct GuardedListener {
     book: Arc<AddressBook>,
     per_address: usize,
     limit_loopback: bool,
-    request_timeout: Duration,
+    timeouts: Timeouts,
     tls: Option<tokio_rustls::TlsAcceptor>,
     /// Reverse proxies: every client behind one shares its address, so it is not limited.
     proxies: TrustedProxies,
@@ -178,9 +179,9 @@ pub(crate) struct GuardedListener {
 
 impl GuardedListener {
     /// `per_address` connections at most per IP address (loopback ones only if `limit_loopback`).
-    pub fn new(inner: TcpListener, per_address: usize, limit_loopback: bool, request_timeout: Duration) -> Self {
+    pub fn new(inner: TcpListener, per_address: usize, limit_loopback: bool, timeouts: Timeouts) -> Self {
         let proxies = TrustedProxies::default();
-        Self { inner, book: Arc::default(), per_address, limit_loopback, request_timeout, tls: None, proxies }
+        Self { inner, book: Arc::default(), per_address, limit_loopback, timeouts, tls: None, proxies }
     }
 
     /// Connections from these proxies are not limited per address.
@@ -235,7 +236,7 @@ impl Listener for GuardedListener {
             };
             let _ = stream.set_nodelay(true);
             let _ = socket2::SockRef::from(&stream).set_send_buffer_size(SEND_BUFFER_BYTES);
-            let exchange = Exchange::new(self.request_timeout);
+            let exchange = Exchange::new(self.timeouts);
             let stream = Transport::new(stream, self.tls.as_ref());
             let stream = GuardedStream { stream, _guard: guard, exchange };
             return (stream, peer);
@@ -247,16 +248,24 @@ impl Listener for GuardedListener {
     }
 }
 
-/// Where a connection is in its HTTP exchange, for its request timeout.
+/// How long an HTTP connection may take over a request head, and stay idle between requests.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Timeouts {
+    pub head: Duration,
+    pub idle: Duration,
+}
+
+/// Where a connection is in its HTTP exchange, for its timeouts.
 #[derive(Debug, PartialEq, Eq)]
 enum Phase {
-    /// Waiting for a request head, which must be whole by the deadline; how many bytes of
-    /// `\r\n\r\n` the data read so far ends with.
+    /// Waiting for a request head, which must be whole by the deadline (the head timeout after
+    /// the connection opened or the head's first byte came); how many bytes of `\r\n\r\n` the
+    /// data read so far ends with.
     Head { tail: usize },
     /// A head arrived; its response has not started (no deadline: the handler takes its time).
     Handling,
-    /// The response is being written; the deadline moves with each write, and the next data
-    /// read starts the next head.
+    /// The response is being written, then the connection idles: the deadline is the idle
+    /// timeout after the last write; the next data read starts the next head.
     Responding,
     /// Switched protocols (a WebSocket): no deadline here.
     Upgraded,
@@ -266,12 +275,13 @@ enum Phase {
 struct Exchange {
     phase: Phase,
     deadline: Pin<Box<Sleep>>,
-    timeout: Duration,
+    timeouts: Timeouts,
 }
 
 impl Exchange {
-    fn new(timeout: Duration) -> Self {
-        Self { phase: Phase::Head { tail: 0 }, deadline: Box::pin(sleep_until(Instant::now() + timeout)), timeout }
+    fn new(timeouts: Timeouts) -> Self {
+        let deadline = Box::pin(sleep_until(Instant::now() + timeouts.head));
+        Self { phase: Phase::Head { tail: 0 }, deadline, timeouts }
     }
 
     /// Follows `data` as it is read.
@@ -282,6 +292,7 @@ impl Exchange {
         }
         if self.phase == Phase::Responding {
             self.phase = Phase::Head { tail: 0 };
+            self.deadline.as_mut().reset(Instant::now() + self.timeouts.head);
         }
         let Phase::Head { tail } = &mut self.phase else {
             return;
@@ -312,7 +323,7 @@ impl Exchange {
             Phase::Handling if data.starts_with(b"HTTP/1.1 100") => {}
             Phase::Handling | Phase::Responding => {
                 self.phase = Phase::Responding;
-                self.deadline.as_mut().reset(Instant::now() + self.timeout);
+                self.deadline.as_mut().reset(Instant::now() + self.timeouts.idle);
                 let _ = self.deadline.as_mut().poll(cx);
             }
             Phase::Head { .. } | Phase::Upgraded => {}
@@ -344,7 +355,7 @@ impl AsyncRead for GuardedStream {
             Poll::Ready(Err(e)) => Poll::Ready(Err(e)),
             Poll::Pending => {
                 if this.exchange.late(cx) {
-                    let message = "no whole HTTP request head within the request timeout";
+                    let message = "no whole HTTP request head within the request timeout, or idle too long";
                     return Poll::Ready(Err(io::Error::new(io::ErrorKind::TimedOut, message)));
                 }
                 Poll::Pending
@@ -397,10 +408,10 @@ mod tests {
     use super::*;
 
     #[tokio::test]
-    async fn each_head_has_a_deadline_from_the_last_response_and_an_upgrade_has_none() {
+    async fn each_head_and_each_idle_wait_has_a_deadline_and_an_upgrade_has_none() {
         let waker = futures_util::task::noop_waker();
         let cx = &mut Context::from_waker(&waker);
-        let mut exchange = Exchange::new(Duration::from_secs(5));
+        let mut exchange = Exchange::new(Timeouts { head: Duration::from_secs(5), idle: Duration::from_secs(30) });
         exchange.read(b"GET / HTTP/1.1\r\nHost: x\r\n\r");
         assert_eq!(exchange.phase, Phase::Head { tail: 3 });
         exchange.read(b"\n");
@@ -408,7 +419,7 @@ mod tests {
         exchange.wrote(b"HTTP/1.1 200 OK\r\n", cx);
         assert_eq!(exchange.phase, Phase::Responding, "a keep-alive connection's idle time counts");
         exchange.read(b"G");
-        assert_eq!(exchange.phase, Phase::Head { tail: 0 }, "the next head has the same deadline");
+        assert_eq!(exchange.phase, Phase::Head { tail: 0 }, "the next head has the head timeout from its first byte");
         exchange.read(b"ET /ws HTTP/1.1\r\n\r\n");
         exchange.wrote(b"HTTP/1.1 100 Continue\r\n\r\n", cx);
         assert_eq!(exchange.phase, Phase::Handling, "an interim response is not the response");

@@ -632,7 +632,10 @@ pub async fn run_with_source_extended<S: MotionSource>(
         listener,
         app.config.max_connections_per_address,
         app.config.address_limits_on_loopback,
-        Config::secs(app.config.request_timeout_secs),
+        listener::Timeouts {
+            head: Config::secs(app.config.request_timeout_secs),
+            idle: Config::secs(app.config.keep_alive_secs),
+        },
     )
     .with_proxies(app.proxies.clone());
     if let Some(acceptor) = tls {
