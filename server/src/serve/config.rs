@@ -77,8 +77,11 @@ pub struct Config {
     /// Most connections from one IP address at once (HTTP and WebSocket); more are closed at
     /// accept.
     pub max_connections_per_address: usize,
-    /// How long a new TCP connection has to send its first HTTP request head (seconds).
+    /// How long each HTTP request head has to arrive whole, from the connection's start or the
+    /// head's first byte (seconds).
     pub request_timeout_secs: f32,
+    /// How long an HTTP keep-alive connection may wait for its next request (seconds).
+    pub keep_alive_secs: f32,
     /// Most WebSocket connections from one IP address that have not said hello yet.
     pub max_pending_per_address: usize,
     /// Whether the per-address limits also hold for loopback peers (bots, load tests and a reverse
@@ -89,8 +92,14 @@ pub struct Config {
     /// the client, and the proxies themselves are not limited. A request that any other peer
     /// forwarded is never a local one (the admin surface wants its token).
     pub trusted_proxies: Vec<String>,
-    /// Most sessions held at once (connected or awaiting resume).
+    /// Most sessions held at once (connected or awaiting resume); when full, a new session evicts
+    /// the one detached longest, and is refused only if every one is connected.
     pub max_sessions: usize,
+    /// Most sessions opened from one IP address held at once (loopback as the other per-address
+    /// limits), the address's oldest detached one evicted first.
+    pub max_sessions_per_address: usize,
+    /// Most sessions one participant token holds at once, its oldest detached one evicted first.
+    pub max_sessions_per_token: usize,
     /// Largest accepted client message (bytes).
     pub max_message_bytes: usize,
     /// Largest accepted distance of a foot from the avatar (m), at most the runtime's limit.
@@ -156,10 +165,13 @@ impl Default for Config {
             allowed_hosts: Vec::new(),
             max_connections_per_address: 256,
             request_timeout_secs: 5.0,
+            keep_alive_secs: 75.0,
             max_pending_per_address: 8,
             address_limits_on_loopback: false,
             trusted_proxies: Vec::new(),
             max_sessions: 64,
+            max_sessions_per_address: 16,
+            max_sessions_per_token: 4,
             max_message_bytes: 16 * 1024,
             max_foot_distance_m: 1.5,
             heartbeat_secs: 5.0,
@@ -239,10 +251,13 @@ const KEYS: &[(&str, Kind)] = &[
     ("allowed_hosts", Kind::List),
     ("max_connections_per_address", Kind::Integer),
     ("request_timeout_secs", Kind::Float),
+    ("keep_alive_secs", Kind::Float),
     ("max_pending_per_address", Kind::Integer),
     ("address_limits_on_loopback", Kind::Bool),
     ("trusted_proxies", Kind::List),
     ("max_sessions", Kind::Integer),
+    ("max_sessions_per_address", Kind::Integer),
+    ("max_sessions_per_token", Kind::Integer),
     ("max_message_bytes", Kind::Integer),
     ("max_foot_distance_m", Kind::Float),
     ("heartbeat_secs", Kind::Float),
@@ -337,8 +352,10 @@ impl Config {
     /// Checks values against each other and the runtime's limits.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let invalid = |m: String| Err(ConfigError::Invalid(m));
-        if self.max_sessions == 0 {
-            return invalid("max_sessions must be at least 1".into());
+        if self.max_sessions == 0 || self.max_sessions_per_address == 0 || self.max_sessions_per_token == 0 {
+            return invalid(
+                "max_sessions, max_sessions_per_address and max_sessions_per_token must be at least 1".into(),
+            );
         }
         if self.threads == 0 {
             return invalid("threads must be at least 1".into());
@@ -376,6 +393,7 @@ impl Config {
             ("resume_grace_secs", self.resume_grace_secs),
             ("hello_timeout_secs", self.hello_timeout_secs),
             ("request_timeout_secs", self.request_timeout_secs),
+            ("keep_alive_secs", self.keep_alive_secs),
             ("shutdown_grace_secs", self.shutdown_grace_secs),
         ] {
             if !(secs.is_finite() && secs > 0.0 && secs < 86_400.0) {
@@ -464,6 +482,13 @@ impl Config {
     /// saying hello, being refused or closing.
     pub fn max_connections(&self) -> usize {
         self.max_sessions.saturating_add(self.max_sessions.max(16))
+    }
+
+    /// Most WebSocket connections waiting for their hello at once, the rest of
+    /// [`max_connections`](Self::max_connections) beside the sessions (a new one beyond evicts
+    /// the one waiting longest).
+    pub fn max_pending(&self) -> usize {
+        self.max_connections().saturating_sub(self.max_sessions).max(1)
     }
 
     /// The transport's hard message limit: larger messages drop the connection. Messages between
