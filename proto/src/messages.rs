@@ -516,6 +516,9 @@ pub enum EventCode {
     UnexpectedMessage,
     /// The motion source refused this step (its state is unchanged).
     StepFailed,
+    /// The session sent more marks (or moves) a second than the server records; the message
+    /// names the budget and how many were not recorded. Sent at most once a second.
+    RateLimited,
     /// Refusal: the first message was not a valid hello, or none came in time.
     BadHello,
     /// Refusal: the hello's protocol version is not this server's.
@@ -543,6 +546,7 @@ impl EventCode {
             Self::MessageTooLarge => "message_too_large",
             Self::UnexpectedMessage => "unexpected_message",
             Self::StepFailed => "step_failed",
+            Self::RateLimited => "rate_limited",
             Self::BadHello => "bad_hello",
             Self::UnsupportedVersion => "unsupported_version",
             Self::BadToken => "bad_token",

@@ -1,12 +1,16 @@
 //! Sessions that move between servers through the PostgreSQL cluster store, in process, with the
 //! shipped model: a drained server's lockstep session resumes on another and goes on with exactly
 //! the poses it would have had without the move; a server running another model (the int8 one)
-//! refuses it, naming both, and leaves it for one that can. Runs where `TOUCHWALKER_TEST_POSTGRES`
+//! refuses it, naming both, and leaves it for one that can; a realtime session resumed on
+//! another server while its first still holds the connection is stepped by one server at a time
+//! (the first stops before the second steps it), no tick of it is recorded twice, and a session
+//! beside it loses no frame. Runs where `TOUCHWALKER_TEST_POSTGRES`
 //! names a server (`scripts/with-postgres.sh`); the cross-process test with a proxy and SIGKILL is
 //! `tests/scale`.
 
 #![allow(clippy::unwrap_used)]
 
+mod walker;
 mod ws;
 
 use std::sync::Arc;
@@ -16,6 +20,7 @@ use tokio::net::TcpStream;
 use tokio::sync::oneshot;
 use touchwalker_proto::{Bye, ClientMessage, Encoding, EventCode, Mode, ServerMessage, close};
 use touchwalker_server::cluster::{ClusterStore, Identity};
+use touchwalker_server::record::{Recorder, RecorderSummary, Target};
 use touchwalker_server::runtime::synthetic::SyntheticWalk;
 use touchwalker_server::serve::{self, Config, Extensions, Hooks, SessionStore};
 use ws::{Client, HANG_GUARD, config, hello, repo, walk_input};
@@ -39,11 +44,17 @@ struct Server {
     stop: Option<oneshot::Sender<()>>,
     handle: tokio::task::JoinHandle<anyhow::Result<()>>,
     store: Option<Arc<ClusterStore>>,
+    recorder: Option<Recorder>,
 }
 
 impl Server {
     /// A server with `model`, sharing the cluster store at `url` (none: a reference server).
     async fn start(name: &str, model: &str, url: Option<&str>) -> Self {
+        Self::start_recording(name, model, url, false).await
+    }
+
+    /// The same, recording into the cluster's database too when `record` (as a deployment does).
+    async fn start_recording(name: &str, model: &str, url: Option<&str>, record: bool) -> Self {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let address = listener.local_addr().unwrap();
         let store = match url {
@@ -56,13 +67,24 @@ impl Server {
             None => None,
         };
         let config = Config { model: repo().join(model), record: "off".into(), ..config() };
+        let recorder = match (record, url) {
+            (true, Some(url)) => {
+                let (target, run) = (Target::parse(url), touchwalker_server::record::run_row(&config));
+                let started = tokio::task::spawn_blocking(move || {
+                    Recorder::start(target.open().unwrap(), run, std::time::Duration::from_millis(50), 65_536)
+                });
+                Some(started.await.unwrap().unwrap())
+            }
+            _ => None,
+        };
+        let hooks = Hooks { tap: recorder.as_ref().map(Recorder::tap) };
         let (stop, stopped) = oneshot::channel::<()>();
         let extensions =
             Extensions { sessions: store.clone().map(|s| s as Arc<dyn SessionStore>), ..Extensions::default() };
-        let handle = tokio::spawn(serve::run_extended(listener, config, Hooks::default(), extensions, async {
+        let handle = tokio::spawn(serve::run_extended(listener, config, hooks, extensions, async {
             let _ = stopped.await;
         }));
-        Self { address, stop: Some(stop), handle, store }
+        Self { address, stop: Some(stop), handle, store, recorder }
     }
 
     async fn connect(&self) -> Client {
@@ -79,7 +101,8 @@ impl Server {
         response
     }
 
-    async fn stop(mut self) {
+    /// Stops the server, its cluster store and its recorder (what it wrote, if it recorded).
+    async fn stop(mut self) -> Option<RecorderSummary> {
         if let Some(stop) = self.stop.take() {
             let _ = stop.send(());
         }
@@ -87,6 +110,8 @@ impl Server {
         if let Some(store) = self.store {
             tokio::task::spawn_blocking(move || store.finish()).await.unwrap();
         }
+        let recorder = self.recorder.take()?;
+        Some(tokio::task::spawn_blocking(move || recorder.finish()).await.unwrap())
     }
 }
 
@@ -200,4 +225,68 @@ async fn a_drained_servers_session_goes_on_elsewhere_exactly_and_another_model_r
     b.stop().await;
     int8.stop().await;
     reference.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_resumed_elsewhere_while_its_server_holds_it_is_stepped_by_one_server_at_a_time() {
+    let Some(url) = tokio::task::spawn_blocking(|| postgres_target("cluster_fence")).await.unwrap() else { return };
+    let model = "models/motionnet-int8.onnx";
+    let a = Server::start_recording("a", model, Some(&url), true).await;
+    let b = Server::start_recording("b", model, Some(&url), true).await;
+    let (stop, stopping) = tokio::sync::watch::channel(false);
+
+    // A session walking on b throughout, beside the move.
+    let mut bystander = b.connect().await;
+    let bystander_id = bystander.hello(Mode::Realtime).await.session_id;
+    let bystander = tokio::spawn(walker::walk(bystander, 0, stopping.clone()));
+    // The session walks on a long enough to be saved, then its client reconnects to b while its
+    // first connection stays open and goes on sending inputs to a.
+    let mut first = a.connect().await;
+    let hello_a = first.hello(Mode::Realtime).await;
+    let on_a = tokio::spawn(walker::walk(first, 0, stopping.clone()));
+    tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
+    let mut second = b.connect().await;
+    let resume = touchwalker_proto::ClientHello { resume_token: Some(hello_a.resume_token.clone()), ..hello(Mode::Realtime) };
+    let asked = std::time::Instant::now();
+    let resumed = second.hello_with(resume).await.unwrap();
+    let waited = asked.elapsed();
+    assert!(resumed.resumed && resumed.session_id == hello_a.session_id, "{resumed:?}");
+    let on_b = tokio::spawn(walker::walk(second, 10_000, stopping.clone()));
+    tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
+    let _ = stop.send(true);
+    let (on_a, on_b, bystander) = (on_a.await.unwrap(), on_b.await.unwrap(), bystander.await.unwrap());
+    let summary_a = a.stop().await.unwrap();
+    let summary_b = b.stop().await.unwrap();
+
+    assert_eq!(on_a.close, Some(close::TAKEN_OVER), "a lets the session go: {on_a:?}");
+    let (a_last_tick, a_last_ms) = *on_a.poses.last().unwrap();
+    let (b_first_tick, b_first_ms) = *on_b.poses.first().unwrap();
+    println!(
+        "resume on b waited {waited:?}; a's last pose tick {a_last_tick} at {a_last_ms} ms, b's first tick {b_first_tick} \
+         at {b_first_ms} ms (resumed at tick {}); a wrote {summary_a:?}, b {summary_b:?}",
+        resumed.pose.tick
+    );
+    assert!(a_last_ms <= b_first_ms, "a stepped the session after b began: {a_last_ms} > {b_first_ms} ms");
+    assert!(resumed.pose.tick > a_last_tick, "b numbers its ticks after a's last ({} <= {a_last_tick})", resumed.pose.tick);
+    assert_eq!((summary_a.frames_duplicate, summary_b.frames_duplicate), (0, 0), "no tick was recorded twice");
+    assert_eq!((summary_a.frames_lost, summary_b.frames_lost), (0, 0), "nothing was lost");
+
+    // The recording holds every pose either client got, each tick once, and the bystander's all.
+    let url_for_check = url.clone();
+    let (moved, beside) = tokio::task::spawn_blocking(move || {
+        let mut client = postgres::Client::connect(&url_for_check, postgres::NoTls).unwrap();
+        let ticks = |client: &mut postgres::Client, id: &str| -> Vec<i64> {
+            client.query("SELECT tick FROM frames WHERE session_id = $1 ORDER BY tick", &[&id]).unwrap().iter().map(|r| r.get(0)).collect()
+        };
+        (ticks(&mut client, &hello_a.session_id), ticks(&mut client, &bystander_id))
+    })
+    .await
+    .unwrap();
+    for (who, walked) in [("a", &on_a), ("b", &on_b)] {
+        let missing: Vec<u64> = walked.poses.iter().map(|(t, _)| *t).filter(|t| moved.binary_search(&(*t as i64)).is_err()).collect();
+        assert!(missing.is_empty(), "poses from {who} not recorded: {missing:?}");
+    }
+    let beside_missing =
+        bystander.poses.iter().filter(|(t, _)| beside.binary_search(&(*t as i64)).is_err()).count();
+    assert!(bystander.poses.len() > 60 && beside_missing == 0, "the bystander lost {beside_missing} of {} frames", bystander.poses.len());
 }

@@ -6,6 +6,13 @@
 //! on a second connection. The recording's schema is not touched (only read: a claimed
 //! session's last recorded tick).
 //!
+//! Handoffs are fenced ([`crate::serve::handoff`]): each save renews its session's lease (the
+//! row's `lease_ms`, on the database's clock, and the [`Lease`] the stepper checks, on this
+//! process's), a save that finds the session claimed revokes it at once and, a moment later, tells
+//! the claimant its last tick (`fence_tick`), and a claim of a session whose lease is still
+//! running waits for that word or the lease's end. An instance with no connection to the
+//! database any more (it died) is not waited for.
+//!
 //! The client is the synchronous `postgres` crate: every call here runs on a plain thread.
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -18,7 +25,7 @@ use postgres::{Client, NoTls, Transaction};
 use tracing::{info, warn};
 
 use crate::serve::SessionStore;
-use crate::serve::handoff::{ClaimOutcome, ClaimedState, STATE_FORMAT, SaveRow, SavedSession};
+use crate::serve::handoff::{ClaimOutcome, ClaimedState, Lease, Predecessor, STATE_FORMAT, SaveRow, SavedSession};
 use crate::serve::tap::now_ms;
 
 /// Rows (in batches) the writer's queue holds; beyond it saves are dropped and counted (the
@@ -63,15 +70,35 @@ CREATE TABLE IF NOT EXISTS cluster_session_states (
     saved_ms BIGINT NOT NULL,
     state BYTEA NOT NULL
 );
-CREATE INDEX IF NOT EXISTS cluster_session_states_by_token ON cluster_session_states (token_sha256)";
+CREATE INDEX IF NOT EXISTS cluster_session_states_by_token ON cluster_session_states (token_sha256);
+ALTER TABLE cluster_session_states ADD COLUMN IF NOT EXISTS lease_ms BIGINT NOT NULL DEFAULT 0;
+ALTER TABLE cluster_session_states ADD COLUMN IF NOT EXISTS lease_for_ms BIGINT NOT NULL DEFAULT 0;
+ALTER TABLE cluster_session_states ADD COLUMN IF NOT EXISTS fenced_instance TEXT;
+ALTER TABLE cluster_session_states ADD COLUMN IF NOT EXISTS fence_until_ms BIGINT NOT NULL DEFAULT 0;
+ALTER TABLE cluster_session_states ADD COLUMN IF NOT EXISTS fence_tick BIGINT";
 
-/// Saves a session's state, unless another instance has claimed it since.
+/// The database's clock in ms since the epoch (leases are compared on it, never across hosts).
+const DB_NOW: &str = "(extract(epoch from clock_timestamp()) * 1000)::bigint";
+/// How long after revoking a lease the claimant is told: a tick that began before the revocation
+/// has finished by then.
+const FENCE_SETTLE: Duration = Duration::from_millis(100);
+/// How often a claim waiting for the previous holder looks again.
+const FENCE_POLL: Duration = Duration::from_millis(20);
+
+/// Saves a session's state and renews its lease (`$17` ms from now; 0: let go), unless another
+/// instance has claimed it since.
 const UPSERT: &str = "INSERT INTO cluster_session_states (session_id, instance_id, token_sha256, state_format, mode, \
-     condition, model_name, model_hash, owner, client, participant, session_label, last_seq, steps, saved_ms, state) \
-     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16) \
+     condition, model_name, model_hash, owner, client, participant, session_label, last_seq, steps, saved_ms, state, \
+     lease_ms, lease_for_ms) \
+     VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, \
+     CASE WHEN $17 > 0 THEN (extract(epoch from clock_timestamp()) * 1000)::bigint + $17 ELSE 0 END, $17) \
      ON CONFLICT (session_id) DO UPDATE SET token_sha256 = EXCLUDED.token_sha256, last_seq = EXCLUDED.last_seq, \
-     steps = EXCLUDED.steps, saved_ms = EXCLUDED.saved_ms, state = EXCLUDED.state \
+     steps = EXCLUDED.steps, saved_ms = EXCLUDED.saved_ms, state = EXCLUDED.state, lease_ms = EXCLUDED.lease_ms, \
+     lease_for_ms = EXCLUDED.lease_for_ms \
      WHERE cluster_session_states.instance_id = EXCLUDED.instance_id";
+/// The word a claimant waits for: this instance (`$2`) stopped stepping session `$1` after tick `$3`.
+const FENCE_DONE: &str = "UPDATE cluster_session_states SET fenced_instance = NULL, fence_tick = $3 \
+     WHERE session_id = $1 AND fenced_instance = $2";
 const FORGET: &str = "DELETE FROM cluster_session_states WHERE session_id = $1 AND instance_id = $2";
 /// Saved states nobody resumed within the resume grace (their instance died; the client never came).
 const EXPIRE: &str = "DELETE FROM cluster_session_states WHERE saved_ms < $1";
@@ -86,8 +113,17 @@ fn pg_error(e: &postgres::Error) -> String {
     e.as_db_error().map_or_else(|| e.to_string(), |db| format!("{}: {}", db.code().code(), db.message()))
 }
 
-fn connect(url: &str) -> Result<Client, String> {
-    Client::connect(url, NoTls).map_err(|e| format!("cluster store: cannot connect: {}", pg_error(&e)))
+/// A connection named after the instance (`application_name`), so a claim can tell whether the
+/// instance it waits for is still connected.
+fn connect(url: &str, instance_id: &str) -> Result<Client, String> {
+    let mut config: postgres::Config =
+        url.parse().map_err(|e| format!("cluster store: {url:?} is not a PostgreSQL URL: {e}"))?;
+    config.application_name(&application_name(instance_id));
+    config.connect(NoTls).map_err(|e| format!("cluster store: cannot connect: {}", pg_error(&e)))
+}
+
+fn application_name(instance_id: &str) -> String {
+    format!("touchwalker-cluster {instance_id}")
 }
 
 fn mode_name(mode: touchwalker_proto::Mode) -> &'static str {
@@ -147,14 +183,14 @@ impl ClusterStore {
     /// Connects, creates the tables if missing, registers this instance and starts the writer.
     /// `grace_ms`: saved states older than this are removed (nobody resumed them).
     pub fn start(url: &str, identity: Identity, grace_ms: i64) -> Result<Self, String> {
-        let mut client = connect(url)?;
+        let mut client = connect(url, &identity.instance_id)?;
         let mut tx = client.transaction().map_err(|e| pg_error(&e))?;
         tx.execute("SELECT pg_advisory_xact_lock($1)", &[&CREATE_LOCK]).map_err(|e| pg_error(&e))?;
         tx.batch_execute(CREATE).map_err(|e| format!("cluster store: cannot create its tables: {}", pg_error(&e)))?;
         tx.commit().map_err(|e| pg_error(&e))?;
         let counters = Arc::new(Counters::default());
         let started_ms = i64_of(now_ms());
-        let mut writer_client = connect(url)?;
+        let mut writer_client = connect(url, &identity.instance_id)?;
         heartbeat(&mut writer_client, &identity, started_ms, &counters, 0.0)?;
         let (jobs, queue) = sync_channel(QUEUE);
         let taken = Arc::new(Mutex::new(Vec::new()));
@@ -166,6 +202,7 @@ impl ClusterStore {
             taken: Arc::clone(&taken),
             started_ms,
             grace_ms,
+            fenced: Vec::new(),
         };
         let thread = std::thread::Builder::new()
             .name("touchwalker-cluster".into())
@@ -191,11 +228,38 @@ impl ClusterStore {
         }
     }
 
+    /// Waits until the instance this one claimed `session_id` from says it stopped stepping it
+    /// (its last tick), or its lease ran out (then `lease_ran_out`); `None` if the session was
+    /// claimed again meanwhile.
+    fn await_fence(&self, session_id: &str, lease_ran_out: Predecessor) -> Result<Option<Predecessor>, String> {
+        let query = format!(
+            "SELECT instance_id, fenced_instance IS NULL, fence_tick, fence_until_ms - {DB_NOW} \
+             FROM cluster_session_states WHERE session_id = $1"
+        );
+        loop {
+            let row = self.with_direct(|client| client.query_opt(&query, &[&session_id]).map_err(|e| pg_error(&e)))?;
+            let Some(row) = row else { return Ok(None) };
+            if row.get::<_, &str>(0) != self.identity.instance_id {
+                return Ok(None);
+            }
+            let (told, tick, left_ms): (bool, Option<i64>, i64) = (row.get(1), row.get(2), row.get(3));
+            if told {
+                let last_tick = tick.and_then(|t| u64::try_from(t).ok()).unwrap_or(0);
+                return Ok(Some(Predecessor::Stopped { last_tick }));
+            }
+            if left_ms <= 0 {
+                return Ok(Some(lease_ran_out));
+            }
+            let left = Duration::from_millis(u64::try_from(left_ms).unwrap_or(1));
+            std::thread::sleep(FENCE_POLL.min(left));
+        }
+    }
+
     /// Runs `work` on the shared direct connection, reconnecting once if it was closed.
     fn with_direct<T>(&self, work: impl FnOnce(&mut Client) -> Result<T, String>) -> Result<T, String> {
         let mut client = self.direct.lock().unwrap_or_else(|e| e.into_inner());
         if client.is_closed() {
-            *client = connect(&self.url)?;
+            *client = connect(&self.url, &self.identity.instance_id)?;
         }
         work(&mut client)
     }
@@ -231,18 +295,27 @@ fn heartbeat(
         .map_err(|e| format!("cluster store: heartbeat: {}", pg_error(&e)))
 }
 
-/// Writes rows in one transaction (encoding each state here, off the stepper thread); the
-/// sessions another instance has claimed meanwhile (their rows were left as they are) go to `taken`.
+/// A session another instance claimed: its lease here (revoked) and when.
+struct Fenced {
+    session_id: String,
+    lease: Arc<Lease>,
+    at: Instant,
+}
+
+/// Writes rows in one transaction (encoding each state here, off the stepper thread). The
+/// sessions another instance has claimed meanwhile (their rows were left as they are) have their
+/// leases revoked at once and go to `taken`; the leases of the rows written are returned, to
+/// renew once the transaction commits.
 fn write_rows(
     tx: &mut Transaction<'_>,
     instance_id: &str,
     rows: Vec<SaveRow>,
-    taken: &mut Vec<String>,
-) -> Result<usize, String> {
+    taken: &mut Vec<Fenced>,
+) -> Result<Vec<(Arc<Lease>, u64, u64)>, String> {
     let statement = tx.prepare(UPSERT).map_err(|e| pg_error(&e))?;
     let saved_ms = i64_of(now_ms());
-    let mut written = 0;
-    for SaveRow { session: s, state } in rows {
+    let mut written = Vec::new();
+    for SaveRow { session: s, state, lease, made_ms, lease_ms } in rows {
         let state = match state.encode() {
             Ok(bytes) => bytes,
             Err(e) => {
@@ -271,16 +344,27 @@ fn write_rows(
                     &i64_of(s.steps),
                     &saved_ms,
                     &state,
+                    &i64_of(lease_ms),
                 ],
             )
             .map_err(|e| pg_error(&e))?;
         if updated == 0 {
-            taken.push(s.session_id);
+            lease.revoke();
+            taken.push(Fenced { session_id: s.session_id, lease, at: Instant::now() });
         } else {
-            written += 1;
+            written.push((lease, made_ms, lease_ms));
         }
     }
     Ok(written)
+}
+
+/// Renews the leases of committed rows.
+fn renew(written: &[(Arc<Lease>, u64, u64)]) {
+    for (lease, made_ms, lease_ms) in written {
+        if *lease_ms > 0 {
+            lease.renew(*made_ms, *lease_ms);
+        }
+    }
 }
 
 /// The writer thread: periodic saves and removals, batched, and the heartbeat.
@@ -292,6 +376,8 @@ struct Writer {
     taken: Arc<Mutex<Vec<String>>>,
     started_ms: i64,
     grace_ms: i64,
+    /// Sessions claimed elsewhere whose claimants have not yet been told this instance stopped.
+    fenced: Vec<Fenced>,
 }
 
 impl Writer {
@@ -299,7 +385,9 @@ impl Writer {
         let mut next_beat = Instant::now() + HEARTBEAT;
         let mut cpu = CpuClock::new();
         loop {
-            let wait = next_beat.saturating_duration_since(Instant::now());
+            let tell_at = self.fenced.iter().map(|f| f.at + FENCE_SETTLE).min();
+            let wake = tell_at.map_or(next_beat, |t| t.min(next_beat));
+            let wait = wake.saturating_duration_since(Instant::now());
             let mut jobs = Vec::new();
             let mut stop = false;
             match queue.recv_timeout(wait) {
@@ -315,6 +403,7 @@ impl Writer {
             if !jobs.is_empty() {
                 self.write(jobs);
             }
+            self.tell_fenced();
             if Instant::now() >= next_beat || stop {
                 next_beat = Instant::now() + HEARTBEAT;
                 self.beat(cpu.percent(), stop);
@@ -327,9 +416,34 @@ impl Writer {
 
     fn ensure_connected(&mut self) -> Result<(), String> {
         if self.client.is_closed() {
-            self.client = connect(&self.url)?;
+            self.client = connect(&self.url, &self.identity.instance_id)?;
         }
         Ok(())
+    }
+
+    /// Tells the claimants of sessions fenced at least [`FENCE_SETTLE`] ago which tick was the
+    /// last stepped here (kept for the next round if the database does not answer).
+    fn tell_fenced(&mut self) {
+        let due: Vec<Fenced> = {
+            let (due, wait) = std::mem::take(&mut self.fenced).into_iter().partition(|f| f.at.elapsed() >= FENCE_SETTLE);
+            self.fenced = wait;
+            due
+        };
+        for fenced in due {
+            let tick = i64_of(fenced.lease.last_tick());
+            let told = self.ensure_connected().and_then(|()| {
+                let id = &self.identity.instance_id;
+                self.client.execute(FENCE_DONE, &[&fenced.session_id, id, &tick]).map_err(|e| pg_error(&e))
+            });
+            match told {
+                Ok(_) => info!(session_id = fenced.session_id.as_str(), tick, "stopped stepping a session another instance claimed"),
+                Err(e) => {
+                    warn!("cluster store: cannot tell a claimant this instance stopped: {e}");
+                    self.fenced.push(fenced);
+                    return;
+                }
+            }
+        }
     }
 
     fn write(&mut self, jobs: Vec<Job>) {
@@ -358,10 +472,13 @@ impl Writer {
         });
         match result {
             Ok(written) => {
-                self.counters.saved.fetch_add(written as u64, Ordering::Relaxed);
+                renew(&written);
+                self.counters.saved.fetch_add(written.len() as u64, Ordering::Relaxed);
                 if !taken.is_empty() {
                     self.counters.taken.fetch_add(taken.len() as u64, Ordering::Relaxed);
-                    self.taken.lock().unwrap_or_else(|e| e.into_inner()).extend(taken);
+                    let ids = taken.iter().map(|f| f.session_id.clone());
+                    self.taken.lock().unwrap_or_else(|e| e.into_inner()).extend(ids);
+                    self.fenced.extend(taken);
                 }
             }
             Err(e) => {
@@ -441,11 +558,14 @@ impl SessionStore for ClusterStore {
         let mut taken = Vec::new();
         self.with_direct(|client| {
             let mut tx = client.transaction().map_err(|e| pg_error(&e))?;
-            write_rows(&mut tx, &instance_id, rows, &mut taken)?;
-            tx.commit().map_err(|e| pg_error(&e))
+            let written = write_rows(&mut tx, &instance_id, rows, &mut taken)?;
+            tx.commit().map_err(|e| pg_error(&e))?;
+            renew(&written);
+            Ok(())
         })?;
         if !taken.is_empty() {
-            return Err(format!("session {} was claimed by another instance meanwhile", taken.join(", ")));
+            let ids: Vec<&str> = taken.iter().map(|f| f.session_id.as_str()).collect();
+            return Err(format!("session {} was claimed by another instance meanwhile", ids.join(", ")));
         }
         self.counters.saved.fetch_add(count, Ordering::Relaxed);
         Ok(())
@@ -456,20 +576,23 @@ impl SessionStore for ClusterStore {
         token_sha256: &str,
         new_token_sha256: &str,
         participant: Option<&str>,
+        lease_ms: u64,
         check: &dyn Fn(&SavedSession, i32) -> Result<(), String>,
     ) -> Result<ClaimOutcome, String> {
         let instance_id = self.identity.instance_id.clone();
-        let outcome = self.with_direct(|client| {
+        let claimed = self.with_direct(|client| {
             let mut tx = client.transaction().map_err(|e| pg_error(&e))?;
-            let select = "SELECT session_id, instance_id, state_format, mode, condition, model_name, model_hash, owner, \
-                 client, participant, session_label, last_seq, steps, saved_ms, state FROM cluster_session_states \
-                 WHERE token_sha256 = $1 FOR UPDATE";
-            let Some(row) = tx.query_opt(select, &[&token_sha256]).map_err(|e| pg_error(&e))? else {
-                return Ok(ClaimOutcome::Unknown);
+            let select = format!(
+                "SELECT session_id, instance_id, state_format, mode, condition, model_name, model_hash, owner, \
+                 client, participant, session_label, last_seq, steps, saved_ms, state, lease_ms, lease_for_ms, {DB_NOW} \
+                 FROM cluster_session_states WHERE token_sha256 = $1 FOR UPDATE"
+            );
+            let Some(row) = tx.query_opt(&select, &[&token_sha256]).map_err(|e| pg_error(&e))? else {
+                return Ok(Err(ClaimOutcome::Unknown));
             };
             let owner: Option<String> = row.get(7);
             if participant.is_some_and(|p| owner.as_deref() != Some(p)) {
-                return Ok(ClaimOutcome::Unknown);
+                return Ok(Err(ClaimOutcome::Unknown));
             }
             let mode = match row.get::<_, &str>(3) {
                 "lockstep" => touchwalker_proto::Mode::Lockstep,
@@ -477,7 +600,7 @@ impl SessionStore for ClusterStore {
             };
             let condition_text: String = row.get(4);
             let Ok(condition) = condition_text.parse() else {
-                return Ok(ClaimOutcome::Incompatible(format!("its condition `{condition_text}` is unknown here")));
+                return Ok(Err(ClaimOutcome::Incompatible(format!("its condition `{condition_text}` is unknown here"))));
             };
             let session = SavedSession {
                 session_id: row.get(0),
@@ -494,7 +617,7 @@ impl SessionStore for ClusterStore {
                 steps: u64::try_from(row.get::<_, i64>(12)).unwrap_or(0),
             };
             if let Err(why) = check(&session, row.get(2)) {
-                return Ok(ClaimOutcome::Incompatible(why));
+                return Ok(Err(ClaimOutcome::Incompatible(why)));
             }
             // The recording, where it is in this same database: the session's last recorded tick.
             let has_frames: bool =
@@ -506,24 +629,65 @@ impl SessionStore for ClusterStore {
             } else {
                 None
             };
+            // The previous holder's lease: still running and the instance still connected, the
+            // claim waits for it to stop (or the lease to end).
+            let from_instance: String = row.get(1);
+            let (lease_until, lease_for, db_now): (i64, i64, i64) = (row.get(15), row.get(16), row.get(17));
+            let connected: bool = lease_until > db_now
+                && tx
+                    .query_one(
+                        "SELECT EXISTS (SELECT 1 FROM pg_stat_activity WHERE application_name = $1)",
+                        &[&application_name(&from_instance)],
+                    )
+                    .map_err(|e| pg_error(&e))?
+                    .get(0);
+            let wait_for = connected.then(|| from_instance.clone());
+            let update = format!(
+                "UPDATE cluster_session_states SET instance_id = $2, token_sha256 = $3, lease_ms = {DB_NOW} + $4, \
+                 lease_for_ms = $4, fenced_instance = $5, fence_until_ms = $6, fence_tick = NULL WHERE session_id = $1"
+            );
             tx.execute(
-                "UPDATE cluster_session_states SET instance_id = $2, token_sha256 = $3 WHERE session_id = $1",
-                &[&session.session_id, &instance_id, &new_token_sha256],
+                &update,
+                &[&session.session_id, &instance_id, &new_token_sha256, &i64_of(lease_ms), &wait_for, &lease_until],
             )
             .map_err(|e| pg_error(&e))?;
             tx.commit().map_err(|e| pg_error(&e))?;
-            Ok(ClaimOutcome::Claimed(Box::new(ClaimedState {
+            let previous = if lease_until > 0 {
+                Predecessor::LeaseRanOut { lease_ms: u64::try_from(lease_for).unwrap_or(0) }
+            } else {
+                Predecessor::Released
+            };
+            let claimed = ClaimedState {
                 session,
                 state: row.get(14),
-                from_instance: row.get(1),
+                from_instance,
                 saved_ms: row.get(13),
                 recorded_steps: recorded.and_then(|t| u64::try_from(t).ok()),
-            })))
+                previous,
+            };
+            Ok(Ok((claimed, wait_for.is_some())))
         })?;
-        if matches!(outcome, ClaimOutcome::Claimed(_)) {
-            self.counters.claimed.fetch_add(1, Ordering::Relaxed);
+        let (mut claimed, wait) = match claimed {
+            Ok(claimed) => claimed,
+            Err(outcome) => return Ok(outcome),
+        };
+        if wait {
+            match self.await_fence(&claimed.session.session_id, claimed.previous)? {
+                Some(previous) => claimed.previous = previous,
+                None => {
+                    let message = "another server claimed it meanwhile; resume again".to_owned();
+                    return Ok(ClaimOutcome::Incompatible(message));
+                }
+            }
         }
-        Ok(outcome)
+        info!(
+            session_id = claimed.session.session_id.as_str(),
+            from = claimed.from_instance.as_str(),
+            previous = ?claimed.previous,
+            "claimed a session"
+        );
+        self.counters.claimed.fetch_add(1, Ordering::Relaxed);
+        Ok(ClaimOutcome::Claimed(Box::new(claimed)))
     }
 
     fn rotate_token(&self, session_id: &str, token_sha256: &str) -> Result<(), String> {

@@ -33,6 +33,10 @@ pub struct BenchRow {
     pub written: u64,
     /// Frames lost (queue full or failed writes).
     pub lost: u64,
+    /// Failed transactions.
+    pub write_errors: u64,
+    /// Frames skipped as already recorded (their session and tick were in the store).
+    pub duplicates: u64,
     /// Frames written per second of wall time, until the recorder had written everything.
     pub frames_per_sec: f64,
     /// How long the recorder needed after the last offer to write everything (s).
@@ -86,8 +90,10 @@ pub fn run(target: &Target, sessions: usize, seconds: f64, paced: bool, queue: u
     let backend = store.backend().to_owned();
     let bytes_before = store.size_bytes()?;
     drop(store);
+    // Session ids unique to this run, so a store reused from earlier runs holds none of them.
+    let run_tag = super::random_hex(8);
     let run = RunRow {
-        run_id: format!("bench-{}", super::random_hex(4)),
+        run_id: format!("bench-{run_tag}"),
         started_ms: super::now_ms(),
         host: super::host_name(),
         pid: i64::from(std::process::id()),
@@ -98,7 +104,7 @@ pub fn run(target: &Target, sessions: usize, seconds: f64, paced: bool, queue: u
     let recorder = Recorder::start(target.open()?, run, Duration::from_millis(200), queue)?;
     let tap = recorder.tap();
     let metrics = Arc::new(Metrics::default());
-    let ids: Vec<String> = (0..sessions).map(|s| format!("bench{}{s:08x}", super::random_hex(2))).collect();
+    let ids: Vec<String> = (0..sessions).map(|s| format!("bench{run_tag}{s:06x}")).collect();
     for id in &ids {
         tap.offer(
             TapEvent::SessionStarted {
@@ -154,7 +160,16 @@ pub fn run(target: &Target, sessions: usize, seconds: f64, paced: bool, queue: u
     }
     let last_offer = Instant::now();
     drop(tap);
+    let shared = recorder.shared();
     let summary = recorder.finish();
+    if summary.write_errors > 0 {
+        let why = shared.degraded().unwrap_or_default();
+        anyhow::bail!(
+            "the recorder's writes to {backend} failed {} times ({} of {offered} frames written): {why}",
+            summary.write_errors,
+            summary.frames_written
+        );
+    }
     let drain_secs = last_offer.elapsed().as_secs_f64();
     let total_secs = started.elapsed().as_secs_f64();
     // The tap's drops and the recorder's failed writes are both counted here.
@@ -170,6 +185,8 @@ pub fn run(target: &Target, sessions: usize, seconds: f64, paced: bool, queue: u
         offered,
         written: summary.frames_written,
         lost,
+        write_errors: summary.write_errors,
+        duplicates: summary.frames_duplicate,
         frames_per_sec: summary.frames_written as f64 / total_secs,
         drain_secs,
         bytes,

@@ -194,8 +194,8 @@ pub fn recordings(command: RecordingsCommand) -> anyhow::Result<()> {
                 for paced in std::iter::once(true).chain(flat_out.then_some(false)) {
                     let row = super::bench::run(&target, n, seconds, paced, queue)?;
                     eprintln!(
-                        "{} {} sessions {}: {:.0} frames/s, {} lost",
-                        row.backend, n, row.load, row.frames_per_sec, row.lost
+                        "{} {} sessions {}: {:.0} frames/s, {} lost, {} skipped as already recorded",
+                        row.backend, n, row.load, row.frames_per_sec, row.lost, row.duplicates
                     );
                     rows.push(row);
                 }

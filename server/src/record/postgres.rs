@@ -23,7 +23,15 @@ const MIGRATION_LOCK: i64 = 0x7475_6368_7761_6c6b;
 pub struct PostgresStore {
     client: Client,
     url: String,
+    /// Whether this connection has its staging table for frames (a temporary table: made again
+    /// after a reconnect).
+    staging: bool,
 }
+
+/// Frames are copied into this per-connection table, then moved into `frames` skipping the
+/// (session, tick) pairs already there (`COPY` itself cannot skip a conflict).
+const CREATE_STAGING: &str = "CREATE TEMPORARY TABLE IF NOT EXISTS frames_incoming \
+     (LIKE frames INCLUDING DEFAULTS) ON COMMIT DELETE ROWS";
 
 fn err(e: postgres::Error) -> StoreError {
     // The server's own message (e.g. "could not extend file: No space left on device").
@@ -35,7 +43,7 @@ impl PostgresStore {
     /// Connects and migrates.
     pub fn open(url: &str) -> Result<Self, StoreError> {
         let client = Client::connect(url, NoTls).map_err(err)?;
-        let mut store = Self { client, url: url.to_owned() };
+        let mut store = Self { client, url: url.to_owned(), staging: false };
         super::store::migrate(&mut store)?;
         Ok(store)
     }
@@ -201,12 +209,18 @@ impl Store for PostgresStore {
         Ok(marked)
     }
 
-    fn write(&mut self, batch: &Batch) -> Result<(), StoreError> {
+    fn write(&mut self, batch: &Batch) -> Result<u64, StoreError> {
         if self.client.is_closed() {
             // The server restarted or the network dropped: connect again (the batch that failed
             // was counted lost; this one may make it).
             self.client = Client::connect(&self.url, NoTls).map_err(err)?;
+            self.staging = false;
         }
+        if !self.staging && !batch.frames.is_empty() {
+            self.client.batch_execute(CREATE_STAGING).map_err(err)?;
+            self.staging = true;
+        }
+        let mut duplicates = 0;
         let mut tx = self.client.transaction().map_err(err)?;
         for m in &batch.models {
             tx.execute(schema::INSERT_MODEL, &[&m.name, &m.hash, &m.fps, &m.max_turn_rad, &m.skeleton_json])
@@ -231,8 +245,8 @@ impl Store for PostgresStore {
             .map_err(err)?;
         }
         if !batch.frames.is_empty() {
-            let sink =
-                tx.copy_in(&format!("COPY frames ({}) FROM STDIN BINARY", FRAME_COLUMNS.join(", "))).map_err(err)?;
+            let columns = FRAME_COLUMNS.join(", ");
+            let sink = tx.copy_in(&format!("COPY frames_incoming ({columns}) FROM STDIN BINARY")).map_err(err)?;
             let mut writer = BinaryCopyInWriter::new(sink, &FRAME_TYPES);
             for f in &batch.frames {
                 let part = |v: Option<[f32; 2]>, i: usize| v.map(|p| p[i]);
@@ -271,6 +285,16 @@ impl Store for PostgresStore {
                 writer.write(&values).map_err(err)?;
             }
             writer.finish().map_err(err)?;
+            let moved = tx
+                .execute(
+                    &format!(
+                        "INSERT INTO frames ({columns}) SELECT {columns} FROM frames_incoming \
+                         ON CONFLICT (session_id, tick) DO NOTHING"
+                    ),
+                    &[],
+                )
+                .map_err(err)?;
+            duplicates = (batch.frames.len() as u64).saturating_sub(moved);
         }
         for e in &batch.events {
             tx.execute(
@@ -288,7 +312,8 @@ impl Store for PostgresStore {
         if let Some((run_id, now)) = &batch.heartbeat {
             tx.execute(schema::HEARTBEAT, &[run_id, now]).map_err(err)?;
         }
-        tx.commit().map_err(err)
+        tx.commit().map_err(err)?;
+        Ok(duplicates)
     }
 
     fn stop_run(&mut self, run_id: &str, now_ms: i64) -> Result<(), StoreError> {

@@ -21,6 +21,8 @@ use crate::serve::{Tap, TapEvent};
 
 /// Frames in one transaction at most (a backlog is written in several).
 const MAX_BATCH_FRAMES: usize = 20_000;
+/// Losses and skipped duplicates are logged at most this often (each warning carries totals).
+pub(crate) const LOSS_WARN_EVERY: Duration = Duration::from_secs(5);
 /// How often an idle recorder says its run is alive.
 const HEARTBEAT: Duration = Duration::from_secs(1);
 /// A run that has not said so for this long is gone (its open sessions were cut); a run of this
@@ -36,6 +38,8 @@ pub struct RecorderSummary {
     pub frames_lost: u64,
     /// Failed writes.
     pub write_errors: u64,
+    /// Frames skipped because their (session, tick) was already recorded.
+    pub frames_duplicate: u64,
 }
 
 /// A running recorder.
@@ -75,6 +79,7 @@ impl Recorder {
             models: HashSet::new(),
             pending_lost: HashMap::new(),
             degraded: false,
+            duplicate_warned: None,
         };
         let flag = Arc::clone(&stop);
         let thread = std::thread::Builder::new()
@@ -108,6 +113,7 @@ impl Recorder {
             frames_written: self.health.frames_written.load(Ordering::Relaxed),
             frames_lost: self.health.frames_lost.load(Ordering::Relaxed),
             write_errors: self.health.write_errors.load(Ordering::Relaxed),
+            frames_duplicate: self.health.frames_duplicate.load(Ordering::Relaxed),
         }
     }
 }
@@ -127,6 +133,8 @@ struct Writer {
     /// Losses not yet written.
     pending_lost: HashMap<String, Lost>,
     degraded: bool,
+    /// When skipped duplicates were last logged.
+    duplicate_warned: Option<Instant>,
 }
 
 /// `"name hash"` → (name, hash).
@@ -228,6 +236,7 @@ impl Writer {
     }
 
     fn add(&mut self, event: TapEvent, batch: &mut Batch) {
+        self.shared.taken(&event);
         let now = super::now_ms();
         match event {
             TapEvent::SessionStarted { session_id, mode, condition, client, participant, session_label, model } => {
@@ -335,11 +344,24 @@ impl Writer {
             .collect();
         batch.heartbeat = Some((self.run_id.clone(), super::now_ms()));
         match self.store.write(batch) {
-            Ok(()) => {
+            Ok(duplicates) => {
                 for l in &batch.lost {
                     self.pending_lost.remove(&l.session_id);
                 }
-                self.health.frames_written.fetch_add(batch.frames.len() as u64, Ordering::Relaxed);
+                if duplicates > 0 {
+                    self.health.frames_duplicate.fetch_add(duplicates, Ordering::Relaxed);
+                    let total = self.health.frames_duplicate.load(Ordering::Relaxed);
+                    if self.duplicate_warned.is_none_or(|t| t.elapsed() >= LOSS_WARN_EVERY) {
+                        self.duplicate_warned = Some(Instant::now());
+                        warn!(
+                            skipped = duplicates,
+                            total,
+                            "recording: frames whose (session, tick) was already recorded were skipped (two servers stepped one session?)"
+                        );
+                    }
+                }
+                let written = (batch.frames.len() as u64).saturating_sub(duplicates);
+                self.health.frames_written.fetch_add(written, Ordering::Relaxed);
                 self.health.batches.fetch_add(1, Ordering::Relaxed);
                 // Only a batch that carried frames or events proves the store takes them again
                 // (a heartbeat or an ended session fits where a frame no longer does).

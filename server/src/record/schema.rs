@@ -206,10 +206,15 @@ pub const FRAME_COLUMNS: &[&str] = &[
     "stick_y",
 ];
 
-/// `INSERT INTO frames (...) VALUES ($1, ...)`.
+/// `INSERT INTO frames (...) VALUES ($1, ...)`, skipping a (session, tick) already recorded (a
+/// tick two servers both stepped, a reused file): the row is counted, the batch goes on.
 pub fn insert_frame_sql() -> String {
     let params: Vec<String> = (1..=FRAME_COLUMNS.len()).map(|i| format!("${i}")).collect();
-    format!("INSERT INTO frames ({}) VALUES ({})", FRAME_COLUMNS.join(", "), params.join(", "))
+    format!(
+        "INSERT INTO frames ({}) VALUES ({}) ON CONFLICT (session_id, tick) DO NOTHING",
+        FRAME_COLUMNS.join(", "),
+        params.join(", ")
+    )
 }
 
 /// `SELECT ... FROM frames WHERE session_id = $1 ORDER BY tick`.

@@ -185,8 +185,9 @@ impl Store for SqliteStore {
         Ok(marked as u64)
     }
 
-    fn write(&mut self, batch: &Batch) -> Result<(), StoreError> {
+    fn write(&mut self, batch: &Batch) -> Result<u64, StoreError> {
         let tx = self.connection.transaction().map_err(err)?;
+        let mut duplicates = 0;
         for m in &batch.models {
             tx.prepare_cached(&q(schema::INSERT_MODEL))
                 .and_then(|mut s| s.execute(params![m.name, m.hash, m.fps, m.max_turn_rad, m.skeleton_json]))
@@ -213,7 +214,7 @@ impl Store for SqliteStore {
         if !batch.frames.is_empty() {
             let mut insert = tx.prepare_cached(&q(&schema::insert_frame_sql())).map_err(err)?;
             for f in &batch.frames {
-                insert
+                let inserted = insert
                     .execute(params![
                         f.session_id,
                         f.tick,
@@ -244,6 +245,7 @@ impl Store for SqliteStore {
                         pair(f.stick, 1),
                     ])
                     .map_err(err)?;
+                duplicates += u64::from(inserted == 0);
             }
         }
         for e in &batch.events {
@@ -271,7 +273,8 @@ impl Store for SqliteStore {
         if let Some((run_id, now)) = &batch.heartbeat {
             tx.execute(&q(&q(schema::HEARTBEAT)), params![run_id, now]).map_err(err)?;
         }
-        tx.commit().map_err(err)
+        tx.commit().map_err(err)?;
+        Ok(duplicates)
     }
 
     fn stop_run(&mut self, run_id: &str, now_ms: i64) -> Result<(), StoreError> {

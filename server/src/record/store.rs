@@ -132,8 +132,9 @@ pub trait Store: Send {
     /// how many it marked.
     fn begin_run(&mut self, run: &RunRow, gone: &[String]) -> Result<u64, StoreError>;
 
-    /// Writes a batch in one transaction (all or nothing).
-    fn write(&mut self, batch: &Batch) -> Result<(), StoreError>;
+    /// Writes a batch in one transaction (all or nothing); a frame whose (session, tick) the
+    /// recording already holds is skipped, never failing the batch. Returns the frames skipped.
+    fn write(&mut self, batch: &Batch) -> Result<u64, StoreError>;
 
     /// A run ended cleanly.
     fn stop_run(&mut self, run_id: &str, now_ms: i64) -> Result<(), StoreError>;

@@ -121,6 +121,11 @@ pub struct Config {
     pub record_batch_ms: u64,
     /// Events the recorder's queue holds before the tap drops (and counts) them.
     pub record_queue: usize,
+    /// Marks (and scene moves) one session may send a second; beyond it they are refused with a
+    /// `rate_limited` event and not recorded (a burst of one second's worth is allowed).
+    pub max_marks_per_sec: u32,
+    /// Bytes of marks (label and data) one session may send a second, likewise.
+    pub max_mark_bytes_per_sec: usize,
     /// The shared store of live sessions' motion states and of the instances (`postgres://...`),
     /// so a session resumes on another instance behind the same proxy; `off` (`docs/deploy.md`).
     pub cluster: String,
@@ -174,6 +179,8 @@ impl Default for Config {
             record: "recording.db".into(),
             record_batch_ms: 200,
             record_queue: 65_536,
+            max_marks_per_sec: 50,
+            max_mark_bytes_per_sec: 64 * 1024,
             cluster: "off".into(),
             instance: String::new(),
             state_save_ms: 500,
@@ -257,6 +264,8 @@ const KEYS: &[(&str, Kind)] = &[
     ("record", Kind::Text),
     ("record_batch_ms", Kind::Integer),
     ("record_queue", Kind::Integer),
+    ("max_marks_per_sec", Kind::Integer),
+    ("max_mark_bytes_per_sec", Kind::Integer),
     ("cluster", Kind::Text),
     ("instance", Kind::Text),
     ("state_save_ms", Kind::Integer),
@@ -350,6 +359,14 @@ impl Config {
             return invalid(format!(
                 "network_coalesce_us is {}, it must be at most {MAX_NETWORK_COALESCE_US} (every message waits up to that long)",
                 self.network_coalesce_us
+            ));
+        }
+        if self.max_marks_per_sec == 0 || self.max_mark_bytes_per_sec < touchwalker_proto::MARK_DATA_MAX {
+            return invalid(format!(
+                "max_marks_per_sec must be at least 1 and max_mark_bytes_per_sec at least {} (one full mark); they are {} and {}",
+                touchwalker_proto::MARK_DATA_MAX,
+                self.max_marks_per_sec,
+                self.max_mark_bytes_per_sec
             ));
         }
         if self.outgoing_queue == 0 {

@@ -264,9 +264,12 @@ async fn resume_saved(
     let (old_hash, new_hash) = (token_sha256(token), token_sha256(&fresh));
     let offers = app.stepper.offers.clone();
     let (store_for_claim, participant) = (Arc::clone(store), owner.clone());
+    let lease_ms = super::handoff::lease_ms(app.config.state_save_ms);
+    // The lease the claim gives this server runs from before it was asked for.
+    let claim_started_ms = super::handoff::monotonic_ms();
     let outcome = tokio::task::spawn_blocking(move || {
         let check = |saved: &SavedSession, format: i32| check_compatible(saved, format, &offers);
-        store_for_claim.claim(&old_hash, &new_hash, participant.as_deref(), &check)
+        store_for_claim.claim(&old_hash, &new_hash, participant.as_deref(), lease_ms, &check)
     })
     .await
     .map_err(|e| e.to_string())
@@ -284,15 +287,19 @@ async fn resume_saved(
             return Err(event(EventCode::UnknownResumeToken, message, None));
         }
     };
-    let ClaimedState { session, state, from_instance, saved_ms, recorded_steps } = *claimed;
-    // Recorded ticks stay unique: the session goes on after both its save and its last recorded frame.
-    let steps = recorded_steps.map_or(session.steps, |r| session.steps.max(r + 1));
+    let ClaimedState { session, state, from_instance, saved_ms, recorded_steps, previous } = *claimed;
+    // Ticks stay unique: the session goes on after its save, after every tick its previous server
+    // can have stepped, and after its last recorded frame.
+    let fps = app.stepper.offer(session.condition).map_or(app.stepper.info.fps, |i| i.fps);
+    let after_previous = previous.continue_from(session.steps, fps);
+    let steps = recorded_steps.map_or(after_previous, |r| after_previous.max(r + 1));
     let age_ms = i64::try_from(super::tap::now_ms()).unwrap_or(i64::MAX).saturating_sub(saved_ms);
     let detail = serde_json::json!({
         "from_instance": from_instance,
         "saved_steps": session.steps,
         "saved_age_ms": age_ms,
         "recorded_steps": recorded_steps,
+        "previous": format!("{previous:?}"),
         "steps": steps,
     })
     .to_string();
@@ -305,6 +312,7 @@ async fn resume_saved(
     );
     let (id, mode, condition) = (session.session_id.clone(), session.mode, session.condition);
     let link = Arc::new(SessionLink::new());
+    link.lease.renew(claim_started_ms, lease_ms);
     let restoring = Box::new(Restoring { session, state, steps, detail });
     let reply = app.stepper.request(|reply| Command::Restore { restoring, link: Arc::clone(&link), reply }).await;
     let pose = match reply {

@@ -62,6 +62,8 @@ pub(crate) struct SessionLink {
     latest_tick: AtomicU64,
     /// SHA-256 of the current resume token, for the session-state store (`handoff`).
     resume_sha256: Mutex<String>,
+    /// This server's right to step the session (ends only where a shared store holds it).
+    pub lease: std::sync::Arc<super::handoff::Lease>,
 }
 
 impl SessionLink {

@@ -9,7 +9,8 @@
 //! - [`adapter`]: every proto <-> runtime conversion (input validation, poses, step errors).
 //! - [`handshake`]: a connection's hello, turned into a new or resumed session or a refusal.
 //! - [`session`]: a session's message loop and send task; [`gate`]: the future wrapper that keeps
-//!   their quiet branches from being polled on every wake-up.
+//!   their quiet branches from being polled on every wake-up; [`budget`]: what a session may
+//!   make the server store (marks a second, refusals as one row per kind a second).
 //! - [`lifetime`]: what happens to a session whose connection goes (resume grace).
 //! - [`listener`]: TCP accept: per-address limits, the request-head timeout, socket options;
 //!   [`tls`]: TLS served directly from a configured certificate and key.
@@ -39,6 +40,7 @@ mod access;
 pub(crate) mod adapter;
 mod awake;
 pub mod baseline;
+mod budget;
 pub mod conditions;
 pub mod config;
 mod connection;
@@ -514,6 +516,7 @@ pub async fn run_with_source_extended<S: MotionSource>(
     let saving = sessions.clone().map(|store| stepper::Saving {
         store,
         every_ticks: (f64::from(source.info().fps) * config.state_save_ms as f64 / 1e3).round().max(1.0) as u64,
+        lease_ms: handoff::lease_ms(config.state_save_ms),
     });
     let awake = awake::KeepAwake::new(config.keep_awake_sessions);
     let stepper = StepperHandle::spawn(source, Arc::clone(&metrics), hooks.tap, saving, awake)?;

@@ -16,10 +16,11 @@ use std::time::Duration;
 
 use tokio::sync::{Notify, mpsc, oneshot, watch};
 use tokio::time::{Instant, sleep_until, timeout};
-use touchwalker_proto::{Bye, ClientMessage, EventCode, Input, Mode, ServerMessage, close};
+use touchwalker_proto::{Bye, ClientMessage, Event, EventCode, Input, Mode, ServerMessage, close};
 use tracing::{Instrument, debug, info};
 
 use super::App;
+use super::budget::{MarkBudget, RefusalLog};
 use super::adapter::{InputCheck, event, input_from_wire, loggable, relocation_from_wire, step_error_event};
 use super::config::Config;
 use super::connection::{Connection, Reader, Received, Writer};
@@ -54,6 +55,51 @@ enum End {
     /// The client sent what the transport cannot take; close with this code.
     Violation(u16, String),
     Dropped(String),
+}
+
+/// What the session's client may still make the server store: its mark budget and its
+/// refusals on their way to the recording ([`super::budget`]).
+struct Budget {
+    marks: MarkBudget,
+    refusals: RefusalLog,
+}
+
+impl Budget {
+    fn new(config: &Config) -> Self {
+        let marks = MarkBudget::new(config.max_marks_per_sec, config.max_mark_bytes_per_sec, std::time::Instant::now());
+        Self { marks, refusals: RefusalLog::default() }
+    }
+
+    /// Records `mark` if the budget has room; otherwise counts it and returns the event to send
+    /// the client, if one is due.
+    fn record_mark(&mut self, app: &App, id: &str, mark: TapEvent) -> Option<Event> {
+        let size = match &mark {
+            TapEvent::Mark { label, data, .. } => label.len() + data.as_ref().map_or(0, String::len),
+            _ => 0,
+        };
+        match self.spend(app, id, size) {
+            Ok(()) => {
+                app.record(mark);
+                None
+            }
+            Err(tell) => tell,
+        }
+    }
+
+    /// Spends the budget on one mark (or move) of `size` bytes; a refusal is counted and gathered
+    /// for the recording here, and the event to tell the client, if due, returned.
+    fn spend(&mut self, app: &App, id: &str, size: usize) -> Result<(), Option<Event>> {
+        let now = std::time::Instant::now();
+        let Err(tell) = self.marks.spend(size, now) else { return Ok(()) };
+        if tell.is_none() {
+            app.metrics.count_event(EventCode::RateLimited);
+            let notice = || {
+                TapEvent::happened(id, EventCode::RateLimited.as_str(), "marks over the session's budget not recorded")
+            };
+            self.refusals.note(EventCode::RateLimited, now, notice, |row| app.record(row));
+        }
+        Err(tell)
+    }
 }
 
 /// What ends a session while it waits: shutdown, takeover, the idle deadline. One long-lived
@@ -143,6 +189,7 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
     let idle = Config::secs(app.config.idle_timeout_secs);
     let mut watch = Watch::new(app.shutdown.clone(), app.draining.subscribe(), Arc::clone(&claimed.taken_over), idle);
     let mut sender_finished = false;
+    let mut budget = Budget::new(&app.config);
     let end = loop {
         let received = tokio::select! {
             biased;
@@ -154,10 +201,12 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
             received = reader.next() => received,
         };
         watch.heard();
-        if let Err(end) = handle(app, &claimed, received, &out, &mut watch).await {
+        budget.refusals.flush_due(std::time::Instant::now(), |row| app.record(row));
+        if let Err(end) = handle(app, &claimed, received, &out, &mut watch, &mut budget).await {
             break end;
         }
     };
+    budget.refusals.flush(|row| app.record(row));
     let gone = match &end {
         End::TakenOver => Some("another connection resumed the session".to_owned()),
         End::Idle => Some("idle timeout".to_owned()),
@@ -179,20 +228,22 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
     if timeout(FLUSH_TIMEOUT, &mut sender).await.is_err() {
         sender.get_mut().abort();
     } else if handshake {
-        finish_keeping_marks(app, &claimed.id, &mut reader).await;
+        finish_keeping_marks(app, &claimed.id, &mut reader, &mut budget).await;
     }
+    budget.refusals.flush(|row| app.record(row));
 }
 
 /// After our close frame: reads until the client's close (or [`FLUSH_TIMEOUT`]), recording the
 /// marks it sent before it saw ours, so a study's last markers are kept; inputs are no longer
 /// applied.
-async fn finish_keeping_marks(app: &App, id: &str, reader: &mut Reader) {
+async fn finish_keeping_marks(app: &App, id: &str, reader: &mut Reader, budget: &mut Budget) {
     let _ = timeout(FLUSH_TIMEOUT, async {
         loop {
             match reader.next().await {
                 Received::Message(ClientMessage::Mark(mark)) => {
                     if let Ok(mark) = TapEvent::mark(id, mark) {
-                        app.record(mark);
+                        // Within the budget still; the client is no longer told.
+                        let _ = budget.record_mark(app, id, mark);
                     }
                 }
                 Received::Closed(_) | Received::Violation { .. } => return,
@@ -297,11 +348,12 @@ async fn handle(
     received: Received,
     out: &mpsc::Sender<Outgoing>,
     watch: &mut Watch,
+    budget: &mut Budget,
 ) -> Result<(), End> {
     let message = match received {
         Received::Message(message) => message,
         Received::Heartbeat => return Ok(()),
-        Received::Refused(e) => return queue(app, &claimed.id, out, watch, ServerMessage::Event(e)).await,
+        Received::Refused(e) => return queue(app, &claimed.id, out, watch, &mut budget.refusals, ServerMessage::Event(e)).await,
         Received::Closed(why) => return Err(End::Dropped(why)),
         Received::Violation { code, reason } => return Err(End::Violation(code, reason)),
     };
@@ -312,38 +364,49 @@ async fn handle(
         }
         ClientMessage::Hello(_) => {
             let e = event(EventCode::UnexpectedMessage, "the session has already started; send input or bye", None);
-            queue(app, &claimed.id, out, watch, ServerMessage::Event(e)).await
+            queue(app, &claimed.id, out, watch, &mut budget.refusals, ServerMessage::Event(e)).await
         }
-        ClientMessage::Input(input) => apply_input(app, claimed, input, out, watch).await,
+        ClientMessage::Input(input) => apply_input(app, claimed, input, out, watch, &mut budget.refusals).await,
         ClientMessage::Mark(mark) => match TapEvent::mark(&claimed.id, mark) {
-            Ok(mark) => {
-                app.record(mark);
-                Ok(())
-            }
-            Err(e) => queue(app, &claimed.id, out, watch, ServerMessage::Event(e)).await,
+            Ok(mark) => match budget.record_mark(app, &claimed.id, mark) {
+                None => Ok(()),
+                Some(e) => queue(app, &claimed.id, out, watch, &mut budget.refusals, ServerMessage::Event(e)).await,
+            },
+            Err(e) => queue(app, &claimed.id, out, watch, &mut budget.refusals, ServerMessage::Event(e)).await,
         },
         ClientMessage::Move(wire) => match relocation_from_wire(&wire) {
-            Ok(relocation) => {
-                let command = Command::Move { id: claimed.id.clone(), relocation, wire };
-                watch.guard(app.stepper.send(command)).await?.map_err(|e| End::Dropped(e.to_string()))
-            }
-            Err(e) => queue(app, &claimed.id, out, watch, ServerMessage::Event(e)).await,
+            // A move is recorded as a notice: it spends the mark budget (a small fixed size).
+            Ok(relocation) => match budget.spend(app, &claimed.id, MOVE_BYTES) {
+                Ok(()) => {
+                    let command = Command::Move { id: claimed.id.clone(), relocation, wire };
+                    watch.guard(app.stepper.send(command)).await?.map_err(|e| End::Dropped(e.to_string()))
+                }
+                Err(None) => Ok(()),
+                Err(Some(e)) => {
+                    queue(app, &claimed.id, out, watch, &mut budget.refusals, ServerMessage::Event(e)).await
+                }
+            },
+            Err(e) => queue(app, &claimed.id, out, watch, &mut budget.refusals, ServerMessage::Event(e)).await,
         },
     }
 }
 
-/// Queues a message for session `id`'s send task (waiting while the queue is full); counts and
-/// records events.
+/// What a scene move costs of the mark budget (its recorded notice is about this long).
+const MOVE_BYTES: usize = 128;
+
+/// Queues a message for session `id`'s send task (waiting while the queue is full); counts
+/// events and gathers them for the recording (one row per kind a second).
 async fn queue(
     app: &App,
     id: &str,
     out: &mpsc::Sender<Outgoing>,
     watch: &mut Watch,
+    refusals: &mut RefusalLog,
     message: ServerMessage,
 ) -> Result<(), End> {
     if let ServerMessage::Event(e) = &message {
         app.metrics.count_event(e.code);
-        app.record(TapEvent::notice(id, e));
+        refusals.note(e.code, std::time::Instant::now(), || TapEvent::notice(id, e), |row| app.record(row));
     }
     watch.guard(out.send(Outgoing::Message(message))).await?.map_err(|_| End::Dropped("send task ended".into()))
 }
@@ -355,6 +418,7 @@ async fn apply_input(
     input: Input,
     out: &mpsc::Sender<Outgoing>,
     watch: &mut Watch,
+    refusals: &mut RefusalLog,
 ) -> Result<(), End> {
     let link: &SessionLink = &claimed.link;
     let check = InputCheck {
@@ -367,7 +431,7 @@ async fn apply_input(
         Ok(step) => step,
         Err(e) => {
             debug!(code = e.code.as_str(), "{}", e.message);
-            return queue(app, &claimed.id, out, watch, ServerMessage::Event(e)).await;
+            return queue(app, &claimed.id, out, watch, refusals, ServerMessage::Event(e)).await;
         }
     };
     link.set_last_seq(input.seq);
@@ -396,7 +460,7 @@ async fn apply_input(
                 Ok(pose) => ServerMessage::Pose(pose),
                 Err(error) => ServerMessage::Event(step_error_event(&error, Some(seq))),
             };
-            queue(app, &claimed.id, out, watch, message).await
+            queue(app, &claimed.id, out, watch, refusals, message).await
         }
     }
 }

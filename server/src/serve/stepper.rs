@@ -21,7 +21,7 @@ use touchwalker_proto::{Condition, EventCode, Input, Mode, Pose};
 
 use super::adapter::{step_error_event, wire_pose};
 use super::awake::KeepAwake;
-use super::handoff::{SaveRow, SavedSession, SessionStore};
+use super::handoff::{SaveRow, SavedSession, SessionStore, monotonic_ms};
 use super::link::{SessionLink, lock};
 use super::metrics::Metrics;
 use super::source::{MotionSource, SourceInfo};
@@ -46,6 +46,8 @@ pub(crate) struct Saving {
     pub store: Arc<dyn SessionStore>,
     /// Each session is saved once in this many ticks; a tick saves the sessions of one group.
     pub every_ticks: u64,
+    /// How long each save lets this server go on stepping the session ([`super::handoff::Lease`]).
+    pub lease_ms: u64,
 }
 
 /// A session saved elsewhere, to continue here.
@@ -243,8 +245,9 @@ impl<S: MotionSource> Stepper<S> {
         }
     }
 
-    /// What a session's save holds now (`None` for a source whose states cannot move).
-    fn save_row(&self, id: &str, entry: &Entry<S::State>) -> Option<SaveRow> {
+    /// What a session's save holds now, asking for a lease of `lease_ms` (0: let go); `None`
+    /// for a source whose states cannot move.
+    fn save_row(&self, id: &str, entry: &Entry<S::State>, lease_ms: u64) -> Option<SaveRow> {
         let state = self.source.snapshot(&entry.state)?;
         let (model_name, model_hash) = self
             .models
@@ -267,7 +270,7 @@ impl<S: MotionSource> Stepper<S> {
             last_seq: entry.link.last_seq(),
             steps: self.source.steps(&entry.state),
         };
-        Some(SaveRow { session, state })
+        Some(SaveRow { session, state, lease: Arc::clone(&entry.link.lease), made_ms: monotonic_ms(), lease_ms })
     }
 
     /// Saves the sessions whose group is due this tick (each once per `every_ticks`), queued
@@ -280,7 +283,7 @@ impl<S: MotionSource> Stepper<S> {
             .sessions
             .iter()
             .filter(|(id, _)| save_group(id, saving.every_ticks) == group)
-            .filter_map(|(id, entry)| self.save_row(id, entry))
+            .filter_map(|(id, entry)| self.save_row(id, entry, saving.lease_ms))
             .collect();
         if !rows.is_empty() {
             saving.store.save(rows);
@@ -321,7 +324,7 @@ impl<S: MotionSource> Stepper<S> {
             }
             Command::Release { id, reason, reply } => {
                 let row = self.sessions.remove(&id).map(|entry| {
-                    let row = self.save_row(&id, &entry);
+                    let row = self.save_row(&id, &entry, 0);
                     self.offer(TapEvent::SessionMoved { session_id: id.clone(), reason });
                     row
                 });
@@ -379,6 +382,7 @@ impl<S: MotionSource> Stepper<S> {
         }
         let pose = wire_pose(&self.source.pose(&state), None, 0);
         link.set_latest_tick(pose.tick);
+        link.lease.stepped(pose.tick);
         let labels = SessionLabels {
             client: session.client,
             participant: session.participant,
@@ -403,6 +407,9 @@ impl<S: MotionSource> Stepper<S> {
         let Some(entry) = self.sessions.get_mut(id) else {
             return Err(StepError::Inference(format!("session {id} is gone")));
         };
+        if !entry.link.lease.allows(monotonic_ms()) {
+            return Err(StepError::Inference(format!("session {id} is held by another server now")));
+        }
         let (mut results, timings) = self.source.step(&mut [&mut entry.state], &[step]);
         self.metrics.observe_batch(1, timings.inference);
         let frame = results.pop().unwrap_or_else(|| Err(StepError::Inference("no result".into())))?;
@@ -410,6 +417,7 @@ impl<S: MotionSource> Stepper<S> {
         entry.last_applied = Some((wire.seq, wire.client_time_ms));
         let pose = wire_pose(&frame, entry.last_applied, 0);
         entry.link.set_latest_tick(pose.tick);
+        entry.link.lease.stepped(pose.tick);
         if let Some(tap) = &self.tap {
             let event = TapEvent::Frame {
                 session_id: id.to_owned(),
@@ -426,12 +434,14 @@ impl<S: MotionSource> Stepper<S> {
     /// One realtime tick: every attached realtime session with an input, in one batch.
     fn tick(&mut self) {
         let started = Instant::now();
+        let now_ms = monotonic_ms();
         let mut due = Vec::new();
         let mut states = Vec::new();
         let mut inputs = Vec::new();
         for (id, entry) in &mut self.sessions {
             let Entry { state, mode, link, last_applied, latest_applied_at, .. } = entry;
-            if *mode != Mode::Realtime || !link.attached.load(Ordering::Relaxed) {
+            // A session another server claimed (or whose lease ran out) is not stepped here.
+            if *mode != Mode::Realtime || !link.attached.load(Ordering::Relaxed) || !link.lease.allows(now_ms) {
                 continue;
             }
             let Some(taken) = link.take_latest() else {
@@ -466,6 +476,7 @@ impl<S: MotionSource> Stepper<S> {
                         *session.last_applied = Some((wire.seq, wire.client_time_ms));
                     }
                     let pose = wire_pose(&frame, *session.last_applied, link.dropped_poses.load(Ordering::Relaxed));
+                    link.lease.stepped(pose.tick);
                     if let Some(tap) = &self.tap {
                         let (input, received) = session.fresh.unzip();
                         let event = TapEvent::Frame {

@@ -3,7 +3,11 @@
 //! a bounded channel. The recorder (`crate::record`) consumes it on its own thread; the stepper
 //! and the sessions never wait for it: a full queue drops the event, counts it in
 //! `touchwalker_tap_dropped_total` and, per session, in [`TapShared::take_lost`], so the record
-//! says what it is missing.
+//! says what it is missing, and says so in the log (at most every few seconds).
+//!
+//! The queue is shared fairly: what clients cause (notices and marks) may fill at most a quarter
+//! of it, and one session at most [`SESSION_EVENT_SHARE`] of that quarter, so a session flooding
+//! it loses its own rows first and never another session's frames.
 //!
 //! Beside the channel, [`TapShared`] carries what both ends share: the motion source's
 //! description (skeleton, rate: set once when the server starts), the per-session losses, and
@@ -14,6 +18,7 @@ use std::fmt::Write as _;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Mutex, OnceLock};
+use std::time::{Duration, Instant};
 
 use touchwalker_proto::{Condition, Event, EventCode, Input, Mark, Mode, Pose};
 
@@ -148,6 +153,12 @@ impl TapEvent {
         })
     }
 
+    /// Whether a client's messages cause it (a notice or a mark: the kinds a client could send
+    /// without end); these take places in the queue's client-caused share.
+    pub fn is_client_caused(&self) -> bool {
+        matches!(self, Self::Notice { .. } | Self::Mark { .. })
+    }
+
     /// The session the event belongs to.
     pub fn session_id(&self) -> &str {
         match self {
@@ -181,6 +192,8 @@ pub struct RecorderHealth {
     pub frames_lost: AtomicU64,
     /// Failed batch writes.
     pub write_errors: AtomicU64,
+    /// Frames skipped because their (session, tick) was already recorded.
+    pub frames_duplicate: AtomicU64,
     /// Batches committed.
     pub batches: AtomicU64,
 }
@@ -194,11 +207,33 @@ pub trait TapObserver: Send + Sync + std::fmt::Debug {
     fn dropped(&self, session_id: &str, frame: bool);
 }
 
+/// The part of the client-caused share one session may hold (1/8: a flooder leaves the rest to
+/// the others).
+pub const SESSION_EVENT_SHARE: usize = 8;
+/// Drops are logged at most this often (each warning carries the totals).
+const DROP_WARN_EVERY: Duration = Duration::from_secs(5);
+
+/// Which client-caused events (notices, marks) are in the queue, overall and per session.
+#[derive(Debug, Default)]
+struct EventShare {
+    /// Client-caused events the queue may hold.
+    limit: usize,
+    /// A session's part of `limit`.
+    per_session: usize,
+    queued: usize,
+    by_session: HashMap<String, usize>,
+}
+
 /// What the tap's two ends share.
 #[derive(Debug, Default)]
 pub struct TapShared {
     source: OnceLock<SourceInfo>,
     lost: Mutex<HashMap<String, Lost>>,
+    share: Mutex<EventShare>,
+    /// Drops so far (frames, other events), and when they were last logged.
+    dropped_frames: AtomicU64,
+    dropped_events: AtomicU64,
+    drop_warned: Mutex<Option<Instant>>,
     /// Set by a recorder that consumes this tap.
     pub health: OnceLock<Arc<RecorderHealth>>,
     /// Set (once) by whoever watches the events live.
@@ -214,6 +249,50 @@ impl TapShared {
     /// Takes the losses counted since the last call, per session.
     pub fn take_lost(&self) -> HashMap<String, Lost> {
         std::mem::take(&mut *self.lost.lock().unwrap_or_else(|e| e.into_inner()))
+    }
+
+    /// The recorder took `event` off the queue (its place in the client-caused share is free).
+    pub fn taken(&self, event: &TapEvent) {
+        if !event.is_client_caused() {
+            return;
+        }
+        let mut share = self.share.lock().unwrap_or_else(|e| e.into_inner());
+        share.queued = share.queued.saturating_sub(1);
+        let id = event.session_id();
+        if let Some(n) = share.by_session.get_mut(id) {
+            *n -= 1;
+            if *n == 0 {
+                share.by_session.remove(id);
+            }
+        }
+    }
+
+    /// Takes a place for a client-caused event of `session_id`; `false` when the share (overall or
+    /// the session's) is full.
+    fn reserve(&self, session_id: &str) -> bool {
+        let mut share = self.share.lock().unwrap_or_else(|e| e.into_inner());
+        let mine = share.by_session.get(session_id).copied().unwrap_or(0);
+        if share.queued >= share.limit || mine >= share.per_session {
+            return false;
+        }
+        share.queued += 1;
+        *share.by_session.entry(session_id.to_owned()).or_default() += 1;
+        true
+    }
+
+    /// Counts a dropped event and says so in the log (at most every [`DROP_WARN_EVERY`]).
+    fn note_drop(&self, frame: bool) {
+        let counter = if frame { &self.dropped_frames } else { &self.dropped_events };
+        counter.fetch_add(1, Ordering::Relaxed);
+        let mut warned = self.drop_warned.lock().unwrap_or_else(|e| e.into_inner());
+        if warned.is_none_or(|t| t.elapsed() >= DROP_WARN_EVERY) {
+            *warned = Some(Instant::now());
+            tracing::warn!(
+                frames = self.dropped_frames.load(Ordering::Relaxed),
+                events = self.dropped_events.load(Ordering::Relaxed),
+                "recording queue full: frames and events dropped so far (counted per session in the recording)"
+            );
+        }
     }
 
     /// Counts a loss the recorder itself had (a failed write).
@@ -256,6 +335,12 @@ impl TapShared {
                 h.write_errors.load(Ordering::Relaxed),
             ),
             (
+                "touchwalker_recorder_frames_duplicate_total",
+                "Frames skipped because their (session, tick) was already recorded.",
+                "counter",
+                h.frames_duplicate.load(Ordering::Relaxed),
+            ),
+            (
                 "touchwalker_recorder_batches_total",
                 "Transactions committed to the recording.",
                 "counter",
@@ -278,7 +363,10 @@ impl Tap {
     /// A tap and its receiving end with room for `capacity` events.
     pub fn channel(capacity: usize) -> (Self, Receiver<TapEvent>) {
         let (sender, receiver) = sync_channel(capacity);
-        (Self { sender, shared: Arc::default() }, receiver)
+        let limit = (capacity / 4).max(1);
+        let share = EventShare { limit, per_session: (limit / SESSION_EVENT_SHARE).max(1), ..EventShare::default() };
+        let shared = TapShared { share: Mutex::new(share), ..TapShared::default() };
+        (Self { sender, shared: Arc::new(shared) }, receiver)
     }
 
     /// What both ends share.
@@ -298,9 +386,30 @@ impl Tap {
         if let Some(observer) = observer {
             observer.observe(&event);
         }
-        if let Err(TrySendError::Full(event)) = self.sender.try_send(event) {
+        let client_caused = event.is_client_caused();
+        let refused = if client_caused && !self.shared.reserve(event.session_id()) {
+            Some(event)
+        } else {
+            match self.sender.try_send(event) {
+                Ok(()) => None,
+                Err(TrySendError::Disconnected(event)) => {
+                    if client_caused {
+                        self.shared.taken(&event);
+                    }
+                    None
+                }
+                Err(TrySendError::Full(event)) => {
+                    if client_caused {
+                        self.shared.taken(&event);
+                    }
+                    Some(event)
+                }
+            }
+        };
+        if let Some(event) = refused {
             metrics.tap_dropped.fetch_add(1, Ordering::Relaxed);
             let frame = matches!(event, TapEvent::Frame { .. });
+            self.shared.note_drop(frame);
             if let Some(observer) = observer {
                 observer.dropped(event.session_id(), frame);
             }
