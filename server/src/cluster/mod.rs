@@ -91,7 +91,8 @@ const UPSERT: &str = "INSERT INTO cluster_session_states (session_id, instance_i
      condition, model_name, model_hash, owner, client, participant, session_label, last_seq, steps, saved_ms, state, \
      lease_ms, lease_for_ms) \
      VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, \
-     CASE WHEN $17 > 0 THEN (extract(epoch from clock_timestamp()) * 1000)::bigint + $17 ELSE 0 END, $17) \
+     CASE WHEN $17::bigint > 0 THEN (extract(epoch from clock_timestamp()) * 1000)::bigint + $17::bigint ELSE 0 END, \
+     $17::bigint) \
      ON CONFLICT (session_id) DO UPDATE SET token_sha256 = EXCLUDED.token_sha256, last_seq = EXCLUDED.last_seq, \
      steps = EXCLUDED.steps, saved_ms = EXCLUDED.saved_ms, state = EXCLUDED.state, lease_ms = EXCLUDED.lease_ms, \
      lease_for_ms = EXCLUDED.lease_for_ms \
