@@ -25,7 +25,9 @@ use postgres::{Client, NoTls, Transaction};
 use tracing::{info, warn};
 
 use crate::serve::SessionStore;
-use crate::serve::handoff::{ClaimOutcome, ClaimedState, Lease, Predecessor, STATE_FORMAT, SaveRow, SavedSession};
+use crate::serve::handoff::{
+    ClaimOutcome, ClaimedState, Lease, Predecessor, STATE_FORMAT, SaveRow, SavedSession, monotonic_ms,
+};
 use crate::serve::tap::now_ms;
 
 /// Rows (in batches) the writer's queue holds; beyond it saves are dropped and counted (the
@@ -581,6 +583,7 @@ impl SessionStore for ClusterStore {
         check: &dyn Fn(&SavedSession, i32) -> Result<(), String>,
     ) -> Result<ClaimOutcome, String> {
         let instance_id = self.identity.instance_id.clone();
+        let lease_from_ms = monotonic_ms();
         let claimed = self.with_direct(|client| {
             let mut tx = client.transaction().map_err(|e| pg_error(&e))?;
             let select = format!(
@@ -665,6 +668,7 @@ impl SessionStore for ClusterStore {
                 saved_ms: row.get(13),
                 recorded_steps: recorded.and_then(|t| u64::try_from(t).ok()),
                 previous,
+                lease_from_ms,
             };
             Ok(Ok((claimed, wait_for.is_some())))
         })?;
@@ -674,7 +678,18 @@ impl SessionStore for ClusterStore {
         };
         if wait {
             match self.await_fence(&claimed.session.session_id, claimed.previous)? {
-                Some(previous) => claimed.previous = previous,
+                Some(previous) => {
+                    claimed.previous = previous;
+                    // The wait used up part of the claim's lease: it starts again now.
+                    claimed.lease_from_ms = monotonic_ms();
+                    let renew = format!(
+                        "UPDATE cluster_session_states SET lease_ms = {DB_NOW} + $2 WHERE session_id = $1 AND instance_id = $3"
+                    );
+                    let id = &claimed.session.session_id;
+                    self.with_direct(|client| {
+                        client.execute(&renew, &[id, &i64_of(lease_ms), &instance_id]).map_err(|e| pg_error(&e))
+                    })?;
+                }
                 None => {
                     let message = "another server claimed it meanwhile; resume again".to_owned();
                     return Ok(ClaimOutcome::Incompatible(message));

@@ -469,4 +469,60 @@ mod tests {
             Some([0.0, 0.9, frames[0].tick as f32])
         );
     }
+
+    fn offer_frames(tap: &Tap, metrics: &Arc<Metrics>, id: &str, ticks: std::ops::RangeInclusive<u64>) {
+        for tick in ticks {
+            let pose = pose(tick);
+            let event = TapEvent::Frame { session_id: id.into(), input: None, step: StepInput::default(), latency_us: None, pose };
+            tap.offer(event, metrics);
+        }
+    }
+
+    #[test]
+    fn a_frame_already_recorded_is_skipped_and_counted_and_the_rest_of_its_batch_is_written() {
+        let path = std::env::temp_dir().join(format!("touchwalker-recorder-dup-{}.db", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let target = Target::Sqlite(path.clone());
+        let metrics = Arc::new(Metrics::default());
+        let config = crate::serve::Config::default();
+        let first = Recorder::start(target.open().unwrap(), super::super::run_row(&config), Duration::from_millis(10), 1024).unwrap();
+        offer_frames(&first.tap(), &metrics, "s1", 1..=10);
+        assert_eq!(first.finish().frames_duplicate, 0);
+        // Another run on the same file writes ticks 5..=15 of s1 (6 of them recorded already) in
+        // the same batches as s2's.
+        let second = Recorder::start(target.open().unwrap(), super::super::run_row(&config), Duration::from_millis(10), 1024).unwrap();
+        let tap = second.tap();
+        offer_frames(&tap, &metrics, "s2", 1..=10);
+        offer_frames(&tap, &metrics, "s1", 5..=15);
+        let summary = second.finish();
+        assert_eq!((summary.frames_duplicate, summary.frames_written, summary.write_errors), (6, 15, 0), "{summary:?}");
+        let mut store = target.open().unwrap();
+        assert_eq!(store.frames("s1").unwrap().len(), 15);
+        assert_eq!(store.frames("s2").unwrap().len(), 10, "the other session's frames in the same batch are written");
+        drop(store);
+        let _ = std::fs::remove_file(&path);
+    }
+
+    #[test]
+    fn a_session_flooding_notices_loses_its_own_and_never_another_sessions_frames() {
+        let (tap, events) = Tap::channel(64);
+        let metrics = Arc::new(Metrics::default());
+        // The client-caused share is 16 places, one session's 2.
+        for i in 0..100 {
+            tap.offer(TapEvent::happened("flooder", "bad_message", format!("{i}")), &metrics);
+        }
+        offer_frames(&tap, &metrics, "canary", 1..=40);
+        tap.offer(TapEvent::happened("canary", "bad_input", "one"), &metrics);
+        let lost = tap.shared().take_lost();
+        assert_eq!(lost.get("flooder").map(|l| (l.frames, l.events)), Some((0, 98)));
+        assert!(!lost.contains_key("canary"), "{lost:?}");
+        let queued: Vec<TapEvent> = events.try_iter().collect();
+        assert_eq!(queued.iter().filter(|e| matches!(e, TapEvent::Frame { .. })).count(), 40);
+        // Taking events off the queue frees their places.
+        for event in &queued {
+            tap.shared().taken(event);
+        }
+        tap.offer(TapEvent::happened("flooder", "bad_message", "again"), &metrics);
+        assert_eq!(events.try_iter().count(), 1);
+    }
 }

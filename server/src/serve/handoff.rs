@@ -178,6 +178,9 @@ pub struct ClaimedState {
     pub recorded_steps: Option<u64>,
     /// What its previous server did (the claim waited for it to stop, or its lease to end).
     pub previous: Predecessor,
+    /// When ([`monotonic_ms`]) the lease the claim gave this server began: taken before the
+    /// store wrote it, so this server's lease ends no later than the store's.
+    pub lease_from_ms: u64,
 }
 
 /// What a claim found.

@@ -265,8 +265,6 @@ async fn resume_saved(
     let offers = app.stepper.offers.clone();
     let (store_for_claim, participant) = (Arc::clone(store), owner.clone());
     let lease_ms = super::handoff::lease_ms(app.config.state_save_ms);
-    // The lease the claim gives this server runs from before it was asked for.
-    let claim_started_ms = super::handoff::monotonic_ms();
     let outcome = tokio::task::spawn_blocking(move || {
         let check = |saved: &SavedSession, format: i32| check_compatible(saved, format, &offers);
         store_for_claim.claim(&old_hash, &new_hash, participant.as_deref(), lease_ms, &check)
@@ -287,7 +285,7 @@ async fn resume_saved(
             return Err(event(EventCode::UnknownResumeToken, message, None));
         }
     };
-    let ClaimedState { session, state, from_instance, saved_ms, recorded_steps, previous } = *claimed;
+    let ClaimedState { session, state, from_instance, saved_ms, recorded_steps, previous, lease_from_ms } = *claimed;
     // Ticks stay unique: the session goes on after its save, after every tick its previous server
     // can have stepped, and after its last recorded frame.
     let fps = app.stepper.offer(session.condition).map_or(app.stepper.info.fps, |i| i.fps);
@@ -312,7 +310,7 @@ async fn resume_saved(
     );
     let (id, mode, condition) = (session.session_id.clone(), session.mode, session.condition);
     let link = Arc::new(SessionLink::new());
-    link.lease.renew(claim_started_ms, lease_ms);
+    link.lease.renew(lease_from_ms, lease_ms);
     let restoring = Box::new(Restoring { session, state, steps, detail });
     let reply = app.stepper.request(|reply| Command::Restore { restoring, link: Arc::clone(&link), reply }).await;
     let pose = match reply {
