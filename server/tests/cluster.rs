@@ -246,7 +246,8 @@ async fn a_session_resumed_elsewhere_while_its_server_holds_it_is_stepped_by_one
     let on_a = tokio::spawn(walker::walk(first, 0, stopping.clone()));
     tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
     let mut second = b.connect().await;
-    let resume = touchwalker_proto::ClientHello { resume_token: Some(hello_a.resume_token.clone()), ..hello(Mode::Realtime) };
+    let resume =
+        touchwalker_proto::ClientHello { resume_token: Some(hello_a.resume_token.clone()), ..hello(Mode::Realtime) };
     let asked = std::time::Instant::now();
     let resumed = second.hello_with(resume).await.unwrap();
     let waited = asked.elapsed();
@@ -267,7 +268,11 @@ async fn a_session_resumed_elsewhere_while_its_server_holds_it_is_stepped_by_one
         resumed.pose.tick
     );
     assert!(a_last_ms <= b_first_ms, "a stepped the session after b began: {a_last_ms} > {b_first_ms} ms");
-    assert!(resumed.pose.tick > a_last_tick, "b numbers its ticks after a's last ({} <= {a_last_tick})", resumed.pose.tick);
+    assert!(
+        resumed.pose.tick > a_last_tick,
+        "b numbers its ticks after a's last ({} <= {a_last_tick})",
+        resumed.pose.tick
+    );
     assert_eq!((summary_a.frames_duplicate, summary_b.frames_duplicate), (0, 0), "no tick was recorded twice");
     assert_eq!((summary_a.frames_lost, summary_b.frames_lost), (0, 0), "nothing was lost");
 
@@ -276,17 +281,26 @@ async fn a_session_resumed_elsewhere_while_its_server_holds_it_is_stepped_by_one
     let (moved, beside) = tokio::task::spawn_blocking(move || {
         let mut client = postgres::Client::connect(&url_for_check, postgres::NoTls).unwrap();
         let ticks = |client: &mut postgres::Client, id: &str| -> Vec<i64> {
-            client.query("SELECT tick FROM frames WHERE session_id = $1 ORDER BY tick", &[&id]).unwrap().iter().map(|r| r.get(0)).collect()
+            client
+                .query("SELECT tick FROM frames WHERE session_id = $1 ORDER BY tick", &[&id])
+                .unwrap()
+                .iter()
+                .map(|r| r.get(0))
+                .collect()
         };
         (ticks(&mut client, &hello_a.session_id), ticks(&mut client, &bystander_id))
     })
     .await
     .unwrap();
     for (who, walked) in [("a", &on_a), ("b", &on_b)] {
-        let missing: Vec<u64> = walked.poses.iter().map(|(t, _)| *t).filter(|t| moved.binary_search(&(*t as i64)).is_err()).collect();
+        let missing: Vec<u64> =
+            walked.poses.iter().map(|(t, _)| *t).filter(|t| moved.binary_search(&(*t as i64)).is_err()).collect();
         assert!(missing.is_empty(), "poses from {who} not recorded: {missing:?}");
     }
-    let beside_missing =
-        bystander.poses.iter().filter(|(t, _)| beside.binary_search(&(*t as i64)).is_err()).count();
-    assert!(bystander.poses.len() > 60 && beside_missing == 0, "the bystander lost {beside_missing} of {} frames", bystander.poses.len());
+    let beside_missing = bystander.poses.iter().filter(|(t, _)| beside.binary_search(&(*t as i64)).is_err()).count();
+    assert!(
+        bystander.poses.len() > 60 && beside_missing == 0,
+        "the bystander lost {beside_missing} of {} frames",
+        bystander.poses.len()
+    );
 }

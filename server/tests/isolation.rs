@@ -42,7 +42,8 @@ struct Server {
 
 impl Server {
     fn start(record: &std::path::Path) -> Self {
-        let binary = std::env::var("TOUCHWALKER_SERVER").unwrap_or_else(|_| env!("CARGO_BIN_EXE_touchwalker-server").into());
+        let binary =
+            std::env::var("TOUCHWALKER_SERVER").unwrap_or_else(|_| env!("CARGO_BIN_EXE_touchwalker-server").into());
         let mut child = Command::new(binary)
             .args(["serve", "--listen", "127.0.0.1:0", "--threads", "1", "--record"])
             .arg(record)

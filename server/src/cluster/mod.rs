@@ -428,7 +428,8 @@ impl Writer {
     /// last stepped here (kept for the next round if the database does not answer).
     fn tell_fenced(&mut self) {
         let due: Vec<Fenced> = {
-            let (due, wait) = std::mem::take(&mut self.fenced).into_iter().partition(|f| f.at.elapsed() >= FENCE_SETTLE);
+            let (due, wait) =
+                std::mem::take(&mut self.fenced).into_iter().partition(|f| f.at.elapsed() >= FENCE_SETTLE);
             self.fenced = wait;
             due
         };
@@ -439,7 +440,10 @@ impl Writer {
                 self.client.execute(FENCE_DONE, &[&fenced.session_id, id, &tick]).map_err(|e| pg_error(&e))
             });
             match told {
-                Ok(_) => info!(session_id = fenced.session_id.as_str(), tick, "stopped stepping a session another instance claimed"),
+                Ok(_) => info!(
+                    session_id = fenced.session_id.as_str(),
+                    tick, "stopped stepping a session another instance claimed"
+                ),
                 Err(e) => {
                     warn!("cluster store: cannot tell a claimant this instance stopped: {e}");
                     self.fenced.push(fenced);

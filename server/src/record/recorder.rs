@@ -473,7 +473,13 @@ mod tests {
     fn offer_frames(tap: &Tap, metrics: &Arc<Metrics>, id: &str, ticks: std::ops::RangeInclusive<u64>) {
         for tick in ticks {
             let pose = pose(tick);
-            let event = TapEvent::Frame { session_id: id.into(), input: None, step: StepInput::default(), latency_us: None, pose };
+            let event = TapEvent::Frame {
+                session_id: id.into(),
+                input: None,
+                step: StepInput::default(),
+                latency_us: None,
+                pose,
+            };
             tap.offer(event, metrics);
         }
     }
@@ -485,12 +491,16 @@ mod tests {
         let target = Target::Sqlite(path.clone());
         let metrics = Arc::new(Metrics::default());
         let config = crate::serve::Config::default();
-        let first = Recorder::start(target.open().unwrap(), super::super::run_row(&config), Duration::from_millis(10), 1024).unwrap();
+        let first =
+            Recorder::start(target.open().unwrap(), super::super::run_row(&config), Duration::from_millis(10), 1024)
+                .unwrap();
         offer_frames(&first.tap(), &metrics, "s1", 1..=10);
         assert_eq!(first.finish().frames_duplicate, 0);
         // Another run on the same file writes ticks 5..=15 of s1 (6 of them recorded already) in
         // the same batches as s2's.
-        let second = Recorder::start(target.open().unwrap(), super::super::run_row(&config), Duration::from_millis(10), 1024).unwrap();
+        let second =
+            Recorder::start(target.open().unwrap(), super::super::run_row(&config), Duration::from_millis(10), 1024)
+                .unwrap();
         let tap = second.tap();
         offer_frames(&tap, &metrics, "s2", 1..=10);
         offer_frames(&tap, &metrics, "s1", 5..=15);

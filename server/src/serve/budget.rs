@@ -167,9 +167,8 @@ mod tests {
         let start = Instant::now();
         let mut log = RefusalLog::default();
         let mut rows = Vec::new();
-        let notice = |code: EventCode| {
-            move || TapEvent::notice("s", &event(code, format!("bad {}", code.as_str()), None))
-        };
+        let notice =
+            |code: EventCode| move || TapEvent::notice("s", &event(code, format!("bad {}", code.as_str()), None));
         for i in 0..1000 {
             let now = start + Duration::from_micros(i * 500);
             log.note(EventCode::BadMessage, now, notice(EventCode::BadMessage), |r| rows.push(r));

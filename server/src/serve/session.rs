@@ -20,8 +20,8 @@ use touchwalker_proto::{Bye, ClientMessage, Event, EventCode, Input, Mode, Serve
 use tracing::{Instrument, debug, info};
 
 use super::App;
-use super::budget::{MarkBudget, RefusalLog};
 use super::adapter::{InputCheck, event, input_from_wire, loggable, relocation_from_wire, step_error_event};
+use super::budget::{MarkBudget, RefusalLog};
 use super::config::Config;
 use super::connection::{Connection, Reader, Received, Writer};
 use super::gate::Gated;
@@ -353,7 +353,9 @@ async fn handle(
     let message = match received {
         Received::Message(message) => message,
         Received::Heartbeat => return Ok(()),
-        Received::Refused(e) => return queue(app, &claimed.id, out, watch, &mut budget.refusals, ServerMessage::Event(e)).await,
+        Received::Refused(e) => {
+            return queue(app, &claimed.id, out, watch, &mut budget.refusals, ServerMessage::Event(e)).await;
+        }
         Received::Closed(why) => return Err(End::Dropped(why)),
         Received::Violation { code, reason } => return Err(End::Violation(code, reason)),
     };
