@@ -21,6 +21,8 @@ use crate::serve::{Tap, TapEvent};
 
 /// Frames in one transaction at most (a backlog is written in several).
 const MAX_BATCH_FRAMES: usize = 20_000;
+/// Losses and skipped duplicates are logged at most this often (each warning carries totals).
+pub(crate) const LOSS_WARN_EVERY: Duration = Duration::from_secs(5);
 /// How often an idle recorder says its run is alive.
 const HEARTBEAT: Duration = Duration::from_secs(1);
 /// A run that has not said so for this long is gone (its open sessions were cut); a run of this
@@ -36,6 +38,8 @@ pub struct RecorderSummary {
     pub frames_lost: u64,
     /// Failed writes.
     pub write_errors: u64,
+    /// Frames skipped because their (session, tick) was already recorded.
+    pub frames_duplicate: u64,
 }
 
 /// A running recorder.
@@ -75,6 +79,7 @@ impl Recorder {
             models: HashSet::new(),
             pending_lost: HashMap::new(),
             degraded: false,
+            duplicate_warned: None,
         };
         let flag = Arc::clone(&stop);
         let thread = std::thread::Builder::new()
@@ -108,6 +113,7 @@ impl Recorder {
             frames_written: self.health.frames_written.load(Ordering::Relaxed),
             frames_lost: self.health.frames_lost.load(Ordering::Relaxed),
             write_errors: self.health.write_errors.load(Ordering::Relaxed),
+            frames_duplicate: self.health.frames_duplicate.load(Ordering::Relaxed),
         }
     }
 }
@@ -127,6 +133,8 @@ struct Writer {
     /// Losses not yet written.
     pending_lost: HashMap<String, Lost>,
     degraded: bool,
+    /// When skipped duplicates were last logged.
+    duplicate_warned: Option<Instant>,
 }
 
 /// `"name hash"` → (name, hash).
@@ -228,6 +236,7 @@ impl Writer {
     }
 
     fn add(&mut self, event: TapEvent, batch: &mut Batch) {
+        self.shared.taken(&event);
         let now = super::now_ms();
         match event {
             TapEvent::SessionStarted { session_id, mode, condition, client, participant, session_label, model } => {
@@ -336,11 +345,24 @@ impl Writer {
             .collect();
         batch.heartbeat = Some((self.run_id.clone(), super::now_ms()));
         match self.store.write(batch) {
-            Ok(()) => {
+            Ok(duplicates) => {
                 for l in &batch.lost {
                     self.pending_lost.remove(&l.session_id);
                 }
-                self.health.frames_written.fetch_add(batch.frames.len() as u64, Ordering::Relaxed);
+                if duplicates > 0 {
+                    self.health.frames_duplicate.fetch_add(duplicates, Ordering::Relaxed);
+                    let total = self.health.frames_duplicate.load(Ordering::Relaxed);
+                    if self.duplicate_warned.is_none_or(|t| t.elapsed() >= LOSS_WARN_EVERY) {
+                        self.duplicate_warned = Some(Instant::now());
+                        warn!(
+                            skipped = duplicates,
+                            total,
+                            "recording: frames whose (session, tick) was already recorded were skipped (two servers stepped one session?)"
+                        );
+                    }
+                }
+                let written = (batch.frames.len() as u64).saturating_sub(duplicates);
+                self.health.frames_written.fetch_add(written, Ordering::Relaxed);
                 self.health.batches.fetch_add(1, Ordering::Relaxed);
                 // Only a batch that carried frames or events proves the store takes them again
                 // (a heartbeat or an ended session fits where a frame no longer does).
@@ -447,5 +469,71 @@ mod tests {
             FrameRow::poses(&frames).first().map(|p| p.root_position_m),
             Some([0.0, 0.9, frames[0].tick as f32])
         );
+    }
+
+    fn offer_frames(tap: &Tap, metrics: &Arc<Metrics>, id: &str, ticks: std::ops::RangeInclusive<u64>) {
+        for tick in ticks {
+            let pose = pose(tick);
+            let event = TapEvent::Frame {
+                session_id: id.into(),
+                input: None,
+                step: StepInput::default(),
+                latency_us: None,
+                pose,
+            };
+            tap.offer(event, metrics);
+        }
+    }
+
+    #[test]
+    fn a_frame_already_recorded_is_skipped_and_counted_and_the_rest_of_its_batch_is_written() {
+        let path = std::env::temp_dir().join(format!("touchwalker-recorder-dup-{}.db", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let target = Target::Sqlite(path.clone());
+        let metrics = Arc::new(Metrics::default());
+        let config = crate::serve::Config::default();
+        let first =
+            Recorder::start(target.open().unwrap(), super::super::run_row(&config), Duration::from_millis(10), 1024)
+                .unwrap();
+        offer_frames(&first.tap(), &metrics, "s1", 1..=10);
+        assert_eq!(first.finish().frames_duplicate, 0);
+        // Another run on the same file writes ticks 5..=15 of s1 (6 of them recorded already) in
+        // the same batches as s2's.
+        let second =
+            Recorder::start(target.open().unwrap(), super::super::run_row(&config), Duration::from_millis(10), 1024)
+                .unwrap();
+        let tap = second.tap();
+        offer_frames(&tap, &metrics, "s2", 1..=10);
+        offer_frames(&tap, &metrics, "s1", 5..=15);
+        let summary = second.finish();
+        assert_eq!((summary.frames_duplicate, summary.frames_written, summary.write_errors), (6, 15, 0), "{summary:?}");
+        let mut store = target.open().unwrap();
+        assert_eq!(store.frames("s1").unwrap().len(), 15);
+        assert_eq!(store.frames("s2").unwrap().len(), 10, "the other session's frames in the same batch are written");
+        drop(store);
+        let _ = std::fs::remove_file(&path);
+    }
+
+    #[test]
+    fn a_session_flooding_notices_loses_its_own_and_never_another_sessions_frames() {
+        let (tap, events) = Tap::channel(64);
+        let metrics = Arc::new(Metrics::default());
+        // The client-caused share is 16 places, one session's 2.
+        for i in 0..100 {
+            tap.offer(TapEvent::happened("flooder", "bad_message", format!("{i}")), &metrics);
+        }
+        offer_frames(&tap, &metrics, "canary", 1..=40);
+        tap.offer(TapEvent::happened("canary", "bad_input", "one"), &metrics);
+        let lost = tap.shared().take_lost();
+        assert_eq!(lost.get("flooder").map(|l| (l.frames, l.events)), Some((0, 98)));
+        assert!(!lost.contains_key("canary"), "{lost:?}");
+        let queued: Vec<TapEvent> = events.try_iter().collect();
+        assert_eq!(queued.iter().filter(|e| matches!(e, TapEvent::Frame { .. })).count(), 40);
+        // Taking events off the queue frees their places.
+        for event in &queued {
+            tap.shared().taken(event);
+        }
+        tap.offer(TapEvent::happened("flooder", "bad_message", "again"), &metrics);
+        assert_eq!(events.try_iter().count(), 1);
     }
 }
