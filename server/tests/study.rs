@@ -1,8 +1,11 @@
 //! A study's participants, steps and answers through the recording's store, on SQLite and (where
 //! `TOUCHWALKER_TEST_POSTGRES` names a server: `scripts/with-postgres.sh`) PostgreSQL: orders
 //! counterbalanced by creation, answers checked and replaced when given again, steps started and
-//! ended, and everything back after a restart, with fresh tokens (the old links no longer work).
-//! The HTTP side, the dashboard and a whole machine-run study: client/web/tests/study.test.js.
+//! ended, and everything back after a restart: the participants' links too (kept only as SHA-256
+//! hashes: the raw token is nowhere in the recording) and the stage each reached; a voided link
+//! (a new one given, the study ended) stays void and is told apart from a token never issued.
+//! The HTTP side, the dashboard and a whole machine-run study: client/web/tests/study.test.js and
+//! client/web/tests/resume.test.js.
 
 #![allow(clippy::unwrap_used)]
 
@@ -12,8 +15,8 @@ use std::path::PathBuf;
 
 use touchwalker_proto::Secret;
 use touchwalker_server::record::Target;
-use touchwalker_server::serve::ParticipantBook;
-use touchwalker_server::study::{Status, Study};
+use touchwalker_server::serve::{ParticipantBook, TokenCheck};
+use touchwalker_server::study::{Status, Study, token_sha256};
 
 fn study_file() -> PathBuf {
     common::repo().join("studies/example.toml")
@@ -22,6 +25,32 @@ fn study_file() -> PathBuf {
 fn token_of(study: &Study, label: &str) -> Secret {
     let join = study.participants().into_iter().find(|p| p.participant == label).unwrap().join.unwrap();
     Secret::new(join.split("token=").nth(1).unwrap())
+}
+
+fn check(study: &Study, token: &Secret) -> TokenCheck {
+    ParticipantBook::check(study, token)
+}
+
+fn valid(label: &str) -> TokenCheck {
+    TokenCheck::Valid(label.to_owned())
+}
+
+/// Everything the recording holds, as bytes a person could grep: the SQLite file and its WAL, or
+/// every study table of the PostgreSQL database as text.
+fn recording_text(study: &Study, target: &Target) -> String {
+    match target {
+        Target::Sqlite(path) => {
+            let mut bytes = std::fs::read(path).unwrap();
+            bytes.extend(std::fs::read(format!("{}-wal", path.display())).unwrap_or_default());
+            String::from_utf8_lossy(&bytes).into_owned()
+        }
+        Target::Postgres(_) => study
+            .with_store(|store| {
+                let tokens = store.tokens(&study.file.id)?;
+                Ok(format!("{tokens:?}"))
+            })
+            .unwrap(),
+    }
 }
 
 fn answers(pairs: &[(&str, serde_json::Value)]) -> serde_json::Map<String, serde_json::Value> {
@@ -38,7 +67,9 @@ fn run_and_restart(target: &Target) {
     assert!(study.create(Some("P02".into())).unwrap_err().message.contains("exists"));
     assert!(study.create(Some("P 3".into())).unwrap_err().message.contains("letters"));
     let old_token = token_of(&study, "P01");
-    assert_eq!(ParticipantBook::participant(&study, &old_token).as_deref(), Some("P01"));
+    let p02_token = token_of(&study, "P02");
+    assert_eq!(check(&study, &old_token), valid("P01"));
+    assert_eq!(check(&study, &Secret::new("0".repeat(48))), TokenCheck::Unknown, "a guess");
 
     // Not before the experimenter starts them; then consent, the demographic form.
     assert_eq!(study.finish_step("P01", 0).unwrap_err().status, 409);
@@ -68,6 +99,11 @@ fn run_and_restart(target: &Target) {
     assert_eq!(study.finish_step("P01", 2).unwrap_err().status, 409, "paused");
     study.control("P01", "resume").unwrap();
     study.finish_step("P01", 2).unwrap();
+    // P01 is in Task 1 (step 3, five stages) and reaches its third stage.
+    assert_eq!(study.reach_stage("P01", 3, 2).unwrap().stage, Some(2));
+    assert_eq!(study.reach_stage("P01", 3, 5).unwrap_err().status, 400, "t1 has stages 0..4");
+    assert_eq!(study.reach_stage("P01", 4, 0).unwrap_err().status, 409, "not the current step");
+    assert_eq!(study.reach_stage("P02", 0, 0).unwrap_err().status, 409, "not started");
     drop(study);
 
     let again = Study::open(&study_file(), &scenes, target).unwrap();
@@ -80,8 +116,28 @@ fn run_and_restart(target: &Target) {
     assert!(p01.steps[..3].iter().all(|s| s.started_ms.is_some() && s.ended_ms.is_some()));
     assert!(p01.steps[4..].iter().all(|s| s.started_ms.is_none()), "later steps wait");
     assert_eq!(restored[1].status, Status::Waiting);
-    assert_eq!(ParticipantBook::participant(&again, &old_token), None, "the old link no longer works");
-    assert_eq!(ParticipantBook::participant(&again, &token_of(&again, "P01")).as_deref(), Some("P01"));
+    assert_eq!(p01.stage, Some(2), "the stage P01 reached survives the restart");
+    // The links survive the restart: the same token opens again, though it cannot be shown.
+    assert_eq!(check(&again, &old_token), valid("P01"), "the link from before the restart works");
+    assert_eq!(check(&again, &p02_token), valid("P02"));
+    assert!(p01.join.is_none() && p01.link_issued_ms.is_some(), "only the hash was kept: {:?}", p01.join);
+    // At rest, only hashes.
+    let at_rest = recording_text(&again, target);
+    for token in [&old_token, &p02_token] {
+        assert!(!at_rest.contains(token.expose()), "a raw token is in the recording");
+        assert!(at_rest.contains(&token_sha256(token)), "the token's hash is in the recording");
+    }
+    // A new link: the old one is void (not unknown), the new one works.
+    again.control("P01", "link").unwrap();
+    let new_token = token_of(&again, "P01");
+    assert_eq!(check(&again, &old_token), TokenCheck::Void("the experimenter gave a new link".into()));
+    assert_eq!(check(&again, &new_token), valid("P01"));
+    assert_eq!(check(&again, &Secret::new("f".repeat(48))), TokenCheck::Unknown, "a guess is not void");
+    drop(again);
+    let again = Study::open(&study_file(), &scenes, target).unwrap();
+    assert_eq!(check(&again, &old_token), TokenCheck::Void("the experimenter gave a new link".into()), "void stays void");
+    assert_eq!(check(&again, &new_token), valid("P01"), "the new link survives a restart too");
+    assert!(!recording_text(&again, target).contains(new_token.expose()));
     let rows = again.with_store(|store| store.answers("P01")).unwrap();
     assert_eq!(rows.len(), 5, "one row per item: the repeated answer replaced the first");
     let age = rows.iter().find(|r| r.item == "age").unwrap();
@@ -95,9 +151,19 @@ fn run_and_restart(target: &Target) {
             && csv.contains("P01,demographics,,age,,31,"),
         "{csv}"
     );
-    again.end();
-    assert_eq!(ParticipantBook::participant(&again, &token_of(&again, "P01")), None, "an ended study voids every link");
+    again.end().unwrap();
+    let ended = TokenCheck::Void("the study has ended".into());
+    assert_eq!(check(&again, &new_token), ended, "an ended study voids every link");
+    assert_eq!(check(&again, &p02_token), ended);
     assert_eq!(again.create(None).unwrap_err().status, 409);
+    assert_eq!(again.control("P01", "link").unwrap_err().status, 409);
+    drop(again);
+    // Started again, the study runs again with a new link for everyone; the ended ones stay void.
+    let again = Study::open(&study_file(), &scenes, target).unwrap();
+    assert_eq!(check(&again, &new_token), ended);
+    assert_eq!(check(&again, &p02_token), ended);
+    let fresh = token_of(&again, "P02");
+    assert_eq!(check(&again, &fresh), valid("P02"));
 }
 
 #[test]

@@ -17,7 +17,7 @@ const RETRYABLE_REFUSALS = new Set(['server_full', 'idle_timeout']);
 /**
  * `options`: `url()` (throws on a bad address), `client()` (the current WebClient),
  * `renewClient()` (replaces it with a fresh one: a new session), `onHello(message)`,
- * `onChange(link)` (state or notice changed).
+ * `onChange(link)` (state or notice changed), `tokenHint` (what a refused token's banner advises).
  */
 export class Link {
   constructor(options) {
@@ -158,7 +158,8 @@ export class Link {
           this.options.renewClient();
           this.set('connecting', `${message.message} — retrying…`);
         } else if (message.fatal) {
-          const hint = message.code === 'bad_token' ? ' Check the study token in the settings.' : ' Check the settings.';
+          const tokenHint = message.message.includes('new link') ? '' : ` ${this.options.tokenHint ?? 'Check the study token in the settings.'}`;
+          const hint = message.code === 'bad_token' ? tokenHint : ' Check the settings.';
           this.set('ended', `${message.message}.${hint}`);
         } else {
           console.warn(`server event ${message.code}: ${message.message}`);

@@ -1,6 +1,7 @@
 // The experimenter's dashboard (docs/study.md): reads the study API with the admin token,
 // follows the server-sent stream (/study/api/stream) for live updates, and draws the chosen
-// session's avatar from above. Test hook: `window.dashboard`.
+// session's avatar from above; says so when the server restarted (its instance id changed since
+// this tab last saw it). Test hook: `window.dashboard`.
 import qrcode from './vendor/qrcode.mjs';
 
 const TOKEN_KEY = 'touchwalker.admin';
@@ -15,7 +16,8 @@ if (fragment.get('admin')) {
   history.replaceState(null, '', location.pathname);
 }
 
-const state = { data: null, selected: null, streamOpen: false, updates: 0, recordings: [], error: '' };
+const state = { data: null, selected: null, streamOpen: false, updates: 0, recordings: [], error: '', restartedMs: null };
+const SERVER_KEY = 'touchwalker.dashboard.server';
 
 function headers(extra = {}) {
   return adminToken ? { Authorization: `Bearer ${adminToken}`, ...extra } : extra;
@@ -169,11 +171,19 @@ function renderParticipants(participants) {
     notesCell.append(notes);
     fresh.append(notesCell);
     const join = el('td');
-    const url = joinUrl(p);
-    const link = el('a', 'join link', 'join');
-    link.href = url;
-    link.target = '_blank';
-    join.append(qrImage(url), el('br'), link);
+    if (p.join) {
+      const url = joinUrl(p);
+      const link = el('a', 'join link', 'join');
+      link.href = url;
+      link.target = '_blank';
+      join.append(qrImage(url), el('br'), link, el('br'));
+    } else {
+      // Issued before the server restarted: it still works, but only its hash was kept.
+      join.append(el('div', 'link from before the restart: still works, cannot be shown again', 'muted link-kept'));
+    }
+    join.append(button('New link', () => {
+      if (confirm(`Give ${p.participant} a new link? The one they have stops working.`)) control(p.participant, 'link');
+    }, p.status === 'done', 'new-link'));
     fresh.append(join);
     if (row) row.replaceWith(fresh);
     else body.append(fresh);
@@ -250,9 +260,27 @@ function draw() {
   g.beginPath(); g.moveTo(px, py); g.lineTo(px + fx * 24, py - fz * 24); g.stroke();
 }
 
+/** The server's instance changed since this tab (or an earlier page of it) saw it: a restart. */
+function noticeRestart(server) {
+  if (!server) return;
+  let known = null;
+  try { known = JSON.parse(sessionStorage.getItem(SERVER_KEY) || 'null'); } catch { known = null; }
+  if (known && known.instance !== server.instance) state.restartedMs = server.opened_ms;
+  try { sessionStorage.setItem(SERVER_KEY, JSON.stringify(server)); } catch { /* private mode */ }
+  const banner = $('restart-banner');
+  banner.hidden = state.restartedMs === null;
+  if (state.restartedMs !== null) {
+    const at = new Date(state.restartedMs).toLocaleTimeString();
+    $('restart-text').textContent = `The server restarted at ${at}. Every participant's link still works (the recording keeps `
+      + 'it, as a hash) and their pages go on where they were by themselves. Links from before the restart cannot be '
+      + 'shown again: "New link" gives one (the old one then stops working).';
+  }
+}
+
 function render() {
   const data = state.data;
   if (!data) return;
+  noticeRestart(data.server);
   $('title').textContent = `${data.study.title} · ${data.study.id}${data.study.ended ? ' · ENDED' : ''}`;
   $('end-study').disabled = data.study.ended;
   renderParticipants(data.participants);
@@ -360,6 +388,7 @@ $('end-study').addEventListener('click', async () => {
 });
 $('answers-csv').addEventListener('click', (e) => { e.preventDefault(); download('answers.csv', 'answers.csv'); });
 $('refresh-recordings').addEventListener('click', refreshRecordings);
+$('restart-ok').addEventListener('click', () => { state.restartedMs = null; $('restart-banner').hidden = true; });
 
 let following = false;
 async function start() {
@@ -382,7 +411,7 @@ window.dashboard = {
   state: () => ({
     loaded: Boolean(state.data), streamOpen: state.streamOpen, updates: state.updates, error: state.error,
     participants: state.data?.participants ?? [], sessions: state.data?.sessions ?? [], selected: state.selected,
-    recordings: state.recordings.length,
+    recordings: state.recordings.length, restartedMs: state.restartedMs, server: state.data?.server ?? null,
   }),
   select(sessionId) { state.selected = sessionId; render(); },
   refreshRecordings,

@@ -64,6 +64,8 @@ const link = new Link({
     if (!message.resumed) view.clearFootMarks();
   },
   onChange: showConnection,
+  // A study page's token is its join link's: only the experimenter can give a working one.
+  tokenHint: study ? 'Ask the experimenter for a new link.' : 'Check the study token in the settings.',
 });
 
 /** What the participant reads about the connection: the state in the top bar, a banner. */
@@ -165,6 +167,7 @@ const tasks = new Tasks({
   picker: !study,
   regionScales: () => study?.info?.region_sizes ?? null,
   onTaskDone: study ? () => study.taskDone() : null,
+  onStage: study ? (index) => study.stageReached(index) : null,
 });
 study?.start({ tasks, leaving: () => link.socket?.readyState === WebSocket.OPEN && link.socket.send(client.bye_frame('study step done')) });
 

@@ -5,8 +5,12 @@
 // (the session opened in that step's condition, under the participant's label and token), the
 // interview and the thank-you screen. Every answer is sent the moment it is given; the server
 // records it. The experimenter can start, pause and advance from the dashboard; the page follows.
+// The stage reached in a tutorial or task is sent too (and kept for this tab), so a reload or a
+// restarted server continues at that stage. A link the server refuses (void, unknown, or this
+// address locked out for a minute) stops the polling and says what to do.
 
 const TOKEN_KEY = 'touchwalker.study';
+const STAGE_KEY = 'touchwalker.study.stage';
 const POLL_MS = 1500;
 
 function element(tag, className, text) {
@@ -52,6 +56,8 @@ export class Study {
     this.me = null;
     this.error = '';
     this.linkError = '';
+    /** The server refused the link (401 unknown, 410 void, 429 locked out): { status, message }. */
+    this.refused = null;
     this.itemIndex = 0;
     this.shownKey = '';
     this.inMotionStep = false;
@@ -72,20 +78,59 @@ export class Study {
       cache: 'no-store',
     });
     const text = await response.text();
-    if (!response.ok) throw new Error(text.trim() || `${response.status}`);
+    if (!response.ok) {
+      const error = new Error(text.trim() || `${response.status}`);
+      error.status = response.status;
+      error.retryAfterS = Number(response.headers.get('Retry-After')) || 60;
+      throw error;
+    }
     return JSON.parse(text);
   }
 
   async refresh() {
+    if (!this.token) {
+      this.refuse({ status: 401, message: 'This link is incomplete: it has no token. Open the whole link again (or scan the QR code), or ask the experimenter for a new link.' });
+      return;
+    }
     try {
       const state = await this.api('me');
       this.info = state.study;
       this.me = state.me;
       this.linkError = '';
     } catch (e) {
-      // The link itself failing (ended study, server gone); a refused answer is `error`.
-      this.linkError = e.message;
+      if ([401, 410, 429].includes(e.status)) {
+        this.refuse(e);
+      } else {
+        // The server gone for a moment (restarting) or failing: the page keeps asking.
+        this.linkError = e.status ? e.message : 'The study server cannot be reached just now; this page keeps trying.';
+      }
     }
+  }
+
+  /**
+   * The server refused the link: no more polling with it (each try would count toward this
+   * address's failed attempts). A lockout (429) is tried once more after its wait.
+   */
+  refuse({ status, message, retryAfterS = 60 }) {
+    this.refused = { status, message };
+    clearInterval(this.timer);
+    this.timer = 0;
+    this.polling = false;
+    if (status === 429) {
+      clearTimeout(this.retryTimer);
+      this.retryTimer = setTimeout(() => {
+        this.refused = null;
+        this.shownKey = '';
+        this.startPolling();
+        this.poll();
+      }, retryAfterS * 1000);
+    }
+  }
+
+  startPolling() {
+    if (this.refused || this.polling) return;
+    this.polling = true;
+    this.timer = setInterval(() => this.poll(), POLL_MS);
   }
 
   /** The current step, or null. */
@@ -113,14 +158,14 @@ export class Study {
   start(hooks) {
     this.hooks = hooks;
     this.render();
-    this.timer = setInterval(() => this.poll(), POLL_MS);
+    this.startPolling();
   }
 
   async poll() {
     const before = this.me ? `${this.me.current}/${this.me.status}` : '';
     await this.refresh();
     const after = this.me ? `${this.me.current}/${this.me.status}` : '';
-    if (before !== after || this.linkError) this.onChange();
+    if (before !== after || this.linkError || this.refused) this.onChange();
   }
 
   /**
@@ -129,7 +174,7 @@ export class Study {
    */
   onChange() {
     const wanted = this.motionStep() ? this.step().index : null;
-    if (this.me && wanted !== this.loadedFor) {
+    if (this.me && !this.refused && wanted !== this.loadedFor) {
       this.hooks?.leaving?.();
       location.reload();
       return;
@@ -155,6 +200,28 @@ export class Study {
     this.finishStep();
   }
 
+  /**
+   * The task UI shows stage `stage` (0 = the first) of this step's task: kept for this tab and
+   * sent to the server, so a reload (this tab) or a restarted server (any tab) continues there.
+   */
+  stageReached(stage) {
+    const step = this.step();
+    if (!step || !this.motionStep()) return;
+    try {
+      sessionStorage.setItem(STAGE_KEY, JSON.stringify({ id: this.id, participant: this.me.participant, step: step.index, stage }));
+    } catch { /* private mode */ }
+    this.api('me/stage', { step: step.index, stage }).catch((e) => console.warn(`the stage reached was not recorded: ${e.message}`));
+  }
+
+  /** The stage to continue at in motion step `step` (after a reload or a restart), or null. */
+  resumeStage(step) {
+    let saved = null;
+    try { saved = JSON.parse(sessionStorage.getItem(STAGE_KEY) || 'null'); } catch { saved = null; }
+    const local = saved && saved.id === this.id && saved.participant === this.me.participant && saved.step === step.index ? saved.stage : -1;
+    const stage = Math.max(this.me.stage ?? -1, local);
+    return stage >= 0 ? stage : null;
+  }
+
   /** The participant chose a region size in the TouchWalker tutorial. */
   regionChosen(scale) {
     this.api('me/region', { scale }).catch((e) => { this.error = e.message; this.render(); });
@@ -174,8 +241,13 @@ export class Study {
   }
 
   render() {
+    if (this.refused) {
+      this.shownKey = '';
+      this.renderRefused();
+      return;
+    }
     if (this.linkError && !this.me) {
-      this.screen('This link does not work', `${this.linkError}\n\nPlease ask the experimenter.`);
+      this.screen('Connecting to the study…', this.linkError);
       this.root.dataset.screen = 'error';
       return;
     }
@@ -234,18 +306,40 @@ export class Study {
     }
   }
 
+  /** A refused link: what happened and what to do; nothing else on the page is reachable. */
+  renderRefused() {
+    const { status, message } = this.refused;
+    const said = message.charAt(0).toUpperCase() + message.slice(1);
+    if (status === 429) {
+      this.screen('Please wait a moment', `${said}.\n\nThis page tries again by itself. If it keeps happening, ask the experimenter.`);
+    } else {
+      this.screen('Please ask the experimenter for a new link', `${said.replace(/[.;]?$/, '.')}`);
+    }
+    this.root.dataset.screen = status === 429 ? 'locked' : 'refused';
+    this.root.dataset.refused = String(status);
+  }
+
   renderMotionStep(step, notice) {
+    // Back after a reload or a restart: straight on at the stage reached.
+    const resumeAt = this.inMotionStep ? null : this.resumeStage(step);
+    if (resumeAt !== null) {
+      this.beginMotion(step, resumeAt);
+      return;
+    }
     const condition = step.condition === 'joystick' ? 'the virtual joystick' : 'finger walking (TouchWalker)';
     const text = `${step.instruction || ''}\n\nThis part uses ${condition}.${notice}`;
     this.screen(step.kind === 'tutorial' ? 'Tutorial' : 'Task', text, [
-      button('Begin', async () => {
-        this.root.hidden = true;
-        this.inMotionStep = true;
-        this.motionIndex = step.index;
-        await this.hooks.tasks.ready;
-        this.hooks.tasks.begin(step.reference);
-      }, 'primary big'),
+      button('Begin', () => this.beginMotion(step, null), 'primary big'),
     ]);
+  }
+
+  /** Hands the screen to the task UI: the step's task from its start, or from stage `fromStage`. */
+  async beginMotion(step, fromStage) {
+    this.root.hidden = true;
+    this.inMotionStep = true;
+    this.motionIndex = step.index;
+    await this.hooks.tasks.ready;
+    this.hooks.tasks.begin(step.reference, fromStage);
   }
 
   renderItem(step, notice) {
@@ -319,6 +413,9 @@ export class Study {
       current: this.me?.current ?? null,
       step: this.step(),
       screen: this.root.hidden ? null : this.root.dataset.screen,
+      refused: this.refused?.status ?? null,
+      polling: this.polling,
+      stage: this.me?.stage ?? null,
       item: this.root.querySelector('.study-item')?.dataset.item ?? null,
       error: this.error,
       text: this.root.hidden ? '' : this.root.textContent,

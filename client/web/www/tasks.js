@@ -19,8 +19,8 @@ export class Tasks {
   /**
    * `hooks`: `client()` the current WebClient, `view` the View, `send(bytes)` on the session's
    * socket (false when closed), `condition()`, `setRegionScale(scale)`; in a study `picker:
-   * false` (no task picker), `regionScales()` (the study's sizes) and `onTaskDone(id, results)`
-   * (instead of the "done" card).
+   * false` (no task picker), `regionScales()` (the study's sizes), `onTaskDone(id, results)`
+   * (instead of the "done" card) and `onStage(index)` (a stage's start card is shown).
    */
   constructor(hooks) {
     this.hooks = hooks;
@@ -92,8 +92,11 @@ export class Tasks {
     this.showCard('Choose a task.', buttons);
   }
 
-  /** Starts a task by id, or a single stage by its scene name. */
-  async begin(name) {
+  /**
+   * Starts a task by id, or a single stage by its scene name; from its stage `fromStage` (a
+   * study page continuing after a reload or a restart: no region-size choice again).
+   */
+  async begin(name, fromStage = null) {
     const task = this.list.tasks.find((t) => t.id === name);
     this.task = task ?? { id: name, title: name, stages: [name], region_size_step: false };
     if (!task && !this.list.tasks.some((t) => t.stages.includes(name))) {
@@ -102,8 +105,8 @@ export class Tasks {
     }
     this.stages = this.task.stages;
     this.results = [];
-    this.index = -1;
-    if (this.task.region_size_step && this.hooks.condition() === 'touchwalker') {
+    this.index = fromStage === null ? -1 : Math.min(fromStage, this.stages.length - 1) - 1;
+    if (fromStage === null && this.task.region_size_step && this.hooks.condition() === 'touchwalker') {
       const scales = this.hooks.regionScales?.() ?? REGION_SCALES;
       this.showCard('Pick the touch-region size that suits your fingers.', scales.map((s) => [`×${s}`, () => {
         this.hooks.setRegionScale(s);
@@ -141,11 +144,13 @@ export class Tasks {
     const stage = this.stage();
     this.hud.hidden = false;
     this.showCard(`${stage.title}\n${stage.instruction}`, [['Start', () => this.start()]]);
+    this.hooks.onStage?.(this.index);
   }
 
   /** Loads the current scene into the current client (again after a new session). */
   loadIntoClient() {
     const client = this.hooks.client();
+    const replaced = Boolean(this.loaded) && this.loaded !== client;
     const error = client.load_scene(this.sceneFile, this.sceneText);
     if (error) {
       this.fail(error);
@@ -156,6 +161,11 @@ export class Tasks {
     this.sceneView.setScene(JSON.parse(client.scene_json()));
     document.getElementById('joystick').hidden = client.stage_facing_fixed();
     this.loaded = client;
+    // A new session (the server restarted or forgot the old one): an unfinished stage starts again.
+    if (replaced && this.results.length <= this.index) {
+      const stage = this.stage();
+      this.showCard(`${stage.title}\n${stage.instruction}`, [['Start', () => this.start()]]);
+    }
     return true;
   }
 

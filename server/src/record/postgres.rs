@@ -11,7 +11,8 @@ use postgres::types::{ToSql, Type};
 use postgres::{Client, NoTls, Row};
 
 use super::rows::{
-    AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, RunRow, SessionRow, SessionSummary, StepRow,
+    AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionRow, SessionSummary,
+    StepRow, TokenRow,
 };
 use super::schema::{self, Dialect, FRAME_COLUMNS, Migration};
 use super::store::{OpenRun, SessionFilter, Store, StoreError};
@@ -437,5 +438,47 @@ impl Store for PostgresStore {
                 ended_ms: r.get(6),
             })
             .collect())
+    }
+
+    fn put_token(&mut self, row: &TokenRow) -> Result<(), StoreError> {
+        self.client
+            .execute(
+                schema::UPSERT_TOKEN,
+                &[&row.token_sha256, &row.study, &row.participant, &row.issued_ms, &row.voided_ms, &row.void_reason],
+            )
+            .map_err(err)?;
+        Ok(())
+    }
+
+    fn tokens(&mut self, study: &str) -> Result<Vec<TokenRow>, StoreError> {
+        let rows = self.client.query(schema::SELECT_TOKENS, &[&study]).map_err(err)?;
+        Ok(rows
+            .iter()
+            .map(|r| TokenRow {
+                token_sha256: r.get(0),
+                study: r.get(1),
+                participant: r.get(2),
+                issued_ms: r.get(3),
+                voided_ms: r.get(4),
+                void_reason: r.get(5),
+            })
+            .collect())
+    }
+
+    fn put_progress(&mut self, row: &ProgressRow) -> Result<(), StoreError> {
+        self.client
+            .execute(schema::UPSERT_PROGRESS, &[&row.participant, &row.step_index, &row.stage_index, &row.updated_ms])
+            .map_err(err)?;
+        Ok(())
+    }
+
+    fn progress(&mut self, participant: &str) -> Result<Option<ProgressRow>, StoreError> {
+        let row = self.client.query_opt(schema::SELECT_PROGRESS, &[&participant]).map_err(err)?;
+        Ok(row.map(|r| ProgressRow {
+            participant: r.get(0),
+            step_index: r.get(1),
+            stage_index: r.get(2),
+            updated_ms: r.get(3),
+        }))
     }
 }

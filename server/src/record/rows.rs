@@ -380,3 +380,35 @@ pub struct StepRow {
     /// When it ended.
     pub ended_ms: Option<i64>,
 }
+
+/// A participant token, as the recording keeps it (`study_tokens`): only its SHA-256, so the
+/// file opens no session; void once the study ended or the experimenter gave a new link.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TokenRow {
+    /// The token's SHA-256, hex.
+    pub token_sha256: String,
+    /// The study file's id.
+    pub study: String,
+    /// Whose it is.
+    pub participant: String,
+    /// When it was issued (ms since the Unix epoch).
+    pub issued_ms: i64,
+    /// When it was made void.
+    pub voided_ms: Option<i64>,
+    /// Why, in the words the participant's page shows.
+    pub void_reason: Option<String>,
+}
+
+/// The stage a participant reached in a tutorial or task step (`study_progress`), so a reload
+/// or a restarted server continues there.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ProgressRow {
+    /// The participant.
+    pub participant: String,
+    /// The step (the participant's current one when written).
+    pub step_index: i64,
+    /// The stage's place in the step's task (0 = its first).
+    pub stage_index: i64,
+    /// When it was written (ms since the Unix epoch).
+    pub updated_ms: i64,
+}

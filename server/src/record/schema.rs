@@ -5,7 +5,7 @@
 //! than this code's.
 
 /// The schema version this code writes.
-pub const SCHEMA_VERSION: i64 = 4;
+pub const SCHEMA_VERSION: i64 = 5;
 
 /// One step of the schema.
 pub struct Migration {
@@ -143,6 +143,26 @@ CREATE TABLE study_steps (
     started_ms BIGINT,
     ended_ms BIGINT,
     PRIMARY KEY (participant, step_index)
+)",
+    },
+    Migration {
+        version: 5,
+        description: "studies: participant tokens (SHA-256 only) and the stage a participant reached",
+        sql: "
+CREATE TABLE study_tokens (
+    token_sha256 TEXT PRIMARY KEY,
+    study TEXT NOT NULL,
+    participant TEXT NOT NULL,
+    issued_ms BIGINT NOT NULL,
+    voided_ms BIGINT,
+    void_reason TEXT
+);
+CREATE INDEX study_tokens_by_study ON study_tokens (study, issued_ms);
+CREATE TABLE study_progress (
+    participant TEXT PRIMARY KEY,
+    step_index BIGINT NOT NULL,
+    stage_index BIGINT NOT NULL,
+    updated_ms BIGINT NOT NULL
 )",
     },
 ];
@@ -293,3 +313,17 @@ pub const UPSERT_STEP: &str = "INSERT INTO study_steps (participant, step_index,
 /// A participant's steps in order.
 pub const SELECT_STEPS: &str = "SELECT participant, step_index, kind, condition, ref, started_ms, ended_ms \
      FROM study_steps WHERE participant = $1 ORDER BY step_index";
+/// Inserts a participant token's hash, or marks it void (a hash is never changed otherwise).
+pub const UPSERT_TOKEN: &str = "INSERT INTO study_tokens (token_sha256, study, participant, issued_ms, voided_ms, \
+     void_reason) VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT (token_sha256) DO UPDATE SET \
+     voided_ms = excluded.voided_ms, void_reason = excluded.void_reason";
+/// A study's token hashes, oldest first.
+pub const SELECT_TOKENS: &str = "SELECT token_sha256, study, participant, issued_ms, voided_ms, void_reason \
+     FROM study_tokens WHERE study = $1 ORDER BY issued_ms, token_sha256";
+/// Inserts or replaces the stage a participant reached in their current step.
+pub const UPSERT_PROGRESS: &str = "INSERT INTO study_progress (participant, step_index, stage_index, updated_ms) \
+     VALUES ($1, $2, $3, $4) ON CONFLICT (participant) DO UPDATE SET step_index = excluded.step_index, \
+     stage_index = excluded.stage_index, updated_ms = excluded.updated_ms";
+/// The stage a participant reached.
+pub const SELECT_PROGRESS: &str =
+    "SELECT participant, step_index, stage_index, updated_ms FROM study_progress WHERE participant = $1";

@@ -7,7 +7,8 @@ use std::path::Path;
 use rusqlite::{Connection, OptionalExtension, params};
 
 use super::rows::{
-    AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, RunRow, SessionRow, SessionSummary, StepRow,
+    AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionRow, SessionSummary,
+    StepRow, TokenRow,
 };
 use super::schema::{self, Dialect, Migration};
 use super::store::{OpenRun, SessionFilter, Store, StoreError};
@@ -434,5 +435,56 @@ impl Store for SqliteStore {
             })
             .map_err(err)?;
         rows.collect::<Result<_, _>>().map_err(err)
+    }
+
+    fn put_token(&mut self, row: &TokenRow) -> Result<(), StoreError> {
+        self.connection
+            .execute(
+                &q(schema::UPSERT_TOKEN),
+                params![row.token_sha256, row.study, row.participant, row.issued_ms, row.voided_ms, row.void_reason],
+            )
+            .map_err(err)?;
+        Ok(())
+    }
+
+    fn tokens(&mut self, study: &str) -> Result<Vec<TokenRow>, StoreError> {
+        let mut statement = self.connection.prepare(&q(schema::SELECT_TOKENS)).map_err(err)?;
+        let rows = statement
+            .query_map(params![study], |r| {
+                Ok(TokenRow {
+                    token_sha256: r.get(0)?,
+                    study: r.get(1)?,
+                    participant: r.get(2)?,
+                    issued_ms: r.get(3)?,
+                    voided_ms: r.get(4)?,
+                    void_reason: r.get(5)?,
+                })
+            })
+            .map_err(err)?;
+        rows.collect::<Result<_, _>>().map_err(err)
+    }
+
+    fn put_progress(&mut self, row: &ProgressRow) -> Result<(), StoreError> {
+        self.connection
+            .execute(
+                &q(schema::UPSERT_PROGRESS),
+                params![row.participant, row.step_index, row.stage_index, row.updated_ms],
+            )
+            .map_err(err)?;
+        Ok(())
+    }
+
+    fn progress(&mut self, participant: &str) -> Result<Option<ProgressRow>, StoreError> {
+        self.connection
+            .query_row(&q(schema::SELECT_PROGRESS), params![participant], |r| {
+                Ok(ProgressRow {
+                    participant: r.get(0)?,
+                    step_index: r.get(1)?,
+                    stage_index: r.get(2)?,
+                    updated_ms: r.get(3)?,
+                })
+            })
+            .optional()
+            .map_err(err)
     }
 }

@@ -3,7 +3,9 @@
 
 use std::path::PathBuf;
 
-use super::rows::{AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, RunRow, SessionSummary, StepRow};
+use super::rows::{
+    AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionSummary, StepRow, TokenRow,
+};
 use super::schema::{MIGRATIONS, Migration, SCHEMA_VERSION};
 
 /// A storage failure, with the backend's message.
@@ -173,6 +175,18 @@ pub trait Store: Send {
 
     /// A participant's steps in order.
     fn steps(&mut self, participant: &str) -> Result<Vec<StepRow>, StoreError>;
+
+    /// Writes a participant token's hash (a new one, or the same one made void).
+    fn put_token(&mut self, row: &TokenRow) -> Result<(), StoreError>;
+
+    /// A study's token hashes, oldest first.
+    fn tokens(&mut self, study: &str) -> Result<Vec<TokenRow>, StoreError>;
+
+    /// Writes the stage a participant reached (replacing the one before).
+    fn put_progress(&mut self, row: &ProgressRow) -> Result<(), StoreError>;
+
+    /// The stage a participant reached, if any was written.
+    fn progress(&mut self, participant: &str) -> Result<Option<ProgressRow>, StoreError>;
 }
 
 /// Brings a store to this code's schema version (or refuses a newer one).

@@ -1,7 +1,9 @@
 //! Who may do what: a hello's token (the study token opens any session; a participant token
 //! opens and resumes only its participant's), the admin token the admin surface (`/metrics`)
-//! asks for, and the per-address book of failed token attempts that refuses an address guessing
-//! tokens. Every comparison is constant time ([`Secret::matches`]); no token is ever logged.
+//! asks for, and the per-address books of failed token attempts that refuse an address guessing
+//! tokens (one for session and participant tokens, one for the admin token, so a participant
+//! page's lockout never locks the dashboard out). Every comparison is constant time
+//! ([`Secret::matches`]); no token is ever logged.
 
 use std::collections::HashMap;
 use std::net::IpAddr;
@@ -33,6 +35,12 @@ pub(crate) enum Denied {
     Missing,
     /// It matches no configured token.
     Wrong,
+    /// It is no configured token and no participant link this server knows (with a study
+    /// running: a guess, a mistyped link, or a link from another recording).
+    UnknownLink,
+    /// A participant link this server issued and then made void (the study ended, a new link
+    /// was given): not a guess, so it never counts toward the failed attempts.
+    Void(String),
     /// A participant token with another participant's label in the hello.
     OtherParticipant { token_for: String, asked: String },
 }
@@ -43,19 +51,40 @@ impl Denied {
         match self {
             Self::Missing => "this server requires a study token in the hello (`token`)".into(),
             Self::Wrong => "the study token is wrong".into(),
+            Self::UnknownLink => "this link's token is not known to this server: open the whole link again, or ask \
+                                  the experimenter for a new link"
+                .into(),
+            Self::Void(why) => format!("this link no longer works ({why}): ask the experimenter for a new link"),
             Self::OtherParticipant { token_for, asked } => format!(
                 "this participant token is for participant `{token_for}`, the hello names `{asked}`; \
                  it opens and resumes only {token_for}'s sessions"
             ),
         }
     }
+
+    /// Whether this refusal counts toward the address's failed attempts (a void link does not:
+    /// it was valid once, and a page showing it is no guesser).
+    pub fn counts_as_failure(&self) -> bool {
+        !matches!(self, Self::Void(_))
+    }
 }
 
-/// Participant tokens issued while the server runs (a study's participants, `crate::study`):
-/// the label a token belongs to, if it is one of them and still valid.
+/// What a participant book knows of a token.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum TokenCheck {
+    /// A valid link of this participant.
+    Valid(String),
+    /// A link this book issued and then voided; why, in the participant's words.
+    Void(String),
+    /// Not a token this book issued.
+    Unknown,
+}
+
+/// Participant tokens issued by a study (`crate::study`): whose a token is, if it is one of
+/// them, and whether it is still valid.
 pub trait ParticipantBook: Send + Sync {
-    /// The participant whose token `token` is (compared in constant time), `None` otherwise.
-    fn participant(&self, token: &Secret) -> Option<String>;
+    /// What this book knows of `token`.
+    fn check(&self, token: &Secret) -> TokenCheck;
 }
 
 /// The tokens a server was configured with.
@@ -88,8 +117,8 @@ impl Tokens {
     /// What `token` allows a hello naming `participant`.
     pub fn grant(&self, token: Option<&Secret>, participant: Option<&str>) -> Result<Grant, Denied> {
         let issued = match (token, &self.book) {
-            (Some(token), Some(book)) => book.participant(token),
-            _ => None,
+            (Some(token), Some(book)) => book.check(token),
+            _ => TokenCheck::Unknown,
         };
         // With issued tokens about (a study), an offered token must be one: a voided link is
         // refused, not let in as if it were no token.
@@ -100,7 +129,10 @@ impl Tokens {
         let token = token.ok_or(Denied::Missing)?;
         // Every configured token is compared (no early exit), each in constant time.
         let study = self.study.as_ref().is_some_and(|s| s.matches(token));
-        let mut label = issued.as_ref();
+        let mut label = match &issued {
+            TokenCheck::Valid(label) => Some(label),
+            _ => None,
+        };
         for (name, secret) in &self.participants {
             if secret.matches(token) {
                 label = Some(name);
@@ -114,7 +146,11 @@ impl Tokens {
                 }
                 _ => Ok(Grant::Participant(label.clone())),
             },
-            (false, None) => Err(Denied::Wrong),
+            (false, None) => match issued {
+                TokenCheck::Void(why) => Err(Denied::Void(why)),
+                _ if self.book.is_some() => Err(Denied::UnknownLink),
+                _ => Err(Denied::Wrong),
+            },
         }
     }
 
@@ -215,8 +251,14 @@ mod tests {
 
     struct Issued;
     impl ParticipantBook for Issued {
-        fn participant(&self, token: &Secret) -> Option<String> {
-            Secret::new("issued-to-p07").matches(token).then(|| "P07".to_owned())
+        fn check(&self, token: &Secret) -> TokenCheck {
+            if Secret::new("issued-to-p07").matches(token) {
+                TokenCheck::Valid("P07".to_owned())
+            } else if Secret::new("voided-of-p07").matches(token) {
+                TokenCheck::Void("the study has ended".to_owned())
+            } else {
+                TokenCheck::Unknown
+            }
         }
     }
 
@@ -226,7 +268,13 @@ mod tests {
         let issued = Secret::new("issued-to-p07");
         assert_eq!(t.grant(Some(&issued), None), Ok(Grant::Participant("P07".into())));
         assert!(matches!(t.grant(Some(&issued), Some("P08")), Err(Denied::OtherParticipant { .. })));
-        assert_eq!(t.grant(Some(&Secret::new("voided")), Some("P07")), Err(Denied::Wrong), "a voided link is refused");
+        let guess = t.grant(Some(&Secret::new("guessed")), Some("P07")).unwrap_err();
+        assert_eq!(guess, Denied::UnknownLink, "an unknown link is refused");
+        assert!(guess.counts_as_failure() && guess.message().contains("new link"), "{}", guess.message());
+        let void = t.grant(Some(&Secret::new("voided-of-p07")), Some("P07")).unwrap_err();
+        assert_eq!(void, Denied::Void("the study has ended".into()), "a voided link is refused, as void");
+        assert!(!void.counts_as_failure(), "a void link is no guess");
+        assert!(void.message().contains("the study has ended") && void.message().contains("new link"), "{}", void.message());
         assert_eq!(t.grant(None, Some("P07")), Ok(Grant::Any), "without tokens configured, no token is loopback's");
         let guarded = tokens(Some("study-token"), &[], None).with_book(Some(std::sync::Arc::new(Issued)));
         assert_eq!(guarded.grant(Some(&issued), Some("P07")), Ok(Grant::Participant("P07".into())));

@@ -322,8 +322,9 @@ async fn resume_saved(
     }
 }
 
-/// Version and token; what the token allows. A wrong token counts against `peer`, and an
-/// address that spent its failed attempts is refused before its token is looked at.
+/// Version and token; what the token allows. A wrong token counts against `peer` (a voided
+/// participant link does not), and an address that spent its failed attempts is refused before
+/// its token is looked at.
 fn check_hello(app: &App, hello: &ClientHello, peer: IpAddr) -> Result<Grant, Event> {
     if hello.protocol == NOT_A_VERSION {
         return Err(event(
@@ -351,7 +352,9 @@ fn check_hello(app: &App, hello: &ClientHello, peer: IpAddr) -> Result<Grant, Ev
         return Err(event(EventCode::BadToken, message, None));
     }
     app.tokens.grant(hello.token.as_ref(), hello.participant.as_deref()).map_err(|denied| {
-        app.failures.failed(peer, now);
+        if denied.counts_as_failure() {
+            app.failures.failed(peer, now);
+        }
         event(EventCode::BadToken, denied.message(), None)
     })
 }

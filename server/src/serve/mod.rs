@@ -76,7 +76,7 @@ use tokio::sync::{Semaphore, mpsc, watch};
 use touchwalker_proto::{Encoding, Limits};
 use tracing::{info, warn};
 
-pub use access::ParticipantBook;
+pub use access::{ParticipantBook, TokenCheck};
 pub use conditions::Conditions;
 pub use config::Config;
 pub use handoff::SessionStore;
@@ -118,7 +118,8 @@ pub struct Extensions {
 }
 
 /// The admin surface's check (the admin token, or a local request without one) with the same
-/// failed-attempt limit `/metrics` uses, for routes added through [`Extensions::routes`].
+/// failed-attempt limit `/metrics` uses, for routes added through [`Extensions::routes`]; and the
+/// book of failed session and participant token attempts (the hellos'), for their routes.
 #[derive(Clone)]
 pub struct AdminGate(Arc<App>);
 
@@ -128,12 +129,14 @@ impl AdminGate {
         admin_check(&self.0, headers, peer)
     }
 
-    /// Counts a failed token attempt of a request's client (another surface's wrong token).
+    /// Counts a failed participant token attempt of a request's client (the hellos' book, not the
+    /// admin surface's).
     pub fn failed(&self, headers: &HeaderMap, peer: PeerAddr) {
         self.0.failures.failed(self.client_ip(headers, peer), tokio::time::Instant::now());
     }
 
-    /// How long a request's client must still wait after spending its failed token attempts.
+    /// How long a request's client must still wait after spending its failed participant token
+    /// attempts.
     pub fn blocked(&self, headers: &HeaderMap, peer: PeerAddr) -> Option<std::time::Duration> {
         self.0.failures.blocked(self.client_ip(headers, peer), tokio::time::Instant::now())
     }
@@ -163,8 +166,10 @@ pub(crate) struct App {
     pending: Arc<AddressBook>,
     /// The configured tokens.
     tokens: access::Tokens,
-    /// Failed token attempts per address.
+    /// Failed session and participant token attempts per address (hellos, a study's `me` routes).
     failures: access::Failures,
+    /// Failed admin token attempts per address (the admin surface's own book).
+    admin_failures: access::Failures,
     /// The reverse proxies whose `X-Forwarded-For` names the client.
     proxies: forwarded::TrustedProxies,
     /// Each connection holds a clone; shutdown waits until all are dropped. `None` once
@@ -277,13 +282,15 @@ impl FromRequestParts<Arc<App>> for Admin {
 }
 
 /// Whether a request may see the admin surface (`/metrics`); the refusal otherwise (401, 403, or
-/// 429 for an address that spent its failed token attempts).
+/// 429 for an address that spent its failed admin token attempts: a participant page's refused
+/// link on the same address never locks the dashboard out).
 fn admin_check(app: &App, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Response> {
     let client = app.proxies.client(peer.0.ip(), headers);
     let ip = client.ip;
     let now = tokio::time::Instant::now();
-    if let Some(wait) = app.failures.blocked(ip, now) {
-        let message = format!("too many failed token attempts from this address; try again in {} s\n", wait.as_secs());
+    if let Some(wait) = app.admin_failures.blocked(ip, now) {
+        let message =
+            format!("too many failed admin token attempts from this address; try again in {} s\n", wait.as_secs());
         return Err((StatusCode::TOO_MANY_REQUESTS, message).into_response());
     }
     let authorization = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
@@ -292,7 +299,7 @@ fn admin_check(app: &App, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Res
             access::AdminDenied::NotLoopback => StatusCode::FORBIDDEN,
             access::AdminDenied::Missing => StatusCode::UNAUTHORIZED,
             access::AdminDenied::Wrong => {
-                app.failures.failed(ip, now);
+                app.admin_failures.failed(ip, now);
                 StatusCode::UNAUTHORIZED
             }
         };
@@ -536,6 +543,7 @@ pub async fn run_with_source_extended<S: MotionSource>(
         pending: Arc::default(),
         tokens: access::Tokens::new(&config).with_book(book),
         failures: access::Failures::new(config.max_failed_tokens_per_minute),
+        admin_failures: access::Failures::new(config.max_failed_tokens_per_minute),
         proxies: forwarded::TrustedProxies::parse(&config.trusted_proxies).map_err(anyhow::Error::msg)?,
         config,
         metrics,

@@ -2,11 +2,13 @@
 //! - the experimenter's, behind the admin surface's check (the admin token, or a loopback peer
 //!   without one): `state`, `stream` (server-sent events: the state every half second while it
 //!   changes or sessions are live), `participants` (list, create), `participants/{label}/{action}`
-//!   (start, pause, resume, advance), `participants/{label}/notes`, `answers.csv`, `recordings`,
-//!   `recordings/{session}/{bvh|csv|jsonl}`, `end`;
+//!   (start, pause, resume, advance, link), `participants/{label}/notes`, `answers.csv`,
+//!   `recordings`, `recordings/{session}/{bvh|csv|jsonl}`, `end`;
 //! - the participant's, with their own token as `Authorization: Bearer`: `me`, `me/answers`,
-//!   `me/step`, `me/region`. A participant token opens only its own participant's data and
-//!   nothing of the experimenter's; a wrong one counts toward the address's failed attempts.
+//!   `me/step`, `me/stage`, `me/region`. A participant token opens only its own participant's
+//!   data and nothing of the experimenter's. A token never issued gets 401 and counts toward the
+//!   address's failed attempts; a link made void (the study ended, a new link given) gets 410
+//!   and does not count.
 //!
 //! `/study/` itself redirects to the dashboard page (`dashboard.html`, a file of the web
 //! client that holds no data: it asks for the admin token and reads this API).
@@ -28,7 +30,7 @@ use tracing::info;
 use super::{Refusal, Study};
 use crate::record::SessionFilter;
 use crate::record::export;
-use crate::serve::{AdminGate, ParticipantBook, PeerAddr};
+use crate::serve::{AdminGate, ParticipantBook, PeerAddr, TokenCheck};
 
 /// Largest request body the study API reads.
 const MAX_BODY_BYTES: usize = 64 * 1024;
@@ -60,6 +62,7 @@ pub fn routes(study: Arc<Study>, gate: AdminGate) -> Router {
         .route("/study/api/me", get(me))
         .route("/study/api/me/answers", post(me_answers))
         .route("/study/api/me/step", post(me_step))
+        .route("/study/api/me/stage", post(me_stage))
         .route("/study/api/me/region", post(me_region))
         .with_state(ctx)
 }
@@ -119,8 +122,11 @@ fn admin(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Response>
 /// The participant a request's bearer token belongs to, or the refusal.
 fn participant_of(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<String, Response> {
     if let Some(wait) = ctx.gate.blocked(headers, peer) {
-        let message = format!("too many failed token attempts from this address; try again in {} s", wait.as_secs());
-        return Err(text(StatusCode::TOO_MANY_REQUESTS, message));
+        let seconds = wait.as_secs().max(1);
+        let message = format!("too many failed token attempts from this address; try again in {seconds} s");
+        let mut refusal = text(StatusCode::TOO_MANY_REQUESTS, message);
+        refusal.headers_mut().insert(header::RETRY_AFTER, seconds.into());
+        return Err(refusal);
     }
     let offered = headers
         .get(header::AUTHORIZATION)
@@ -133,17 +139,21 @@ fn participant_of(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<Stri
             "this needs your participant token as `Authorization: Bearer <token>`".into(),
         ));
     };
-    match ParticipantBook::participant(ctx.study.as_ref(), &Secret::new(offered)) {
-        Some(label) => Ok(label),
-        None => {
+    match ParticipantBook::check(ctx.study.as_ref(), &Secret::new(offered)) {
+        TokenCheck::Valid(label) => Ok(label),
+        TokenCheck::Void(why) => {
+            info!(client = %ctx.gate.client_ip(headers, peer), "study request refused: a void participant link");
+            Err(text(StatusCode::GONE, format!("this link no longer works ({why}); ask the experimenter for a new link")))
+        }
+        TokenCheck::Unknown => {
             ctx.gate.failed(headers, peer);
-            info!(client = %ctx.gate.client_ip(headers, peer), "study request refused: not a valid participant token");
-            let why = if ctx.study.ended() {
-                "the study has ended: participant links no longer work"
-            } else {
-                "this participant token is not valid"
-            };
-            Err(text(StatusCode::UNAUTHORIZED, why.into()))
+            info!(client = %ctx.gate.client_ip(headers, peer), "study request refused: not a participant token");
+            Err(text(
+                StatusCode::UNAUTHORIZED,
+                "this link's token is not known to this server; open the whole link again, or ask the experimenter \
+                 for a new link"
+                    .into(),
+            ))
         }
     }
 }
@@ -163,6 +173,8 @@ fn state_value(study: &Study) -> serde_json::Value {
             "order": study.file.order,
             "ended": study.ended(),
         },
+        // A changed instance tells the dashboard the server restarted (its links still work).
+        "server": { "instance": study.instance, "opened_ms": study.opened_ms },
         "participants": study.participants(),
         "sessions": sessions,
         "version": study.version.load(Ordering::Relaxed),
@@ -365,9 +377,13 @@ async fn end(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, heade
     if let Err(r) = admin(&ctx, &headers, peer) {
         return r;
     }
-    ctx.study.end();
-    info!(study = ctx.study.file.id.as_str(), "study ended: participant tokens are void");
-    json(StatusCode::OK, &serde_json::json!({ "ended": true }))
+    match blocking(&ctx, Study::end).await {
+        Ok(()) => {
+            info!(study = ctx.study.file.id.as_str(), "study ended: participant links are void");
+            json(StatusCode::OK, &serde_json::json!({ "ended": true }))
+        }
+        Err(r) => r,
+    }
 }
 
 /// What a participant's page needs: their progress, the study's forms and texts.
@@ -435,6 +451,31 @@ async fn me_step(
         Err(r) => return r,
     };
     match blocking(&ctx, move |s| s.finish_step(&label, request.done)).await {
+        Ok(view) => json(StatusCode::OK, &view),
+        Err(r) => r,
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StageBody {
+    /// The current step (a tutorial or task).
+    step: usize,
+    /// The stage of its task the page shows now (0 = the first).
+    stage: usize,
+}
+
+async fn me_stage(
+    State(ctx): Shared,
+    ConnectInfo(peer): ConnectInfo<PeerAddr>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Response {
+    let (label, request): (String, StageBody) = match participant_request(&ctx, &headers, peer, &body) {
+        Ok(r) => r,
+        Err(r) => return r,
+    };
+    match blocking(&ctx, move |s| s.reach_stage(&label, request.step, request.stage)).await {
         Ok(view) => json(StatusCode::OK, &view),
         Err(r) => r,
     }

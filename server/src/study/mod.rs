@@ -1,9 +1,12 @@
 //! A study run on the server (`serve --study FILE`, `docs/study.md`): the study file, its
-//! participants (each with an assigned condition order and a token of their own, issued at run
-//! time and held only in memory, which stops working when the study ends), each participant's
-//! progress through the steps, their answers, and the experimenter's dashboard and API
-//! (`/study/...`). Everything lands in the recording (`study_participants`, `study_answers`,
-//! `study_steps`, schema v4) through the recorder's [`Store`].
+//! participants (each with an assigned condition order and a join link of their own), each
+//! participant's progress through the steps and the stage they reached in a tutorial or task,
+//! their answers, and the experimenter's dashboard and API (`/study/...`). Everything lands in the
+//! recording (`study_participants`, `study_answers`, `study_steps`, schema v4; `study_tokens`,
+//! `study_progress`, v5) through the recorder's [`Store`], so a restarted server on the same
+//! recording lets every link in again where its participant was. The recording keeps a link's
+//! token only as its SHA-256; a link made void (the study ended, a new link given) is told apart
+//! from a token never issued.
 //!
 //! # Layout
 //! - [`file`]: the study file, checked, and each participant's expanded steps.
@@ -22,11 +25,12 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
+use sha2::{Digest, Sha256};
 use touchwalker_proto::Secret;
 
-use crate::record::rows::{AnswerRow, ParticipantRow, StepRow};
+use crate::record::rows::{AnswerRow, ParticipantRow, ProgressRow, StepRow, TokenRow};
 use crate::record::{Store, StoreError, Target};
-use crate::serve::ParticipantBook;
+use crate::serve::{ParticipantBook, TokenCheck};
 use file::{Step, StepKind, StudyFile};
 pub use live::Live;
 
@@ -51,12 +55,31 @@ struct Participant {
     steps: Vec<Step>,
     times: Vec<(Option<i64>, Option<i64>)>,
     created_ms: i64,
-    token: Secret,
+    /// The live link's token, when this run issued it (the recording keeps only its hash, so a
+    /// link from before a restart still opens but cannot be shown again).
+    token: Option<Secret>,
+    /// The live link's token hash and when it was issued.
+    token_sha256: String,
+    link_issued_ms: i64,
     region_scale: Option<f32>,
     notes: Option<String>,
     current: usize,
     status: Status,
+    /// The stage reached in a tutorial or task step: (step, stage).
+    stage: Option<(usize, usize)>,
 }
+
+/// A token the study issued, by its hash.
+struct Issued {
+    label: String,
+    issued_ms: i64,
+    /// Why it no longer works, if it was made void.
+    void: Option<String>,
+}
+
+/// Why a link is void, as the participant's page says it.
+const VOID_ENDED: &str = "the study has ended";
+const VOID_REPLACED: &str = "the experimenter gave a new link";
 
 /// What the dashboard and the participant's page see of a participant.
 #[derive(Clone, Debug, Serialize)]
@@ -69,6 +92,9 @@ pub struct ParticipantView {
     pub status: Status,
     /// The current step's index.
     pub current: usize,
+    /// The stage reached in the current step, if it is a tutorial or task the participant is in
+    /// (0 = its first stage): where a reloaded page continues.
+    pub stage: Option<usize>,
     /// Every step with its times.
     pub steps: Vec<StepView>,
     /// When they were created.
@@ -78,9 +104,13 @@ pub struct ParticipantView {
     /// The experimenter's notes (admin only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub notes: Option<String>,
-    /// The join link's path and query (admin only: it carries the token).
+    /// The join link's path and query (admin only: it carries the token). `None` for a link
+    /// issued before the server restarted: it still works, but only its hash was kept.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub join: Option<String>,
+    /// When the live link was issued (admin only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub link_issued_ms: Option<i64>,
 }
 
 /// A step with its times.
@@ -126,9 +156,16 @@ pub struct Study {
     pub live: Arc<Live>,
     store: Mutex<Box<dyn Store>>,
     participants: Mutex<Vec<Participant>>,
-    /// Each participant's token, apart from the participants (whose lock is held across
-    /// recording writes), so a hello never waits on storage.
-    tokens: Mutex<Vec<(String, Secret)>>,
+    /// Every token issued (live and void) by its SHA-256, apart from the participants (whose
+    /// lock is held across recording writes), so a hello never waits on storage.
+    tokens: Mutex<HashMap<String, Issued>>,
+    /// How many stages each task (and each stage, 1) has, for the stage a participant reports.
+    stage_counts: HashMap<String, usize>,
+    /// When this server opened the study, and a random id of this opening: the dashboard tells a
+    /// restart by them.
+    pub opened_ms: i64,
+    /// The opening's id.
+    pub instance: String,
     ended: AtomicBool,
     /// The server is shutting down (the dashboard's streams end).
     closing: AtomicBool,
@@ -140,13 +177,36 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// A new participant token: 24 random bytes as hex.
-fn new_token() -> Secret {
-    let mut bytes = [0u8; 24];
+/// `n` random bytes as hex.
+fn random_hex(n: usize) -> String {
+    let mut bytes = vec![0u8; n];
     if let Err(e) = getrandom::fill(&mut bytes) {
         panic!("the operating system's random source failed: {e}");
     }
-    Secret::new(bytes.iter().map(|b| format!("{b:02x}")).collect::<String>())
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// A new participant token: 24 random bytes as hex.
+fn new_token() -> Secret {
+    Secret::new(random_hex(24))
+}
+
+/// The hex SHA-256 of a participant token: all the recording keeps of it.
+pub fn token_sha256(token: &Secret) -> String {
+    Sha256::digest(token.expose().as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// How many stages each task of `stage_tasks` (stage -> task) has; each stage alone has one.
+fn stage_counts(stage_tasks: &HashMap<String, String>) -> HashMap<String, usize> {
+    let mut counts: HashMap<String, usize> = HashMap::new();
+    for task in stage_tasks.values() {
+        *counts.entry(task.clone()).or_default() += 1;
+    }
+    // A stage named as its task (`t2`) is the task.
+    for stage in stage_tasks.keys() {
+        counts.entry(stage.clone()).or_insert(1);
+    }
+    counts
 }
 
 /// The task ids and stage names of `scenes_dir/tasks.json`, with each stage's task.
@@ -182,14 +242,25 @@ fn check_label(label: &str) -> Result<(), Refusal> {
 
 impl Study {
     /// Loads the study file (checked against the scenes' tasks) and the participants the
-    /// recording already has for it; each gets a fresh token (links from an earlier run no
-    /// longer work).
+    /// recording already has for it, with their links (kept as hashes: a link from an earlier
+    /// run opens again) and the stage each reached; a participant without a live link (the
+    /// study was ended, or the recording is from before links were kept) gets a new one.
     pub fn open(path: &Path, scenes_dir: &Path, target: &Target) -> anyhow::Result<Self> {
         let tasks = read_tasks(scenes_dir);
         let file = StudyFile::load(path, tasks.as_ref().map(|(names, _)| names.as_slice()))?;
         let mut store = target
             .open()
             .map_err(|e| anyhow::anyhow!("the study cannot open the recording {}: {e}", target.describe()))?;
+        let opened_ms = crate::record::now_ms();
+        let mut tokens = HashMap::new();
+        let mut live: HashMap<String, (String, i64)> = HashMap::new();
+        for row in store.tokens(&file.id)? {
+            let void = row.voided_ms.map(|_| row.void_reason.clone().unwrap_or_else(|| VOID_REPLACED.to_owned()));
+            if void.is_none() {
+                live.insert(row.participant.clone(), (row.token_sha256.clone(), row.issued_ms));
+            }
+            tokens.insert(row.token_sha256, Issued { label: row.participant, issued_ms: row.issued_ms, void });
+        }
         let mut participants = Vec::new();
         for row in store.participants(&file.id)? {
             let order: Vec<String> = serde_json::from_str(&row.order_json)
@@ -209,24 +280,42 @@ impl Study {
             } else {
                 Status::Waiting
             };
+            let stage = store
+                .progress(&row.participant)?
+                .and_then(|g| Some((usize::try_from(g.step_index).ok()?, usize::try_from(g.stage_index).ok()?)))
+                .filter(|(step, _)| *step == current);
+            let (token, token_sha256, link_issued_ms) = match live.get(&row.participant) {
+                Some((hash, issued_ms)) => (None, hash.clone(), *issued_ms),
+                None => {
+                    let (token, hash) = Self::issue(store.as_mut(), &file.id, &row.participant, opened_ms)?;
+                    tokens.insert(hash.clone(), Issued { label: row.participant.clone(), issued_ms: opened_ms, void: None });
+                    (Some(token), hash, opened_ms)
+                }
+            };
             participants.push(Participant {
                 label: row.participant,
                 order,
                 steps,
                 times,
                 created_ms: row.created_ms,
-                token: new_token(),
+                token,
+                token_sha256,
+                link_issued_ms,
                 region_scale: row.region_scale,
                 notes: row.notes,
                 current,
                 status,
+                stage,
             });
         }
-        let tokens = participants.iter().map(|p| (p.label.clone(), p.token.clone())).collect();
+        let stage_tasks = tasks.map(|(_, s)| s).unwrap_or_default();
         Ok(Self {
             tokens: Mutex::new(tokens),
             file,
-            stage_tasks: tasks.map(|(_, s)| s).unwrap_or_default(),
+            stage_counts: stage_counts(&stage_tasks),
+            stage_tasks,
+            opened_ms,
+            instance: random_hex(8),
             live: Arc::default(),
             store: Mutex::new(store),
             participants: Mutex::new(participants),
@@ -256,10 +345,53 @@ impl Study {
         self.closing.load(Ordering::Relaxed)
     }
 
-    /// Ends the study: from now on no participant token opens anything.
-    pub fn end(&self) {
+    /// A new token for `label`, its hash written to the recording.
+    fn issue(store: &mut dyn Store, study: &str, label: &str, now_ms: i64) -> Result<(Secret, String), StoreError> {
+        let token = new_token();
+        let hash = token_sha256(&token);
+        store.put_token(&TokenRow {
+            token_sha256: hash.clone(),
+            study: study.to_owned(),
+            participant: label.to_owned(),
+            issued_ms: now_ms,
+            voided_ms: None,
+            void_reason: None,
+        })?;
+        Ok((token, hash))
+    }
+
+    /// Makes the token `hash` void for `why` (in the recording, then here).
+    fn void(&self, store: &mut dyn Store, hash: &str, why: &str, now_ms: i64) -> Result<(), StoreError> {
+        let mut tokens = lock(&self.tokens);
+        let Some(issued) = tokens.get_mut(hash) else { return Ok(()) };
+        if issued.void.is_some() {
+            return Ok(());
+        }
+        store.put_token(&TokenRow {
+            token_sha256: hash.to_owned(),
+            study: self.file.id.clone(),
+            participant: issued.label.clone(),
+            issued_ms: issued.issued_ms,
+            voided_ms: Some(now_ms),
+            void_reason: Some(why.to_owned()),
+        })?;
+        issued.void = Some(why.to_owned());
+        Ok(())
+    }
+
+    /// Ends the study: from now on no participant link opens anything (each is void in the
+    /// recording too: a restarted server gives every participant a new one). Blocking.
+    pub fn end(&self) -> Result<(), Refusal> {
         self.ended.store(true, Ordering::Relaxed);
+        let hashes: Vec<String> = lock(&self.participants).iter().map(|p| p.token_sha256.clone()).collect();
+        let now = crate::record::now_ms();
+        let mut store = lock(&self.store);
+        for hash in hashes {
+            self.void(store.as_mut(), &hash, VOID_ENDED, now)?;
+        }
+        drop(store);
         self.changed();
+        Ok(())
     }
 
     fn view(&self, p: &Participant, admin: bool) -> ParticipantView {
@@ -268,6 +400,7 @@ impl Study {
             order: p.order.clone(),
             status: p.status,
             current: p.current,
+            stage: p.stage.filter(|(step, _)| *step == p.current).map(|(_, stage)| stage),
             steps: p
                 .steps
                 .iter()
@@ -281,7 +414,12 @@ impl Study {
             created_ms: p.created_ms,
             region_scale: p.region_scale,
             notes: if admin { p.notes.clone().or_else(|| Some(String::new())) } else { None },
-            join: admin.then(|| format!("/?study={}&token={}", url_escape(&self.file.id), p.token.expose())),
+            join: p
+                .token
+                .as_ref()
+                .filter(|_| admin)
+                .map(|token| format!("/?study={}&token={}", url_escape(&self.file.id), token.expose())),
+            link_issued_ms: admin.then_some(p.link_issued_ms),
         }
     }
 
@@ -328,17 +466,21 @@ impl Study {
         };
         let mut store = lock(&self.store);
         store.put_participant(&row)?;
+        let (token, token_sha256) = Self::issue(store.as_mut(), &self.file.id, &label, created_ms)?;
         let participant = Participant {
             label,
             times: vec![(None, None); steps.len()],
             order,
             steps,
             created_ms,
-            token: new_token(),
+            token: Some(token),
+            token_sha256: token_sha256.clone(),
+            link_issued_ms: created_ms,
             region_scale: None,
             notes: None,
             current: 0,
             status: Status::Waiting,
+            stage: None,
         };
         // Every step is in the recording from the start; its times follow.
         for index in 0..participant.steps.len() {
@@ -346,7 +488,8 @@ impl Study {
         }
         drop(store);
         let view = self.view(&participant, true);
-        lock(&self.tokens).push((participant.label.clone(), participant.token.clone()));
+        lock(&self.tokens)
+            .insert(token_sha256, Issued { label: participant.label.clone(), issued_ms: created_ms, void: None });
         participants.push(participant);
         self.changed();
         Ok(view)
@@ -404,7 +547,8 @@ impl Study {
         Ok(())
     }
 
-    /// The experimenter's `start`, `pause`, `resume` or `advance` of a participant. Blocking.
+    /// The experimenter's `start`, `pause`, `resume`, `advance` or `link` (a new join link; the
+    /// old one becomes void) of a participant. Blocking.
     pub fn control(&self, label: &str, action: &str) -> Result<ParticipantView, Refusal> {
         self.with_participant(label, |p, store| {
             match action {
@@ -439,10 +583,20 @@ impl Study {
                     }
                     Self::advance_participant(p, store)?;
                 }
+                "link" => {
+                    if self.ended() {
+                        return Err(Refusal::new(409, "the study has ended; start the server again to run it again"));
+                    }
+                    let now = crate::record::now_ms();
+                    self.void(store, &p.token_sha256, VOID_REPLACED, now)?;
+                    let (token, hash) = Self::issue(store, &self.file.id, &p.label, now)?;
+                    lock(&self.tokens).insert(hash.clone(), Issued { label: p.label.clone(), issued_ms: now, void: None });
+                    (p.token, p.token_sha256, p.link_issued_ms) = (Some(token), hash, now);
+                }
                 other => {
                     return Err(Refusal::new(
                         404,
-                        format!("`{other}` is not an action; the actions are start, pause, resume, advance"),
+                        format!("`{other}` is not an action; the actions are start, pause, resume, advance, link"),
                     ));
                 }
             }
@@ -592,6 +746,40 @@ impl Study {
         })
     }
 
+    /// The participant's page reached stage `stage` (0 = the first) of step `step`, a tutorial or
+    /// task they are in: a reload or a restarted server continues there. Blocking.
+    pub fn reach_stage(&self, label: &str, step: usize, stage: usize) -> Result<ParticipantView, Refusal> {
+        self.with_participant(label, |p, store| {
+            if !matches!(p.status, Status::Running | Status::Paused) {
+                return Self::check_running(p);
+            }
+            if step != p.current {
+                return Err(Refusal::new(409, format!("step {step} is not the current step ({})", p.current)));
+            }
+            let current = &p.steps[step];
+            if !matches!(current.kind, StepKind::Tutorial | StepKind::Task) {
+                return Err(Refusal::new(409, format!("step {step} is a {} step: it has no stages", current.kind.as_str())));
+            }
+            let task = current.reference.clone().unwrap_or_default();
+            let count = self.stage_counts.get(&task).copied().unwrap_or(1);
+            if stage >= count {
+                return Err(Refusal::new(
+                    400,
+                    format!("`{task}` has {count} stage(s): stage {stage} is not one of them (the first is 0)"),
+                ));
+            }
+            store.put_progress(&ProgressRow {
+                participant: p.label.clone(),
+                step_index: i64::try_from(step).unwrap_or(i64::MAX),
+                stage_index: i64::try_from(stage).unwrap_or(i64::MAX),
+                updated_ms: crate::record::now_ms(),
+            })?;
+            p.stage = Some((step, stage));
+            Ok(())
+        })?;
+        self.participant_view(label).ok_or_else(|| Refusal::new(404, "gone"))
+    }
+
     /// Reads the recording (blocking): the answers of every participant as CSV.
     pub fn answers_csv(&self) -> Result<String, Refusal> {
         let labels: Vec<String> = lock(&self.participants).iter().map(|p| p.label.clone()).collect();
@@ -622,18 +810,16 @@ impl Study {
 }
 
 impl ParticipantBook for Study {
-    fn participant(&self, token: &Secret) -> Option<String> {
-        if self.ended() {
-            return None;
+    /// Looked up by the offered token's SHA-256 (what the recording keeps): a lookup's timing
+    /// tells nothing of a token, only of a hash nobody can steer.
+    fn check(&self, token: &Secret) -> TokenCheck {
+        let tokens = lock(&self.tokens);
+        match tokens.get(&token_sha256(token)) {
+            None => TokenCheck::Unknown,
+            Some(Issued { void: Some(why), .. }) => TokenCheck::Void(why.clone()),
+            Some(_) if self.ended() => TokenCheck::Void(VOID_ENDED.to_owned()),
+            Some(Issued { label, .. }) => TokenCheck::Valid(label.clone()),
         }
-        let mut found = None;
-        // Every token compared, each in constant time.
-        for (label, secret) in lock(&self.tokens).iter() {
-            if secret.matches(token) {
-                found = Some(label.clone());
-            }
-        }
-        found
     }
 }
 
