@@ -107,8 +107,16 @@ const root = (page) => page.evaluate(() => window.touchwalker.state().root);
 
 /** The stage card shows `name`'s start (not a done card, not the region-size choice). */
 async function atStageStart(page, name, what) {
-  return waitThrough(page, `(() => { const t = window.touchwalker?.tasks?.state(); return t?.stage?.name === ${JSON.stringify(name)}
-    && t.stage.phase === 'waiting' && t.card?.includes('Start') && !t.card.includes('touch-region') && t; })()`, what, 30_000);
+  try {
+    return await waitThrough(page, `(() => { const t = window.touchwalker?.tasks?.state(); return t?.stage?.name === ${JSON.stringify(name)}
+      && t.stage.phase === 'waiting' && t.card?.includes('Start') && !t.card.includes('touch-region') && t; })()`, what, 30_000);
+  } catch (e) {
+    const seen = await page.evaluate(() => {
+      const t = window.touchwalker?.tasks?.state();
+      return { stage: t?.stage?.name, phase: t?.stage?.phase, card: t?.card, index: t?.index, study: window.touchwalker?.study?.state().screen };
+    }).catch((error) => error.message);
+    throw new Error(`${e.message}: the page shows ${JSON.stringify(seen)}`);
+  }
 }
 
 /** Starts the shown stage with its card's button and walks: finger steps, or the movement stick. */
@@ -263,7 +271,9 @@ describe('links and stages survive a reload and a server restart', { timeout: 42
     // After the restart a reload lands at the stage too.
     await page.reload();
     await atStageStart(page, 'tutorial-2', 'the reloaded page after the restart');
-    assert.deepEqual(participant.errors, [], 'no page errors');
+    // The page's polls while the server was down fail as network errors (Chromium logs them).
+    const errors = participant.errors.filter((e) => !/Failed to load resource: net::ERR_(EMPTY_RESPONSE|CONNECTION_RESET|CONNECTION_REFUSED|CONNECTION_CLOSED)/.test(e));
+    assert.deepEqual(errors, [], 'no page errors');
   });
 
   it('a lockout of participant links never makes the dashboard API answer 429', async () => {

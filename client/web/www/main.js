@@ -61,7 +61,10 @@ const link = new Link({
   },
   onHello(message) {
     view.setSkeleton(message.names, message.parents, message.offsets);
-    if (!message.resumed) view.clearFootMarks();
+    if (!message.resumed) {
+      view.clearFootMarks();
+      tasks.sessionRenewed();
+    }
   },
   onChange: showConnection,
   // A study page's token is its join link's: only the experimenter can give a working one.

@@ -150,7 +150,6 @@ export class Tasks {
   /** Loads the current scene into the current client (again after a new session). */
   loadIntoClient() {
     const client = this.hooks.client();
-    const replaced = Boolean(this.loaded) && this.loaded !== client;
     const error = client.load_scene(this.sceneFile, this.sceneText);
     if (error) {
       this.fail(error);
@@ -161,12 +160,18 @@ export class Tasks {
     this.sceneView.setScene(JSON.parse(client.scene_json()));
     document.getElementById('joystick').hidden = client.stage_facing_fixed();
     this.loaded = client;
-    // A new session (the server restarted or forgot the old one): an unfinished stage starts again.
-    if (replaced && this.results.length <= this.index) {
-      const stage = this.stage();
-      this.showCard(`${stage.title}\n${stage.instruction}`, [['Start', () => this.start()]]);
-    }
     return true;
+  }
+
+  /**
+   * A new session began (the server restarted, or no longer had the last one): a stage that was
+   * being played starts again from its start card, in the new session.
+   */
+  sessionRenewed() {
+    if (!this.sceneFile || !this.card.hidden || this.results.length > this.index) return;
+    if (!this.loadIntoClient()) return;
+    const stage = this.stage();
+    this.showCard(`${stage.title}\n${stage.instruction}`, [['Start', () => this.start()]]);
   }
 
   /** Starts the loaded stage (the start card's button; tests call it too). */
