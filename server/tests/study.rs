@@ -135,7 +135,11 @@ fn run_and_restart(target: &Target) {
     assert_eq!(check(&again, &Secret::new("f".repeat(48))), TokenCheck::Unknown, "a guess is not void");
     drop(again);
     let again = Study::open(&study_file(), &scenes, target).unwrap();
-    assert_eq!(check(&again, &old_token), TokenCheck::Void("the experimenter gave a new link".into()), "void stays void");
+    assert_eq!(
+        check(&again, &old_token),
+        TokenCheck::Void("the experimenter gave a new link".into()),
+        "void stays void"
+    );
     assert_eq!(check(&again, &new_token), valid("P01"), "the new link survives a restart too");
     assert!(!recording_text(&again, target).contains(new_token.expose()));
     let rows = again.with_store(|store| store.answers("P01")).unwrap();

@@ -246,12 +246,12 @@ describe('links and stages survive a reload and a server restart', { timeout: 42
     const asked = [];
     second.on('request', (r) => { if (r.url().includes('/study/api/me')) asked.push(r.url()); });
     try {
-      for (const [token, status, said] of [[voidToken, 410, /no longer works.*new link/s], ['0123456789abcdef'.repeat(3), 401, /not known.*new link/s]]) {
+      for (const [token, status, said] of [[voidToken, 410, /no longer works: the experimenter gave a new link/], ['0123456789abcdef'.repeat(3), 401, /does not know this link.*new one/s]]) {
         asked.length = 0;
         await second.goto(`${base}/?study=touchwalker-vs-joystick-example&token=${token}`);
         await waitThrough(second, `window.touchwalker?.study?.state().refused === ${status}`, `the ${status} refusal`);
         const shown = await second.evaluate(() => window.touchwalker.study.state());
-        assert.match(shown.text, /ask the experimenter for a new link/i);
+        assert.match(shown.text, /^Please ask the experimenter for a new link/);
         assert.match(shown.text, said);
         assert.equal(shown.polling, false);
         if (status === 410) await docScreenshot(second, 'study-link-refused');

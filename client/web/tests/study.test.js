@@ -431,8 +431,8 @@ describe('a study run by machine', { timeout: 300_000 }, () => {
   it('ending the study voids every participant link; no token ever reached the log', async () => {
     await ok('end', { token: ADMIN_TOKEN, method: 'POST' });
     const r = await call('me', { token: tokens.P03 });
-    assert.equal(r.status, 401);
-    assert.match(r.text, /ended/);
+    assert.equal(r.status, 410, 'a void link is told apart from an unknown one');
+    assert.match(r.text, /ended.*new link/);
     const refused = await playTask(tokens.P03, 'P03', 'tutorial-2', 'touchwalker', 1).then(() => 'accepted', (e) => e.message);
     assert.match(refused, /bad_token|token/);
     await server.stop();

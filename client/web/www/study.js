@@ -312,8 +312,15 @@ export class Study {
     const said = message.charAt(0).toUpperCase() + message.slice(1);
     if (status === 429) {
       this.screen('Please wait a moment', `${said}.\n\nThis page tries again by itself. If it keeps happening, ask the experimenter.`);
+    } else if (status === 410) {
+      // The server says why in brackets: the study ended, or a newer link was given.
+      const why = /\(([^)]+)\)/.exec(message)?.[1];
+      this.screen('Please ask the experimenter for a new link', why ? `This link no longer works: ${why}.` : said);
+    } else if (this.token) {
+      this.screen('Please ask the experimenter for a new link',
+        'This server does not know this link. Open the whole link again (or scan its QR code); if that does not help, the experimenter can give you a new one.');
     } else {
-      this.screen('Please ask the experimenter for a new link', `${said.replace(/[.;]?$/, '.')}`);
+      this.screen('Please ask the experimenter for a new link', said);
     }
     this.root.dataset.screen = status === 429 ? 'locked' : 'refused';
     this.root.dataset.refused = String(status);

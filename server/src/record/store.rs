@@ -4,7 +4,8 @@
 use std::path::PathBuf;
 
 use super::rows::{
-    AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionSummary, StepRow, TokenRow,
+    AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionSummary, StepRow,
+    TokenRow,
 };
 use super::schema::{MIGRATIONS, Migration, SCHEMA_VERSION};
 

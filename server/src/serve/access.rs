@@ -274,7 +274,11 @@ mod tests {
         let void = t.grant(Some(&Secret::new("voided-of-p07")), Some("P07")).unwrap_err();
         assert_eq!(void, Denied::Void("the study has ended".into()), "a voided link is refused, as void");
         assert!(!void.counts_as_failure(), "a void link is no guess");
-        assert!(void.message().contains("the study has ended") && void.message().contains("new link"), "{}", void.message());
+        assert!(
+            void.message().contains("the study has ended") && void.message().contains("new link"),
+            "{}",
+            void.message()
+        );
         assert_eq!(t.grant(None, Some("P07")), Ok(Grant::Any), "without tokens configured, no token is loopback's");
         let guarded = tokens(Some("study-token"), &[], None).with_book(Some(std::sync::Arc::new(Issued)));
         assert_eq!(guarded.grant(Some(&issued), Some("P07")), Ok(Grant::Participant("P07".into())));

@@ -143,7 +143,10 @@ fn participant_of(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<Stri
         TokenCheck::Valid(label) => Ok(label),
         TokenCheck::Void(why) => {
             info!(client = %ctx.gate.client_ip(headers, peer), "study request refused: a void participant link");
-            Err(text(StatusCode::GONE, format!("this link no longer works ({why}); ask the experimenter for a new link")))
+            Err(text(
+                StatusCode::GONE,
+                format!("this link no longer works ({why}); ask the experimenter for a new link"),
+            ))
         }
         TokenCheck::Unknown => {
             ctx.gate.failed(headers, peer);

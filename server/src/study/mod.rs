@@ -288,7 +288,10 @@ impl Study {
                 Some((hash, issued_ms)) => (None, hash.clone(), *issued_ms),
                 None => {
                     let (token, hash) = Self::issue(store.as_mut(), &file.id, &row.participant, opened_ms)?;
-                    tokens.insert(hash.clone(), Issued { label: row.participant.clone(), issued_ms: opened_ms, void: None });
+                    tokens.insert(
+                        hash.clone(),
+                        Issued { label: row.participant.clone(), issued_ms: opened_ms, void: None },
+                    );
                     (Some(token), hash, opened_ms)
                 }
             };
@@ -590,7 +593,8 @@ impl Study {
                     let now = crate::record::now_ms();
                     self.void(store, &p.token_sha256, VOID_REPLACED, now)?;
                     let (token, hash) = Self::issue(store, &self.file.id, &p.label, now)?;
-                    lock(&self.tokens).insert(hash.clone(), Issued { label: p.label.clone(), issued_ms: now, void: None });
+                    lock(&self.tokens)
+                        .insert(hash.clone(), Issued { label: p.label.clone(), issued_ms: now, void: None });
                     (p.token, p.token_sha256, p.link_issued_ms) = (Some(token), hash, now);
                 }
                 other => {
@@ -758,7 +762,10 @@ impl Study {
             }
             let current = &p.steps[step];
             if !matches!(current.kind, StepKind::Tutorial | StepKind::Task) {
-                return Err(Refusal::new(409, format!("step {step} is a {} step: it has no stages", current.kind.as_str())));
+                return Err(Refusal::new(
+                    409,
+                    format!("step {step} is a {} step: it has no stages", current.kind.as_str()),
+                ));
             }
             let task = current.reference.clone().unwrap_or_default();
             let count = self.stage_counts.get(&task).copied().unwrap_or(1);
