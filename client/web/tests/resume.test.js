@@ -209,11 +209,9 @@ describe('links and stages survive a reload and a server restart', { timeout: 42
   it('the server restarted mid-stage: the same page and link continue there; dead links in another tab lock nothing out', async () => {
     const { page } = participant;
     const p01 = tokenOf(people.P01);
-    // The experimenter watches; P02 gets a new link, so the one P02 had is void.
+    // The experimenter watches.
     await experimenter.page.goto(`${base}/study/#admin=${ADMIN_TOKEN}`);
     await waitFor(experimenter.page, 'window.dashboard?.state().loaded && window.dashboard.state().streamOpen', 'the dashboard');
-    const voidToken = tokenOf(people.P02);
-    await admin('participants/P02/link', {});
     // P01's page is in the tutorial's second stage, running.
     assert.equal((await tasks(page)).stage.phase, 'running');
     const before = await page.evaluate(() => window.touchwalker.state().session_id);
@@ -241,6 +239,9 @@ describe('links and stages survive a reload and a server restart', { timeout: 42
     assert.equal(rows.find((p) => p.participant === 'P01').join, undefined, 'a link from before the restart is not shown');
     assert.match(await experimenter.page.textContent('tr[data-participant="P01"]'), /from before the restart/);
 
+    // P02 gets a new link, so the one P02 had is void.
+    const voidToken = tokenOf(people.P02);
+    await admin('participants/P02/link', {});
     // Dead links in a second tab: a void one and one this recording never issued.
     const second = await page.context().newPage();
     const asked = [];

@@ -111,7 +111,7 @@ pub trait SessionStore: Send + Sync + 'static {
     fn render_metrics(&self, out: &mut String);
 }
 
-/// The hex SHA-256 of a resume token.
+/// The hex SHA-256 of a token (a resume token; a study's participant token).
 pub fn token_sha256(token: &Secret) -> String {
     Sha256::digest(token.expose().as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
 }

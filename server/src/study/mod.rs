@@ -25,7 +25,6 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
-use sha2::{Digest, Sha256};
 use touchwalker_proto::Secret;
 
 use crate::record::rows::{AnswerRow, ParticipantRow, ProgressRow, StepRow, TokenRow};
@@ -191,9 +190,9 @@ fn new_token() -> Secret {
     Secret::new(random_hex(24))
 }
 
-/// The hex SHA-256 of a participant token: all the recording keeps of it.
+/// The hex SHA-256 of a participant token (as of a resume token): all the recording keeps of it.
 pub fn token_sha256(token: &Secret) -> String {
-    Sha256::digest(token.expose().as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+    crate::serve::handoff::token_sha256(token)
 }
 
 /// How many stages each task of `stage_tasks` (stage -> task) has; each stage alone has one.
