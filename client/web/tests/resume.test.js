@@ -13,7 +13,8 @@
 //   and a lockout of participant links never makes the dashboard's API answer 429.
 // The stages before the one resumed are skipped with the task UI's own "next stage" (the done
 // card's action), since playing them is the full-journey test's job; the resumed stage is then
-// started and walked with real touches (the DevTools protocol's touch events).
+// started and walked with touches (the DevTools protocol's, and for finger walking also touch
+// events dispatched in the page at 60 Hz).
 // Screenshots: build/test-artifacts/web/study-{resumed-stage,link-refused,dashboard-restarted}.jpg
 // (docs/images/ with TOUCHWALKER_UPDATE_DOC_IMAGES=1).
 import assert from 'node:assert/strict';
@@ -119,6 +120,46 @@ async function atStageStart(page, name, what) {
   }
 }
 
+/**
+ * Finger walking forward for `durationMs`: two fingers stroking down the region half a period
+ * apart, as touch events dispatched in the page at 60 Hz (tasks.test.js's walk).
+ */
+async function fingerWalk(page, durationMs) {
+  await page.evaluate((durationMs) => new Promise((resolve) => {
+    const region = document.getElementById('region');
+    let down = new Map();
+    const fire = (type, changed, all) => region.dispatchEvent(new TouchEvent(type, {
+      bubbles: true, cancelable: true, touches: all, targetTouches: all, changedTouches: changed,
+    }));
+    const started = performance.now();
+    const timer = setInterval(() => {
+      const now = performance.now() - started;
+      const r = region.getBoundingClientRect();
+      const next = new Map();
+      if (now < durationMs) {
+        [1, 2].forEach((id, foot) => {
+          const phase = ((now / 1000) + foot * 0.5) % 1;
+          if (phase >= 0.6) return;
+          const p = { x: foot === 0 ? 0.45 : 0.55, y: 0.67 - 0.34 * (phase / 0.6) };
+          next.set(id, new Touch({ identifier: id, target: region, clientX: r.left + p.x * r.width, clientY: r.top + (1 - p.y) * r.height }));
+        });
+      }
+      const lifted = [...down.keys()].filter((id) => !next.has(id)).map((id) => down.get(id));
+      const landed = [...next.keys()].filter((id) => !down.has(id)).map((id) => next.get(id));
+      const moved = [...next.keys()].filter((id) => down.has(id)).map((id) => next.get(id));
+      const remaining = [...down.values()].filter((t) => next.has(t.identifier));
+      if (lifted.length) fire('touchend', lifted, remaining);
+      if (moved.length) fire('touchmove', moved, [...next.values()].filter((t) => down.has(t.identifier)));
+      if (landed.length) fire('touchstart', landed, [...next.values()]);
+      down = next;
+      if (now >= durationMs) {
+        clearInterval(timer);
+        resolve();
+      }
+    }, 16);
+  }), durationMs);
+}
+
 /** Starts the shown stage with its card's button and walks: finger steps, or the movement stick. */
 async function startAndWalk(page, condition) {
   await page.click('.task-card button:text("Start")');
@@ -134,7 +175,8 @@ async function startAndWalk(page, condition) {
     await sleep(2500);
     await participant.touch.release();
   } else {
-    for (let k = 0; k < 3; k++) await touchSteps(participant);
+    await touchSteps(participant);
+    await fingerWalk(page, 4000);
   }
   await page.evaluate(() => window.touchwalker.limitDrawing(0));
   await sleep(500);
@@ -272,8 +314,9 @@ describe('links and stages survive a reload and a server restart', { timeout: 42
     // After the restart a reload lands at the stage too.
     await page.reload();
     await atStageStart(page, 'tutorial-2', 'the reloaded page after the restart');
-    // The page's polls while the server was down fail as network errors (Chromium logs them).
-    const errors = participant.errors.filter((e) => !/Failed to load resource: net::ERR_(EMPTY_RESPONSE|CONNECTION_RESET|CONNECTION_REFUSED|CONNECTION_CLOSED)/.test(e));
+    // The page's polls while the server was down fail as network errors (Chromium logs them);
+    // an HTTP refusal would still show here.
+    const errors = participant.errors.filter((e) => !/^Failed to load resource: net::ERR_/.test(e));
     assert.deepEqual(errors, [], 'no page errors');
   });
 
