@@ -744,11 +744,12 @@ fn the_serve_command_uses_the_shipped_model_and_stops_cleanly_on_sigterm() {
     assert!(rest.iter().any(|l| l.contains("stopped")), "{rest:?}");
 }
 
+/// (`--no-record`: the repository's `recording.db` is the test above's, which runs beside it.)
 #[test]
 fn the_serve_command_refuses_bad_settings_naming_them() {
     let run = |args: &[&str], env: &[(&str, &str)]| {
         let output = std::process::Command::new(env!("CARGO_BIN_EXE_touchwalker-server"))
-            .arg("serve")
+            .args(["serve", "--no-record"])
             .args(args)
             .envs(env.iter().copied())
             .current_dir(repo())
