@@ -16,6 +16,7 @@ ROOT=$(pwd)
 PYTHON=${PYTHON:-python3}
 REQUIREMENTS=models/training/requirements.txt
 STUDY_REQUIREMENTS=study/requirements.txt
+TEST_REQUIREMENTS=tests/requirements.txt
 
 step() { printf '\n==> %s\n' "$*"; }
 info() { printf '    %s\n' "$*"; }
@@ -53,7 +54,7 @@ if [ -f "$("$PYTHON" -c 'import sysconfig; print(sysconfig.get_path("stdlib"))')
   info "externally managed python: installing with PIP_BREAK_SYSTEM_PACKAGES=1"
   export PIP_BREAK_SYSTEM_PACKAGES=1
 fi
-for requirements in "$REQUIREMENTS" "$STUDY_REQUIREMENTS"; do
+for requirements in "$REQUIREMENTS" "$STUDY_REQUIREMENTS" "$TEST_REQUIREMENTS"; do
   step "Python packages ($requirements)"
   if pins_satisfied "$requirements"; then
     info "all pinned versions already installed"
@@ -95,6 +96,23 @@ else
 fi
 ln -sfn "$ORT_NAME" "$ORT_DIR/libonnxruntime.so"
 info "$ORT_DIR/libonnxruntime.so -> $ORT_NAME"
+
+# liblsl for `serve --lsl` (docs/lsl.md), from the pylsl wheel the same way: .lsl/lib/liblsl.so.
+LSL_NAME=liblsl.so.1.18.0
+LSL_DIR="$ROOT/.lsl/lib"
+step "liblsl -> .lsl/lib/$LSL_NAME (from the pylsl wheel)"
+LSL_SOURCE="$("$PYTHON" -c 'import pylsl, os; print(os.path.dirname(pylsl.__file__))')/lib/$LSL_NAME"
+[ -f "$LSL_SOURCE" ] || fail "$LSL_SOURCE not found: is pylsl (pinned in $TEST_REQUIREMENTS) installed from its PyPI wheel?"
+mkdir -p "$LSL_DIR"
+if cmp -s "$LSL_SOURCE" "$LSL_DIR/$LSL_NAME"; then
+  info "already in place"
+else
+  info "copying $LSL_SOURCE"
+  cp -f "$LSL_SOURCE" "$LSL_DIR/$LSL_NAME.tmp"
+  mv -f "$LSL_DIR/$LSL_NAME.tmp" "$LSL_DIR/$LSL_NAME"
+fi
+ln -sfn "$LSL_NAME" "$LSL_DIR/liblsl.so"
+info "$LSL_DIR/liblsl.so -> $LSL_NAME"
 
 # --- 3. Rust toolchain components used by scripts/test.sh ----------------------------------------
 step "Rust toolchain: $(cargo --version)"

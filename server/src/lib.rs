@@ -2,6 +2,8 @@
 //!
 //! # Layout
 //! - [`runtime`]: MotionNet over ort and the batched autoregressive step.
+//! - [`lsl`]: Lab Streaming Layer — every live session as LSL streams (pose, input, markers)
+//!   on LSL's clock, through liblsl loaded at run time; the streams' layouts.
 //! - [`record`]: study recording — the recorder thread, its SQLite and PostgreSQL stores, and
 //!   the `recordings` (list, export, bench) and `replay` tools.
 //! - [`serve`]: `serve` — the motion server: WebSocket sessions, the batched 30 Hz stepper,
@@ -22,6 +24,7 @@
 //!   (writers).
 
 pub mod cluster;
+pub mod lsl;
 pub mod record;
 pub mod runtime;
 pub mod serve;
@@ -31,12 +34,12 @@ pub mod tools;
 
 #[cfg(test)]
 mod layers {
-    //! The top-level modules form layers, bottom-up: `runtime`, `tools`, `serve`, `record`,
+    //! The top-level modules form layers, bottom-up: `runtime`, `tools`, `serve`, `lsl`, `record`,
     //! `cluster`, `study`, `service`; a module uses only those below it.
 
     use std::path::Path;
 
-    const LAYERS: &[&str] = &["runtime", "tools", "serve", "record", "cluster", "study", "service"];
+    const LAYERS: &[&str] = &["runtime", "tools", "serve", "lsl", "record", "cluster", "study", "service"];
 
     fn sources(dir: &Path, out: &mut Vec<(String, String)>) {
         for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {

@@ -180,6 +180,9 @@ struct ServeArgs {
     /// Run a study (docs/study.md): its dashboard at /study/, participants' join links.
     #[arg(long)]
     study: Option<PathBuf>,
+    /// Publish every session as Lab Streaming Layer streams (docs/lsl.md).
+    #[arg(long)]
+    lsl: bool,
 }
 
 #[derive(Subcommand)]
@@ -231,6 +234,7 @@ fn serve_flags(args: ServeArgs) -> (Option<PathBuf>, Vec<(&'static str, toml::Va
         record,
         no_record,
         study,
+        lsl,
     } = args;
     let text = |v: String| toml::Value::String(v);
     let path = |p: PathBuf| toml::Value::String(p.display().to_string());
@@ -248,6 +252,7 @@ fn serve_flags(args: ServeArgs) -> (Option<PathBuf>, Vec<(&'static str, toml::Va
     flags.extend(record.map(|v| ("record", text(v))));
     flags.extend(no_record.then(|| ("record", text("off".into()))));
     flags.extend(study.map(|v| ("study", path(v))));
+    flags.extend(lsl.then_some(("lsl", toml::Value::Boolean(true))));
     if !allow_origin.is_empty() {
         flags.push(("allowed_origins", toml::Value::Array(allow_origin.into_iter().map(text).collect())));
     }

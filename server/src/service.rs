@@ -1,14 +1,16 @@
 //! The whole service the `serve` command runs: the motion server ([`crate::serve`]) with the
 //! recorder ([`crate::record`]) on its tap, when `cluster` names one the shared session-state
 //! store ([`crate::cluster`]), and with a study file the study ([`crate::study`]: its
-//! participants' tokens, its dashboard and API), until SIGINT or SIGTERM (or a finished drain).
+//! participants' tokens, its dashboard and API), with `lsl` on the LSL outlets ([`crate::lsl`])
+//! on the same tap, until SIGINT or SIGTERM (or a finished drain).
 
 use std::sync::Arc;
 
 use tokio::net::TcpListener;
 use tracing::info;
 
-use crate::serve::{self, Config, Extensions, Hooks, ParticipantBook, TapObserver};
+use crate::serve::tap::{TapClock, TapObservers};
+use crate::serve::{self, Config, Extensions, Hooks, ParticipantBook, Tap, TapObserver};
 use crate::study::Study;
 
 /// Binds the configured address and serves until SIGINT or SIGTERM, recording every session
@@ -47,16 +49,24 @@ pub async fn serve_on(
         Some(Arc::new(store.map_err(|e| anyhow::anyhow!("{e}"))?))
     };
     let mut study_handle = None;
-    let hooks = Hooks { tap: recorder.as_ref().map(crate::record::Recorder::tap) };
+    let mut observers: Vec<Arc<dyn TapObserver>> = Vec::new();
+    let mut hooks = Hooks { tap: recorder.as_ref().map(crate::record::Recorder::tap) };
+    if config.lsl {
+        // Without a recording the outlets still need the tap: one whose queue nobody drains.
+        let tap = hooks.tap.get_or_insert_with(|| Tap::channel(1).0).clone();
+        let publisher = Arc::new(crate::lsl::start(&config, tap.shared())?);
+        let _ = tap.shared().clock.set(Arc::clone(&publisher) as Arc<dyn TapClock>);
+        observers.push(publisher);
+    }
     let mut extensions =
         Extensions { sessions: cluster.clone().map(|c| c as Arc<dyn serve::SessionStore>), ..Extensions::default() };
     if let Some(path) = config.study.clone() {
-        let (Some(tap), Some(target)) = (&hooks.tap, crate::record::target_of(&config)) else {
+        let (Some(_), Some(target)) = (&hooks.tap, crate::record::target_of(&config)) else {
             anyhow::bail!("a study ({}) needs recording on: its answers and steps go to the recording", path.display());
         };
         let scenes = config.scenes_dir.clone();
         let study = Arc::new(tokio::task::spawn_blocking(move || Study::open(&path, &scenes, &target)).await??);
-        let _ = tap.shared().observer.set(Arc::clone(&study.live) as Arc<dyn TapObserver>);
+        observers.push(Arc::clone(&study.live) as Arc<dyn TapObserver>);
         info!(
             study = study.file.id.as_str(),
             participants = study.participants().len(),
@@ -65,6 +75,13 @@ pub async fn serve_on(
         study_handle = Some(Arc::clone(&study));
         extensions.participants = Some(Arc::clone(&study) as Arc<dyn ParticipantBook>);
         extensions.routes = Some(Arc::new(move |gate| crate::study::api::routes(Arc::clone(&study), gate)));
+    }
+    if let Some(tap) = &hooks.tap {
+        let _ = match observers.len() {
+            0 => Ok(()),
+            1 => tap.shared().observer.set(observers.remove(0)),
+            _ => tap.shared().observer.set(Arc::new(TapObservers(observers))),
+        };
     }
     // On shutdown the dashboard's open streams end, so the server need not wait for them.
     let shutdown = async move {

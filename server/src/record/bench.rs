@@ -136,7 +136,14 @@ pub fn run(target: &Target, sessions: usize, seconds: f64, paced: bool, queue: u
                 stick: None,
             };
             tap.offer(
-                TapEvent::Frame { session_id: id.clone(), input: Some(input), step, latency_us: Some(900), pose },
+                TapEvent::Frame {
+                    session_id: id.clone(),
+                    input: Some(input),
+                    step,
+                    latency_us: Some(900),
+                    pose,
+                    lsl_time_s: None,
+                },
                 &metrics,
             );
             offered += 1;

@@ -254,6 +254,7 @@ mod tests {
             foot_heights_m: [0.01, 0.2],
             dropped_poses: 0,
             rotations: vec![[0.0, 0.0, 0.0, 1.0]; 2],
+            lsl_time_s: None,
             stick: None,
         }
     }

@@ -96,11 +96,12 @@ fn frame_from(row: &Row) -> FrameRow {
         dropped_poses: row.get(23),
         rotations: FrameRow::rotations_from_bytes(&rotations),
         stick: foot(row.get(25), row.get(26)),
+        lsl_time_s: row.get(27),
     }
 }
 
 /// Column types in [`FRAME_COLUMNS`] order, for binary COPY.
-const FRAME_TYPES: [Type; 27] = [
+const FRAME_TYPES: [Type; 28] = [
     Type::TEXT,
     Type::INT8,
     Type::INT8,
@@ -128,6 +129,7 @@ const FRAME_TYPES: [Type; 27] = [
     Type::BYTEA,
     Type::FLOAT4,
     Type::FLOAT4,
+    Type::FLOAT8,
 ];
 
 impl Store for PostgresStore {
@@ -239,7 +241,7 @@ impl Store for PostgresStore {
                 let (lx, lz, rx, rz) = (part(f.left, 0), part(f.left, 1), part(f.right, 0), part(f.right, 1));
                 let rotations = f.rotation_bytes();
                 let (sx, sy) = (part(f.stick, 0), part(f.stick, 1));
-                let values: [&(dyn ToSql + Sync); 27] = [
+                let values: [&(dyn ToSql + Sync); 28] = [
                     &f.session_id,
                     &f.tick,
                     &f.server_time_ms,
@@ -267,6 +269,7 @@ impl Store for PostgresStore {
                     &rotations,
                     &sx,
                     &sy,
+                    &f.lsl_time_s,
                 ];
                 writer.write(&values).map_err(err)?;
             }

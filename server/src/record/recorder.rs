@@ -253,9 +253,10 @@ impl Writer {
                     });
                 }
             }
-            TapEvent::Frame { session_id, input, step, latency_us, pose } => {
+            TapEvent::Frame { session_id, input, step, latency_us, pose, lsl_time_s } => {
                 self.ensure_session(&session_id, i64::try_from(pose.server_time_ms).unwrap_or(now), batch);
-                batch.frames.push(FrameRow::new(&session_id, input.as_ref(), &step, latency_us, &pose));
+                let frame = FrameRow { lsl_time_s, ..FrameRow::new(&session_id, input.as_ref(), &step, latency_us, &pose) };
+                batch.frames.push(frame);
             }
             TapEvent::Notice { session_id, time_ms, kind, message, seq } => {
                 let time_ms = i64::try_from(time_ms).unwrap_or(now);
@@ -429,6 +430,7 @@ mod tests {
                 step: StepInput::default(),
                 latency_us: None,
                 pose: pose(tick),
+                lsl_time_s: None,
             };
             tap.offer(event, &metrics);
         }

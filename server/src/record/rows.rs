@@ -146,6 +146,9 @@ pub struct FrameRow {
     pub dropped_poses: i64,
     /// Local rotations `[x, y, z, w]` per joint (the root's is its world rotation).
     pub rotations: Vec<[f32; 4]>,
+    /// LSL's clock when the server stepped this pose (s; the timestamp of its LSL samples),
+    /// `None` when the server published no LSL streams (docs/lsl.md).
+    pub lsl_time_s: Option<f64>,
 }
 
 fn int(v: u64) -> i64 {
@@ -181,6 +184,7 @@ impl FrameRow {
             foot_heights_m: pose.foot_heights_m,
             dropped_poses: int(pose.dropped_poses),
             rotations: pose.local_rotations.clone(),
+            lsl_time_s: None,
         }
     }
 

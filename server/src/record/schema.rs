@@ -5,7 +5,7 @@
 //! than this code's.
 
 /// The schema version this code writes.
-pub const SCHEMA_VERSION: i64 = 4;
+pub const SCHEMA_VERSION: i64 = 5;
 
 /// One step of the schema.
 pub struct Migration {
@@ -145,6 +145,11 @@ CREATE TABLE study_steps (
     PRIMARY KEY (participant, step_index)
 )",
     },
+    Migration {
+        version: 5,
+        description: "one clock with the lab: each frame's reading of LSL's clock (docs/lsl.md)",
+        sql: "ALTER TABLE frames ADD COLUMN lsl_time_s DOUBLE PRECISION",
+    },
 ];
 
 /// The SQL dialect of a backend.
@@ -204,6 +209,7 @@ pub const FRAME_COLUMNS: &[&str] = &[
     "rotations",
     "stick_x",
     "stick_y",
+    "lsl_time_s",
 ];
 
 /// `INSERT INTO frames (...) VALUES ($1, ...)`.

@@ -120,6 +120,7 @@ fn frame_from(row: &rusqlite::Row<'_>) -> rusqlite::Result<FrameRow> {
         dropped_poses: row.get(23)?,
         rotations: FrameRow::rotations_from_bytes(&rotations),
         stick: foot(row.get(25)?, row.get(26)?),
+        lsl_time_s: row.get(27)?,
     })
 }
 
@@ -242,6 +243,7 @@ impl Store for SqliteStore {
                         f.rotation_bytes(),
                         pair(f.stick, 0),
                         pair(f.stick, 1),
+                        f.lsl_time_s,
                     ])
                     .map_err(err)?;
             }

@@ -132,6 +132,14 @@ pub struct Config {
     /// A study file (`docs/study.md`): with it the server offers the experimenter's dashboard
     /// at `/study/` and the participants' study flow.
     pub study: Option<PathBuf>,
+    /// Publish every live session as Lab Streaming Layer streams (`docs/lsl.md`). Off by default:
+    /// it needs liblsl (`lsl_lib`), and an outlet announces itself to whatever may discover it.
+    pub lsl: bool,
+    /// liblsl (default: `TOUCHWALKER_LSL_LIB`, then `.lsl/lib/liblsl.so`, where the set-up puts it).
+    pub lsl_lib: Option<PathBuf>,
+    /// A lab's own liblsl configuration (`lsl_api.cfg`: wider discovery); default: the file
+    /// `LSLAPICFG` names, else discovery on this machine only.
+    pub lsl_config: Option<PathBuf>,
 }
 
 impl Default for Config {
@@ -178,6 +186,9 @@ impl Default for Config {
             instance: String::new(),
             state_save_ms: 500,
             study: None,
+            lsl: false,
+            lsl_lib: None,
+            lsl_config: None,
         }
     }
 }
@@ -261,6 +272,9 @@ const KEYS: &[(&str, Kind)] = &[
     ("instance", Kind::Text),
     ("state_save_ms", Kind::Integer),
     ("study", Kind::Text),
+    ("lsl", Kind::Bool),
+    ("lsl_lib", Kind::Text),
+    ("lsl_config", Kind::Text),
 ];
 
 /// The environment variable for a key: `TOUCHWALKER_` and the key in capitals.

@@ -417,6 +417,7 @@ impl<S: MotionSource> Stepper<S> {
                 step,
                 latency_us: Some(micros_since(received)),
                 pose: pose.clone(),
+                lsl_time_s: None,
             };
             tap.offer(event, &self.metrics);
         }
@@ -474,6 +475,7 @@ impl<S: MotionSource> Stepper<S> {
                             step: *step,
                             latency_us: received.map(micros_since),
                             pose: pose.clone(),
+                            lsl_time_s: None,
                         };
                         tap.offer(event, &self.metrics);
                     }

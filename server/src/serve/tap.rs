@@ -56,6 +56,9 @@ pub enum TapEvent {
         latency_us: Option<u64>,
         /// The pose.
         pose: Pose,
+        /// LSL's clock as the pose was offered (s), stamped by the tap when a
+        /// [`TapShared::clock`] is set (docs/lsl.md); `None` otherwise.
+        lsl_time_s: Option<f64>,
     },
     /// Something that happened to a session that is not a frame: a refused message, a resume,
     /// a dropped connection.
@@ -194,6 +197,26 @@ pub trait TapObserver: Send + Sync + std::fmt::Debug {
     fn dropped(&self, session_id: &str, frame: bool);
 }
 
+/// A clock the tap stamps each frame with as it is offered (LSL's, docs/lsl.md).
+pub trait TapClock: Send + Sync + std::fmt::Debug {
+    /// Seconds now.
+    fn now_s(&self) -> f64;
+}
+
+/// Several observers watching the same tap, in order.
+#[derive(Debug)]
+pub struct TapObservers(pub Vec<Arc<dyn TapObserver>>);
+
+impl TapObserver for TapObservers {
+    fn observe(&self, event: &TapEvent) {
+        self.0.iter().for_each(|o| o.observe(event));
+    }
+
+    fn dropped(&self, session_id: &str, frame: bool) {
+        self.0.iter().for_each(|o| o.dropped(session_id, frame));
+    }
+}
+
 /// What the tap's two ends share.
 #[derive(Debug, Default)]
 pub struct TapShared {
@@ -203,6 +226,8 @@ pub struct TapShared {
     pub health: OnceLock<Arc<RecorderHealth>>,
     /// Set (once) by whoever watches the events live.
     pub observer: OnceLock<Arc<dyn TapObserver>>,
+    /// Set (once) by whoever publishes frames on another clock: each frame carries its reading.
+    pub clock: OnceLock<Arc<dyn TapClock>>,
 }
 
 impl TapShared {
@@ -293,7 +318,10 @@ impl Tap {
 
     /// Offers an event without waiting; counts it as dropped (overall and for its session) when
     /// the queue is full. A gone receiver is not an error (the recorder may have stopped).
-    pub(crate) fn offer(&self, event: TapEvent, metrics: &Arc<Metrics>) {
+    pub(crate) fn offer(&self, mut event: TapEvent, metrics: &Arc<Metrics>) {
+        if let (TapEvent::Frame { lsl_time_s, .. }, Some(clock)) = (&mut event, self.shared.clock.get()) {
+            *lsl_time_s = Some(clock.now_s());
+        }
         let observer = self.shared.observer.get();
         if let Some(observer) = observer {
             observer.observe(&event);

@@ -1,0 +1,201 @@
+//! The live LSL outlets: a tap observer that opens a pose and an input outlet per session as it
+//! starts, pushes every frame to them stamped with the LSL clock reading the tap gave it, and
+//! puts session starts and ends, resumes, and client marks (task and stage markers with their
+//! metrics) on the server's one marker stream. It runs on the offering thread (the stepper's, a
+//! session's) and only pushes into liblsl's buffers; a failed push is counted and logged once.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use serde_json::json;
+use touchwalker_lsl::{Format, Library, Outlet, StreamSpec};
+use tracing::warn;
+
+use super::layout;
+use crate::serve::tap::{TapClock, TapShared};
+use crate::serve::{TapEvent, TapObserver};
+
+/// One session's two outlets.
+struct SessionOutlets {
+    pose: Outlet,
+    input: Outlet,
+    participant: Option<String>,
+}
+
+/// Publishes the tap's events as LSL streams.
+pub struct Publisher {
+    library: Arc<Library>,
+    shared: Arc<TapShared>,
+    markers: Outlet,
+    sessions: Mutex<HashMap<String, SessionOutlets>>,
+    /// Pushes or outlets that failed.
+    pub failures: AtomicU64,
+}
+
+impl std::fmt::Debug for Publisher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Publisher").field("library", &self.library).finish_non_exhaustive()
+    }
+}
+
+/// The marker stream's source id for a server named `instance`.
+pub fn markers_source_id(instance: &str) -> String {
+    format!("touchwalker/{instance}/markers")
+}
+
+impl Publisher {
+    /// Opens the server's marker outlet; sessions' outlets open as they start. `shared` says
+    /// what the motion source is (skeleton, rate).
+    pub fn start(library: Arc<Library>, shared: Arc<TapShared>, instance: &str) -> anyhow::Result<Self> {
+        let spec = StreamSpec {
+            name: format!("TouchWalker markers {instance}"),
+            kind: layout::MARKER_TYPE.into(),
+            channel_count: 1,
+            rate_hz: 0.0,
+            format: Format::String,
+            source_id: markers_source_id(instance),
+            desc: vec![layout::channels_element(&[layout::Channel {
+                label: "event".into(),
+                unit: "json",
+                kind: "Marker",
+            }])],
+        };
+        let markers = library.outlet(&spec).map_err(|e| anyhow::anyhow!("LSL marker outlet: {e}"))?;
+        Ok(Self { library, shared, markers, sessions: Mutex::new(HashMap::new()), failures: AtomicU64::new(0) })
+    }
+
+    fn failed(&self, what: &str, error: &dyn std::fmt::Display) {
+        if self.failures.fetch_add(1, Ordering::Relaxed) == 0 {
+            warn!("LSL: {what}: {error} (further failures are only counted)");
+        }
+    }
+
+    fn marker(&self, value: serde_json::Value) {
+        if let Err(e) = self.markers.push_strings(&[&value.to_string()], self.library.local_clock()) {
+            self.failed("marker", &e);
+        }
+    }
+
+    fn open(&self, session_id: &str, participant: Option<&str>, condition: &str) -> anyhow::Result<SessionOutlets> {
+        let source = self.shared.source().ok_or_else(|| anyhow::anyhow!("the motion source is not known yet"))?;
+        let session = layout::session_elements(session_id, participant, condition);
+        let pose_channels = layout::pose_channels(&source.skeleton);
+        let mut pose_desc = vec![layout::channels_element(&pose_channels), layout::skeleton_element(&source.skeleton)];
+        pose_desc.extend(session.iter().cloned());
+        let pose = StreamSpec {
+            name: layout::stream_name(participant, session_id, "pose"),
+            kind: layout::POSE_TYPE.into(),
+            channel_count: pose_channels.len(),
+            rate_hz: f64::from(source.fps),
+            format: Format::Float32,
+            source_id: layout::source_id(participant, session_id, "pose"),
+            desc: pose_desc,
+        };
+        let input_channels = layout::input_channels();
+        let mut input_desc = vec![layout::channels_element(&input_channels)];
+        input_desc.extend(session);
+        let input = StreamSpec {
+            name: layout::stream_name(participant, session_id, "input"),
+            kind: layout::INPUT_TYPE.into(),
+            channel_count: input_channels.len(),
+            rate_hz: f64::from(source.fps),
+            format: Format::Float32,
+            source_id: layout::source_id(participant, session_id, "input"),
+            desc: input_desc,
+        };
+        Ok(SessionOutlets {
+            pose: self.library.outlet(&pose)?,
+            input: self.library.outlet(&input)?,
+            participant: participant.map(str::to_owned),
+        })
+    }
+
+    fn sessions(&self) -> std::sync::MutexGuard<'_, HashMap<String, SessionOutlets>> {
+        self.sessions.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn participant(&self, session_id: &str) -> Option<String> {
+        self.sessions().get(session_id).and_then(|s| s.participant.clone())
+    }
+}
+
+impl TapClock for Publisher {
+    fn now_s(&self) -> f64 {
+        self.library.local_clock()
+    }
+}
+
+impl TapObserver for Publisher {
+    fn observe(&self, event: &TapEvent) {
+        match event {
+            TapEvent::Frame { session_id, input, step, pose, lsl_time_s, .. } => {
+                let sessions = self.sessions();
+                let Some(outlets) = sessions.get(session_id) else { return };
+                let at = lsl_time_s.unwrap_or_else(|| self.library.local_clock());
+                let pushed = outlets
+                    .pose
+                    .push_f32(&layout::pose_sample(pose), at)
+                    .and_then(|()| outlets.input.push_f32(&layout::input_sample(input.as_ref().map(|i| i.seq), step), at));
+                drop(sessions);
+                if let Err(e) = pushed {
+                    self.failed("frame", &e);
+                }
+            }
+            TapEvent::SessionStarted { session_id, condition, client, participant, session_label, mode, .. } => {
+                // A restored session starts again here: its outlets open again under the same ids.
+                match self.open(session_id, participant.as_deref(), condition.as_str()) {
+                    Ok(outlets) => {
+                        self.sessions().insert(session_id.clone(), outlets);
+                    }
+                    Err(e) => self.failed("session outlets", &e),
+                }
+                self.marker(json!({
+                    "event": "session_start",
+                    "session": session_id,
+                    "participant": participant,
+                    "session_label": session_label,
+                    "condition": condition.as_str(),
+                    "client": client,
+                    "mode": format!("{mode:?}").to_lowercase(),
+                }));
+            }
+            TapEvent::Mark { session_id, time_ms, client_time_ms, label, data } => {
+                let data: serde_json::Value =
+                    data.as_deref().and_then(|d| serde_json::from_str(d).ok()).unwrap_or(serde_json::Value::Null);
+                self.marker(json!({
+                    "event": "mark",
+                    "session": session_id,
+                    "participant": self.participant(session_id),
+                    "label": label,
+                    "data": data,
+                    "server_time_ms": time_ms,
+                    "client_time_ms": client_time_ms,
+                }));
+            }
+            TapEvent::Notice { session_id, kind, message, .. }
+                if matches!(kind.as_str(), "resumed" | "restored" | "disconnected" | "moved") =>
+            {
+                self.marker(json!({
+                    "event": kind,
+                    "session": session_id,
+                    "participant": self.participant(session_id),
+                    "detail": message,
+                }));
+            }
+            TapEvent::Notice { .. } => {}
+            TapEvent::SessionEnded { session_id, reason } | TapEvent::SessionMoved { session_id, reason } => {
+                let gone = self.sessions().remove(session_id);
+                let moved = matches!(event, TapEvent::SessionMoved { .. });
+                self.marker(json!({
+                    "event": if moved { "session_moved" } else { "session_end" },
+                    "session": session_id,
+                    "participant": gone.and_then(|g| g.participant),
+                    "reason": reason,
+                }));
+            }
+        }
+    }
+
+    fn dropped(&self, _session_id: &str, _frame: bool) {}
+}
