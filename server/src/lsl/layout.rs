@@ -178,6 +178,26 @@ pub fn stream_name(participant: Option<&str>, session_id: &str, kind: &str) -> S
     format!("TouchWalker {kind} {}", participant.filter(|p| !p.is_empty()).unwrap_or(session_id))
 }
 
+/// A marker: `{"event": ..., "session": ..., "participant": ..., ...fields}` as JSON text, the
+/// one marker stream's sample for a session start or end, a resume or a client mark.
+pub fn marker(event: &str, session_id: &str, participant: Option<&str>, fields: serde_json::Value) -> String {
+    let mut value = serde_json::json!({ "event": event, "session": session_id, "participant": participant });
+    if let (Some(map), serde_json::Value::Object(more)) = (value.as_object_mut(), fields) {
+        map.extend(more);
+    }
+    value.to_string()
+}
+
+/// The notices that are markers too (the others, refused inputs and the like, are not).
+pub fn notice_is_marker(kind: &str) -> bool {
+    matches!(kind, "resumed" | "restored" | "disconnected" | "moved")
+}
+
+/// A client mark's data as JSON (`null` when none or not JSON).
+pub fn mark_data(data: Option<&str>) -> serde_json::Value {
+    data.and_then(|d| serde_json::from_str(d).ok()).unwrap_or(serde_json::Value::Null)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -10,6 +10,7 @@ use std::sync::{Arc, Mutex};
 
 use serde_json::json;
 use touchwalker_lsl::{Format, Library, Outlet, StreamSpec};
+use touchwalker_proto::Mode;
 use tracing::warn;
 
 use super::layout;
@@ -71,8 +72,8 @@ impl Publisher {
         }
     }
 
-    fn marker(&self, value: serde_json::Value) {
-        if let Err(e) = self.markers.push_strings(&[&value.to_string()], self.library.local_clock()) {
+    fn marker(&self, text: &str) {
+        if let Err(e) = self.markers.push_strings(&[text], self.library.local_clock()) {
             self.failed("marker", &e);
         }
     }
@@ -150,49 +151,37 @@ impl TapObserver for Publisher {
                     }
                     Err(e) => self.failed("session outlets", &e),
                 }
-                self.marker(json!({
-                    "event": "session_start",
-                    "session": session_id,
-                    "participant": participant,
-                    "session_label": session_label,
-                    "condition": condition.as_str(),
-                    "client": client,
-                    "mode": format!("{mode:?}").to_lowercase(),
-                }));
+                let mode = match mode {
+                    Mode::Realtime => "realtime",
+                    Mode::Lockstep => "lockstep",
+                };
+                let fields = json!({
+                    "session_label": session_label, "condition": condition.as_str(), "client": client, "mode": mode,
+                });
+                self.marker(&layout::marker("session_start", session_id, participant.as_deref(), fields));
             }
             TapEvent::Mark { session_id, time_ms, client_time_ms, label, data } => {
-                let data: serde_json::Value =
-                    data.as_deref().and_then(|d| serde_json::from_str(d).ok()).unwrap_or(serde_json::Value::Null);
-                self.marker(json!({
-                    "event": "mark",
-                    "session": session_id,
-                    "participant": self.participant(session_id),
+                let fields = json!({
                     "label": label,
-                    "data": data,
+                    "data": layout::mark_data(data.as_deref()),
                     "server_time_ms": time_ms,
                     "client_time_ms": client_time_ms,
-                }));
+                });
+                let participant = self.participant(session_id);
+                self.marker(&layout::marker("mark", session_id, participant.as_deref(), fields));
             }
-            TapEvent::Notice { session_id, kind, message, .. }
-                if matches!(kind.as_str(), "resumed" | "restored" | "disconnected" | "moved") =>
-            {
-                self.marker(json!({
-                    "event": kind,
-                    "session": session_id,
-                    "participant": self.participant(session_id),
-                    "detail": message,
-                }));
+            TapEvent::Notice { session_id, kind, message, .. } => {
+                if layout::notice_is_marker(kind) {
+                    let participant = self.participant(session_id);
+                    let fields = json!({ "detail": message });
+                    self.marker(&layout::marker(kind, session_id, participant.as_deref(), fields));
+                }
             }
-            TapEvent::Notice { .. } => {}
             TapEvent::SessionEnded { session_id, reason } | TapEvent::SessionMoved { session_id, reason } => {
                 let gone = self.sessions().remove(session_id);
-                let moved = matches!(event, TapEvent::SessionMoved { .. });
-                self.marker(json!({
-                    "event": if moved { "session_moved" } else { "session_end" },
-                    "session": session_id,
-                    "participant": gone.and_then(|g| g.participant),
-                    "reason": reason,
-                }));
+                let event = if matches!(event, TapEvent::SessionMoved { .. }) { "session_moved" } else { "session_end" };
+                let participant = gone.and_then(|g| g.participant);
+                self.marker(&layout::marker(event, session_id, participant.as_deref(), json!({ "reason": reason })));
             }
         }
     }

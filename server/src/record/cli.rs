@@ -40,7 +40,7 @@ pub enum RecordingsCommand {
         /// Every session, into the folder --out (one <session>.<format> each).
         #[arg(long)]
         all: bool,
-        /// bvh, csv or jsonl.
+        /// bvh, csv, jsonl or xdf (docs/lsl.md).
         #[arg(long)]
         format: String,
         /// The file (or, with --all, the folder) to write.
@@ -225,12 +225,13 @@ fn export_one(store: &mut dyn Store, s: &SessionSummary, format: Format, path: &
             s.session.model_hash
         )
     })?;
-    let text = match format {
-        Format::Bvh => export::to_bvh(&model, &frames).map_err(anyhow::Error::msg)?,
-        Format::Csv => export::to_csv(&model.skeleton()?.names, &frames),
-        Format::Jsonl => export::to_touch_trace(&frames, model.fps, model.max_turn_rad),
+    let bytes = match format {
+        Format::Bvh => export::to_bvh(&model, &frames).map_err(anyhow::Error::msg)?.into_bytes(),
+        Format::Csv => export::to_csv(&model.skeleton()?.names, &frames).into_bytes(),
+        Format::Jsonl => export::to_touch_trace(&frames, model.fps, model.max_turn_rad).into_bytes(),
+        Format::Xdf => super::xdf::to_xdf(&model, s, &frames, &store.events(id)?).map_err(anyhow::Error::msg)?,
     };
-    std::fs::write(path, text).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
+    std::fs::write(path, bytes).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
     Ok(frames.len())
 }
 

@@ -23,6 +23,8 @@ pub enum Format {
     Csv,
     /// JSON Lines touch trace.
     Jsonl,
+    /// XDF 1.0, the LSL streams as LabRecorder saves them (`super::xdf`).
+    Xdf,
 }
 
 impl Format {
@@ -32,7 +34,8 @@ impl Format {
             "bvh" => Ok(Self::Bvh),
             "csv" => Ok(Self::Csv),
             "jsonl" => Ok(Self::Jsonl),
-            other => Err(format!("--format must be bvh, csv or jsonl, not `{other}`")),
+            "xdf" => Ok(Self::Xdf),
+            other => Err(format!("--format must be bvh, csv, jsonl or xdf, not `{other}`")),
         }
     }
 
@@ -42,6 +45,7 @@ impl Format {
             Self::Bvh => "bvh",
             Self::Csv => "csv",
             Self::Jsonl => "jsonl",
+            Self::Xdf => "xdf",
         }
     }
 }

@@ -9,7 +9,7 @@
 //! - [`store`]: the [`Store`] trait, [`Target`] (file or URL), migrating.
 //! - [`sqlite`], [`postgres`]: the two backends.
 //! - [`recorder`]: the thread that drains the tap in batched transactions and counts losses.
-//! - [`export`]: BVH, CSV and JSON Lines touch traces of a session.
+//! - [`export`]: BVH, CSV and JSON Lines touch traces of a session; [`xdf`]: XDF (`docs/lsl.md`).
 //! - [`replay`]: re-running recorded step inputs through a model and comparing poses.
 //! - [`bench`]: the recorder benchmark (`recordings bench`).
 //! - [`cli`]: the `recordings` and `replay` command lines.
@@ -24,6 +24,7 @@ pub mod rows;
 pub mod schema;
 pub mod sqlite;
 pub mod store;
+pub mod xdf;
 
 use std::time::Duration;
 

@@ -344,6 +344,9 @@ async fn export_session(
                     export::to_csv(&model.skeleton().map_err(|e| bad(e.to_string()))?.names, &frames)
                 }
                 export::Format::Jsonl => export::to_touch_trace(&frames, model.fps, model.max_turn_rad),
+                export::Format::Xdf => {
+                    return Err(Refusal::new(404, "XDF comes from `recordings export --format xdf` (docs/lsl.md)"));
+                }
             })
         })
     })

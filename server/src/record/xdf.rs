@@ -1,0 +1,303 @@
+//! A recorded session as an XDF 1.0 file (the format LabRecorder writes; pyxdf and MNE read it):
+//! the pose, input and marker streams of `docs/lsl.md` with their headers, samples, clock offsets
+//! and footers, sample for sample what a LabRecorder beside the live server would have saved.
+//! Timestamps are the frames' LSL clock readings; a session recorded without LSL gets the
+//! server's wall clock (seconds since the Unix epoch) instead, and its headers say so.
+
+use std::fmt::Write as _;
+
+use touchwalker_lsl::Element;
+
+use super::rows::{EventRow, FrameRow, ModelRow, SessionSummary};
+use crate::lsl::layout;
+
+/// XDF's chunk tags.
+const TAG_FILE_HEADER: u16 = 1;
+const TAG_STREAM_HEADER: u16 = 2;
+const TAG_SAMPLES: u16 = 3;
+const TAG_CLOCK_OFFSET: u16 = 4;
+const TAG_STREAM_FOOTER: u16 = 6;
+/// Samples per `Samples` chunk at most.
+const SAMPLES_PER_CHUNK: usize = 1024;
+
+/// XDF's variable-length count: one byte saying how many bytes follow, then the count.
+fn write_varlen(out: &mut Vec<u8>, n: usize) {
+    if let Ok(n) = u8::try_from(n) {
+        out.extend([1, n]);
+    } else if let Ok(n) = u32::try_from(n) {
+        out.push(4);
+        out.extend(n.to_le_bytes());
+    } else {
+        out.push(8);
+        out.extend((n as u64).to_le_bytes());
+    }
+}
+
+fn write_chunk(out: &mut Vec<u8>, tag: u16, content: &[u8]) {
+    write_varlen(out, content.len() + 2);
+    out.extend(tag.to_le_bytes());
+    out.extend(content);
+}
+
+fn escape(text: &str) -> String {
+    text.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+}
+
+fn write_element(out: &mut String, element: &Element, depth: usize) {
+    let indent = "\t".repeat(depth);
+    match &element.value {
+        Some(value) => {
+            let _ = writeln!(out, "{indent}<{0}>{1}</{0}>", element.name, escape(value));
+        }
+        None => {
+            let _ = writeln!(out, "{indent}<{}>", element.name);
+            for child in &element.children {
+                write_element(out, child, depth + 1);
+            }
+            let _ = writeln!(out, "{indent}</{}>", element.name);
+        }
+    }
+}
+
+fn xml(children: &[Element]) -> Vec<u8> {
+    let mut out = String::from("<?xml version=\"1.0\"?>\n<info>\n");
+    for child in children {
+        write_element(&mut out, child, 1);
+    }
+    out.push_str("</info>\n");
+    out.into_bytes()
+}
+
+/// One stream's samples.
+enum Values {
+    Float(Vec<Vec<f32>>),
+    Text(Vec<String>),
+}
+
+struct Stream {
+    id: u32,
+    header: Vec<Element>,
+    timestamps: Vec<f64>,
+    values: Values,
+}
+
+impl Stream {
+    fn write(&self, out: &mut Vec<u8>) {
+        let mut header = self.id.to_le_bytes().to_vec();
+        header.extend(xml(&self.header));
+        write_chunk(out, TAG_STREAM_HEADER, &header);
+        let count = self.timestamps.len();
+        for start in (0..count).step_by(SAMPLES_PER_CHUNK) {
+            let end = (start + SAMPLES_PER_CHUNK).min(count);
+            let mut content = self.id.to_le_bytes().to_vec();
+            write_varlen(&mut content, end - start);
+            for i in start..end {
+                content.push(8);
+                content.extend(self.timestamps[i].to_le_bytes());
+                match &self.values {
+                    Values::Float(rows) => rows[i].iter().for_each(|v| content.extend(v.to_le_bytes())),
+                    Values::Text(texts) => {
+                        write_varlen(&mut content, texts[i].len());
+                        content.extend(texts[i].as_bytes());
+                    }
+                }
+            }
+            write_chunk(out, TAG_SAMPLES, &content);
+        }
+        // The recording and the stream share one clock: every offset is zero, stated at the
+        // first and the last sample as LabRecorder states its measurements.
+        let first = self.timestamps.first().copied().unwrap_or(0.0);
+        let last = self.timestamps.last().copied().unwrap_or(0.0);
+        for at in [first, last] {
+            let mut content = self.id.to_le_bytes().to_vec();
+            content.extend(at.to_le_bytes());
+            content.extend(0.0f64.to_le_bytes());
+            write_chunk(out, TAG_CLOCK_OFFSET, &content);
+        }
+        let offsets = [first, last]
+            .iter()
+            .map(|t| Element::node("offset", vec![Element::leaf("time", t), Element::leaf("value", 0)]))
+            .collect();
+        let footer = [
+            Element::leaf("first_timestamp", first),
+            Element::leaf("last_timestamp", last),
+            Element::leaf("sample_count", count),
+            Element::node("clock_offsets", offsets),
+        ];
+        let mut content = self.id.to_le_bytes().to_vec();
+        content.extend(xml(&footer));
+        write_chunk(out, TAG_STREAM_FOOTER, &content);
+    }
+}
+
+/// The offset from the server's wall clock to LSL's in this session (s): the median over its
+/// frames of LSL reading minus server time; `None` when no frame has an LSL reading.
+pub fn lsl_from_server_s(frames: &[FrameRow]) -> Option<f64> {
+    let mut offsets: Vec<f64> =
+        frames.iter().filter_map(|f| f.lsl_time_s.map(|t| t - f.server_time_ms as f64 / 1e3)).collect();
+    if offsets.is_empty() {
+        return None;
+    }
+    offsets.sort_by(f64::total_cmp);
+    Some(offsets[offsets.len() / 2])
+}
+
+#[allow(clippy::too_many_arguments)]
+fn header(
+    name: String,
+    kind: &str,
+    channels: usize,
+    rate_hz: f64,
+    format: &str,
+    source_id: String,
+    created_at: f64,
+    clock: &str,
+    desc: Vec<Element>,
+) -> Vec<Element> {
+    vec![
+        Element::leaf("name", name),
+        Element::leaf("type", kind),
+        Element::leaf("channel_count", channels),
+        Element::leaf("nominal_srate", rate_hz),
+        Element::leaf("channel_format", format),
+        Element::leaf("source_id", source_id),
+        Element::leaf("version", "1.1"),
+        Element::leaf("created_at", created_at),
+        Element::leaf("clock", clock),
+        Element::node("desc", desc),
+    ]
+}
+
+/// The session's markers from its recorded events, in order, with their times on the
+/// recording's clock (server ms) — the start, marks, resumes and the end.
+fn markers(session: &SessionSummary, events: &[EventRow]) -> Vec<(i64, String)> {
+    let s = &session.session;
+    let participant = s.participant.as_deref();
+    let id = s.session_id.as_str();
+    let start = serde_json::json!({
+        "session_label": s.session_label, "condition": s.condition, "client": s.client, "mode": s.mode,
+    });
+    let mut out = vec![(s.started_ms, layout::marker("session_start", id, participant, start))];
+    for e in events {
+        if e.kind == "mark" {
+            let fields = serde_json::json!({
+                "label": e.label,
+                "data": layout::mark_data(e.data.as_deref()),
+                "server_time_ms": e.time_ms,
+                "client_time_ms": e.client_time_ms,
+            });
+            out.push((e.time_ms, layout::marker("mark", id, participant, fields)));
+        } else if layout::notice_is_marker(&e.kind) {
+            let fields = serde_json::json!({ "detail": e.message });
+            out.push((e.time_ms, layout::marker(&e.kind, id, participant, fields)));
+        }
+    }
+    if let (Some(ended), Some(reason)) = (session.ended_ms, &session.end_reason) {
+        out.push((ended, layout::marker("session_end", id, participant, serde_json::json!({ "reason": reason }))));
+    }
+    out
+}
+
+/// The session as XDF bytes.
+pub fn to_xdf(
+    model: &ModelRow,
+    session: &SessionSummary,
+    frames: &[FrameRow],
+    events: &[EventRow],
+) -> Result<Vec<u8>, String> {
+    let skeleton = model.skeleton().map_err(|e| format!("the model's skeleton: {e}"))?;
+    let s = &session.session;
+    let participant = s.participant.as_deref();
+    let offset = lsl_from_server_s(frames);
+    let clock = if offset.is_some() { "lsl" } else { "server wall clock (recorded without LSL)" };
+    let offset = offset.unwrap_or(0.0);
+    let on_clock = |ms: i64| ms as f64 / 1e3 + offset;
+    let timestamps: Vec<f64> = frames.iter().map(|f| f.lsl_time_s.unwrap_or_else(|| on_clock(f.server_time_ms))).collect();
+    let created_at = on_clock(s.started_ms);
+    let session_desc = layout::session_elements(&s.session_id, participant, &s.condition);
+    let rate = f64::from(model.fps);
+
+    let pose_channels = layout::pose_channels(&skeleton);
+    let mut pose_desc = vec![layout::channels_element(&pose_channels), layout::skeleton_element(&skeleton)];
+    pose_desc.extend(session_desc.iter().cloned());
+    let pose = Stream {
+        id: 1,
+        header: header(
+            layout::stream_name(participant, &s.session_id, "pose"),
+            layout::POSE_TYPE,
+            pose_channels.len(),
+            rate,
+            "float32",
+            layout::source_id(participant, &s.session_id, "pose"),
+            created_at,
+            clock,
+            pose_desc,
+        ),
+        timestamps: timestamps.clone(),
+        values: Values::Float(frames.iter().map(|f| layout::pose_sample(&f.pose())).collect()),
+    };
+    let input_channels = layout::input_channels();
+    let mut input_desc = vec![layout::channels_element(&input_channels)];
+    input_desc.extend(session_desc);
+    let seq = |f: &FrameRow| f.input_seq.and_then(|s| u64::try_from(s).ok()).filter(|_| !f.reused);
+    let input = Stream {
+        id: 2,
+        header: header(
+            layout::stream_name(participant, &s.session_id, "input"),
+            layout::INPUT_TYPE,
+            input_channels.len(),
+            rate,
+            "float32",
+            layout::source_id(participant, &s.session_id, "input"),
+            created_at,
+            clock,
+            input_desc,
+        ),
+        timestamps,
+        values: Values::Float(frames.iter().map(|f| layout::input_sample(seq(f), &f.step())).collect()),
+    };
+    let marks = markers(session, events);
+    let marker_channel = [layout::Channel { label: "event".into(), unit: "json", kind: "Marker" }];
+    let marker_stream = Stream {
+        id: 3,
+        header: header(
+            layout::stream_name(participant, &s.session_id, "markers"),
+            layout::MARKER_TYPE,
+            1,
+            0.0,
+            "string",
+            layout::source_id(participant, &s.session_id, "markers"),
+            created_at,
+            clock,
+            vec![layout::channels_element(&marker_channel)],
+        ),
+        timestamps: marks.iter().map(|(ms, _)| on_clock(*ms)).collect(),
+        values: Values::Text(marks.into_iter().map(|(_, text)| text).collect()),
+    };
+
+    let mut out = b"XDF:".to_vec();
+    write_chunk(&mut out, TAG_FILE_HEADER, &xml(&[Element::leaf("version", "1.0")]));
+    for stream in [&pose, &input, &marker_stream] {
+        stream.write(&mut out);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counts_use_the_shortest_length_xdf_allows() {
+        let mut out = Vec::new();
+        write_varlen(&mut out, 200);
+        write_varlen(&mut out, 70_000);
+        assert_eq!(out, [1, 200, 4, 0x70, 0x11, 0x01, 0x00]);
+    }
+
+    #[test]
+    fn text_in_headers_is_escaped() {
+        let text = String::from_utf8(xml(&[Element::leaf("name", "a<b & \"c\"")])).unwrap();
+        assert!(text.contains("<name>a&lt;b &amp; &quot;c&quot;</name>"), "{text}");
+    }
+}
