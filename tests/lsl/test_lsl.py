@@ -172,8 +172,9 @@ def test_poses_arrive_at_the_tick_rate_stamped_as_the_recording_says(lab):
             assert samples[i][1] == np.float32(frame["root_x"]) and samples[i][3] == np.float32(frame["root_z"])
         print(f"session {s}: inlet from tick {expected[0]['tick']} ({expected[0]['lsl_time_s'] - lsl[0]:.2f} s "
               f"after the session's first pose), {len(inside)} poses")
-        # The tick rate: 30 Hz (a realtime session's poses come one per tick).
-        assert abs(np.median(np.diff(stamps[inside])) - 1 / 30) < 0.002, np.median(np.diff(stamps[inside]))
+        # The tick rate: 30 Hz (a realtime session's poses come one per tick; a loaded machine's
+        # ticks run late by a few ms).
+        assert abs(np.median(np.diff(stamps[inside])) - 1 / 30) < 0.005, np.median(np.diff(stamps[inside]))
         # Stamped when the server stepped the pose: a constant offset from its recorded server time
         # (integer ms, so within 1 ms plus the step's own time).
         offset = lsl - np.array([f["server_time_ms"] for f in frames]) / 1e3

@@ -93,7 +93,11 @@ fn environment(explicit: Option<&Path>) -> Result<&'static ort::environment::Env
     let (loaded_from, loaded) = ENVIRONMENT.get_or_init(|| {
         let env = ort::init_from(&path)
             .map_err(|e| e.to_string())
-            .and_then(|builder| builder.with_name("touchwalker").build().map_err(|e| e.to_string()));
+            // Microsoft's builds send usage telemetry (a DNS query for mobile.events.data.microsoft.com
+            // at exit, seen by tests/lsl's strace): off, a lab server talks to no one it was not told to.
+            .and_then(|builder| {
+                builder.with_name("touchwalker").with_telemetry(false).build().map_err(|e| e.to_string())
+            });
         (path.clone(), env)
     });
     loaded.as_ref().map_err(|message| ModelError::LibraryBroken {
