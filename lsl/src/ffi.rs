@@ -215,7 +215,11 @@ impl RawOutlet {
     }
 
     fn check(&self, code: i32, call: &'static str) -> Result<(), LslError> {
-        if code < 0 { Err(LslError::Call { call, message: format!("error code {code}: {}", self.api.last_error()) }) } else { Ok(()) }
+        if code < 0 {
+            Err(LslError::Call { call, message: format!("error code {code}: {}", self.api.last_error()) })
+        } else {
+            Ok(())
+        }
     }
 }
 

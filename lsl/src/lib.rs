@@ -85,10 +85,9 @@ impl Library {
             Discovery::File(file) => {
                 std::fs::File::open(file)
                     .map_err(|e| LslError::Config { path: file.clone(), message: e.to_string() })?;
-                let name = file.to_str().ok_or_else(|| LslError::Config {
-                    path: file.clone(),
-                    message: "the path is not UTF-8".into(),
-                })?;
+                let name = file
+                    .to_str()
+                    .ok_or_else(|| LslError::Config { path: file.clone(), message: "the path is not UTF-8".into() })?;
                 api.set_config_filename(&c_string("config path", name)?);
             }
         }
@@ -278,7 +277,8 @@ mod tests {
 
     #[test]
     fn the_machine_only_config_keeps_discovery_on_loopback() {
-        for line in ["IPv6 = disable", "ResolveScope = machine", "MachineAddresses = {127.0.0.1}", "KnownPeers = {127.0.0.1}"]
+        for line in
+            ["IPv6 = disable", "ResolveScope = machine", "MachineAddresses = {127.0.0.1}", "KnownPeers = {127.0.0.1}"]
         {
             assert!(MACHINE_ONLY_CONFIG.lines().any(|l| l.trim() == line), "missing {line}");
         }

@@ -47,7 +47,9 @@ pub fn pose_channels(skeleton: &SkeletonInfo) -> Vec<Channel> {
         channel("foot_height_right", "metres", "PositionY"),
     ];
     for name in &skeleton.names {
-        for (axis, kind) in [("qx", "OrientationX"), ("qy", "OrientationY"), ("qz", "OrientationZ"), ("qw", "OrientationW")] {
+        for (axis, kind) in
+            [("qx", "OrientationX"), ("qy", "OrientationY"), ("qz", "OrientationZ"), ("qw", "OrientationW")]
+        {
             channels.push(channel(format!("{name}_{axis}"), "normalized", kind));
         }
     }
@@ -117,7 +119,11 @@ pub fn channels_element(channels: &[Channel]) -> Element {
             .map(|c| {
                 Element::node(
                     "channel",
-                    vec![Element::leaf("label", &c.label), Element::leaf("unit", c.unit), Element::leaf("type", c.kind)],
+                    vec![
+                        Element::leaf("label", &c.label),
+                        Element::leaf("unit", c.unit),
+                        Element::leaf("type", c.kind),
+                    ],
                 )
             })
             .collect(),

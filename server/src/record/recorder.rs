@@ -255,7 +255,8 @@ impl Writer {
             }
             TapEvent::Frame { session_id, input, step, latency_us, pose, lsl_time_s } => {
                 self.ensure_session(&session_id, i64::try_from(pose.server_time_ms).unwrap_or(now), batch);
-                let frame = FrameRow { lsl_time_s, ..FrameRow::new(&session_id, input.as_ref(), &step, latency_us, &pose) };
+                let frame =
+                    FrameRow { lsl_time_s, ..FrameRow::new(&session_id, input.as_ref(), &step, latency_us, &pose) };
                 batch.frames.push(frame);
             }
             TapEvent::Notice { session_id, time_ms, kind, message, seq } => {

@@ -212,7 +212,8 @@ pub fn to_xdf(
     let clock = if offset.is_some() { "lsl" } else { "server wall clock (recorded without LSL)" };
     let offset = offset.unwrap_or(0.0);
     let on_clock = |ms: i64| ms as f64 / 1e3 + offset;
-    let timestamps: Vec<f64> = frames.iter().map(|f| f.lsl_time_s.unwrap_or_else(|| on_clock(f.server_time_ms))).collect();
+    let timestamps: Vec<f64> =
+        frames.iter().map(|f| f.lsl_time_s.unwrap_or_else(|| on_clock(f.server_time_ms))).collect();
     let created_at = on_clock(s.started_ms);
     let session_desc = layout::session_elements(&s.session_id, participant, &s.condition);
     let rate = f64::from(model.fps);
