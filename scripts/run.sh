@@ -6,4 +6,6 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh
+# ONNX Runtime's telemetry uploader stays quiet only when told so here (docs/lsl.md).
+export ORT_DISABLE_TELEMETRY="${ORT_DISABLE_TELEMETRY:-1}"
 exec "${CARGO_TARGET_DIR:-target}/release/touchwalker-server" serve "$@"

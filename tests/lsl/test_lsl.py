@@ -89,7 +89,10 @@ def lab(tmp_path_factory):
     inlet = subprocess.Popen(traced([sys.executable, str(INLET), str(inlet_out), str(stop), *sources.values()],
                                     tmp / "inlet.strace"), env=inlet_env, stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL)
-    server_env = {"TOUCHWALKER_LSL": "true", "TOUCHWALKER_INSTANCE": instance, "TOUCHWALKER_RECORD": str(db)}
+    # ONNX Runtime's own telemetry looks up mobile.events.data.microsoft.com unless told not to
+    # (the server turns its events off, but Microsoft's build uploads regardless; docs/lsl.md).
+    server_env = {"TOUCHWALKER_LSL": "true", "TOUCHWALKER_INSTANCE": instance, "TOUCHWALKER_RECORD": str(db),
+                  "ORT_DISABLE_TELEMETRY": "1"}
     os.environ.pop("LSLAPICFG", None)  # the server's own default: this machine only
     runs = []
     try:
@@ -99,7 +102,7 @@ def lab(tmp_path_factory):
                 # LabRecorder's inlets reconnect on their own: give the marker inlet the time it
                 # takes to find the restarted server's stream (liblsl's recovery, about a second).
                 time.sleep(RECOVERY_SECS)
-            seconds = 3
+            seconds = 4
             run_bot(server.url(), 1, seconds, tmp)
             if run == 0:
                 report = tmp / "task.json"
@@ -162,7 +165,7 @@ def test_poses_arrive_at_the_tick_rate_stamped_as_the_recording_says(lab):
         # An inlet gets the samples pushed after it connected (or reconnected, after the restart):
         # from its first one on, every recorded frame, stamped with the recorded LSL reading.
         inside = np.flatnonzero((stamps >= lsl[0] - 1e-3) & (stamps <= lsl[-1] + 1e-3))
-        assert len(inside) > len(frames) / 3, f"session {s}: {len(inside)} of {len(frames)} poses"
+        assert len(inside) >= 15, f"session {s}: {len(inside)} of {len(frames)} poses"
         expected = [f for f in frames if f["lsl_time_s"] >= stamps[inside[0]] - 1e-3]
         missing = sorted({f["tick"] for f in expected} - {int(samples[i][0]) for i in inside})
         assert not missing, f"session {s}: poses of ticks {missing} went missing after the inlet connected"
@@ -226,7 +229,7 @@ def test_the_xdf_export_holds_what_the_recording_holds(lab):
     assert np.array_equal(np.isnan(seq), np.logical_not(fresh))
     live = lab["got"][lab["sources"]["task_pose"]]
     # The live inlet saw the same poses with the same timestamps (from when it connected).
-    assert len(live["timestamps"]) > len(frames) / 3
+    assert len(live["timestamps"]) >= 30
     assert np.array_equal(live["timestamps"], pose["time_stamps"][-len(live["timestamps"]):])
     marks = [json.loads(m[0]) for m in markers["time_series"]]
     assert [(m["label"], m["data"]) for m in marks if m["event"] == "mark"] == marks_of(db, task)

@@ -2,7 +2,9 @@
 //! starts, pushes every frame to them stamped with the LSL clock reading the tap gave it, and
 //! puts session starts and ends, resumes, and client marks (task and stage markers with their
 //! metrics) on the server's one marker stream. It runs on the offering thread (the stepper's, a
-//! session's) and only pushes into liblsl's buffers; a failed push is counted and logged once.
+//! session's) and only pushes into liblsl's buffers; a session's outlets open on a thread of
+//! their own (liblsl takes milliseconds to open one), and its poses go out from then on. A failed
+//! push is counted and logged once.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -21,7 +23,21 @@ use crate::serve::{TapEvent, TapObserver};
 struct SessionOutlets {
     pose: Outlet,
     input: Outlet,
+}
+
+/// A live session: its participant, and its outlets once they are open.
+struct Entry {
     participant: Option<String>,
+    /// Which start of the session this is (a restored session starts again).
+    start: u64,
+    outlets: Option<SessionOutlets>,
+}
+
+/// The sessions by id.
+type Sessions = Arc<Mutex<HashMap<String, Entry>>>;
+
+fn lock(sessions: &Sessions) -> std::sync::MutexGuard<'_, HashMap<String, Entry>> {
+    sessions.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// Publishes the tap's events as LSL streams.
@@ -29,9 +45,10 @@ pub struct Publisher {
     library: Arc<Library>,
     shared: Arc<TapShared>,
     markers: Outlet,
-    sessions: Mutex<HashMap<String, SessionOutlets>>,
+    sessions: Sessions,
+    starts: AtomicU64,
     /// Pushes or outlets that failed.
-    pub failures: AtomicU64,
+    pub failures: Arc<AtomicU64>,
 }
 
 impl std::fmt::Debug for Publisher {
@@ -63,13 +80,18 @@ impl Publisher {
             }])],
         };
         let markers = library.outlet(&spec).map_err(|e| anyhow::anyhow!("LSL marker outlet: {e}"))?;
-        Ok(Self { library, shared, markers, sessions: Mutex::new(HashMap::new()), failures: AtomicU64::new(0) })
+        Ok(Self {
+            library,
+            shared,
+            markers,
+            sessions: Sessions::default(),
+            starts: AtomicU64::new(0),
+            failures: Arc::default(),
+        })
     }
 
     fn failed(&self, what: &str, error: &dyn std::fmt::Display) {
-        if self.failures.fetch_add(1, Ordering::Relaxed) == 0 {
-            warn!("LSL: {what}: {error} (further failures are only counted)");
-        }
+        failed(&self.failures, what, error);
     }
 
     fn marker(&self, text: &str) {
@@ -78,47 +100,81 @@ impl Publisher {
         }
     }
 
-    fn open(&self, session_id: &str, participant: Option<&str>, condition: &str) -> anyhow::Result<SessionOutlets> {
-        let source = self.shared.source().ok_or_else(|| anyhow::anyhow!("the motion source is not known yet"))?;
-        let session = layout::session_elements(session_id, participant, condition);
-        let pose_channels = layout::pose_channels(&source.skeleton);
-        let mut pose_desc = vec![layout::channels_element(&pose_channels), layout::skeleton_element(&source.skeleton)];
-        pose_desc.extend(session.iter().cloned());
-        let pose = StreamSpec {
-            name: layout::stream_name(participant, session_id, "pose"),
-            kind: layout::POSE_TYPE.into(),
-            channel_count: pose_channels.len(),
-            rate_hz: f64::from(source.fps),
-            format: Format::Float32,
-            source_id: layout::source_id(participant, session_id, "pose"),
-            desc: pose_desc,
-        };
-        let input_channels = layout::input_channels();
-        let mut input_desc = vec![layout::channels_element(&input_channels)];
-        input_desc.extend(session);
-        let input = StreamSpec {
-            name: layout::stream_name(participant, session_id, "input"),
-            kind: layout::INPUT_TYPE.into(),
-            channel_count: input_channels.len(),
-            rate_hz: f64::from(source.fps),
-            format: Format::Float32,
-            source_id: layout::source_id(participant, session_id, "input"),
-            desc: input_desc,
-        };
-        Ok(SessionOutlets {
-            pose: self.library.outlet(&pose)?,
-            input: self.library.outlet(&input)?,
-            participant: participant.map(str::to_owned),
-        })
-    }
-
-    fn sessions(&self) -> std::sync::MutexGuard<'_, HashMap<String, SessionOutlets>> {
-        self.sessions.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
     fn participant(&self, session_id: &str) -> Option<String> {
-        self.sessions().get(session_id).and_then(|s| s.participant.clone())
+        lock(&self.sessions).get(session_id).and_then(|s| s.participant.clone())
     }
+
+    /// Opens a starting session's outlets on a thread of their own; they serve its poses once
+    /// open, unless the session ended (or started again) meanwhile.
+    fn open_outlets(&self, session_id: &str, participant: Option<&str>, condition: &str) {
+        let start = self.starts.fetch_add(1, Ordering::Relaxed);
+        let entry = Entry { participant: participant.map(str::to_owned), start, outlets: None };
+        lock(&self.sessions).insert(session_id.to_owned(), entry);
+        let (library, shared, sessions, failures) = (
+            Arc::clone(&self.library),
+            Arc::clone(&self.shared),
+            Arc::clone(&self.sessions),
+            Arc::clone(&self.failures),
+        );
+        let (id, participant, condition) =
+            (session_id.to_owned(), participant.map(str::to_owned), condition.to_owned());
+        let spawned = std::thread::Builder::new().name("touchwalker-lsl-open".into()).spawn(move || {
+            match open(&library, &shared, &id, participant.as_deref(), &condition) {
+                Ok(outlets) => {
+                    if let Some(entry) = lock(&sessions).get_mut(&id).filter(|e| e.start == start) {
+                        entry.outlets = Some(outlets);
+                    }
+                }
+                Err(e) => failed(&failures, "session outlets", &e),
+            }
+        });
+        if let Err(e) = spawned {
+            self.failed("session outlets", &e);
+        }
+    }
+}
+
+fn failed(failures: &AtomicU64, what: &str, error: &dyn std::fmt::Display) {
+    if failures.fetch_add(1, Ordering::Relaxed) == 0 {
+        warn!("LSL: {what}: {error} (further failures are only counted)");
+    }
+}
+
+/// A session's pose and input outlets, described from the motion source in `shared`.
+fn open(
+    library: &Library,
+    shared: &TapShared,
+    session_id: &str,
+    participant: Option<&str>,
+    condition: &str,
+) -> anyhow::Result<SessionOutlets> {
+    let source = shared.source().ok_or_else(|| anyhow::anyhow!("the motion source is not known yet"))?;
+    let session = layout::session_elements(session_id, participant, condition);
+    let pose_channels = layout::pose_channels(&source.skeleton);
+    let mut pose_desc = vec![layout::channels_element(&pose_channels), layout::skeleton_element(&source.skeleton)];
+    pose_desc.extend(session.iter().cloned());
+    let pose = StreamSpec {
+        name: layout::stream_name(participant, session_id, "pose"),
+        kind: layout::POSE_TYPE.into(),
+        channel_count: pose_channels.len(),
+        rate_hz: f64::from(source.fps),
+        format: Format::Float32,
+        source_id: layout::source_id(participant, session_id, "pose"),
+        desc: pose_desc,
+    };
+    let input_channels = layout::input_channels();
+    let mut input_desc = vec![layout::channels_element(&input_channels)];
+    input_desc.extend(session);
+    let input = StreamSpec {
+        name: layout::stream_name(participant, session_id, "input"),
+        kind: layout::INPUT_TYPE.into(),
+        channel_count: input_channels.len(),
+        rate_hz: f64::from(source.fps),
+        format: Format::Float32,
+        source_id: layout::source_id(participant, session_id, "input"),
+        desc: input_desc,
+    };
+    Ok(SessionOutlets { pose: library.outlet(&pose)?, input: library.outlet(&input)? })
 }
 
 impl TapClock for Publisher {
@@ -131,13 +187,12 @@ impl TapObserver for Publisher {
     fn observe(&self, event: &TapEvent) {
         match event {
             TapEvent::Frame { session_id, input, step, pose, lsl_time_s, .. } => {
-                let sessions = self.sessions();
-                let Some(outlets) = sessions.get(session_id) else { return };
+                let sessions = lock(&self.sessions);
+                let Some(outlets) = sessions.get(session_id).and_then(|e| e.outlets.as_ref()) else { return };
                 let at = lsl_time_s.unwrap_or_else(|| self.library.local_clock());
-                let pushed = outlets
-                    .pose
-                    .push_f32(&layout::pose_sample(pose), at)
-                    .and_then(|()| outlets.input.push_f32(&layout::input_sample(input.as_ref().map(|i| i.seq), step), at));
+                let pushed = outlets.pose.push_f32(&layout::pose_sample(pose), at).and_then(|()| {
+                    outlets.input.push_f32(&layout::input_sample(input.as_ref().map(|i| i.seq), step), at)
+                });
                 drop(sessions);
                 if let Err(e) = pushed {
                     self.failed("frame", &e);
@@ -145,12 +200,7 @@ impl TapObserver for Publisher {
             }
             TapEvent::SessionStarted { session_id, condition, client, participant, session_label, mode, .. } => {
                 // A restored session starts again here: its outlets open again under the same ids.
-                match self.open(session_id, participant.as_deref(), condition.as_str()) {
-                    Ok(outlets) => {
-                        self.sessions().insert(session_id.clone(), outlets);
-                    }
-                    Err(e) => self.failed("session outlets", &e),
-                }
+                self.open_outlets(session_id, participant.as_deref(), condition.as_str());
                 let mode = match mode {
                     Mode::Realtime => "realtime",
                     Mode::Lockstep => "lockstep",
@@ -178,9 +228,15 @@ impl TapObserver for Publisher {
                 }
             }
             TapEvent::SessionEnded { session_id, reason } | TapEvent::SessionMoved { session_id, reason } => {
-                let gone = self.sessions().remove(session_id);
-                let event = if matches!(event, TapEvent::SessionMoved { .. }) { "session_moved" } else { "session_end" };
-                let participant = gone.and_then(|g| g.participant);
+                let gone = lock(&self.sessions).remove(session_id);
+                let event =
+                    if matches!(event, TapEvent::SessionMoved { .. }) { "session_moved" } else { "session_end" };
+                let participant = gone.as_ref().and_then(|g| g.participant.clone());
+                // Closing an outlet joins liblsl's threads: not on the stepper's.
+                if let Some(outlets) = gone.and_then(|g| g.outlets) {
+                    let _ =
+                        std::thread::Builder::new().name("touchwalker-lsl-close".into()).spawn(move || drop(outlets));
+                }
                 self.marker(&layout::marker(event, session_id, participant.as_deref(), json!({ "reason": reason })));
             }
         }

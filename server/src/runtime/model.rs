@@ -93,8 +93,9 @@ fn environment(explicit: Option<&Path>) -> Result<&'static ort::environment::Env
     let (loaded_from, loaded) = ENVIRONMENT.get_or_init(|| {
         let env = ort::init_from(&path)
             .map_err(|e| e.to_string())
-            // Microsoft's builds send usage telemetry (a DNS query for mobile.events.data.microsoft.com
-            // at exit, seen by tests/lsl's strace): off, a lab server talks to no one it was not told to.
+            // Microsoft's builds send usage telemetry (DNS queries for mobile.events.data.microsoft.com,
+            // seen by tests/lsl's strace): its events off here; its uploader obeys only the environment
+            // variable ORT_DISABLE_TELEMETRY=1 (scripts/run.sh sets it; docs/lsl.md).
             .and_then(|builder| {
                 builder.with_name("touchwalker").with_telemetry(false).build().map_err(|e| e.to_string())
             });

@@ -22,6 +22,8 @@ use super::source::SourceInfo;
 use crate::runtime::StepInput;
 
 /// Something the recorder may want to keep.
+// Frames are nearly every event: boxing them to shrink the rare ones would allocate per frame.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, PartialEq)]
 pub enum TapEvent {
     /// A session began.
