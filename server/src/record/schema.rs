@@ -5,7 +5,7 @@
 //! than this code's.
 
 /// The schema version this code writes.
-pub const SCHEMA_VERSION: i64 = 5;
+pub const SCHEMA_VERSION: i64 = 6;
 
 /// One step of the schema.
 pub struct Migration {
@@ -165,6 +165,11 @@ CREATE TABLE study_progress (
     updated_ms BIGINT NOT NULL
 )",
     },
+    Migration {
+        version: 6,
+        description: "one clock with the lab: each frame's reading of LSL's clock (docs/lsl.md)",
+        sql: "ALTER TABLE frames ADD COLUMN lsl_time_s DOUBLE PRECISION",
+    },
 ];
 
 /// The SQL dialect of a backend.
@@ -224,6 +229,7 @@ pub const FRAME_COLUMNS: &[&str] = &[
     "rotations",
     "stick_x",
     "stick_y",
+    "lsl_time_s",
 ];
 
 /// `INSERT INTO frames (...) VALUES ($1, ...)`, skipping a (session, tick) already recorded (a

@@ -441,6 +441,7 @@ impl<S: MotionSource> Stepper<S> {
                 step,
                 latency_us: Some(micros_since(received)),
                 pose: pose.clone(),
+                lsl_time_s: None,
             };
             tap.offer(event, &self.metrics);
         }
@@ -501,6 +502,7 @@ impl<S: MotionSource> Stepper<S> {
                             step: *step,
                             latency_us: received.map(micros_since),
                             pose: pose.clone(),
+                            lsl_time_s: None,
                         };
                         tap.offer(event, &self.metrics);
                     }

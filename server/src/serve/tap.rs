@@ -27,6 +27,8 @@ use super::source::SourceInfo;
 use crate::runtime::StepInput;
 
 /// Something the recorder may want to keep.
+// Frames are nearly every event: boxing them to shrink the rare ones would allocate per frame.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, PartialEq)]
 pub enum TapEvent {
     /// A session began.
@@ -61,6 +63,9 @@ pub enum TapEvent {
         latency_us: Option<u64>,
         /// The pose.
         pose: Pose,
+        /// LSL's clock as the pose was offered (s), stamped by the tap when a
+        /// [`TapShared::clock`] is set (docs/lsl.md); `None` otherwise.
+        lsl_time_s: Option<f64>,
     },
     /// Something that happened to a session that is not a frame: a refused message, a resume,
     /// a dropped connection.
@@ -210,6 +215,26 @@ pub trait TapObserver: Send + Sync + std::fmt::Debug {
     fn dropped(&self, session_id: &str, frame: bool);
 }
 
+/// A clock the tap stamps each frame with as it is offered (LSL's, docs/lsl.md).
+pub trait TapClock: Send + Sync + std::fmt::Debug {
+    /// Seconds now.
+    fn now_s(&self) -> f64;
+}
+
+/// Several observers watching the same tap, in order.
+#[derive(Debug)]
+pub struct TapObservers(pub Vec<Arc<dyn TapObserver>>);
+
+impl TapObserver for TapObservers {
+    fn observe(&self, event: &TapEvent) {
+        self.0.iter().for_each(|o| o.observe(event));
+    }
+
+    fn dropped(&self, session_id: &str, frame: bool) {
+        self.0.iter().for_each(|o| o.dropped(session_id, frame));
+    }
+}
+
 /// The part of the client-caused share one session may hold (1/8: a flooder leaves the rest to
 /// the others).
 pub const SESSION_EVENT_SHARE: usize = 8;
@@ -241,6 +266,8 @@ pub struct TapShared {
     pub health: OnceLock<Arc<RecorderHealth>>,
     /// Set (once) by whoever watches the events live.
     pub observer: OnceLock<Arc<dyn TapObserver>>,
+    /// Set (once) by whoever publishes frames on another clock: each frame carries its reading.
+    pub clock: OnceLock<Arc<dyn TapClock>>,
 }
 
 impl TapShared {
@@ -384,7 +411,10 @@ impl Tap {
 
     /// Offers an event without waiting; counts it as dropped (overall and for its session) when
     /// the queue is full. A gone receiver is not an error (the recorder may have stopped).
-    pub(crate) fn offer(&self, event: TapEvent, metrics: &Arc<Metrics>) {
+    pub(crate) fn offer(&self, mut event: TapEvent, metrics: &Arc<Metrics>) {
+        if let (TapEvent::Frame { lsl_time_s, .. }, Some(clock)) = (&mut event, self.shared.clock.get()) {
+            *lsl_time_s = Some(clock.now_s());
+        }
         let observer = self.shared.observer.get();
         if let Some(observer) = observer {
             observer.observe(&event);
