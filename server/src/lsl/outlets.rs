@@ -227,7 +227,7 @@ impl TapObserver for Publisher {
                     self.marker(&layout::marker(kind, session_id, participant.as_deref(), fields));
                 }
             }
-            TapEvent::SessionEnded { session_id, reason } | TapEvent::SessionMoved { session_id, reason } => {
+            TapEvent::SessionEnded { session_id, reason, .. } | TapEvent::SessionMoved { session_id, reason } => {
                 let gone = lock(&self.sessions).remove(session_id);
                 let event =
                     if matches!(event, TapEvent::SessionMoved { .. }) { "session_moved" } else { "session_end" };
