@@ -1,20 +1,35 @@
 # syntax=docker/dockerfile:1
 # The TouchWalker motion server as an image: a release build, ONNX Runtime's library, the shipped
-# model and the built web client; it runs the command scripts/run.sh runs (`touchwalker-server
-# serve`) as a non-root user. Build from the repository root:
+# models and the built web client; it runs the command scripts/run.sh runs (`touchwalker-server
+# serve`) as a non-root user. Build from the repository root (docs/deploy.md):
 #
 #   docker build -f docker/Dockerfile -t touchwalker-server .
-#   docker run --rm -p 8620:8620 -v tw-data:/srv/touchwalker/data touchwalker-server
+#   docker run --rm -p 8620:8620 -e TOUCHWALKER_STUDY_TOKEN=lab-7f3a9c21 \
+#     -v tw-data:/srv/touchwalker/data touchwalker-server
 #
-# docker/compose.yaml runs several of these behind nginx with PostgreSQL (docs/deploy.md).
+# Targets: `runtime` (the default, the last stage) builds everything in the `build` stage;
+# `runtime-from-host` packs this machine's own release build instead (docker/build-from-host.sh).
+# docker/compose.yaml runs several of these behind nginx with PostgreSQL; docker/test.sh tests it.
 
-ARG RUST_VERSION=1.95
+# The build stage's base: an image with rustup (the default), or any Debian bookworm image, where
+# rustup and the toolchain are installed from static.rust-lang.org (docker/test.sh builds the
+# stage that way from a base made with mmdebstrap).
+ARG BUILD_IMAGE=rust:1.95-bookworm
 
 # --- build: the server, ONNX Runtime from its wheel, the web client --------------------------------
-FROM rust:${RUST_VERSION}-bookworm AS build
+FROM ${BUILD_IMAGE} AS build
+ARG RUST_VERSION=1.95
 RUN apt-get update \
-    && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends python3 python3-pip nodejs npm \
+    && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
+        ca-certificates curl gcc libc6-dev python3 python3-pip nodejs npm \
     && rm -rf /var/lib/apt/lists/*
+ENV CARGO_HOME=/usr/local/cargo RUSTUP_HOME=/usr/local/rustup PATH=/usr/local/cargo/bin:$PATH
+RUN command -v cargo >/dev/null \
+    || { curl --proto '=https' --tlsv1.2 -fsSL -o /tmp/rustup-init \
+            https://static.rust-lang.org/rustup/dist/x86_64-unknown-linux-gnu/rustup-init \
+        && chmod +x /tmp/rustup-init \
+        && /tmp/rustup-init -y --no-modify-path --profile minimal --default-toolchain "$RUST_VERSION" \
+        && rm /tmp/rustup-init; }
 RUN rustup target add wasm32-unknown-unknown
 WORKDIR /src
 
@@ -35,28 +50,32 @@ RUN version=$(sed -n 's/^onnxruntime==\([0-9.]*\).*/\1/p' models/training/requir
     && ln -s "libonnxruntime.so.$version" /ort/lib/libonnxruntime.so \
     && rm -rf /tmp/wheel
 
+# No debug info in the image's binary (the workspace's release profile keeps some for profiling).
+ENV CARGO_PROFILE_RELEASE_DEBUG=0 CARGO_PROFILE_RELEASE_STRIP=debuginfo
 COPY . .
+# The web client needs only three.js and the QR code module (no test dependencies).
 RUN cargo build --release --locked -p touchwalker-server \
-    && (cd client/web && npm ci --no-audit --no-fund) \
+    && (cd client/web && npm ci --omit=dev --no-audit --no-fund) \
     && bash scripts/build-web.sh
 
-# --- runtime: what `serve` needs and nothing else --------------------------------------------------
-FROM debian:bookworm-slim AS runtime
+# --- the runtime image without the built parts ----------------------------------------------------
+FROM debian:bookworm-slim AS runtime-base
 RUN apt-get update \
     && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends ca-certificates curl libstdc++6 \
     && rm -rf /var/lib/apt/lists/* \
     && useradd --system --uid 10001 --user-group --home-dir /srv/touchwalker --create-home touchwalker
 WORKDIR /srv/touchwalker
-COPY --from=build /src/target/release/touchwalker-server /usr/local/bin/touchwalker-server
-COPY --from=build /ort/lib/ .ort/lib/
-COPY --from=build /src/models/motionnet.onnx /src/models/motionnet.json /src/models/joystick-clips.json.gz /src/models/README.md models/
-COPY --from=build /src/build/web/ build/web/
-COPY --from=build /src/scenes/ scenes/
-COPY --from=build /src/docs/serve.toml docs/serve.toml
+COPY docker/healthcheck.sh /usr/local/bin/touchwalker-healthcheck
+# The int8 model is what `serve` loads by default; the float model serves as `--model`.
+COPY models/motionnet-int8.onnx models/motionnet-int8.json models/motionnet.onnx models/motionnet.json \
+     models/joystick-clips.json.gz models/README.md models/
+COPY scenes/ scenes/
+COPY docs/serve.toml docs/serve.toml
 RUN mkdir -p data && chown touchwalker:touchwalker data
 # The defaults `serve` has on a lab machine, except: every interface (the container's port is
-# what is published), and the SQLite recording in the data volume. Every other setting is a
-# TOUCHWALKER_* variable (docs/serve.toml); Compose sets PostgreSQL for both stores.
+# what is published; a server on every interface needs TOUCHWALKER_STUDY_TOKEN), and the SQLite
+# recording in the data volume. Every other setting is a TOUCHWALKER_* variable (docs/serve.toml);
+# Compose sets PostgreSQL for both stores.
 ENV ORT_DYLIB_PATH=/srv/touchwalker/.ort/lib/libonnxruntime.so \
     TOUCHWALKER_LISTEN=0.0.0.0:8620 \
     TOUCHWALKER_RECORD=/srv/touchwalker/data/recording.db \
@@ -64,9 +83,21 @@ ENV ORT_DYLIB_PATH=/srv/touchwalker/.ort/lib/libonnxruntime.so \
 VOLUME ["/srv/touchwalker/data"]
 USER touchwalker
 EXPOSE 8620
-# 503 while the stepper is stopped or the instance drains.
-HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \
-    CMD curl -fsS http://127.0.0.1:8620/healthz || exit 1
+# /healthz on the address the server listens on (its --listen, else TOUCHWALKER_LISTEN); 503 while
+# the stepper is stopped or the instance drains.
+HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 CMD ["touchwalker-healthcheck"]
 # SIGTERM: bye to every client, then exit. SIGUSR1: drain (sessions move to the other instances).
 ENTRYPOINT ["touchwalker-server"]
 CMD ["serve"]
+
+# --- runtime-from-host: this machine's release build, staged by docker/build-from-host.sh ----------
+FROM runtime-base AS runtime-from-host
+COPY docker/host-build/touchwalker-server /usr/local/bin/touchwalker-server
+COPY docker/host-build/ort/ .ort/lib/
+COPY docker/host-build/web/ build/web/
+
+# --- runtime (default): the build stage's outputs -------------------------------------------------
+FROM runtime-base AS runtime
+COPY --from=build /src/target/release/touchwalker-server /usr/local/bin/touchwalker-server
+COPY --from=build /ort/lib/ .ort/lib/
+COPY --from=build /src/build/web/ build/web/

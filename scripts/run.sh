@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# The main job: set up (idempotent), then run the motion server with the shipped model on
-# 127.0.0.1:8620 (WebSocket sessions on /ws, /healthz, /metrics). Extra arguments go to `serve`.
+# The main job: set up what serving needs (idempotent: the release build, ONNX Runtime's library,
+# the web client), then run the motion server with the shipped model on 127.0.0.1:8620 (WebSocket
+# sessions on /ws, /healthz, /metrics). Extra arguments go to `serve`.
 #
 #   bash scripts/run.sh [serve options]
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
-bash scripts/setup.sh
+bash scripts/setup.sh --serve
 exec "${CARGO_TARGET_DIR:-target}/release/touchwalker-server" serve "$@"

@@ -3,7 +3,10 @@
 # (network: crates.io, PyPI, Debian apt, npm), and builds the server and the web client.
 # Idempotent: a second run only checks (and rebuilds what changed).
 #
-#   bash scripts/setup.sh
+#   bash scripts/setup.sh           # everything: serving, the trainer, the tests (scripts/test.sh)
+#   bash scripts/setup.sh --serve   # only what `serve` needs (scripts/run.sh): ONNX Runtime's
+#                                   # library from its wheel, the server's release build, the web
+#                                   # client; no torch, Chromium, PostgreSQL or nginx
 #
 # Environment:
 #   PYTHON                        interpreter to install into (default: python3)
@@ -11,6 +14,11 @@
 #                                 (the web client is still built, by scripts/build-web.sh)
 set -euo pipefail
 
+case "${1:-}" in
+  "") SERVE_ONLY=0 ;;
+  --serve) SERVE_ONLY=1 ;;
+  *) printf 'setup.sh: error: unknown argument `%s` (--serve, or none)\n' "$1" >&2; exit 2 ;;
+esac
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 ROOT=$(pwd)
 PYTHON=${PYTHON:-python3}
@@ -53,28 +61,32 @@ if [ -f "$("$PYTHON" -c 'import sysconfig; print(sysconfig.get_path("stdlib"))')
   info "externally managed python: installing with PIP_BREAK_SYSTEM_PACKAGES=1"
   export PIP_BREAK_SYSTEM_PACKAGES=1
 fi
-for requirements in "$REQUIREMENTS" "$STUDY_REQUIREMENTS"; do
-  step "Python packages ($requirements)"
-  if pins_satisfied "$requirements"; then
-    info "all pinned versions already installed"
-  else
-    info "$PYTHON -m pip install -r $requirements"
-    "$PYTHON" -m pip install -r "$requirements"
-    pins_satisfied "$requirements" || fail "pip finished but the pinned versions of $requirements are still not all installed"
-  fi
-done
-
-# The study analysis as a package: `touchwalker-study` and `python3 -m touchwalker_study` anywhere
-# (editable: the checkout's code; docs/study-analysis.md).
-step "touchwalker-study (pip install -e study, no dependencies: they are pinned above)"
-if "$PYTHON" -c 'import sys, touchwalker_study; sys.exit(not touchwalker_study.__file__.startswith(sys.argv[1]))' \
-    "$ROOT/study/" 2>/dev/null; then
-  info "installed from this checkout"
+if [ "$SERVE_ONLY" = 1 ]; then
+  step "Python packages: none for serving (the trainer's and the tests' come with bash scripts/setup.sh)"
 else
-  # The installed setuptools builds it; where there is none, pip fetches one.
-  "$PYTHON" -m pip install -q --no-deps --no-build-isolation -e study 2>/dev/null \
-    || "$PYTHON" -m pip install -q --no-deps -e study || fail "pip install -e study failed"
-  info "installed (editable) from $ROOT/study"
+  for requirements in "$REQUIREMENTS" "$STUDY_REQUIREMENTS"; do
+    step "Python packages ($requirements)"
+    if pins_satisfied "$requirements"; then
+      info "all pinned versions already installed"
+    else
+      info "$PYTHON -m pip install -r $requirements"
+      "$PYTHON" -m pip install -r "$requirements"
+      pins_satisfied "$requirements" || fail "pip finished but the pinned versions of $requirements are still not all installed"
+    fi
+  done
+
+  # The study analysis as a package: `touchwalker-study` and `python3 -m touchwalker_study` anywhere
+  # (editable: the checkout's code; docs/study-analysis.md).
+  step "touchwalker-study (pip install -e study, no dependencies: they are pinned above)"
+  if "$PYTHON" -c 'import sys, touchwalker_study; sys.exit(not touchwalker_study.__file__.startswith(sys.argv[1]))' \
+      "$ROOT/study/" 2>/dev/null; then
+    info "installed from this checkout"
+  else
+    # The installed setuptools builds it; where there is none, pip fetches one.
+    "$PYTHON" -m pip install -q --no-deps --no-build-isolation -e study 2>/dev/null \
+      || "$PYTHON" -m pip install -q --no-deps -e study || fail "pip install -e study failed"
+    info "installed (editable) from $ROOT/study"
+  fi
 fi
 
 # --- 2. ONNX Runtime shared library for the server (from the onnxruntime wheel) ------------------
@@ -83,22 +95,38 @@ ORT_VERSION=$(sed -n 's/^onnxruntime==\([0-9.]*\).*/\1/p' "$REQUIREMENTS")
 ORT_NAME="libonnxruntime.so.$ORT_VERSION"
 ORT_DIR="$ROOT/.ort/lib"
 step "ONNX Runtime $ORT_VERSION -> .ort/lib/$ORT_NAME"
-ORT_SOURCE="$("$PYTHON" -c 'import onnxruntime, os; print(os.path.dirname(onnxruntime.__file__))')/capi/$ORT_NAME"
-[ -f "$ORT_SOURCE" ] || fail "$ORT_SOURCE not found: is onnxruntime==$ORT_VERSION installed from its PyPI wheel?"
+# From the installed onnxruntime package where it is (the trainer's), else from its wheel alone.
+ORT_SOURCE="$("$PYTHON" -c 'import onnxruntime, os; print(os.path.dirname(onnxruntime.__file__))' 2>/dev/null)/capi/$ORT_NAME"
 mkdir -p "$ORT_DIR"
-if cmp -s "$ORT_SOURCE" "$ORT_DIR/$ORT_NAME"; then
+if [ -f "$ORT_SOURCE" ] && cmp -s "$ORT_SOURCE" "$ORT_DIR/$ORT_NAME"; then
   info "already in place"
-else
+elif [ -f "$ORT_SOURCE" ]; then
   info "copying $ORT_SOURCE"
   cp -f "$ORT_SOURCE" "$ORT_DIR/$ORT_NAME.tmp"
   mv -f "$ORT_DIR/$ORT_NAME.tmp" "$ORT_DIR/$ORT_NAME"
+elif [ "$SERVE_ONLY" = 0 ]; then
+  fail "$ORT_SOURCE not found: is onnxruntime==$ORT_VERSION installed from its PyPI wheel?"
+elif [ -s "$ORT_DIR/$ORT_NAME" ]; then
+  info "already in place"
+else
+  info "pip download onnxruntime==$ORT_VERSION (the wheel only, not installed)"
+  wheel_dir=$(mktemp -d)
+  "$PYTHON" -m pip download -q --no-deps --only-binary=:all: --dest "$wheel_dir" "onnxruntime==$ORT_VERSION" \
+    || fail "cannot download the onnxruntime==$ORT_VERSION wheel from PyPI"
+  "$PYTHON" -m zipfile -e "$wheel_dir"/onnxruntime-*.whl "$wheel_dir/x"
+  [ -f "$wheel_dir/x/onnxruntime/capi/$ORT_NAME" ] || fail "the onnxruntime wheel has no onnxruntime/capi/$ORT_NAME"
+  mv -f "$wheel_dir/x/onnxruntime/capi/$ORT_NAME" "$ORT_DIR/$ORT_NAME"
+  rm -rf "$wheel_dir"
 fi
 ln -sfn "$ORT_NAME" "$ORT_DIR/libonnxruntime.so"
 info "$ORT_DIR/libonnxruntime.so -> $ORT_NAME"
 
 # --- 3. Rust toolchain components used by scripts/test.sh ----------------------------------------
 step "Rust toolchain: $(cargo --version)"
-for component in rustfmt clippy; do
+# rustfmt and clippy for scripts/test.sh only.
+components=(rustfmt clippy)
+[ "$SERVE_ONLY" = 0 ] || components=()
+for component in "${components[@]}"; do
   subcommand=${component/rustfmt/fmt}
   if cargo "$subcommand" --version >/dev/null 2>&1; then
     info "$component present"
@@ -138,49 +166,62 @@ if ! command -v npm >/dev/null; then
   as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nodejs npm \
     || fail "cannot install nodejs and npm"
 fi
-# npm ci when the installed packages are not those of the lock file (a copy of it marks them).
+# npm ci when the installed packages are not those of the lock file (a copy of it marks them;
+# another marks an install without the test dependencies, which serving does not need).
 STAMP=client/web/node_modules/.touchwalker-package-lock.json
-if cmp -s client/web/package-lock.json "$STAMP"; then
+SERVE_STAMP=client/web/node_modules/.touchwalker-package-lock.omit-dev.json
+if cmp -s client/web/package-lock.json "$STAMP" \
+    || { [ "$SERVE_ONLY" = 1 ] && cmp -s client/web/package-lock.json "$SERVE_STAMP"; }; then
   info "node_modules matches the lock file ($(node --version))"
+elif [ "$SERVE_ONLY" = 1 ]; then
+  info "npm ci --omit=dev in client/web (three.js and the QR code module)"
+  (cd client/web && npm ci --omit=dev --no-audit --no-fund) || fail "npm ci failed in client/web"
+  cp client/web/package-lock.json "$SERVE_STAMP"
 else
   info "npm ci in client/web"
   (cd client/web && npm ci --no-audit --no-fund) || fail "npm ci failed in client/web"
   cp client/web/package-lock.json "$STAMP"
 fi
 
-step "Chromium for the browser tests (/usr/bin/chromium)"
-if [ -x /usr/bin/chromium ]; then
-  info "present: $(/usr/bin/chromium --version 2>/dev/null | head -1)"
-else
-  info "apt-get install -y chromium"
-  as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium \
-    || fail "cannot install Debian's chromium"
+# The tests' programs (scripts/test.sh); serving needs none of them.
+if [ "$SERVE_ONLY" = 0 ]; then
+  step "Chromium for the browser tests (/usr/bin/chromium)"
+  if [ -x /usr/bin/chromium ]; then
+    info "present: $(/usr/bin/chromium --version 2>/dev/null | head -1)"
+  else
+    info "apt-get install -y chromium"
+    as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium \
+      || fail "cannot install Debian's chromium"
+  fi
+
+  step "PostgreSQL for the recording tests (scripts/with-postgres.sh)"
+  if ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then
+    info "present: $(ls -d /usr/lib/postgresql/*/bin | sort -V | tail -1)"
+  else
+    info "apt-get install -y postgresql"
+    as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql \
+      || fail "cannot install Debian's postgresql"
+  fi
+
+  step "nginx for the scale-out tests (tests/scale: the proxy in front of several instances)"
+  if [ -x /usr/sbin/nginx ]; then
+    info "present: $(/usr/sbin/nginx -v 2>&1)"
+  else
+    info "apt-get install -y nginx-light"
+    as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx-light \
+      || fail "cannot install Debian's nginx-light"
+  fi
+
 fi
 
-step "PostgreSQL for the recording tests (scripts/with-postgres.sh)"
-if ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then
-  info "present: $(ls -d /usr/lib/postgresql/*/bin | sort -V | tail -1)"
-else
-  info "apt-get install -y postgresql"
-  as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql \
-    || fail "cannot install Debian's postgresql"
-fi
-
-step "nginx for the scale-out tests (tests/scale: the proxy in front of several instances)"
-if [ -x /usr/sbin/nginx ]; then
-  info "present: $(/usr/sbin/nginx -v 2>&1)"
-else
-  info "apt-get install -y nginx-light"
-  as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx-light \
-    || fail "cannot install Debian's nginx-light"
-fi
-
-# --- 5. Build the workspace and the web client ----------------------------------------------------
+# --- 5. Build the workspace (or the server) and the web client -------------------------------------
+BUILD=(--workspace)
+[ "$SERVE_ONLY" = 0 ] || BUILD=(-p touchwalker-server)
 if [ "${TOUCHWALKER_SKIP_CARGO_BUILD:-0}" = 1 ]; then
-  step "cargo build --release --workspace (skipped: TOUCHWALKER_SKIP_CARGO_BUILD=1)"
+  step "cargo build --release ${BUILD[*]} (skipped: TOUCHWALKER_SKIP_CARGO_BUILD=1)"
 else
-  step "cargo build --release --workspace"
-  cargo build --release --workspace
+  step "cargo build --release ${BUILD[*]}"
+  cargo build --release "${BUILD[@]}"
 fi
 # The web client the server serves at / (build/web); quick when nothing changed.
 step "bash scripts/build-web.sh"

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The whole test suite: setup, Rust formatting, lints and tests, a short fuzz run, the web client's
-# browser tests, then the Python tests (the trainer's, tests/network, tests/reliability).
+# browser tests, the Python tests (the trainer's, tests/network, tests/reliability), then the
+# image and the Compose stack with podman (docker/test.sh).
 # Stops at (and exits non-zero on) the first failure.
 #
 #   bash scripts/test.sh
@@ -48,6 +49,10 @@ step "$CURRENT"
 CURRENT="$PYTHON -m pytest -q models/training/tests tests (TOUCHWALKER_SERVER=$TOUCHWALKER_SERVER)"
 step "$CURRENT"
 "$PYTHON" -m pytest -q models/training/tests tests
+
+CURRENT="docker/test.sh (the image and the Compose stack, with Debian's podman)"
+step "$CURRENT"
+bash docker/test.sh
 
 CURRENT=""
 step "all tests passed"
