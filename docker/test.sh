@@ -9,12 +9,14 @@
 #
 #   bash docker/test.sh
 #
-# Needs root and Debian's apt (it installs podman, podman-compose, mmdebstrap, runc and socat when
-# missing, and configures podman through its own containers.conf, not /etc), and the release
-# build (bash scripts/setup.sh). Only loopback and the containers' private networks are used.
+# Needs root and Debian's apt (it installs podman, mmdebstrap, runc and socat when missing, and
+# configures podman through its own containers.conf, not /etc), PyPI for podman-compose (Debian's
+# 1.0.3 cannot pin the network's subnet or addresses), and the release build (bash
+# scripts/setup.sh). Only loopback and the containers' private network are used.
 #
 # Environment:
-#   TOUCHWALKER_IMAGE_CACHE  the base image's tarball is kept here (default ~/.cache/touchwalker/image)
+#   TOUCHWALKER_IMAGE_CACHE  the base image's tarball and podman-compose are kept here
+#                            (default ~/.cache/touchwalker/image)
 #   TOUCHWALKER_IMAGE_BUILD  `full` also builds the default target, the build stage included
 #                            (rustup, crates.io, npm and PyPI from inside the build: ~30+ minutes)
 set -euo pipefail
@@ -26,6 +28,7 @@ IMAGE=localhost/touchwalker-server:test
 POSTGRES_IMAGE=localhost/touchwalker-standin-postgres:15
 NGINX_IMAGE=localhost/touchwalker-standin-nginx:1.22
 PROJECT=touchwalker-test
+PODMAN_COMPOSE_VERSION=1.6.0
 TOKEN=lab-test-$RANDOM$RANDOM
 START=$(date +%s)
 
@@ -52,10 +55,9 @@ done
 command -v python3 >/dev/null || fail "python3 not found"
 
 # --- 1. podman and its configuration ---------------------------------------------------------------
-step "podman, podman-compose, mmdebstrap (Debian's packages)"
+step "podman, mmdebstrap (Debian's packages), podman-compose $PODMAN_COMPOSE_VERSION (PyPI)"
 packages=()
-for tool in podman:podman podman-compose:podman-compose mmdebstrap:mmdebstrap runc:runc socat:socat \
-    objcopy:binutils openssl:openssl; do
+for tool in podman:podman mmdebstrap:mmdebstrap runc:runc socat:socat objcopy:binutils openssl:openssl; do
   command -v "${tool%%:*}" >/dev/null || packages+=("${tool#*:}")
 done
 if [ ${#packages[@]} -gt 0 ]; then
@@ -64,7 +66,6 @@ if [ ${#packages[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${packages[@]}" \
     golang-github-containernetworking-plugin-dnsname uidmap >/dev/null
 fi
-info "$(podman --version), podman-compose $(dpkg-query -W -f '${Version}' podman-compose 2>/dev/null)"
 mkdir -p "$CACHE"
 # One run at a time on a machine: the Compose network's subnet and the container names are fixed.
 exec 9>"$CACHE/lock"
@@ -81,6 +82,13 @@ default_ulimits = ["nofile=$nofile:$nofile", "nproc=$nproc:$nproc"]
 runtime = "runc"
 EOF
 export CONTAINERS_CONF=$CACHE/containers.conf
+compose_dir=$CACHE/podman-compose-$PODMAN_COMPOSE_VERSION
+if [ ! -f "$compose_dir/podman_compose.py" ]; then
+  python3 -m pip install -q --no-warn-script-location --root-user-action=ignore --target "$compose_dir.tmp" "podman-compose==$PODMAN_COMPOSE_VERSION"
+  rm -rf "$compose_dir"
+  mv "$compose_dir.tmp" "$compose_dir"
+fi
+info "$(podman --version), podman-compose $(PYTHONPATH=$compose_dir python3 -m podman_compose version 2>/dev/null | sed -n 's/^podman-compose version //p')"
 build() { podman build --pull=never --format docker "$@"; }
 
 # --- 2. the Debian base, made from Debian's packages ----------------------------------------------
@@ -106,7 +114,7 @@ t=$(date +%s)
 ENGINE=podman bash docker/build-from-host.sh --pull=never --quiet -t "$IMAGE" >/dev/null
 image_build_s=$(since "$t")
 image_mb=$(($(podman image inspect -f '{{.Size}}' "$IMAGE") / 1000000))
-binary_mb=$(($(podman run --rm --entrypoint stat "$IMAGE" -c %s /usr/local/bin/touchwalker-server) / 1000000))
+binary_mb=$(($(podman run --rm --entrypoint stat "$IMAGE" -c %s /usr/local/bin/touchwalker-server 2>/dev/null) / 1000000))
 info "built in $image_build_s s: $image_mb MB, the server binary $binary_mb MB"
 if [ "${TOUCHWALKER_IMAGE_BUILD:-}" = full ]; then
   step "the default target, build stage included (BUILD_IMAGE=debian:bookworm-slim: rustup in the build)"
@@ -126,20 +134,26 @@ compose() {
   TOUCHWALKER_IMAGE=$IMAGE TOUCHWALKER_POSTGRES_IMAGE=$POSTGRES_IMAGE TOUCHWALKER_NGINX_IMAGE=$NGINX_IMAGE \
     TOUCHWALKER_STUDY_TOKEN=$TOKEN TOUCHWALKER_ADMIN_TOKEN=$TOKEN-admin TOUCHWALKER_CERTS=$WORK/certs \
     TOUCHWALKER_HTTPS_PORT=127.0.0.1:$HTTPS_PORT TOUCHWALKER_HTTP_PORT=127.0.0.1:$HTTP_PORT \
-    podman-compose -p "$PROJECT" -f docker/compose.yaml "$@"
+    PYTHONPATH=$compose_dir python3 -m podman_compose -p "$PROJECT" -f docker/compose.yaml "$@"
 }
+project_containers() { podman ps -a --format '{{.Names}}' --filter "label=io.podman.compose.project=$PROJECT"; }
 cleanup() {
   status=$?
   set +e
   [ -z "${BRIDGE_PID:-}" ] || kill "$BRIDGE_PID" 2>/dev/null
   if [ $status -ne 0 ]; then
-    for name in touchwalker-test-single $(podman ps -a --format '{{.Names}}' --filter "label=io.podman.compose.project=$PROJECT"); do
+    for name in touchwalker-test-single $(project_containers); do
       printf '\n--- podman logs %s (last 30 lines)\n' "$name" >&2
       podman logs --tail 30 "$name" >&2 2>&1
     done
   fi
   podman rm -f -t 0 touchwalker-test-single >/dev/null 2>&1
-  [ -z "${HTTPS_PORT:-}" ] || compose down -v -t 0 >/dev/null 2>&1
+  if [ -n "${HTTPS_PORT:-}" ]; then
+    compose down -v -t 0 >/dev/null 2>&1
+    for name in $(project_containers); do podman rm -f -v -t 0 "$name" >/dev/null 2>&1; done
+    podman network rm -f "${PROJECT}_touchwalker" >/dev/null 2>&1
+    podman volume rm -f "${PROJECT}_recordings" >/dev/null 2>&1
+  fi
   rm -rf "$WORK"
   [ $status -eq 0 ] || printf '\ndocker/test.sh: FAILED (exit %s)\n' "$status" >&2
 }
@@ -152,16 +166,17 @@ PORT=$(free_port)
 mkdir -p "$WORK/data"
 chown 10001:10001 "$WORK/data"
 # Another port than the image's default: the HEALTHCHECK must follow the configured address.
+# (podman without systemd runs no timed healthchecks and says so on stderr: the logs keep that.)
 podman run -d --name touchwalker-test-single -p "127.0.0.1:$PORT:9620" -e TOUCHWALKER_LISTEN=0.0.0.0:9620 \
-  -e TOUCHWALKER_STUDY_TOKEN="$TOKEN" -v "$WORK/data:/srv/touchwalker/data" "$IMAGE" >/dev/null
+  -e TOUCHWALKER_STUDY_TOKEN="$TOKEN" -v "$WORK/data:/srv/touchwalker/data" "$IMAGE" >/dev/null 2>"$WORK/podman.log"
 wait_until "the container's /healthz" 60 curl -fsS "http://127.0.0.1:$PORT/healthz"
 healthz=$(curl -fsS "http://127.0.0.1:$PORT/healthz")
-podman healthcheck run touchwalker-test-single >/dev/null || fail "the image's HEALTHCHECK failed on a server listening on :9620"
+podman healthcheck run touchwalker-test-single >/dev/null 2>>"$WORK/podman.log" || fail "the image's HEALTHCHECK failed on a server listening on :9620"
 uid=$(podman exec touchwalker-test-single id -u)
 [ "$uid" = 10001 ] || fail "the server runs as uid $uid, not the image's user 10001"
 "$TARGET/touchwalker-client" bot --url "ws://127.0.0.1:$PORT/ws" --token "$TOKEN" --sessions 2 --seconds 4 \
   --json "$WORK/single.json" >"$WORK/single-bot.log" 2>&1 || { cat "$WORK/single-bot.log" >&2; fail "the bot failed against the container"; }
-podman stop -t 20 touchwalker-test-single >/dev/null
+podman stop -t 20 touchwalker-test-single >/dev/null 2>>"$WORK/podman.log"
 code=$(podman inspect -f '{{.State.ExitCode}}' touchwalker-test-single)
 [ "$code" = 0 ] || fail "the container exited $code on stop (SIGTERM), not 0"
 single=$(python3 - "$WORK/single.json" "$WORK/data/recording.db" <<'EOF'
@@ -192,8 +207,14 @@ openssl req -x509 -newkey rsa:2048 -nodes -days 2 -subj /CN=localhost \
   -addext "subjectAltName=DNS:localhost,IP:127.0.0.1" -keyout "$WORK/certs/privkey.pem" \
   -out "$WORK/certs/fullchain.pem" 2>/dev/null
 chmod 644 "$WORK/certs/privkey.pem"
+# nginx starts with no instance up: the upstreams are addresses, not names to resolve.
+podman run --rm -v "$ROOT/docker/nginx/nginx.conf:/etc/nginx/nginx.conf:ro" \
+  -v "$ROOT/docker/nginx/touchwalker-locations.conf:/etc/nginx/touchwalker-locations.conf:ro" \
+  -v "$WORK/certs:/etc/nginx/certs:ro" "$NGINX_IMAGE" nginx -t -q >"$WORK/nginx-t.log" 2>&1 \
+  || { cat "$WORK/nginx-t.log" >&2; fail "nginx refuses docker/nginx/nginx.conf without the instances"; }
 compose down -v -t 0 >/dev/null 2>&1 || true
-# podman-compose does not wait for `depends_on: condition: service_healthy`: PostgreSQL first.
+# podman-compose cannot wait for `depends_on: condition: service_healthy` with podman 4.3 (no
+# timed healthchecks without systemd): PostgreSQL first, checked by hand.
 compose up -d postgres >"$WORK/compose-up.log" 2>&1 || { cat "$WORK/compose-up.log" >&2; fail "podman-compose up postgres"; }
 container() { podman ps -a --format '{{.Names}}' --filter "label=io.podman.compose.project=$PROJECT" \
   --filter "label=com.docker.compose.service=$1" | head -1; }
@@ -231,7 +252,7 @@ info "sessions per instance: $(echo "$holders" | tr '\t\n' '= ')"
 [ "$(echo "$holders" | wc -l)" = 3 ] || fail "the proxy did not spread the sessions over all three instances: $holders"
 killed=$(echo "$holders" | head -1 | cut -f1)
 killed_sessions=$(psql "SELECT session_id FROM cluster_session_states WHERE instance_id = '$killed'" | paste -sd,)
-podman kill -s KILL "$(container "$killed")" >/dev/null
+podman kill -s KILL "$(container "$killed")" >/dev/null 2>>"$WORK/podman.log"
 killed_at=$(date +%s)
 info "killed $killed (SIGKILL) with sessions $killed_sessions"
 claimed() { [ "$(psql "SELECT count(*) FROM cluster_session_states WHERE instance_id = '$killed'")" = 0 ]; }
@@ -290,6 +311,7 @@ EOF
 ) || fail "the sessions of the killed instance or the recordings"
 walk_s=$(since "$t")
 info "$stack"
+info "$killed restarted by its restart policy: $(podman inspect -f '{{.RestartCount}}' "$(container "$killed")") time(s)"
 
 step "docker/test.sh passed in $(since "$START") s"
 echo "image: $IMAGE ($image_mb MB, binary $binary_mb MB, built in $image_build_s s) /healthz: $healthz"
