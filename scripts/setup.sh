@@ -96,7 +96,7 @@ ORT_NAME="libonnxruntime.so.$ORT_VERSION"
 ORT_DIR="$ROOT/.ort/lib"
 step "ONNX Runtime $ORT_VERSION -> .ort/lib/$ORT_NAME"
 # From the installed onnxruntime package where it is (the trainer's), else from its wheel alone.
-ORT_SOURCE="$("$PYTHON" -c 'import onnxruntime, os; print(os.path.dirname(onnxruntime.__file__))' 2>/dev/null)/capi/$ORT_NAME"
+ORT_SOURCE="$("$PYTHON" -c 'import onnxruntime, os; print(os.path.dirname(onnxruntime.__file__))' 2>/dev/null || true)/capi/$ORT_NAME"
 mkdir -p "$ORT_DIR"
 if [ -f "$ORT_SOURCE" ] && cmp -s "$ORT_SOURCE" "$ORT_DIR/$ORT_NAME"; then
   info "already in place"
