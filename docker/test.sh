@@ -74,7 +74,7 @@ flock -w 900 9 || fail "another docker/test.sh holds $CACHE/lock"
 # not raise them); in a file of this test's own, so the machine's podman setup stays as it is.
 nofile=$(ulimit -Hn)
 nproc=$(ulimit -Hu)
-[ "$nproc" = unlimited ] || [ "$nproc" -gt 32768 ] && nproc=32768
+if [ "$nproc" = unlimited ] || [ "$nproc" -gt 32768 ]; then nproc=32768; fi
 cat >"$CACHE/containers.conf" <<EOF
 [containers]
 default_ulimits = ["nofile=$nofile:$nofile", "nproc=$nproc:$nproc"]
@@ -119,7 +119,12 @@ info "built in $image_build_s s: $image_mb MB, the server binary $binary_mb MB"
 if [ "${TOUCHWALKER_IMAGE_BUILD:-}" = full ]; then
   step "the default target, build stage included (BUILD_IMAGE=debian:bookworm-slim: rustup in the build)"
   t=$(date +%s)
-  build --ignorefile docker/Dockerfile.dockerignore --build-arg BUILD_IMAGE=docker.io/library/debian:bookworm-slim \
+  # Where the network intercepts TLS, the host trusts the proxy's CA from /usr/local/share/ca-certificates:
+  # mounted into the build, the build stage's ca-certificates package takes it in too.
+  ca=()
+  [ -z "$(ls /usr/local/share/ca-certificates 2>/dev/null)" ] \
+    || ca=(-v /usr/local/share/ca-certificates:/usr/local/share/ca-certificates:ro)
+  build "${ca[@]}" --ignorefile docker/Dockerfile.dockerignore --build-arg BUILD_IMAGE=docker.io/library/debian:bookworm-slim \
     -f docker/Dockerfile -t localhost/touchwalker-server:full .
   info "built in $(since "$t") s"
 fi
