@@ -257,21 +257,22 @@ info "sessions per instance: $(echo "$holders" | tr '\t\n' '= ')"
 [ "$(echo "$holders" | wc -l)" = 3 ] || fail "the proxy did not spread the sessions over all three instances: $holders"
 killed=$(echo "$holders" | head -1 | cut -f1)
 killed_sessions=$(psql "SELECT session_id FROM cluster_session_states WHERE instance_id = '$killed'" | paste -sd,)
-podman kill -s KILL "$(container "$killed")" >/dev/null 2>>"$WORK/podman.log"
-killed_at=$(date +%s)
-info "killed $killed (SIGKILL) with sessions $killed_sessions"
-claimed() { [ "$(psql "SELECT count(*) FROM cluster_session_states WHERE instance_id = '$killed'")" = 0 ]; }
-wait_until "$killed's sessions claimed by the other instances" 10 claimed
-info "its sessions were claimed elsewhere within $(since "$killed_at") s"
+# SIGKILL to the server process from outside, as a crash (`podman kill` would count as a stop by
+# hand, which the restart policy leaves stopped).
+kill -KILL "$(podman inspect -f '{{.State.Pid}}' "$(container "$killed")")"
+info "killed $killed's server process (SIGKILL) with sessions $killed_sessions"
 wait "$BOTS" || { cat "$WORK/compose-bot.log" >&2; fail "the bots failed through the proxy"; }
 sleep 1
 ended() { [ "$(psql 'SELECT count(*) FROM sessions WHERE ended_ms IS NULL')" = 0 ]; }
 wait_until "every session's end recorded" 10 ended
-stack=$(python3 - "$WORK/compose.json" "$killed" "$killed_sessions" "$pg" <<'EOF'
+# Each instance's host name (its container's), which its recording's runs carry.
+hosts=$(for n in 1 2 3; do echo "$(podman inspect -f '{{.Config.Hostname}}' "$(container "server-$n")")=server-$n"; done | paste -sd,)
+stack=$(python3 - "$WORK/compose.json" "$killed" "$killed_sessions" "$pg" "$hosts" <<'EOF'
 import json, subprocess, sys
 report = json.load(open(sys.argv[1]))
 killed, killed_sessions = sys.argv[2], set(sys.argv[3].split(","))
 pg = sys.argv[4]
+instance_of_host = dict(pair.split("=") for pair in sys.argv[5].split(","))
 
 def sql(query):
     out = subprocess.run(["podman", "exec", pg, "psql", "-U", "touchwalker", "-d", "touchwalker", "-X", "-A", "-t",
@@ -296,6 +297,10 @@ for session_id, session in per_session.items():
     lost.append(resumes[0]["last_tick"] - saves[0]["saved_steps"])
     assert lost[-1] <= 30, f"{session_id} lost {lost[-1]} ticks of motion (at most 1 s)"
     assert gaps[-1] <= 5000, f"{session_id} resumed {gaps[-1]:.0f} ms after its last pose"
+# Where each session ended: the instance of its recording's last run (the killed instance's own
+# restart is another process, resuming the save as any other instance would).
+landed = {session_id: instance_of_host.get(host, host) for session_id, host in
+          sql("SELECT s.session_id, r.host FROM sessions s JOIN runs r ON r.run_id = s.run_id")}
 ended = dict(sql("SELECT session_id, end_reason FROM sessions"))
 missing_total = 0
 for session_id, session in per_session.items():
@@ -309,14 +314,17 @@ for session_id, session in per_session.items():
     missing_total += len(missing)
 assert sql("SELECT count(*) FROM cluster_session_states") == [["0"]], "ended sessions are forgotten"
 poses = sum(s["poses"] for s in per_session.values())
-print(f"{len(per_session)} sessions, {poses} poses through nginx; {len(gaps)} of {killed} resumed elsewhere "
-      f"{min(gaps):.0f}-{max(gaps):.0f} ms after their last pose, {max(0, max(lost))} ticks of motion lost at most, "
+where = ", ".join(sorted(landed[s] + (" (restarted)" if landed[s] == killed else "") for s in killed_sessions))
+print(f"{len(per_session)} sessions, {poses} poses through nginx; the {len(gaps)} of {killed} resumed from its saves on "
+      f"{where}, {min(gaps):.0f}-{max(gaps):.0f} ms after their last pose, {max(0, max(lost))} ticks of motion lost at most, "
       f"every recording ends with bye ({missing_total} frames of the killed batch unrecorded)")
 EOF
 ) || fail "the sessions of the killed instance or the recordings"
 walk_s=$(since "$t")
 info "$stack"
-info "$killed restarted by its restart policy: $(podman inspect -f '{{.RestartCount}}' "$(container "$killed")") time(s)"
+restarts=$(podman inspect -f '{{.RestartCount}}' "$(container "$killed")")
+[ "$restarts" -ge 1 ] || fail "$killed was not restarted by its restart policy (unless-stopped)"
+info "$killed was restarted by its restart policy"
 
 step "docker/test.sh passed in $(since "$START") s"
 echo "image: $IMAGE ($image_mb MB, binary $binary_mb MB, built in $image_build_s s) /healthz: $healthz"
