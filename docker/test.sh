@@ -18,7 +18,7 @@
 #   TOUCHWALKER_IMAGE_CACHE  the base image's tarball and podman-compose are kept here
 #                            (default ~/.cache/touchwalker/image)
 #   TOUCHWALKER_IMAGE_BUILD  `full` also builds the default target, the build stage included
-#                            (rustup, crates.io, npm and PyPI from inside the build: ~30+ minutes)
+#                            (rustup, crates.io, npm and PyPI from inside the build: 49 min here)
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 ROOT=$(pwd)
