@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The whole test suite: setup, Rust formatting, lints and tests, a short fuzz run, the web client's
-# browser tests, then the Python tests (the trainer's, tests/network, tests/reliability).
+# browser tests, the Python tests (the trainer's, tests/network, tests/reliability), then the
+# image and the Compose stack with podman (docker/test.sh).
 # Stops at (and exits non-zero on) the first failure.
 #
 #   bash scripts/test.sh
@@ -28,6 +29,8 @@ bash scripts/setup.sh
 
 # The ONNX Runtime library setup.sh put in place (the server also looks there by default).
 export ORT_DYLIB_PATH="${ORT_DYLIB_PATH:-$ROOT/.ort/lib/libonnxruntime.so}"
+# ONNX Runtime's telemetry uploader quiet in every test (docs/lsl.md).
+export ORT_DISABLE_TELEMETRY="${ORT_DISABLE_TELEMETRY:-1}"
 
 CURRENT="cargo fmt --all --check"
 step "$CURRENT"
@@ -57,6 +60,10 @@ step "$CURRENT"
 CURRENT="$PYTHON -m pytest -q models/training/tests tests (TOUCHWALKER_SERVER=$TOUCHWALKER_SERVER)"
 step "$CURRENT"
 "$PYTHON" -m pytest -q models/training/tests tests
+
+CURRENT="docker/test.sh (the image and the Compose stack, with Debian's podman)"
+step "$CURRENT"
+bash docker/test.sh
 
 stage_done
 CURRENT=""
