@@ -515,6 +515,19 @@ impl FingerDriver {
             Some(Planted { id: self.next_id, landed_local_m, slide_m_per_s, landed_s: time_s, lift_at_s });
     }
 
+    /// The fingers down at `time_s` (after [`Self::input`] for that time): `(id, region
+    /// position)`, what a scripted participant puts on a real screen.
+    pub fn touches(&self, time_s: f64) -> Vec<(u32, Vec2)> {
+        self.fingers
+            .iter()
+            .flatten()
+            .map(|p| {
+                let local = p.local_at(time_s).clamp_length_max(0.95);
+                (p.id, self.region.region_from_avatar(local).clamp(Vec2::ZERO, Vec2::ONE))
+            })
+            .collect()
+    }
+
     /// The input for the pose showing `avatar` at `time_s`.
     pub fn input(&mut self, avatar: &AvatarFrame, time_s: f64) -> FeetInput {
         let want = self.follower.want(avatar.origin_m, time_s);
@@ -588,15 +601,7 @@ impl FingerDriver {
                 }
             }
         }
-        let touches: Vec<(u32, Vec2)> = self
-            .fingers
-            .iter()
-            .flatten()
-            .map(|p| {
-                let local = p.local_at(time_s).clamp_length_max(0.95);
-                (p.id, self.region.region_from_avatar(local).clamp(Vec2::ZERO, Vec2::ONE))
-            })
-            .collect();
+        let touches = self.touches(time_s);
         self.ui.apply_frame(&TouchFrame { time_secs: time_s, touches, joystick: Vec2::ZERO });
         let mut input = self.ui.input();
         let dir = match want {

@@ -138,6 +138,8 @@ pub struct StageRunner {
     skip_speed: bool,
     speed_m_per_s: f32,
     violation: Option<(String, f64)>,
+    /// Since when the stage's clock stands still (the study paused), if it does.
+    paused_since_s: Option<f64>,
 }
 
 fn mark(label: &str, data: serde_json::Value, time_s: f64) -> TaskAction {
@@ -168,6 +170,7 @@ impl StageRunner {
             skip_speed: true,
             speed_m_per_s: 0.0,
             violation: None,
+            paused_since_s: None,
         }
     }
 
@@ -190,6 +193,8 @@ impl StageRunner {
     pub fn view(&self) -> StageView {
         let elapsed_s = if self.phase == StagePhase::Waiting {
             0.0
+        } else if let Some(since) = self.paused_since_s {
+            since - self.started_s
         } else {
             self.metrics.completion_time_s.unwrap_or_else(|| self.last.map_or(0.0, |o| o.time_s - self.started_s))
         };
@@ -222,6 +227,7 @@ impl StageRunner {
     /// Starts the stage at `time_s`: a start mark and the move to the spawn point.
     pub fn start(&mut self, time_s: f64) -> Vec<TaskAction> {
         self.phase = StagePhase::Running;
+        self.paused_since_s = None;
         self.started_s = time_s;
         self.grace_until_s = time_s + RESET_GRACE_S;
         self.skip_speed = true;
@@ -230,10 +236,75 @@ impl StageRunner {
         vec![mark("task:stage_start", data, time_s), self.spawn_move("start")]
     }
 
-    /// Judges one observation; what to send. Nothing happens before [`Self::start`] or after
-    /// the end.
+    /// Stops the stage's clock at `time_s` (the study paused): observations are not judged and
+    /// the elapsed time stands until [`Self::resume`].
+    pub fn pause(&mut self, time_s: f64) {
+        if self.phase == StagePhase::Running && self.paused_since_s.is_none() {
+            self.paused_since_s = Some(time_s);
+        }
+    }
+
+    /// Runs the clock again at `time_s`: every time the rules keep moves on by the pause, so the
+    /// pause counts toward neither the elapsed time nor a button's hold or a plank's sinking.
+    pub fn resume(&mut self, time_s: f64) {
+        let Some(since) = self.paused_since_s.take() else {
+            return;
+        };
+        let paused = (time_s - since).max(0.0);
+        self.started_s += paused;
+        self.grace_until_s += paused;
+        self.wind_sent_s += paused;
+        self.lane_hit_s.iter_mut().for_each(|t| *t += paused);
+        if let Some((_, since)) = self.violation.as_mut() {
+            *since += paused;
+        }
+        if let Some(last) = self.last.as_mut() {
+            last.time_s += paused;
+        }
+    }
+
+    /// Whether the clock stands (see [`Self::pause`]).
+    pub fn paused(&self) -> bool {
+        self.paused_since_s.is_some()
+    }
+
+    /// Ends a running stage at `time_s` without its goals (`reason`: `time_limit`, or the
+    /// participant moving on): the end mark carries the metrics so far and the reason; the
+    /// completion time stays empty.
+    pub fn stop(&mut self, time_s: f64, reason: &str) -> Vec<TaskAction> {
+        if self.phase != StagePhase::Running {
+            return Vec::new();
+        }
+        self.resume(time_s);
+        let elapsed = time_s - self.started_s;
+        let limit = f64::from(self.scene.time_limit_s);
+        let mut actions = Vec::new();
+        if limit > 0.0 && elapsed > limit && !self.metrics.over_time {
+            self.metrics.over_time = true;
+            let data = serde_json::json!({ "stage": self.scene.name, "t": elapsed, "limit_s": limit });
+            actions.push(mark("task:over_time", data, time_s));
+        }
+        if let Some((zone, since)) = self.violation.take() {
+            let data = serde_json::json!({ "stage": self.scene.name, "zone": zone, "duration_s": time_s - since });
+            actions.push(mark("task:speed_violation", data, time_s));
+        }
+        self.phase = StagePhase::Complete;
+        let mut metrics = serde_json::to_value(&self.metrics).unwrap_or_default();
+        if let Some(map) = metrics.as_object_mut() {
+            map.insert("ended".into(), reason.into());
+            map.insert("t".into(), elapsed.into());
+        }
+        actions.push(mark("task:stage_end", metrics, time_s));
+        actions
+    }
+
+    /// Judges one observation; what to send. Nothing happens before [`Self::start`], while
+    /// paused, or after the end.
     pub fn observe(&mut self, obs: &Observation) -> Vec<TaskAction> {
         let mut actions = Vec::new();
+        if self.paused_since_s.is_some() {
+            return actions;
+        }
         if self.phase != StagePhase::Running {
             self.last = Some(*obs);
             return actions;
@@ -507,6 +578,40 @@ mod tests {
         assert!(w.labels().contains(&"task:fall"));
         w.at(Vec2::new(0.0, 4.6), [(Vec2::new(0.0, 5.0), true), (Vec2::new(0.0, 4.3), true)], 40);
         assert_eq!(w.runner.metrics().falls, 2, "still in the hole after the grace period: a second fall");
+    }
+
+    #[test]
+    fn a_pause_stops_the_clock_and_a_button_hold() {
+        let mut w = Walker::new(scene(r#", "buttons": [{"centre_m": [1, 2], "radius_m": 0.3}]"#));
+        let button = Vec2::new(1.0, 2.0);
+        let on = [(button, true), (button - Vec2::X * 0.5, true)];
+        w.at(button, on, 15);
+        let before = w.runner.view().elapsed_s;
+        w.runner.pause(w.time_s);
+        w.at(button, on, 90);
+        assert!(w.runner.paused());
+        assert!((w.runner.view().elapsed_s - before).abs() < 1e-9, "the clock stands while paused");
+        assert_eq!(w.runner.metrics().button_presses, 0, "3 s paused on the button press nothing");
+        w.runner.resume(w.time_s);
+        w.at(button, on, 1);
+        assert!((w.runner.view().elapsed_s - before - 1.0 / 30.0).abs() < 1e-6, "{}", w.runner.view().elapsed_s);
+        assert_eq!(w.runner.metrics().button_presses, 0, "the first step after the pause is one step of hold");
+        w.at(button, on, 20);
+        assert_eq!(w.runner.metrics().button_presses, 1, "0.5 s before and 0.7 s after the pause press it");
+    }
+
+    #[test]
+    fn a_stage_stopped_at_its_time_limit_ends_with_the_reason_and_no_completion_time() {
+        let mut w = Walker::new(scene(r#", "time_limit_s": 2"#));
+        w.stand(Vec2::new(0.0, 3.0), 75);
+        assert!(w.runner.metrics().over_time);
+        let end = w.runner.stop(w.time_s, "time_limit");
+        assert_eq!(w.runner.phase(), StagePhase::Complete);
+        let TaskAction::Mark(mark) = end.last().expect("an end mark") else { panic!("{end:?}") };
+        assert_eq!(mark.label, "task:stage_end");
+        let data = mark.data.as_ref().expect("the metrics");
+        assert_eq!((data["ended"].as_str(), data["completion_time_s"].is_null()), (Some("time_limit"), true));
+        assert!(w.runner.stop(w.time_s, "time_limit").is_empty(), "an ended stage ends once");
     }
 
     #[test]

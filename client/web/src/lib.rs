@@ -5,12 +5,16 @@
 //! WebSocket, the touch events and three.js.
 //!
 //! # Layout
+//! - [`bot`]: the browser tests' scripted participant (the bots' planner on the loaded stage).
 //! - [`display`]: display-rate playback of the 30 Hz poses.
 //! - [`mesh`]: the terrain as a small mesh for drawing.
+//! - [`pacing`]: where each finger is between its touch events (inputs at a steady rate).
 //! - [`task`]: a study task's scene and stage rules in the page.
 
+pub mod bot;
 pub mod display;
 pub mod mesh;
+pub mod pacing;
 pub mod task;
 
 use glam::{Quat, Vec2, Vec3};
@@ -26,6 +30,7 @@ use wasm_bindgen::prelude::wasm_bindgen;
 
 use display::{DisplayTrack, Shown};
 use mesh::TerrainMesh;
+use pacing::FingerTracks;
 
 /// One tablet's client: touches in, frames out, frames in, joints out.
 #[wasm_bindgen]
@@ -52,8 +57,12 @@ pub struct WebClient {
     move_stick: Vec2,
     /// The last stick sent (joystick condition).
     sent_stick: Option<Vec2>,
+    /// Each finger's recent samples, for its position at an input's time.
+    tracks: FingerTracks,
     /// The study stage loaded, if any.
     stage: Option<task::WebStage>,
+    /// The scripted participant on that stage (browser tests), if one was begun.
+    bot: Option<bot::StageBot>,
 }
 
 /// `None` for an empty setting.
@@ -107,7 +116,9 @@ impl WebClient {
             sent: None,
             move_stick: Vec2::ZERO,
             sent_stick: None,
+            tracks: FingerTracks::default(),
             stage: None,
+            bot: None,
         }
     }
 
@@ -236,7 +247,23 @@ impl WebClient {
         Some(Shown { pose: local, avatar, contacts: pose.contacts, foot_heights_m: pose.foot_heights_m })
     }
 
-    /// The input frame for this display frame, or nothing (not in a session, or not touched yet).
+    /// The UI's input with each stance finger where its slide puts it at `time_ms` (it may be
+    /// between touch events: [`pacing`]).
+    fn input_at(&self, time_ms: f64) -> FeetInput {
+        let mut input = self.ui.input();
+        for (foot, touch) in self.ui.foot_touches().iter().enumerate() {
+            if let Some(t) = touch
+                && let Some(pos) = self.tracks.at(t.id, time_ms)
+            {
+                input.feet[foot] = Some(self.ui.region.avatar_from_region(pos.clamp(Vec2::ZERO, Vec2::ONE)));
+            }
+        }
+        input
+    }
+
+    /// The input frame for the input time `now_ms` (the page sends one at least every 25 ms on
+    /// its clock, and fills a late timer's gap with the times it missed), or nothing (not in a
+    /// session, or not touched yet).
     pub fn input_frame(&mut self, now_ms: f64) -> Option<Vec<u8>> {
         if !self.touched || self.protocol.phase() != Phase::Ready {
             return None;
@@ -249,7 +276,7 @@ impl WebClient {
             return frame;
         }
         // A lifted hand is brought to a stand by the server (runtime standing rule), for every client.
-        let input = self.ui.input();
+        let input = self.input_at(now_ms);
         let frame = self.protocol.input_frame(&input, now_ms).ok().map(binary);
         self.sent = Some(input);
         frame
@@ -257,25 +284,30 @@ impl WebClient {
 
     // --- touches ----------------------------------------------------------------------------
 
-    /// A finger lands at region position (`x`, `y`): (0, 0) bottom-left, (1, 1) top-right.
-    pub fn touch_down(&mut self, id: u32, x: f32, y: f32) {
+    /// A finger lands at region position (`x`, `y`): (0, 0) bottom-left, (1, 1) top-right, at
+    /// `time_ms` (the event's time stamp, on `performance.now()`'s clock).
+    pub fn touch_down(&mut self, id: u32, x: f32, y: f32, time_ms: f64) {
         self.touched = true;
         self.ui.touch_down(id, Vec2::new(x, y));
+        self.tracks.down(id, Vec2::new(x, y).clamp(Vec2::ZERO, Vec2::ONE), time_ms);
     }
 
-    /// A finger moves.
-    pub fn touch_move(&mut self, id: u32, x: f32, y: f32) {
+    /// A finger moves (at `time_ms`, as for [`Self::touch_down`]).
+    pub fn touch_move(&mut self, id: u32, x: f32, y: f32, time_ms: f64) {
         self.ui.touch_move(id, Vec2::new(x, y));
+        self.tracks.moved(id, Vec2::new(x, y).clamp(Vec2::ZERO, Vec2::ONE), time_ms);
     }
 
     /// A finger lifts.
     pub fn touch_up(&mut self, id: u32) {
         self.ui.touch_up(id);
+        self.tracks.up(id);
     }
 
     /// Every finger lifts and the joystick centres (touchcancel, lost focus, dropped connection).
     pub fn cancel_touches(&mut self) {
         self.ui.cancel_all();
+        self.tracks.clear();
     }
 
     /// The joystick's deflection in the unit disc (x right, y up).
@@ -401,11 +433,27 @@ mod tests {
         assert_eq!(client.condition(), "touchwalker");
         assert_eq!(client.phase(), "disconnected");
         assert!(client.input_frame(0.0).is_none());
-        client.touch_down(1, 0.45, 0.6);
+        client.touch_down(1, 0.45, 0.6, 0.0);
         assert!(client.input_frame(0.0).is_none(), "no session yet");
         assert_eq!(client.finger_markers(), vec![0.45, 0.6, 0.0]);
         assert!(!client.hello_frame().is_empty());
         assert_eq!(client.phase(), "awaiting_hello");
+    }
+
+    #[test]
+    fn a_stance_foot_slides_on_between_sparse_touch_events() {
+        let mut client = WebClient::new("test".into(), String::new(), String::new(), String::new(), 1.0, String::new());
+        // A finger sliding back at 0.8 region per second, its events 125 ms apart (a slow page).
+        client.touch_down(1, 0.45, 0.7, 0.0);
+        client.touch_move(1, 0.45, 0.6, 125.0);
+        let front_m = |t: f64| client.input_at(t).feet[0].expect("the left foot is down").y;
+        let (at_event, between, next) = (front_m(125.0), front_m(187.5), front_m(250.0));
+        assert!(at_event > between && between > next, "{at_event} {between} {next}");
+        let per_ms = (at_event - next) / 125.0;
+        assert!((per_ms - 0.1 * 2.0 / 125.0).abs() < 1e-6, "the finger's own slide: {per_ms} m/ms");
+        assert_eq!(client.ui.input().feet[0].map(|p| p.y), Some(at_event), "the UI itself keeps the event's position");
+        client.touch_up(1);
+        assert_eq!(client.input_at(200.0).feet, [None, None]);
     }
 
     #[test]

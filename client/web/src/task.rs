@@ -23,7 +23,7 @@ const KEPT_MARKS: usize = 32;
 
 /// A loaded stage.
 pub(crate) struct WebStage {
-    runner: StageRunner,
+    pub(crate) runner: StageRunner,
     feet: Option<SceneFeet>,
     outgoing: VecDeque<ClientMessage>,
     marks: VecDeque<String>,
@@ -81,6 +81,7 @@ impl WebClient {
                 self.terrain = scene.terrain(WEB_SCENE_CELL_M);
                 self.mesh = TerrainMesh::new(&self.terrain);
                 self.legs.reset();
+                self.bot = None;
                 self.stage = Some(WebStage {
                     runner: StageRunner::new(scene),
                     feet: None,
@@ -104,6 +105,31 @@ impl WebClient {
         };
         stage.feet = None;
         let actions = stage.runner.start(now_ms / 1e3);
+        self.queue_actions(actions);
+        true
+    }
+
+    /// Stops (`true`) or runs again (`false`) the stage's clock at `now_ms`: the study paused.
+    pub fn stage_pause(&mut self, paused: bool, now_ms: f64) {
+        if let Some(stage) = self.stage.as_mut() {
+            if paused {
+                stage.runner.pause(now_ms / 1e3);
+            } else {
+                stage.runner.resume(now_ms / 1e3);
+            }
+        }
+    }
+
+    /// Ends the running stage at `now_ms` without its goals (`reason`: `time_limit`); its end
+    /// mark is queued. False when no stage runs.
+    pub fn stage_stop(&mut self, now_ms: f64, reason: &str) -> bool {
+        let Some(stage) = self.stage.as_mut() else {
+            return false;
+        };
+        if stage.runner.phase() != StagePhase::Running {
+            return false;
+        }
+        let actions = stage.runner.stop(now_ms / 1e3, reason);
         self.queue_actions(actions);
         true
     }
@@ -151,6 +177,7 @@ impl WebClient {
             "metrics": stage.runner.metrics(),
             "view": stage.runner.view(),
             "marks": stage.marks,
+            "paused": stage.runner.paused(),
         })
         .to_string()
     }

@@ -29,7 +29,9 @@ async function api(path, { method = 'GET', body } = {}) {
     cache: 'no-store',
   });
   const text = await response.text();
-  if (response.status === 401) {
+  // 401: no token or a wrong one; 403: this address may not use the API without one (behind a
+  // proxy, with no admin_token set): both show the server's reason and the token field.
+  if (response.status === 401 || response.status === 403) {
     showLogin(text.trim());
     throw new Error(text.trim());
   }
@@ -151,7 +153,9 @@ function renderParticipants(participants) {
       button('Start', () => control(p.participant, 'start'), p.status !== 'waiting', 'primary'),
       button(p.status === 'paused' ? 'Resume' : 'Pause', () => control(p.participant, p.status === 'paused' ? 'resume' : 'pause'),
         !(p.status === 'running' || p.status === 'paused')),
-      button('Advance', () => control(p.participant, 'advance'), p.status === 'done'),
+      button('Advance', () => {
+        if (confirm(`Skip the rest of ${p.participant}'s step "${stepText(step)}" and move them on to the next step?`)) control(p.participant, 'advance');
+      }, p.status === 'done'),
     );
     fresh.append(controls);
     const notesCell = el('td');
@@ -278,10 +282,12 @@ async function refreshRecordings() {
     const row = el('tr');
     const downloads = el('td');
     for (const format of ['bvh', 'csv', 'jsonl']) {
-      downloads.append(button(format, () => download(`recordings/${r.session.session_id}/${format}`, `${r.session.session_id}.${format}`)));
+      downloads.append(button(format, () => download(`recordings/${encodeURIComponent(r.session_id)}/${format}`, `${r.session_id}.${format}`)));
     }
+    // A recording's row (the API's SessionSummary): the session's start fields at the top level.
+    row.dataset.session = r.session_id;
     row.append(
-      el('td', r.session.session_id), el('td', r.session.participant ?? ''), el('td', SHORT[r.session.condition] ?? r.session.condition),
+      el('td', r.session_id), el('td', r.participant ?? ''), el('td', SHORT[r.condition] ?? r.condition),
       el('td', String(r.frames)), el('td', String(r.marks)), el('td', r.end_reason ?? (r.ended_ms ? 'yes' : 'live')), downloads,
     );
     body.append(row);
@@ -365,7 +371,10 @@ let following = false;
 async function start() {
   try {
     await refresh();
-  } catch {
+  } catch (e) {
+    // A refusal shows the token field; anything else (server down) says so instead of "connecting…".
+    if ($('login').hidden) showError(`The study API does not answer: ${e.message}`);
+    $('live-state').textContent = 'not connected';
     return;
   }
   $('login').hidden = true;

@@ -37,10 +37,11 @@ export function fitLayout(settings, { topBar }) {
   root.setProperty('--margin-px', `${MARGIN_PX}px`);
   const barBottom = topBar.getBoundingClientRect().bottom;
   root.setProperty('--task-top', `${Math.ceil(barBottom + 4)}px`);
-  root.setProperty('--banner-top', `${Math.ceil(barBottom + 8)}px`);
-  // A study task's picker/timer (issue 17) takes room under the bar when it shows something.
+  // A study task's panel (title, instruction, clock) takes room under the bar when it shows;
+  // messages go below it.
   const task = document.getElementById('task-slot');
   const taskBottom = task?.checkVisibility() ? task.getBoundingClientRect().bottom : 0;
+  root.setProperty('--banner-top', `${Math.ceil(Math.max(barBottom, taskBottom) + 8)}px`);
   const below = innerHeight - inset.bottom - Math.max(barBottom, taskBottom) - 2 * MARGIN_PX;
   const wantedPx = regionSidePx(settings);
   let regionPx;

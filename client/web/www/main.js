@@ -109,6 +109,8 @@ function restartSession() {
 const guide = new Guide({
   region: dom.region, joystick: dom.joystick, moveStick: dom.moveStick, onHide: () => showInstruction(),
 });
+/** The study tasks (made below, once the layout is up). */
+let tasks = null;
 let layoutNow = { regionPx: 0, wantedPx: 0, stickPx: 0, clamped: false, portrait: false };
 
 function applyLayout() {
@@ -134,7 +136,10 @@ function showInstruction() {
   if (!document.getElementById('settings').hidden) text = 'Settings: changes apply with Apply.';
   else if (!document.getElementById('calibration').hidden) text = 'Match the green box to a bank card.';
   else if (link.state !== 'connected') text = link.state === 'ended' ? 'Ask the experimenter.' : 'Please wait…';
-  else if (guide.shown) {
+  else if (tasks?.facingFixed()) {
+    // The facing stick is hidden on a fixed-facing stage: nothing about turning.
+    text = joystickCondition ? `Push the ${side} stick where to walk; your facing stays.` : 'Walk two fingers on the square; your facing stays.';
+  } else if (guide.shown) {
     text = joystickCondition
       ? `Push the ${side} stick to walk; the other turns.`
       : 'Walk two fingers on the square, like legs. Thumb on the circle turns.';
@@ -156,7 +161,7 @@ applyLayout();
 guide.show();
 
 // The study tasks (tasks.js): picker, scenes, stage HUD; the rules run in the client core.
-const tasks = new Tasks({
+tasks = new Tasks({
   client: () => client,
   view,
   send: (bytes) => link.socket?.readyState === WebSocket.OPEN && (link.socket.send(bytes), true),
@@ -165,6 +170,7 @@ const tasks = new Tasks({
   picker: !study,
   regionScales: () => study?.info?.region_sizes ?? null,
   onTaskDone: study ? () => study.taskDone() : null,
+  relayout: () => applyLayout(),
 });
 study?.start({ tasks, leaving: () => link.socket?.readyState === WebSocket.OPEN && link.socket.send(client.bye_frame('study step done')) });
 
@@ -176,17 +182,20 @@ function regionPos(rect, clientX, clientY) {
 
 function onRegionTouch(event) {
   event.preventDefault();
+  // The inputs up to the moment the fingers changed go out first, as the fingers were then.
+  const at = inputTime(event.timeStamp);
+  fillInputs(at);
   const rect = dom.region.getBoundingClientRect();
   for (const touch of event.changedTouches) {
     const [x, y] = regionPos(rect, touch.clientX, touch.clientY);
     if (event.type === 'touchstart') {
-      client.touch_down(touch.identifier, x, y);
+      client.touch_down(touch.identifier, x, y, at);
       guide.landed();
     }
-    else if (event.type === 'touchmove') client.touch_move(touch.identifier, x, y);
+    else if (event.type === 'touchmove') client.touch_move(touch.identifier, x, y, at);
     else client.touch_up(touch.identifier);
   }
-  sendInput();
+  sendInput(at);
 }
 
 const stick = { id: null };
@@ -271,8 +280,8 @@ function bindMouse(element, down, move, up) {
   element.addEventListener('pointerup', (e) => { if (e.pointerType === 'mouse') up(e); });
 }
 bindMouse(dom.region,
-  (e) => client.touch_down(MOUSE_ID, ...regionPos(dom.region.getBoundingClientRect(), e.clientX, e.clientY)),
-  (e) => client.touch_move(MOUSE_ID, ...regionPos(dom.region.getBoundingClientRect(), e.clientX, e.clientY)),
+  (e) => client.touch_down(MOUSE_ID, ...regionPos(dom.region.getBoundingClientRect(), e.clientX, e.clientY), inputTime(e.timeStamp)),
+  (e) => client.touch_move(MOUSE_ID, ...regionPos(dom.region.getBoundingClientRect(), e.clientX, e.clientY), inputTime(e.timeStamp)),
   () => client.touch_up(MOUSE_ID));
 bindMouse(dom.joystick, (e) => joystickAt(e.clientX, e.clientY), (e) => joystickAt(e.clientX, e.clientY), joystickRelease);
 bindMouse(dom.moveStick, (e) => moveStickAt(e.clientX, e.clientY), (e) => moveStickAt(e.clientX, e.clientY), moveStickRelease);
@@ -350,16 +359,36 @@ function drawMarkers() {
 
 // --- input ---------------------------------------------------------------------------------
 /**
- * Sends this moment's input: right after every touch change, and on a timer in between (the
- * server applies the latest input each tick; the timer keeps latency measured, and lets a lifted
- * hand turn into standing). Independent of the display rate.
+ * Sends the input for time `at` (default now): right after every touch change, and on a timer in
+ * between (the server applies the inputs at the times they carry; the timer keeps latency
+ * measured, and lets a lifted hand turn into standing). A slow or busy page runs its timer late
+ * (5–8 Hz under CPU throttling): the inputs for the times it missed, one per interval, go out
+ * first, with each finger where its slide put it then (pacing.rs), so the server's playout
+ * applies a steady walk rather than a foot that stands and jumps. Independent of the display rate.
  */
-function sendInput() {
-  if (!link.socket || link.socket.readyState !== WebSocket.OPEN) return;
-  const now = performance.now();
-  link.send(client.input_frame(now), now);
+const inputs = { lastMs: -Infinity };
+/** The most of a late timer's gap that is filled in (ms); an older gap is left as it was. */
+const MAX_FILL_MS = 200;
+/** An input time for an event stamped `stamp`: never before the last input sent. */
+function inputTime(stamp) {
+  return Math.max(Number.isFinite(stamp) && stamp > 0 ? stamp : performance.now(), inputs.lastMs);
 }
-setInterval(sendInput, INPUT_INTERVAL_MS);
+/** Sends the inputs for the interval times missed before `at`. */
+function fillInputs(at) {
+  if (!link.socket || link.socket.readyState !== WebSocket.OPEN) return;
+  const first = Math.max(inputs.lastMs + INPUT_INTERVAL_MS, at - MAX_FILL_MS);
+  for (let t = first; t <= at - INPUT_INTERVAL_MS / 2; t += INPUT_INTERVAL_MS) {
+    link.send(client.input_frame(t), t);
+    inputs.lastMs = t;
+  }
+}
+function sendInput(at = performance.now()) {
+  if (!link.socket || link.socket.readyState !== WebSocket.OPEN) return;
+  fillInputs(at);
+  link.send(client.input_frame(at), at);
+  inputs.lastMs = Math.max(inputs.lastMs, at);
+}
+setInterval(() => sendInput(), INPUT_INTERVAL_MS);
 
 // --- the display loop ---------------------------------------------------------------------------
 const fps = { frames: 0, since: performance.now(), value: 0 };

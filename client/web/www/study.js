@@ -23,6 +23,33 @@ function button(label, action, className = '') {
   return b;
 }
 
+/** Marks the answer given earlier among a question's buttons. */
+function chosen(b, isChosen) {
+  if (isChosen) b.classList.add('chosen');
+  b.setAttribute('aria-pressed', String(isChosen));
+  return b;
+}
+
+/**
+ * What was wrong with a refused answer, in a participant's words: the item's range from the
+ * study file for numbers, the server's reason (without its field name) otherwise.
+ */
+export function plainRefusal(item, value, serverMessage) {
+  const has = (v) => v !== undefined && v !== null;
+  if (item.type === 'integer' || item.type === 'number') {
+    const kind = item.type === 'integer' ? 'a whole number' : 'a number';
+    let range = '';
+    if (has(item.min) && has(item.max)) range = ` from ${item.min} to ${item.max}`;
+    else if (has(item.min)) range = ` of ${item.min} or more`;
+    else if (has(item.max)) range = ` of ${item.max} or less`;
+    const entered = String(value ?? '').trim();
+    if (entered && /outside/.test(serverMessage)) return `${entered} is outside the range here: please enter ${kind}${range}.`;
+    return `Please enter ${kind}${range}.`;
+  }
+  const reason = serverMessage.replace(/^`[^`]*`:\s*/, '').replaceAll('`', '"');
+  return `That answer was not taken: ${reason}.`.replace(/\.\.$/, '.');
+}
+
 export class Study {
   /**
    * The study this page joined, or null without `?study=` in the address. Runs before the
@@ -53,6 +80,10 @@ export class Study {
     this.error = '';
     this.linkError = '';
     this.itemIndex = 0;
+    /** Answers given on this page (form/condition/item -> value), shown again on Back. */
+    this.given = new Map();
+    /** A refused entry, kept in its field: `{key, value}`. */
+    this.draft = null;
     this.shownKey = '';
     this.inMotionStep = false;
     const css = element('link');
@@ -163,7 +194,8 @@ export class Study {
   screen(title, text, buttons = []) {
     const box = element('div', 'study-box');
     if (title) box.append(element('h2', '', title));
-    if (text) for (const paragraph of String(text).split('\n\n')) box.append(element('p', '', paragraph));
+    // Paragraphs only at blank lines: a study file's wrapped lines join into one paragraph.
+    if (text) for (const paragraph of String(text).split(/\n\s*\n/)) box.append(element('p', '', paragraph.replace(/\s*\n\s*/g, ' ').trim()));
     if (buttons.length) {
       const row = element('div', 'study-buttons');
       row.append(...buttons);
@@ -181,6 +213,8 @@ export class Study {
     }
     const me = this.me;
     const step = this.step();
+    // The study paused: a running task's clock stops with it (and runs again on resume).
+    this.hooks?.tasks?.setPaused(Boolean(this.inMotionStep && me.status === 'paused'));
     const key = `${me.current}/${me.status}/${this.itemIndex}/${this.error}/${this.linkError}`;
     if (key === this.shownKey) return;
     this.shownKey = key;
@@ -264,22 +298,28 @@ export class Study {
     box.dataset.item = item.id;
     box.append(element('div', 'study-progress', `${form.title} · ${this.itemIndex + 1} of ${items.length}`));
     box.append(element('h2', 'study-question', item.text));
+    const key = `${form.id}/${step.condition ?? ''}/${item.id}`;
     const answer = async (value) => {
       try {
         await this.api('me/answers', { form: form.id, answers: { [item.id]: value } });
         this.error = '';
+        this.given.set(key, value);
+        this.draft = null;
         this.itemIndex += 1;
       } catch (e) {
-        this.error = e.message;
+        // The entry stays, with what is wrong in plain words.
+        this.error = plainRefusal(item, value, e.message);
+        this.draft = { key, value };
       }
       this.render();
     };
+    const earlier = this.draft?.key === key ? this.draft.value : this.given.get(key);
     const row = element('div', 'study-answers');
     if (item.type === 'likert') {
       const min = item.min ?? 1;
       const max = item.max ?? 7;
       row.classList.add('likert');
-      for (let v = min; v <= max; v++) row.append(button(String(v), () => answer(v), 'big point'));
+      for (let v = min; v <= max; v++) row.append(chosen(button(String(v), () => answer(v), 'big point'), earlier === v));
       box.append(row);
       if (item.anchors) {
         const anchors = element('div', 'study-anchors');
@@ -287,7 +327,7 @@ export class Study {
         box.append(anchors);
       }
     } else if (item.type === 'choice') {
-      for (const option of item.options) row.append(button(option, () => answer(option), 'big'));
+      for (const option of item.options) row.append(chosen(button(option, () => answer(option), 'big'), earlier === option));
       box.append(row);
     } else {
       const input = element(item.type === 'text' ? 'textarea' : 'input', 'study-input');
@@ -298,6 +338,7 @@ export class Study {
         if (item.min !== undefined && item.min !== null) input.min = String(item.min);
         if (item.max !== undefined && item.max !== null) input.max = String(item.max);
       }
+      if (earlier !== undefined) input.value = String(earlier);
       row.append(input, button('Next', () => answer(input.value), 'primary big'));
       box.append(row);
       setTimeout(() => input.focus(), 0);
@@ -305,7 +346,7 @@ export class Study {
     if (this.error) box.append(element('p', 'study-error', this.error));
     else if (notice) box.append(element('p', 'study-error', notice.trim()));
     if (this.itemIndex > 0) {
-      box.append(button('Back', () => { this.itemIndex -= 1; this.error = ''; this.render(); }, 'study-back'));
+      box.append(button('Back', () => { this.itemIndex -= 1; this.error = ''; this.draft = null; this.render(); }, 'study-back'));
     }
     this.root.replaceChildren(box);
     this.root.hidden = false;

@@ -39,8 +39,17 @@ export class Tasks {
     this.hudTitle = element('div', 'task-title');
     this.hudInstruction = element('div', 'task-instruction');
     this.hudTimer = element('div', 'task-timer');
-    this.hud.append(this.hudTitle, this.hudInstruction, this.hudTimer);
-    document.body.append(this.hud, this.card);
+    this.hudNote = element('div', 'task-note');
+    this.hudNote.hidden = true;
+    this.hud.append(this.hudTitle, this.hudInstruction, this.hudTimer, this.hudNote);
+    this.judging = false;
+    this.advancing = false;
+    this.falls = 0;
+    this.showsSpeed = false;
+    // The stage's panel sits in the top bar's task slot, under the bar (layout.js keeps the
+    // controls below it); the cards in the middle of the screen.
+    (document.getElementById('task-slot') ?? document.body).append(this.hud);
+    document.body.append(this.card);
     const params = new URLSearchParams(location.search);
     this.ready = this.boot(params.get('task'), params.get('scene'));
   }
@@ -69,6 +78,7 @@ export class Tasks {
 
   fail(message) {
     this.error = message;
+    this.judging = false;
     this.showCard(message, [['Back to the tasks', () => this.showPicker()]]);
   }
 
@@ -86,7 +96,7 @@ export class Tasks {
   }
 
   showPicker() {
-    this.hud.hidden = true;
+    this.showPanel(false);
     const buttons = this.list.tasks.map((t) => [t.title, () => this.begin(t.id)]);
     buttons.push(['Free walk', () => { this.card.hidden = true; }]);
     this.showCard('Choose a task.', buttons);
@@ -114,14 +124,30 @@ export class Tasks {
     }
   }
 
+  /**
+   * Moves on to the next stage (or the task's end). The stage just ended is no longer judged
+   * from here on, and the next one is judged only once its scene is loaded into the client: a
+   * second call while one is under way (a double tap on Next) does nothing.
+   */
   async nextStage() {
-    this.index += 1;
+    if (this.advancing) return;
+    this.advancing = true;
+    try {
+      await this.loadStage(this.index + 1);
+    } finally {
+      this.advancing = false;
+    }
+  }
+
+  async loadStage(index) {
+    this.judging = false;
+    this.sceneFile = null;
+    this.card.hidden = true;
+    this.index = index;
     if (this.index >= this.stages.length) {
-      this.hud.hidden = true;
-      this.sceneFile = null;
+      this.showPanel(false);
       if (this.hooks.onTaskDone) {
         // A study's step: the study moves on.
-        this.card.hidden = true;
         this.hooks.onTaskDone(this.task.id, this.results);
         return;
       }
@@ -130,16 +156,20 @@ export class Tasks {
     }
     const name = this.stages[this.index];
     const file = `scenes/${name}.json`;
+    let text;
     try {
-      this.sceneText = await this.fetchJson(file);
+      text = await this.fetchJson(file);
     } catch (e) {
       this.fail(`The scene cannot be loaded: ${e.message}`);
       return;
     }
+    this.sceneText = text;
     this.sceneFile = file;
     if (!this.loadIntoClient()) return;
     const stage = this.stage();
-    this.hud.hidden = false;
+    this.showPanel(true);
+    this.showHud(stage);
+    this.judging = true;
     this.showCard(`${stage.title}\n${stage.instruction}`, [['Start', () => this.start()]]);
   }
 
@@ -153,7 +183,10 @@ export class Tasks {
     }
     const view = this.hooks.view;
     view.setTerrain(client.terrain_xs(), client.terrain_zs(), client.terrain_heights());
-    this.sceneView.setScene(JSON.parse(client.scene_json()));
+    const scene = JSON.parse(client.scene_json());
+    this.sceneView.setScene(scene);
+    this.showsSpeed = (scene.wind ?? []).some((w) => w.min_speed_m_per_s > 0) || (scene.speed_limits ?? []).length > 0;
+    this.falls = 0;
     document.getElementById('joystick').hidden = client.stage_facing_fixed();
     this.loaded = client;
     return true;
@@ -181,24 +214,87 @@ export class Tasks {
     const stage = this.stage();
     if (!stage) return;
     this.sceneView.update(stage, client.has_pose() ? client.avatar_frame() : null, this.hooks.view.camera);
+    this.showHud(stage);
+    if (!this.judging) return;
+    const limit = stage.time_limit_s;
+    if (stage.phase === 'running' && !stage.paused && limit > 0 && stage.view.elapsed_s > limit) {
+      // The time limit ends the stage: its end mark goes out, and the next frame shows the card.
+      client.stage_stop(performance.now(), 'time_limit');
+      return;
+    }
+    if (stage.phase === 'running' && stage.metrics.falls > this.falls) {
+      this.falls = stage.metrics.falls;
+      this.note('You fell — back to the start. Try again.');
+    }
+    if (stage.phase === 'complete') {
+      // Judged once: the stage's end is recorded and its card shown, whatever ended it.
+      this.judging = false;
+      this.results.push(stage.metrics);
+      const last = this.index + 1 >= this.stages.length;
+      const m = stage.metrics;
+      const text = m.completion_time_s === null || m.completion_time_s === undefined
+        ? `${stage.title}: the time is up (${limit.toFixed(0)} s).`
+        : `${stage.title}: done in ${m.completion_time_s.toFixed(1)} s.`;
+      this.showCard(text, [[last ? 'Finish' : 'Next stage', () => this.nextStage()]]);
+    }
+  }
+
+  /** The stage's title, instruction and clock (with its counts and, in speed zones, the speed). */
+  showHud(stage) {
     this.hudTitle.textContent = stage.title;
     this.hudInstruction.textContent = stage.instruction;
     const elapsed = stage.view.elapsed_s;
     const limit = stage.time_limit_s;
     const m = stage.metrics;
     const counts = [
+      this.showsSpeed ? `speed ${stage.view.speed_m_per_s.toFixed(1)} m/s` : '',
       m.falls ? `falls ${m.falls}` : '', m.water_contacts ? `water ${m.water_contacts}` : '',
       stage.view.buttons.length ? `buttons ${m.button_presses}/${stage.view.buttons.length}` : '',
       m.collisions ? `hits ${m.collisions}` : '', stage.view.violating ? 'speed!' : '',
+      stage.paused ? 'paused' : '',
     ].filter(Boolean).join(' · ');
     const clock = limit > 0 ? `${Math.max(0, limit - elapsed).toFixed(0)} s left` : `${elapsed.toFixed(1)} s`;
-    this.hudTimer.textContent = `${clock}${counts ? ` · ${counts}` : ''}`;
+    const timer = `${clock}${counts ? ` · ${counts}` : ''}`;
+    if (this.hudTimer.textContent !== timer) this.hudTimer.textContent = timer;
     this.hudTimer.classList.toggle('late', limit > 0 && elapsed > limit);
-    if (stage.phase === 'complete' && this.results.length <= this.index) {
-      this.results.push(stage.metrics);
-      const last = this.index + 1 >= this.stages.length;
-      this.showCard(`${stage.title}: done in ${m.completion_time_s.toFixed(1)} s.`, [[last ? 'Finish' : 'Next stage', () => this.nextStage()]]);
-    }
+  }
+
+  /** Shows or hides the stage's panel; the layout then keeps the controls below it. */
+  showPanel(shown) {
+    if (this.hud.hidden === !shown) return;
+    this.hud.hidden = !shown;
+    this.hooks.relayout?.();
+  }
+
+  /** A short note under the stage's clock for a few seconds (a fall). */
+  note(text) {
+    this.hudNote.textContent = text;
+    this.hudNote.hidden = false;
+    clearTimeout(this.noteTimer);
+    this.noteTimer = setTimeout(() => { this.hudNote.hidden = true; }, 3000);
+  }
+
+  /** The study paused (`true`) or resumed: the running stage's clock stops and runs again. */
+  setPaused(paused) {
+    const client = this.hooks.client();
+    if (this.sceneFile && this.loaded === client) client.stage_pause(paused, performance.now());
+  }
+
+  /** Whether the loaded stage holds the facing (no turning: the facing stick is hidden). */
+  facingFixed() {
+    return Boolean(this.sceneFile && this.loaded && this.hooks.client().stage_facing_fixed());
+  }
+
+  /**
+   * The scripted participant of the browser tests: plans the loaded stage (the bots' planner in
+   * the client core); `fingers()` then says where its fingers are now. Returns "" or the reason.
+   */
+  beginBot() {
+    return this.hooks.client().bot_begin(performance.now());
+  }
+
+  fingers() {
+    return JSON.parse(this.hooks.client().bot_fingers(performance.now()));
   }
 
   /**
@@ -219,12 +315,17 @@ export class Tasks {
       return error;
     }
     this.loadIntoClient();
-    this.hud.hidden = false;
+    this.showPanel(true);
+    this.judging = true;
     return '';
   }
 
   /** For the test hook. */
   state() {
-    return { task: this.task?.id ?? null, index: this.index, stage: this.stage(), error: this.error, card: this.card.hidden ? null : this.card.textContent };
+    return {
+      task: this.task?.id ?? null, index: this.index, stage: this.stage(), error: this.error, results: this.results.length,
+      card: this.card.hidden ? null : this.card.textContent, buttons: this.card.hidden ? [] : [...this.card.querySelectorAll('button')].map((b) => b.textContent),
+      panel: this.hud.hidden ? null : this.hud.textContent,
+    };
   }
 }

@@ -1,0 +1,138 @@
+//! Where each finger is between its touch events. A page gets touch events when it gets to them:
+//! at 60 Hz on a quick tablet, at 5–15 Hz on a slow or busy one, so a stance finger's position
+//! read at input time would stand still between events and jump at each one, and the server
+//! would see a foot that stops and slides by turns (stop-and-go). [`FingerTracks`] keeps each
+//! finger's last two samples with their event times, and answers for any time: between them the
+//! straight line, after the last one the same slide carried on for up to about one event
+//! interval ([`MAX_CARRY_MS`] at most), then the last position.
+
+use glam::Vec2;
+
+/// The longest a finger's slide is carried on past its last event (ms).
+pub const MAX_CARRY_MS: f64 = 150.0;
+/// A finger's slide is carried on for this many of its event intervals at most.
+const CARRY_INTERVALS: f64 = 1.5;
+/// Events closer together than this (ms) replace the last sample instead of starting a new one,
+/// so the slide is never worked out over a sliver of time.
+const MIN_SPAN_MS: f64 = 4.0;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Sample {
+    region_pos: Vec2,
+    time_ms: f64,
+}
+
+/// One finger's recent samples.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Track {
+    id: u32,
+    before: Option<Sample>,
+    last: Sample,
+}
+
+impl Track {
+    fn at(&self, time_ms: f64) -> Vec2 {
+        let Some(before) = self.before else {
+            return self.last.region_pos;
+        };
+        let span_ms = self.last.time_ms - before.time_ms;
+        if span_ms <= 0.0 || time_ms <= before.time_ms {
+            return if time_ms <= before.time_ms { before.region_pos } else { self.last.region_pos };
+        }
+        let per_ms = (self.last.region_pos - before.region_pos) / span_ms as f32;
+        let carried_ms = (time_ms - before.time_ms).min(span_ms + (CARRY_INTERVALS * span_ms).min(MAX_CARRY_MS));
+        before.region_pos + per_ms * carried_ms as f32
+    }
+}
+
+/// Every finger down, by touch id (see the module documentation).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct FingerTracks {
+    tracks: Vec<Track>,
+}
+
+impl FingerTracks {
+    /// A finger lands (or, if known, moves) at `region_pos` at `time_ms`.
+    pub fn down(&mut self, id: u32, region_pos: Vec2, time_ms: f64) {
+        if self.tracks.iter().any(|t| t.id == id) {
+            self.moved(id, region_pos, time_ms);
+            return;
+        }
+        self.tracks.push(Track { id, before: None, last: Sample { region_pos, time_ms } });
+    }
+
+    /// A finger moves; an event older than the finger's last one is dropped.
+    pub fn moved(&mut self, id: u32, region_pos: Vec2, time_ms: f64) {
+        let Some(track) = self.tracks.iter_mut().find(|t| t.id == id) else {
+            return;
+        };
+        let sample = Sample { region_pos, time_ms };
+        if !time_ms.is_finite() || time_ms < track.last.time_ms {
+            return;
+        }
+        if time_ms - track.last.time_ms < MIN_SPAN_MS && track.before.is_some() {
+            track.last = sample;
+        } else {
+            track.before = Some(track.last);
+            track.last = sample;
+        }
+    }
+
+    /// A finger lifts.
+    pub fn up(&mut self, id: u32) {
+        self.tracks.retain(|t| t.id != id);
+    }
+
+    /// Every finger lifts.
+    pub fn clear(&mut self) {
+        self.tracks.clear();
+    }
+
+    /// Where finger `id` is at `time_ms` (region coordinates), if it is down.
+    pub fn at(&self, id: u32, time_ms: f64) -> Option<Vec2> {
+        self.tracks.iter().find(|t| t.id == id).map(|t| t.at(time_ms))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: Vec2, b: Vec2) -> bool {
+        (a - b).length() < 1e-5
+    }
+
+    #[test]
+    fn a_finger_sampled_at_8_hz_is_where_its_slide_puts_it_in_between() {
+        let mut tracks = FingerTracks::default();
+        // Sliding down the region at 0.5 per second, events 125 ms apart.
+        let pos = |t: f64| Vec2::new(0.4, 0.7 - 0.5 * (t / 1000.0) as f32);
+        tracks.down(1, pos(0.0), 0.0);
+        assert!(close(tracks.at(1, 60.0).unwrap(), pos(0.0)), "one sample: it stays");
+        tracks.moved(1, pos(125.0), 125.0);
+        for t in [125.0, 150.0, 200.0, 250.0] {
+            assert!(close(tracks.at(1, t).unwrap(), pos(t)), "{t} ms: {}", tracks.at(1, t).unwrap());
+        }
+        assert!(close(tracks.at(1, 60.0).unwrap(), pos(60.0)), "between the samples: the line");
+        let carried = 125.0 + (125.0 * CARRY_INTERVALS).min(MAX_CARRY_MS);
+        assert!(close(tracks.at(1, 1000.0).unwrap(), pos(carried)), "carried on only so far");
+        tracks.up(1);
+        assert_eq!(tracks.at(1, 300.0), None);
+    }
+
+    #[test]
+    fn a_quick_page_carries_a_slide_on_only_a_little_and_a_still_finger_stays() {
+        let mut tracks = FingerTracks::default();
+        tracks.down(2, Vec2::new(0.5, 0.5), 0.0);
+        tracks.moved(2, Vec2::new(0.5, 0.49), 16.0);
+        let stopped = tracks.at(2, 500.0).unwrap();
+        assert!((stopped.y - (0.49 - 0.01 * CARRY_INTERVALS as f32)).abs() < 1e-5, "{stopped}");
+        tracks.moved(2, Vec2::new(0.5, 0.49), 32.0);
+        assert!(close(tracks.at(2, 500.0).unwrap(), Vec2::new(0.5, 0.49)), "not moving: it stays");
+        // Events a millisecond apart do not make a slide of their own.
+        tracks.moved(2, Vec2::new(0.5, 0.485), 33.0);
+        assert!(tracks.at(2, 40.0).unwrap().y < 0.485);
+        tracks.moved(2, Vec2::new(0.9, 0.9), 20.0);
+        assert!(tracks.at(2, 33.0).unwrap().y < 0.5, "an older event is dropped");
+    }
+}

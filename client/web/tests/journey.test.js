@@ -1,0 +1,197 @@
+// A participant's whole motion journey in the browser, with nobody pressing Advance: a study of
+// the shipped tutorial, Task 1 (S1–S5) and Task 2 in both conditions, joined by its link in
+// headless Chromium against the real server, model, clips and scenes. A scripted participant
+// (the bots' planner in the page's client core, `window.touchwalker.tasks.fingers()`) puts its
+// fingers on the screen as touch events dispatched in the page — on the touch region, the facing
+// stick and, in the joystick condition, the movement stick — at 60 Hz, and for the second
+// condition at the page's own frame rate. Every stage's end must show its card with the way on
+// (Next stage / Finish), and the study must reach the thank-you screen by the participant's own
+// taps. The end cards of the first condition (and two of the second) are saved as screenshots
+// (build/test-artifacts/web/journey-*.png; docs/images/ with TOUCHWALKER_UPDATE_DOC_IMAGES=1).
+import assert from 'node:assert/strict';
+import fs from 'node:fs';
+import os from 'node:os';
+import path from 'node:path';
+import { after, before, describe, it } from 'node:test';
+import { ARTIFACTS, REPO, sleep, startBrowser, startServer } from './harness.js';
+
+const ADMIN_TOKEN = 'admin-token-for-the-journey-test-42';
+const work = fs.mkdtempSync(path.join(os.tmpdir(), 'touchwalker-journey-'));
+const STUDY = path.join(work, 'journey.toml');
+// The shipped procedure's motion steps only: the forms are tested in study.test.js.
+fs.writeFileSync(STUDY, `id = "journey-test"
+title = "Journey test"
+conditions = ["touchwalker", "joystick"]
+order = "fixed"
+region_sizes = [0.75, 1.0, 1.25]
+before = []
+per_condition = [
+  { kind = "tutorial", task = "tutorial", instruction = "First a short tutorial." },
+  { kind = "task", task = "t1", instruction = "Task 1: five short courses." },
+  { kind = "task", task = "t2", instruction = "Task 2: the river." },
+]
+after = [{ kind = "thanks" }]
+`);
+/** The longest one stage may take (s): the longest time limit and some. */
+const STAGE_LIMIT_S = 90;
+
+/**
+ * In the page: the scripted participant's fingers, put on the screen as touch events every
+ * `intervalMs` (0: every drawn frame) until `window.journeyDriver.stop()`.
+ */
+function startDriver(intervalMs) {
+  const region = document.getElementById('region');
+  const facing = document.getElementById('joystick');
+  const moveStick = document.getElementById('move-stick');
+  const FACING_ID = 1000;
+  const STICK_ID = 1001;
+  // Per element: id -> Touch down now.
+  const down = new Map([[region, new Map()], [facing, new Map()], [moveStick, new Map()]]);
+  const fire = (target, type, changed, all) => target.dispatchEvent(new TouchEvent(type, {
+    bubbles: true, cancelable: true, touches: all, targetTouches: all, changedTouches: changed,
+  }));
+  const put = (target, next) => {
+    const was = down.get(target);
+    const lifted = [...was.keys()].filter((id) => !next.has(id)).map((id) => was.get(id));
+    const landed = [...next.keys()].filter((id) => !was.has(id)).map((id) => next.get(id));
+    const moved = [...next.keys()].filter((id) => was.has(id)).map((id) => next.get(id));
+    if (lifted.length) fire(target, 'touchend', lifted, [...was.values()].filter((t) => next.has(t.identifier)));
+    if (moved.length) fire(target, 'touchmove', moved, moved);
+    if (landed.length) fire(target, 'touchstart', landed, [...next.values()]);
+    down.set(target, next);
+  };
+  const stickTouch = (el, id, [x, y]) => {
+    const r = el.getBoundingClientRect();
+    const radius = r.width / 2;
+    return new Touch({ identifier: id, target: el, clientX: r.left + radius + x * radius * 0.95, clientY: r.top + radius - y * radius * 0.95 });
+  };
+  let running = true;
+  const tick = () => {
+    if (!running) return;
+    const f = window.touchwalker.tasks.fingers();
+    if (f) {
+      const r = region.getBoundingClientRect();
+      const fingers = new Map();
+      if (!region.hidden && r.width > 0) {
+        for (const [id, x, y] of f.touches) {
+          fingers.set(id, new Touch({ identifier: id, target: region, clientX: r.left + x * r.width, clientY: r.top + (1 - y) * r.height }));
+        }
+      }
+      put(region, fingers);
+      const turning = Math.hypot(...f.facing) > 0.01 && facing.checkVisibility();
+      put(facing, turning ? new Map([[FACING_ID, stickTouch(facing, FACING_ID, f.facing)]]) : new Map());
+      const pushing = f.stick && Math.hypot(...f.stick) > 0.01;
+      put(moveStick, pushing ? new Map([[STICK_ID, stickTouch(moveStick, STICK_ID, f.stick)]]) : new Map());
+    }
+    if (intervalMs > 0) setTimeout(tick, intervalMs);
+    else requestAnimationFrame(tick);
+  };
+  tick();
+  window.journeyDriver = {
+    stop() {
+      running = false;
+      for (const target of down.keys()) put(target, new Map());
+    },
+  };
+}
+
+/** `page.evaluate` that waits through the page's reloads between steps. */
+async function waitThrough(page, probe, what, timeoutMs = 10_000) {
+  const started = Date.now();
+  for (;;) {
+    const value = await page.evaluate(probe).catch(() => null);
+    if (value) return value;
+    if (Date.now() - started > timeoutMs) throw new Error(`timed out waiting for ${what}`);
+    await sleep(100);
+  }
+}
+
+describe('a participant plays every stage of both conditions without the experimenter', { timeout: 1_500_000 }, () => {
+  let server;
+  let browser;
+  let base;
+  before(async () => {
+    server = await startServer({ env: { TOUCHWALKER_STUDY: STUDY, TOUCHWALKER_ADMIN_TOKEN: ADMIN_TOKEN } });
+    base = `http://${server.host}:${server.port}`;
+    browser = await startBrowser();
+  });
+  after(async () => {
+    await browser?.close();
+    await server?.stop();
+    fs.rmSync(work, { recursive: true, force: true });
+  });
+
+  it('every stage ends with its card and the way on; the study reaches the thank-you screen', async () => {
+    const admin = { Authorization: `Bearer ${ADMIN_TOKEN}`, 'Content-Type': 'application/json' };
+    const created = await (await fetch(`${base}/study/api/participants`, { method: 'POST', headers: admin, body: '{"label":"J01"}' })).json();
+    const { page } = browser;
+    await page.goto(new URL(created.join, base).href);
+    await waitThrough(page, "window.touchwalker?.study?.state().screen === 'waiting'", 'the waiting screen', 30_000);
+    const startedStudy = await fetch(`${base}/study/api/participants/J01/start`, { method: 'POST', headers: admin });
+    assert.equal(startedStudy.status, 200);
+    const played = [];
+    const shots = [];
+    const started = Date.now();
+    for (;;) {
+      const screen = await waitThrough(page, `(() => {
+        const s = window.touchwalker?.study?.state();
+        return s && (s.screen === 'tutorial' || s.screen === 'task' || s.screen === 'done' || s.screen === 'thanks') && s;
+      })()`, 'the next step', 60_000);
+      if (screen.screen === 'thanks' || screen.screen === 'done') break;
+      const condition = screen.step.condition;
+      // The first condition's fingers at 60 Hz (the page draws at most 10 frames a second, so its
+      // timers keep time in headless software rendering); the second's at the page's frame rate.
+      const intervalMs = condition === 'touchwalker' ? 16 : 0;
+      await waitThrough(page, 'window.touchwalker.state().connected', `the ${condition} session`, 30_000);
+      await page.evaluate((fps) => window.touchwalker.limitDrawing(fps), intervalMs ? 10 : 0);
+      await page.click('#study button:text("Begin")');
+      for (;;) {
+        const card = await waitThrough(page, '(() => { const t = window.touchwalker.tasks.state(); return t.card !== null && t; })()', 'a card', 30_000);
+        if (card.card.includes('touch-region size')) {
+          await page.click('.task-card button:text-is("×1")');
+          continue;
+        }
+        if (!card.buttons.includes('Start')) break;
+        const stage = card.stage.name;
+        await page.click('.task-card button:text-is("Start")');
+        const planned = await page.evaluate(() => window.touchwalker.tasks.beginBot());
+        assert.equal(planned, '', `${stage}: the scripted participant plans the stage`);
+        await page.evaluate(startDriver, intervalMs);
+        const stageStarted = Date.now();
+        const end = await waitThrough(page, '(() => { const t = window.touchwalker.tasks.state(); return t.card !== null && t; })()',
+          `${condition} ${stage}: its end card`, STAGE_LIMIT_S * 1000).catch(async (e) => {
+          throw new Error(`${e.message}: ${JSON.stringify(await page.evaluate(() => window.touchwalker.tasks.state()))}`);
+        });
+        await page.evaluate(() => window.journeyDriver.stop());
+        const seconds = (Date.now() - stageStarted) / 1000;
+        // The way on: exactly one button, Next stage or (the task's last stage) Finish.
+        assert.equal(end.buttons.length, 1, `${condition} ${stage}: ${end.card}`);
+        assert.match(end.buttons[0], /^(Next stage|Finish)$/, `${condition} ${stage}: ${end.card}`);
+        assert.equal(end.stage.name, stage);
+        assert.equal(end.stage.phase, 'complete');
+        assert.equal(end.results, end.index + 1, `${condition} ${stage}: each stage recorded once`);
+        const how = end.stage.metrics.completion_time_s === null ? 'time up' : `${end.stage.metrics.completion_time_s.toFixed(1)} s`;
+        played.push(`${condition}:${stage}`);
+        console.log(`# ${condition} ${stage}: ${how} (${seconds.toFixed(0)} s wall; falls ${end.stage.metrics.falls}, water ${end.stage.metrics.water_contacts}, hits ${end.stage.metrics.collisions})`);
+        if (condition === 'touchwalker' || ['tutorial-1', 't2'].includes(stage)) {
+          fs.mkdirSync(ARTIFACTS, { recursive: true });
+          const file = path.join(ARTIFACTS, `journey-${condition}-${stage}.png`);
+          await page.screenshot({ path: file, scale: 'css' });
+          shots.push(file);
+        }
+        await page.click(`.task-card button:text-is("${end.buttons[0]}")`);
+      }
+    }
+    const stages = ['tutorial-1', 'tutorial-2', 'tutorial-3', 's1', 's2', 's3', 's4', 's5', 't2'];
+    assert.deepEqual(played, [...stages.map((s) => `touchwalker:${s}`), ...stages.map((s) => `joystick:${s}`)]);
+    await page.click('#study button:text("Finish")');
+    await waitThrough(page, "window.touchwalker.study.state().status === 'done'", 'done');
+    console.log(`# the whole journey, 18 stages: ${((Date.now() - started) / 1000).toFixed(0)} s`);
+    if (process.env.TOUCHWALKER_UPDATE_DOC_IMAGES === '1') {
+      const images = path.join(REPO, 'docs/images');
+      for (const file of shots) fs.copyFileSync(file, path.join(images, path.basename(file)));
+    }
+    const errors = browser.errors.filter((e) => !/favicon/.test(e));
+    assert.deepEqual(errors, [], 'no page errors');
+  });
+});
