@@ -111,7 +111,7 @@ describe('a participant plays every stage of both conditions without the experim
   let browser;
   let base;
   before(async () => {
-    server = await startServer({ env: { TOUCHWALKER_STUDY: STUDY, TOUCHWALKER_ADMIN_TOKEN: ADMIN_TOKEN } });
+    server = await startServer({ env: { TOUCHWALKER_STUDY: STUDY, TOUCHWALKER_RECORD: path.join(work, 'journey.db'), TOUCHWALKER_ADMIN_TOKEN: ADMIN_TOKEN } });
     base = `http://${server.host}:${server.port}`;
     browser = await startBrowser();
   });
@@ -123,7 +123,10 @@ describe('a participant plays every stage of both conditions without the experim
 
   it('every stage ends with its card and the way on; the study reaches the thank-you screen', async () => {
     const admin = { Authorization: `Bearer ${ADMIN_TOKEN}`, 'Content-Type': 'application/json' };
-    const created = await (await fetch(`${base}/study/api/participants`, { method: 'POST', headers: admin, body: '{"label":"J01"}' })).json();
+    const answer = await fetch(`${base}/study/api/participants`, { method: 'POST', headers: admin, body: '{"label":"J01"}' });
+    const createdText = await answer.text();
+    assert.equal(answer.status, 201, createdText);
+    const created = JSON.parse(createdText);
     const { page } = browser;
     await page.goto(new URL(created.join, base).href);
     await waitThrough(page, "window.touchwalker?.study?.state().screen === 'waiting'", 'the waiting screen', 30_000);
