@@ -163,6 +163,8 @@ describe('a participant plays every stage of both conditions without the experim
         const stageStarted = Date.now();
         const end = await waitThrough(page, '(() => { const t = window.touchwalker.tasks.state(); return t.card !== null && t; })()',
           `${condition} ${stage}: its end card`, STAGE_LIMIT_S * 1000).catch(async (e) => {
+          fs.mkdirSync(ARTIFACTS, { recursive: true });
+          await page.screenshot({ path: path.join(ARTIFACTS, 'journey-failed.png') });
           throw new Error(`${e.message}: ${JSON.stringify(await page.evaluate(() => window.touchwalker.tasks.state()))}`);
         });
         await page.evaluate(() => window.journeyDriver.stop());

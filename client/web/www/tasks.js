@@ -170,6 +170,11 @@ export class Tasks {
     this.showPanel(true);
     this.showHud(stage);
     this.judging = true;
+    this.showStartCard();
+  }
+
+  showStartCard() {
+    const stage = this.stage();
     this.showCard(`${stage.title}\n${stage.instruction}`, [['Start', () => this.start()]]);
   }
 
@@ -209,7 +214,11 @@ export class Tasks {
   frame() {
     const client = this.hooks.client();
     if (!this.sceneFile || !this.sceneText) return;
-    if (this.loaded !== client && !this.loadIntoClient()) return;
+    if (this.loaded !== client) {
+      // A new session (the old one could not be resumed): the stage starts again from its card.
+      if (!this.loadIntoClient()) return;
+      if (this.judging) this.showStartCard();
+    }
     for (let frame = client.stage_next_frame(); frame; frame = client.stage_next_frame()) this.hooks.send(frame);
     const stage = this.stage();
     if (!stage) return;
