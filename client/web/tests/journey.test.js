@@ -9,6 +9,7 @@
 // taps. The end cards of the first condition (and two of the second) are saved as screenshots
 // (build/test-artifacts/web/journey-*.png; docs/images/ with TOUCHWALKER_UPDATE_DOC_IMAGES=1).
 import assert from 'node:assert/strict';
+import { spawnSync } from 'node:child_process';
 import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
@@ -161,6 +162,21 @@ describe('a participant plays every stage of both conditions without the experim
         assert.equal(planned, '', `${stage}: the scripted participant plans the stage`);
         await page.evaluate(startDriver, intervalMs);
         const stageStarted = Date.now();
+        if (played.length === 0) {
+          // The experimenter pauses mid-stage: the participant's screen says so and the stage's
+          // clock stands until Resume.
+          await sleep(2000);
+          await page.evaluate(() => window.journeyDriver.stop());
+          assert.equal((await fetch(`${base}/study/api/participants/J01/pause`, { method: 'POST', headers: admin })).status, 200);
+          await waitThrough(page, "window.touchwalker.study.state().screen === 'paused'", 'the pause on screen');
+          const pausedAt = await page.evaluate(() => window.touchwalker.tasks.state().stage.view.elapsed_s);
+          await sleep(3000);
+          const later = await page.evaluate(() => window.touchwalker.tasks.state().stage);
+          assert.ok(later.paused && Math.abs(later.view.elapsed_s - pausedAt) < 0.05, `the clock stood: ${pausedAt} -> ${later.view.elapsed_s}`);
+          assert.equal((await fetch(`${base}/study/api/participants/J01/resume`, { method: 'POST', headers: admin })).status, 200);
+          await waitThrough(page, "window.touchwalker.study.state().screen === null && !window.touchwalker.tasks.state().stage.paused", 'the task again');
+          await page.evaluate(startDriver, intervalMs);
+        }
         const end = await waitThrough(page, '(() => { const t = window.touchwalker.tasks.state(); return t.card !== null && t; })()',
           `${condition} ${stage}: its end card`, STAGE_LIMIT_S * 1000).catch(async (e) => {
           fs.mkdirSync(ARTIFACTS, { recursive: true });
@@ -193,8 +209,13 @@ describe('a participant plays every stage of both conditions without the experim
     await waitThrough(page, "window.touchwalker.study.state().status === 'done'", 'done');
     console.log(`# the whole journey, 18 stages: ${((Date.now() - started) / 1000).toFixed(0)} s`);
     if (process.env.TOUCHWALKER_UPDATE_DOC_IMAGES === '1') {
+      // Half size, 128 colours: small PNGs for the docs (Pillow; the full ones stay in ARTIFACTS).
       const images = path.join(REPO, 'docs/images');
-      for (const file of shots) fs.copyFileSync(file, path.join(images, path.basename(file)));
+      const script = 'import sys; from PIL import Image\nfor src, dst in zip(sys.argv[1::2], sys.argv[2::2]):\n'
+        + '    im = Image.open(src).convert("RGB"); im = im.resize((im.width // 2, im.height // 2), Image.LANCZOS)\n'
+        + '    im.quantize(128).save(dst, optimize=True)';
+      const shrink = spawnSync('python3', ['-c', script, ...shots.flatMap((f) => [f, path.join(images, path.basename(f))])], { encoding: 'utf8' });
+      assert.equal(shrink.status, 0, shrink.stderr);
     }
     const errors = browser.errors.filter((e) => !/favicon/.test(e));
     assert.deepEqual(errors, [], 'no page errors');

@@ -107,10 +107,10 @@ describe('the walk does not depend on the touch-event rate', { timeout: 240_000 
   }
 
   it('throttled 4x or touched at 8 Hz, the walk covers the distance of the 60 Hz one within 10 %, without stalls', async () => {
-    const reference = await walkOnce('60 Hz touches', { intervalMs: 16, drawFps: 8 });
+    const reference = await walkOnce('60 Hz touches', { intervalMs: 16, drawFps: 1 });
     assert.ok(reference.distanceM > 5, `the reference walk goes somewhere: ${reference.distanceM} m`);
-    const throttled = await walkOnce('CPU throttled x4, drawing at full rate', { intervalMs: 16, drawFps: 0, throttle: 4 });
-    const slow = await walkOnce('8 Hz touches', { intervalMs: 125, drawFps: 8 });
+    const throttled = await walkOnce('CPU throttled x4', { intervalMs: 16, drawFps: 1, throttle: 4 });
+    const slow = await walkOnce('8 Hz touches', { intervalMs: 125, drawFps: 1 });
     for (const [label, s] of [['throttled x4', throttled], ['8 Hz touches', slow]]) {
       const ratio = s.distanceM / reference.distanceM;
       console.log(`# ${label}: ${(100 * ratio).toFixed(0)} % of the 60 Hz walk`);

@@ -337,6 +337,9 @@ describe('a study run by machine', { timeout: 300_000 }, () => {
       assert.ok(!page.url().includes('token='), `the token left the address bar: ${page.url()}`);
       await ok('participants/B01/start', { token: ADMIN_TOKEN, method: 'POST' });
       await waitThrough(page, "window.touchwalker.study.state().screen === 'consent'", 'the consent screen');
+      // The study file's wrapped lines are one paragraph: no hard line breaks on screen.
+      const paragraphs = await page.$$eval('#study p', (ps) => ps.map((p) => p.textContent));
+      assert.ok(paragraphs.length >= 1 && paragraphs.every((p) => !p.includes('\n')), JSON.stringify(paragraphs));
       await docScreenshot(page, 'study-consent');
       await page.click('#study button:text("I agree")');
       await waitThrough(page, "window.touchwalker.study.state().item === 'age'", 'the first question');
@@ -351,7 +354,21 @@ describe('a study run by machine', { timeout: 300_000 }, () => {
       await page.fill('#study input', '9');
       await page.click('#study button:text("Next")');
       await waitThrough(page, "window.touchwalker.study.state().error.includes('outside')", 'an out-of-range answer refused');
+      // In plain words, and the entry stays in its field to be corrected.
+      assert.equal((await study()).error, '9 is outside the range here: please enter a whole number from 1 to 5.');
+      assert.equal(await page.inputValue('#study input'), '9');
       await page.fill('#study input', '3');
+      await page.click('#study button:text("Next")');
+      await waitThrough(page, "window.touchwalker.study.state().item === 'hand_length_cm'", 'hand length');
+      // Back shows the answer given: the typed number in its field, the chosen button outlined.
+      await page.click('#study button:text("Back")');
+      await waitThrough(page, "window.touchwalker.study.state().item === 'vj_familiarity'", 'back at familiarity');
+      assert.equal(await page.inputValue('#study input'), '3');
+      await page.click('#study button:text("Back")');
+      await waitThrough(page, "window.touchwalker.study.state().item === 'dominant_hand'", 'back at the hand');
+      assert.equal(await page.getAttribute('#study button:text-is("right")', 'aria-pressed'), 'true');
+      await page.click('#study button:text-is("right")');
+      await waitThrough(page, "window.touchwalker.study.state().item === 'vj_familiarity'", 'familiarity again');
       await page.click('#study button:text("Next")');
       await waitThrough(page, "window.touchwalker.study.state().item === 'hand_length_cm'", 'hand length');
       await page.fill('#study input', '18.5');

@@ -368,7 +368,7 @@ function drawMarkers() {
  */
 const inputs = { lastMs: -Infinity };
 /** The most of a late timer's gap that is filled in (ms); an older gap is left as it was. */
-const MAX_FILL_MS = 200;
+const MAX_FILL_MS = 250;
 /** An input time for an event stamped `stamp`: never before the last input sent. */
 function inputTime(stamp) {
   return Math.max(Number.isFinite(stamp) && stamp > 0 ? stamp : performance.now(), inputs.lastMs);

@@ -13,8 +13,10 @@ use std::collections::VecDeque;
 use std::sync::OnceLock;
 use std::time::Instant;
 
-/// The most a jitter allowance may add to an input's delay (ms).
-pub const MAX_ALLOWANCE_MS: f64 = 120.0;
+/// The most a jitter allowance may add to an input's delay (ms). It covers a slow page's late
+/// sends as well as the network's jitter: a page whose timer runs at 4–8 Hz sends the inputs it
+/// missed up to 250 ms late (`client/web/www/main.js`), and they are still applied in turn.
+pub const MAX_ALLOWANCE_MS: f64 = 250.0;
 /// Inputs held at most; a longer queue drops its oldest.
 pub const MAX_QUEUED: usize = 64;
 /// Arrivals the allowance covers: the latest of the last this many (about 2 s at 30 Hz).
