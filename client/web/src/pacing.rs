@@ -10,8 +10,9 @@ use glam::Vec2;
 
 /// The longest a finger's slide is carried on past its last event (ms).
 pub const MAX_CARRY_MS: f64 = 150.0;
-/// A finger's slide is carried on for this many of its event intervals at most.
-const CARRY_INTERVALS: f64 = 1.5;
+/// A finger's slide is carried on for this many of its event intervals at most: to where the next
+/// event is due, not beyond (a lift between two events is not seen until the second).
+const CARRY_INTERVALS: f64 = 1.0;
 /// Events closer together than this (ms) replace the last sample instead of starting a new one,
 /// so the slide is never worked out over a sliver of time.
 const MIN_SPAN_MS: f64 = 4.0;

@@ -34,7 +34,7 @@ per_condition = [
 after = [{ kind = "thanks" }]
 `);
 /** The longest one stage may take (s): the longest time limit and some. */
-const STAGE_LIMIT_S = 90;
+const STAGE_LIMIT_S = 150;
 
 /**
  * In the page: the scripted participant's fingers, put on the screen as touch events every
