@@ -96,6 +96,19 @@ function startDriver(intervalMs) {
   };
 }
 
+/**
+ * A copy of a screenshot for the docs at half size in 128 colours (a small PNG; Pillow), when
+ * TOUCHWALKER_UPDATE_DOC_IMAGES=1.
+ */
+function docCopy(file) {
+  if (process.env.TOUCHWALKER_UPDATE_DOC_IMAGES !== '1') return;
+  const script = 'import sys; from PIL import Image\n'
+    + 'im = Image.open(sys.argv[1]).convert("RGB"); im = im.resize((im.width // 2, im.height // 2), Image.LANCZOS)\n'
+    + 'im.quantize(128).save(sys.argv[2], optimize=True)';
+  const shrink = spawnSync('python3', ['-c', script, file, path.join(REPO, 'docs/images', path.basename(file))], { encoding: 'utf8' });
+  assert.equal(shrink.status, 0, shrink.stderr);
+}
+
 /** `page.evaluate` that waits through the page's reloads between steps. */
 async function waitThrough(page, probe, what, timeoutMs = 10_000) {
   const started = Date.now();
@@ -134,7 +147,6 @@ describe('a participant plays every stage of both conditions without the experim
     const startedStudy = await fetch(`${base}/study/api/participants/J01/start`, { method: 'POST', headers: admin });
     assert.equal(startedStudy.status, 200);
     const played = [];
-    const shots = [];
     const started = Date.now();
     for (;;) {
       const screen = await waitThrough(page, `(() => {
@@ -198,7 +210,7 @@ describe('a participant plays every stage of both conditions without the experim
           fs.mkdirSync(ARTIFACTS, { recursive: true });
           const file = path.join(ARTIFACTS, `journey-${condition}-${stage}.png`);
           await page.screenshot({ path: file, scale: 'css' });
-          shots.push(file);
+          docCopy(file);
         }
         await page.click(`.task-card button:text-is("${end.buttons[0]}")`);
       }
@@ -208,15 +220,6 @@ describe('a participant plays every stage of both conditions without the experim
     await page.click('#study button:text("Finish")');
     await waitThrough(page, "window.touchwalker.study.state().status === 'done'", 'done');
     console.log(`# the whole journey, 18 stages: ${((Date.now() - started) / 1000).toFixed(0)} s`);
-    if (process.env.TOUCHWALKER_UPDATE_DOC_IMAGES === '1') {
-      // Half size, 128 colours: small PNGs for the docs (Pillow; the full ones stay in ARTIFACTS).
-      const images = path.join(REPO, 'docs/images');
-      const script = 'import sys; from PIL import Image\nfor src, dst in zip(sys.argv[1::2], sys.argv[2::2]):\n'
-        + '    im = Image.open(src).convert("RGB"); im = im.resize((im.width // 2, im.height // 2), Image.LANCZOS)\n'
-        + '    im.quantize(128).save(dst, optimize=True)';
-      const shrink = spawnSync('python3', ['-c', script, ...shots.flatMap((f) => [f, path.join(images, path.basename(f))])], { encoding: 'utf8' });
-      assert.equal(shrink.status, 0, shrink.stderr);
-    }
     const errors = browser.errors.filter((e) => !/favicon/.test(e));
     assert.deepEqual(errors, [], 'no page errors');
   });

@@ -256,7 +256,7 @@ export class Tasks {
     const limit = stage.time_limit_s;
     const m = stage.metrics;
     const counts = [
-      this.showsSpeed ? `speed ${stage.view.speed_m_per_s.toFixed(1)} m/s` : '',
+      this.showsSpeed && stage.phase === 'running' ? `speed ${stage.view.speed_m_per_s.toFixed(1)} m/s` : '',
       m.falls ? `falls ${m.falls}` : '', m.water_contacts ? `water ${m.water_contacts}` : '',
       stage.view.buttons.length ? `buttons ${m.button_presses}/${stage.view.buttons.length}` : '',
       m.collisions ? `hits ${m.collisions}` : '', stage.view.violating ? 'speed!' : '',
