@@ -14,7 +14,7 @@ import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
 import { after, before, describe, it } from 'node:test';
-import { ARTIFACTS, REPO, sleep, startBrowser, startServer } from './harness.js';
+import { ARTIFACTS, REPO, sleep, startBrowser, startServer, touchSteps } from './harness.js';
 
 const ADMIN_TOKEN = 'admin-token-for-the-journey-test-42';
 const work = fs.mkdtempSync(path.join(os.tmpdir(), 'touchwalker-journey-'));
@@ -119,6 +119,61 @@ async function waitThrough(page, probe, what, timeoutMs = 10_000) {
     await sleep(100);
   }
 }
+
+/** A scene whose goal is where the avatar starts (done at once), or far away with a time limit. */
+function quickScene(name, { limitS = 0, goalZ = 0 } = {}) {
+  return JSON.stringify({
+    format: 'touchwalker-scene', version: 1, name, title: `Quick ${name}`, instruction: 'Nothing to do.',
+    spawn: { origin_m: [0, 0] }, ground: [{ rect: { min_m: [-3, -2], max_m: [3, 30] } }],
+    goals: [{ centre_m: [0, goalZ], radius_m: 1.5 }], time_limit_s: limitS,
+  });
+}
+
+describe('the stages of a task follow one another', { timeout: 120_000 }, () => {
+  let server;
+  let browser;
+  const scenes = path.join(work, 'quick-scenes');
+  before(async () => {
+    fs.mkdirSync(scenes, { recursive: true });
+    for (const n of ['q1', 'q2', 'q3']) fs.writeFileSync(path.join(scenes, `${n}.json`), quickScene(n));
+    fs.writeFileSync(path.join(scenes, 'q4.json'), quickScene('q4', { limitS: 2, goalZ: 25 }));
+    fs.writeFileSync(path.join(scenes, 'tasks.json'), JSON.stringify({
+      format: 'touchwalker-tasks', version: 1, tasks: [{ id: 'quick', title: 'Quick', stages: ['q1', 'q2', 'q3', 'q4'] }],
+    }));
+    server = await startServer({ env: { TOUCHWALKER_SCENES_DIR: scenes, TOUCHWALKER_RECORD: path.join(work, 'quick.db') } });
+    browser = await startBrowser();
+  });
+  after(async () => {
+    await browser?.close();
+    await server?.stop();
+  });
+
+  it('each stage ends once with its card, a double tap on Next skips nothing, and the time limit ends a stage', async () => {
+    const { page } = browser;
+    await page.goto(`http://${server.host}:${server.port}/?task=quick`);
+    await waitThrough(page, 'window.touchwalker?.state().connected', 'the session', 30_000);
+    const seen = [];
+    for (const name of ['q1', 'q2', 'q3', 'q4']) {
+      const card = await waitThrough(page, `(() => { const t = window.touchwalker.tasks.state(); return t.card?.endsWith('Start') && t; })()`, `${name}'s start card`);
+      assert.equal(card.stage.name, name);
+      await page.click('.task-card button:text-is("Start")');
+      // The session steps (and the rules see poses) once a finger has touched the region.
+      if (name === 'q1') await touchSteps(browser);
+      const end = await waitThrough(page, `(() => { const t = window.touchwalker.tasks.state(); return t.card !== null && !t.card.endsWith('Start') && t; })()`, `${name}'s end card`, 20_000);
+      assert.equal(end.stage.name, name);
+      // (Before `results` was in the hook, the stall below was what showed the double count.)
+      if (end.results !== undefined) assert.equal(end.results, seen.length + 1, `${name} recorded once`);
+      seen.push(end.card);
+      // Two quick taps on the way on: one stage further, no more.
+      await page.evaluate(() => { const b = document.querySelector('.task-card button'); b.click(); b.click(); });
+    }
+    assert.match(seen[0], /Quick q1: done in \d+\.\d s\./);
+    assert.match(seen[3], /Quick q4: the time is up \(2 s\)\./);
+    const done = await waitThrough(page, `(() => { const t = window.touchwalker.tasks.state(); return t.card?.includes('Quick: done') && t; })()`, 'the task done');
+    assert.equal(done.results, 4);
+    assert.deepEqual(browser.errors, []);
+  });
+});
 
 describe('a participant plays every stage of both conditions without the experimenter', { timeout: 1_500_000 }, () => {
   let server;
