@@ -175,7 +175,7 @@ describe('the stages of a task follow one another', { timeout: 120_000 }, () => 
   });
 });
 
-describe('a participant plays every stage of both conditions without the experimenter', { timeout: 1_500_000 }, () => {
+describe('a participant plays every stage of both conditions without the experimenter', { timeout: 900_000 }, () => {
   let server;
   let browser;
   let base;
