@@ -3,8 +3,9 @@
 //! read at input time would stand still between events and jump at each one, and the server
 //! would see a foot that stops and slides by turns (stop-and-go). [`FingerTracks`] keeps each
 //! finger's last two samples with their event times, and answers for any time: between them the
-//! straight line, after the last one the same slide carried on for up to about one event
-//! interval ([`MAX_CARRY_MS`] at most), then the last position.
+//! straight line, after the last one the same slide carried on for up to one event interval
+//! ([`MAX_CARRY_MS`] at most); with no event by then the finger has stopped where it was last
+//! seen.
 
 use glam::Vec2;
 
@@ -40,9 +41,13 @@ impl Track {
         if span_ms <= 0.0 || time_ms <= before.time_ms {
             return if time_ms <= before.time_ms { before.region_pos } else { self.last.region_pos };
         }
+        let carry_ms = (CARRY_INTERVALS * span_ms).min(MAX_CARRY_MS);
+        if time_ms > self.last.time_ms + carry_ms {
+            // No event where the next was due: the finger stopped where it was last seen.
+            return self.last.region_pos;
+        }
         let per_ms = (self.last.region_pos - before.region_pos) / span_ms as f32;
-        let carried_ms = (time_ms - before.time_ms).min(span_ms + (CARRY_INTERVALS * span_ms).min(MAX_CARRY_MS));
-        before.region_pos + per_ms * carried_ms as f32
+        before.region_pos + per_ms * (time_ms - before.time_ms) as f32
     }
 }
 
@@ -115,8 +120,7 @@ mod tests {
             assert!(close(tracks.at(1, t).unwrap(), pos(t)), "{t} ms: {}", tracks.at(1, t).unwrap());
         }
         assert!(close(tracks.at(1, 60.0).unwrap(), pos(60.0)), "between the samples: the line");
-        let carried = 125.0 + (125.0 * CARRY_INTERVALS).min(MAX_CARRY_MS);
-        assert!(close(tracks.at(1, 1000.0).unwrap(), pos(carried)), "carried on only so far");
+        assert!(close(tracks.at(1, 1000.0).unwrap(), pos(125.0)), "no event since: where it was last seen");
         tracks.up(1);
         assert_eq!(tracks.at(1, 300.0), None);
     }
@@ -126,8 +130,12 @@ mod tests {
         let mut tracks = FingerTracks::default();
         tracks.down(2, Vec2::new(0.5, 0.5), 0.0);
         tracks.moved(2, Vec2::new(0.5, 0.49), 16.0);
-        let stopped = tracks.at(2, 500.0).unwrap();
-        assert!((stopped.y - (0.49 - 0.01 * CARRY_INTERVALS as f32)).abs() < 1e-5, "{stopped}");
+        let carried = tracks.at(2, 30.0).unwrap();
+        assert!(
+            (carried.y - (0.5 - 0.01 * 30.0 / 16.0)).abs() < 1e-5,
+            "carried on to the next event's time: {carried}"
+        );
+        assert!(close(tracks.at(2, 500.0).unwrap(), Vec2::new(0.5, 0.49)), "no event since: it stopped there");
         tracks.moved(2, Vec2::new(0.5, 0.49), 32.0);
         assert!(close(tracks.at(2, 500.0).unwrap(), Vec2::new(0.5, 0.49)), "not moving: it stays");
         // Events a millisecond apart do not make a slide of their own.
