@@ -482,6 +482,7 @@ mod tests {
                 input: None,
                 step: StepInput::default(),
                 latency_us: None,
+                lsl_time_s: None,
                 pose,
             };
             tap.offer(event, metrics);
