@@ -268,6 +268,8 @@ describe('a participant plays every stage of both conditions without the experim
           docCopy(file);
         }
         await page.click(`.task-card button:text-is("${end.buttons[0]}")`);
+        // Finish ends the task: the study's next step (or its end) follows.
+        if (end.buttons[0] === 'Finish') break;
       }
     }
     const stages = ['tutorial-1', 'tutorial-2', 'tutorial-3', 's1', 's2', 's3', 's4', 's5', 't2'];
