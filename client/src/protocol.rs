@@ -79,6 +79,8 @@ pub enum Received {
     Event(Event),
     /// The server ended the session.
     Bye(String),
+    /// A pose that was on its way when this client said bye: nothing to do.
+    AfterBye,
 }
 
 /// A frame the client cannot use, or a call that makes no sense now.
@@ -335,6 +337,7 @@ impl ProtocolClient {
                 self.phase = Phase::Ready;
                 Ok(Received::Hello { resumed })
             }
+            ServerMessage::Pose(_) if self.phase == Phase::Ended => Ok(Received::AfterBye),
             ServerMessage::Pose(pose) => {
                 if self.phase != Phase::Ready {
                     return Err(ProtocolError::Unexpected { message: "pose", phase: self.phase });
@@ -606,5 +609,13 @@ mod tests {
         assert_eq!(client.receive(frame(&bye), 0.0).unwrap(), Received::Bye("shutdown".into()));
         assert_eq!(client.phase(), Phase::Ended);
         assert!(!client.can_resume());
+    }
+
+    #[test]
+    fn a_pose_in_flight_past_the_clients_bye_is_no_error() {
+        let mut client = ready_client();
+        client.bye_frame("study step done").unwrap();
+        let late = client.receive(frame(&ServerMessage::Pose(pose(1, None))), 0.0).unwrap();
+        assert_eq!(late, Received::AfterBye);
     }
 }

@@ -593,7 +593,7 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
                         run.error(format!("the server ended the session: {reason}"));
                         break;
                     }
-                    Ok(Received::Hello { .. }) => {}
+                    Ok(Received::Hello { .. } | Received::AfterBye) => {}
                     Err(e) => {
                         let close_code = match &e {
                             ConnectionError::Closed { code, .. } => *code,

@@ -259,7 +259,7 @@ pub async fn run(options: &TaskBotOptions) -> anyhow::Result<TaskReport> {
                     Received::Pose { .. } => break,
                     Received::Event(e) => report.errors.push(format!("{}: {}", e.code.as_str(), e.message)),
                     Received::Bye(reason) => bail!("the server ended the session: {reason}"),
-                    Received::Hello { .. } => {}
+                    Received::Hello { .. } | Received::AfterBye => {}
                 }
             }
             if steps.is_multiple_of(15) {

@@ -184,7 +184,8 @@ impl WebClient {
     /// Reads one server frame (MessagePack bytes) at `now_ms` (`performance.now()`); returns
     /// what it was as JSON: `{kind: "hello", resumed, session_id, names, parents, offsets}`,
     /// `{kind: "pose", latency_ms}`, `{kind: "event", code, message, fatal}`,
-    /// `{kind: "bye", reason}` or `{kind: "error", message}`.
+    /// `{kind: "bye", reason}`, `{kind: "after_bye"}` (a pose in flight past this client's bye) or
+    /// `{kind: "error", message}`.
     pub fn receive(&mut self, frame: &[u8], now_ms: f64) -> String {
         let answer = match self.protocol.receive(WireFrame::Binary(frame.to_vec()), now_ms) {
             Ok(Received::Hello { resumed }) => self.on_hello(resumed, now_ms),
@@ -200,6 +201,7 @@ impl WebClient {
                 "fatal": self.protocol.phase() == Phase::Ended,
             }),
             Ok(Received::Bye(reason)) => serde_json::json!({ "kind": "bye", "reason": reason }),
+            Ok(Received::AfterBye) => serde_json::json!({ "kind": "after_bye" }),
             Err(e) => serde_json::json!({ "kind": "error", "message": e.to_string() }),
         };
         answer.to_string()
