@@ -188,6 +188,8 @@ describe('a study run by machine', { timeout: 300_000 }, () => {
     });
     base = `http://${server.host}:${server.port}`;
     experimenter = await startBrowser({ viewport: { width: 1440, height: 960 } });
+    // The experimenter says yes to the dashboard's questions (Advance asks first).
+    experimenter.page.on('dialog', (dialog) => dialog.accept());
   });
 
   after(async () => {
