@@ -5,7 +5,8 @@
 //! finger's last two samples with their event times, and answers for any time: between them the
 //! straight line, after the last one the same slide carried on for up to one event interval
 //! ([`MAX_CARRY_MS`] at most); with no event by then the finger has stopped where it was last
-//! seen.
+//! seen. Two events further apart than [`MAX_CARRY_MS`] are no slide to carry on (a finger that
+//! rested, then jumped), so the finger stays at the later one.
 
 use glam::Vec2;
 
@@ -41,9 +42,11 @@ impl Track {
         if span_ms <= 0.0 || time_ms <= before.time_ms {
             return if time_ms <= before.time_ms { before.region_pos } else { self.last.region_pos };
         }
-        let carry_ms = (CARRY_INTERVALS * span_ms).min(MAX_CARRY_MS);
-        if time_ms > self.last.time_ms + carry_ms {
-            // No event where the next was due: the finger stopped where it was last seen.
+        let rested_then_jumped = span_ms > MAX_CARRY_MS;
+        if time_ms > self.last.time_ms
+            && (rested_then_jumped || time_ms > self.last.time_ms + CARRY_INTERVALS * span_ms)
+        {
+            // No slide, or no event where the next was due: the finger is where it was last seen.
             return self.last.region_pos;
         }
         let per_ms = (self.last.region_pos - before.region_pos) / span_ms as f32;
@@ -143,5 +146,14 @@ mod tests {
         assert!(tracks.at(2, 40.0).unwrap().y < 0.485);
         tracks.moved(2, Vec2::new(0.9, 0.9), 20.0);
         assert!(tracks.at(2, 33.0).unwrap().y < 0.5, "an older event is dropped");
+    }
+
+    #[test]
+    fn a_finger_that_rested_and_then_jumped_is_not_carried_past_where_it_landed() {
+        let mut tracks = FingerTracks::default();
+        tracks.down(1, Vec2::new(0.4, 0.6), 0.0);
+        tracks.moved(1, Vec2::new(0.4, 0.5), 570.0);
+        assert!(close(tracks.at(1, 650.0).unwrap(), Vec2::new(0.4, 0.5)), "{}", tracks.at(1, 650.0).unwrap());
+        assert!((tracks.at(1, 285.0).unwrap().y - 0.55).abs() < 1e-5, "between the two: still the line");
     }
 }

@@ -189,29 +189,33 @@ describe('the web client in Chromium', () => {
     const { page, touch } = browser;
     const { region, joystick } = await layout(page);
     const at = (rect, x, y) => ({ x: rect.left + x * rect.width, y: rect.top + (1 - y) * rect.height });
-    // Left finger ahead-left, right finger behind-right, thumb pushed left on the joystick.
-    await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.6)]]));
-    await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.6)], [RIGHT_FINGER, at(region, 0.6, 0.4)]]));
-    await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.6)], [RIGHT_FINGER, at(region, 0.6, 0.4)], [THUMB, at(joystick, 0.1, 0.5)]]));
-    await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.5)], [RIGHT_FINGER, at(region, 0.6, 0.3)], [THUMB, at(joystick, 0.1, 0.5)]]));
-    const input = await waitFor(page, () => {
-      const i = window.touchwalker.state().input;
-      return i && i.left && i.right && i.turn_rad && i.left[1] < 0.05 && i.right[1] < -0.3 ? i : null;
-    }, 'both feet and a turn in the input');
-    // Region (0.4, 0.5) is 0.2 m left of the avatar (+x) level with it; (0.6, 0.3) 0.2 m right, 0.4 m behind.
-    assert.ok(Math.abs(input.left[0] - 0.2) < 0.02 && Math.abs(input.left[1]) < 0.02, `left foot ${input.left}`);
-    assert.ok(Math.abs(input.right[0] + 0.2) < 0.02 && Math.abs(input.right[1] + 0.4) < 0.02, `right foot ${input.right}`);
-    assert.ok(input.turn_rad > 0, `pushed left turns left: ${input.turn_rad}`);
-    assert.equal(await page.locator('#region .finger:not([hidden])').count(), 2, 'two finger markers');
-    await screenshot(page, '2-touches');
-    // The thumb lifts first, then the right finger, then the left: the feet swing in turn.
-    await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.5)], [RIGHT_FINGER, at(region, 0.6, 0.3)]]));
-    await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.5)]]));
-    await waitFor(page, () => {
-      const i = window.touchwalker.state().input;
-      return i.left && i.right === null && i.turn_rad === null;
-    }, 'the right foot to swing and the turn to stop');
-    await touch.release();
+    // The fingers lift whatever happens, so a failure here leaves the next tests a standing avatar.
+    try {
+      // Left finger ahead-left, right finger behind-right, thumb pushed left on the joystick.
+      await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.6)]]));
+      await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.6)], [RIGHT_FINGER, at(region, 0.6, 0.4)]]));
+      await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.6)], [RIGHT_FINGER, at(region, 0.6, 0.4)], [THUMB, at(joystick, 0.1, 0.5)]]));
+      await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.5)], [RIGHT_FINGER, at(region, 0.6, 0.3)], [THUMB, at(joystick, 0.1, 0.5)]]));
+      const input = await waitFor(page, () => {
+        const i = window.touchwalker.state().input;
+        return i && i.left && i.right && i.turn_rad && i.left[1] < 0.05 && i.right[1] < -0.3 ? i : null;
+      }, 'both feet and a turn in the input');
+      // Region (0.4, 0.5) is 0.2 m left of the avatar (+x) level with it; (0.6, 0.3) 0.2 m right, 0.4 m behind.
+      assert.ok(Math.abs(input.left[0] - 0.2) < 0.02 && Math.abs(input.left[1]) < 0.02, `left foot ${input.left}`);
+      assert.ok(Math.abs(input.right[0] + 0.2) < 0.02 && Math.abs(input.right[1] + 0.4) < 0.02, `right foot ${input.right}`);
+      assert.ok(input.turn_rad > 0, `pushed left turns left: ${input.turn_rad}`);
+      assert.equal(await page.locator('#region .finger:not([hidden])').count(), 2, 'two finger markers');
+      await screenshot(page, '2-touches');
+      // The thumb lifts first, then the right finger, then the left: the feet swing in turn.
+      await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.5)], [RIGHT_FINGER, at(region, 0.6, 0.3)]]));
+      await touch.set(new Map([[LEFT_FINGER, at(region, 0.4, 0.5)]]));
+      await waitFor(page, () => {
+        const i = window.touchwalker.state().input;
+        return i.left && i.right === null && i.turn_rad === null;
+      }, 'the right foot to swing and the turn to stop');
+    } finally {
+      await touch.release();
+    }
   });
 
   it('two fingers walking in the region move the avatar forward at least 1 m', async () => {
