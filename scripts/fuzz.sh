@@ -5,16 +5,18 @@
 # committed). A panic, a hang (-timeout), more than 1 GiB resident or a single allocation over
 # 256 MiB is a failure: its input lands in fuzz/artifacts/<target>/ and the script exits non-zero.
 # With FUZZ_RUNS=N a target stops after N executions (SECONDS still caps it). Inputs are at most
-# FUZZ_MAX_LEN bytes (8192: a server hello and a pose or two). Installs the
-# cargo-fuzz when missing (the machine's one stable toolchain builds the targets: RUSTC_BOOTSTRAP=1
-# lets it take cargo fuzz's unstable sanitizer flags; no nightly can be fetched here). Prints one line per target with its executions,
+# FUZZ_MAX_LEN bytes (8192: a server hello and a pose or two). The targets are built by cargo
+# itself with the flags `cargo fuzz build -O` (cargo-fuzz 0.13) passes, less its one codegen unit
+# per crate (faster to build, slower to run: fine for short runs), so nothing has to be installed;
+# the machine's one stable toolchain builds them (RUSTC_BOOTSTRAP=1 lets it take the unstable
+# sanitizer flag; no nightly can be fetched here). Prints one line per target with its executions,
 # and writes them to build/fuzz/<target>.json (and this run's to build/fuzz/summary.json).
 #
 #   bash scripts/fuzz.sh            # 20 s per target (scripts/test.sh runs this)
 #   bash scripts/fuzz.sh 600        # the long run (docs/reliability.md)
 #   bash scripts/fuzz.sh 60 bvh     # some targets only
 #
-# Reproduce a failure: RUSTC_BOOTSTRAP=1 cargo fuzz run <target> fuzz/artifacts/<target>/<file>
+# Reproduce a failure: fuzz/target/x86_64-unknown-linux-gnu/release/<target> fuzz/artifacts/<target>/<file>
 set -euo pipefail
 
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -24,10 +26,6 @@ shift || true
 case "$SECS" in '' | *[!0-9]*) echo "fuzz.sh: SECONDS must be a whole number, not \`$SECS\`" >&2; exit 2 ;; esac
 
 export RUSTC_BOOTSTRAP=1
-if ! command -v cargo-fuzz >/dev/null; then
-  echo "fuzz.sh: cargo install cargo-fuzz (once, about 2 minutes)" >&2
-  cargo install cargo-fuzz --locked
-fi
 
 cd fuzz
 if [ $# -gt 0 ]; then
@@ -40,9 +38,16 @@ for target in "${TARGETS[@]}"; do
   [ -f "src/bin/$target.rs" ] || { echo "fuzz.sh: no target \`$target\` (fuzz/src/bin/$target.rs)" >&2; exit 2; }
 done
 
-cargo fuzz build -O
+HOST=$(rustc -vV | sed -n 's/^host: //p')
+SANCOV="-Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-level=4"
+SANCOV+=" -Cllvm-args=-sanitizer-coverage-inline-8bit-counters -Cllvm-args=-sanitizer-coverage-pc-table"
+SANCOV+=" -Cllvm-args=-sanitizer-coverage-trace-compares -Cllvm-args=-sanitizer-coverage-stack-depth"
+SANCOV+=" -Cllvm-args=-simplifycfg-branch-fold-threshold=0 --cfg fuzzing -Zsanitizer=address"
+# --target keeps the flags off build scripts, as cargo fuzz does.
+RUSTFLAGS="$SANCOV ${RUSTFLAGS:-}" cargo build --manifest-path Cargo.toml --target "$HOST" --release \
+  --config 'profile.release.debug="line-tables-only"' --bins
 export ASAN_OPTIONS=${ASAN_OPTIONS:-detect_odr_violation=0}
-BIN=${FUZZ_BIN:-target/$(rustc -vV | sed -n 's/^host: //p')/release}
+BIN=${FUZZ_BIN:-target/$HOST/release}
 mkdir -p "$ROOT/build/fuzz"
 summary="$ROOT/build/fuzz/summary.json"
 echo "[" >"$summary"
@@ -52,7 +57,7 @@ for target in "${TARGETS[@]}"; do
   mkdir -p "corpus/$target" "seeds/$target" "artifacts/$target"
   log="$ROOT/build/fuzz/$target.log"
   status=0
-  # The binary cargo fuzz built above, run directly (so no target is rebuilt between runs).
+  # The binary built above, run directly.
   "$BIN/$target" "corpus/$target" "seeds/$target" -artifact_prefix="artifacts/$target/" \
     -max_total_time="$SECS" -timeout=10 -rss_limit_mb=1024 -malloc_limit_mb=256 -max_len="${FUZZ_MAX_LEN:-8192}" \
     ${FUZZ_RUNS:+-runs="$FUZZ_RUNS"} -print_final_stats=1 >"$log" 2>&1 || status=$?
