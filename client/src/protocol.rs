@@ -1,13 +1,14 @@
 //! The protocol client without I/O: it makes the frames a client sends (hello, inputs, bye) and
 //! reads the frames the server sends, keeping what a session needs across connections (the
-//! resume token, input sequence numbers, the skeleton) and measuring input-to-pose latency. The
+//! resume token, input sequence numbers, the skeleton), answering the server's clock probes and
+//! measuring input-to-pose latency. The
 //! native transport ([`crate::native`]) and the browser's WebSocket both drive it, so one piece of
 //! code speaks `docs/protocol.md` everywhere.
 
 use std::collections::VecDeque;
 
 use touchwalker_proto::{
-    ClientHello, ClientMessage, CodecError, Condition, Encoding, Event, EventCode, Input, Mode, PROTOCOL_VERSION, Pose,
+    ClientHello, ClientMessage, ClockEcho, CodecError, Condition, Encoding, Event, EventCode, Input, Mode, PROTOCOL_VERSION, Pose,
     Secret, ServerHello, ServerMessage, WireFrame, codec,
 };
 
@@ -31,6 +32,10 @@ pub struct ClientConfig {
     /// The study condition asked for in the hello: TouchWalker (feet, [`ProtocolClient::input_frame`])
     /// or the joystick baseline (a movement stick, [`ProtocolClient::stick_frame`]).
     pub condition: Condition,
+    /// Whether the hello asks the server to probe the clock of `now_ms` and inputs'
+    /// `client_time_ms` (answered in [`ProtocolClient::receive`]); off for a client whose clock
+    /// is not a real one (a lockstep bot's simulated time).
+    pub clock_probes: bool,
 }
 
 impl ClientConfig {
@@ -44,6 +49,7 @@ impl ClientConfig {
             session_label: None,
             mode: Mode::Realtime,
             condition: Condition::Touchwalker,
+            clock_probes: true,
         }
     }
 }
@@ -79,7 +85,13 @@ pub enum Received {
     Event(Event),
     /// The server ended the session.
     Bye(String),
-    /// A pose that was on its way when this client said bye: nothing to do.
+    /// A probe of this client's clock: send `reply` (its echo, stamped with the `now_ms` the
+    /// probe was read at) at once, before anything else queued.
+    ClockProbe {
+        /// The `clock_echo` frame.
+        reply: WireFrame,
+    },
+    /// A pose (or probe) that was on its way when this client said bye: nothing to do.
     AfterBye,
 }
 
@@ -109,6 +121,9 @@ pub enum ProtocolError {
     /// A move the server would refuse (it names the field).
     #[error("move not sent: {0}")]
     BadMove(String),
+    /// The clock a probe was to be answered with is not one the server accepts.
+    #[error("clock probe not answered: {0}")]
+    BadClock(String),
     /// An input was asked for outside a session.
     #[error("cannot send input while {0:?}: wait for the server's hello")]
     NotReady(Phase),
@@ -201,6 +216,7 @@ impl ProtocolClient {
             mode: self.config.mode,
             resume_token: self.resume_token.clone(),
             condition: (self.config.condition != Condition::Touchwalker).then_some(self.config.condition),
+            clock_probes: self.config.clock_probes,
         };
         self.phase = Phase::AwaitingHello;
         codec::encode(&ClientMessage::Hello(hello), self.config.encoding)
@@ -337,7 +353,16 @@ impl ProtocolClient {
                 self.phase = Phase::Ready;
                 Ok(Received::Hello { resumed })
             }
-            ServerMessage::Pose(_) if self.phase == Phase::Ended => Ok(Received::AfterBye),
+            ServerMessage::Pose(_) | ServerMessage::ClockProbe(_) if self.phase == Phase::Ended => Ok(Received::AfterBye),
+            ServerMessage::ClockProbe(probe) => {
+                if self.phase != Phase::Ready || !self.config.clock_probes {
+                    return Err(ProtocolError::Unexpected { message: "clock probe", phase: self.phase });
+                }
+                let echo = ClockEcho { probe: probe.probe, client_time_ms: now_ms };
+                echo.validate().map_err(ProtocolError::BadClock)?;
+                let reply = codec::encode(&ClientMessage::ClockEcho(echo), self.config.encoding)?;
+                Ok(Received::ClockProbe { reply })
+            }
             ServerMessage::Pose(pose) => {
                 if self.phase != Phase::Ready {
                     return Err(ProtocolError::Unexpected { message: "pose", phase: self.phase });
@@ -609,6 +634,29 @@ mod tests {
         assert_eq!(client.receive(frame(&bye), 0.0).unwrap(), Received::Bye("shutdown".into()));
         assert_eq!(client.phase(), Phase::Ended);
         assert!(!client.can_resume());
+    }
+
+    #[test]
+    fn a_clock_probe_is_echoed_with_the_time_it_was_read_at() {
+        let ClientMessage::Hello(hello) = sent(&ProtocolClient::new(ClientConfig::new("t")).hello_frame().unwrap())
+        else {
+            panic!("not a hello")
+        };
+        assert!(hello.clock_probes, "the client asks for probes");
+        let mut client = ProtocolClient::new(ClientConfig::new("test"));
+        client.hello_frame().unwrap();
+        let probe = ServerMessage::ClockProbe(touchwalker_proto::ClockProbe { probe: 4, server_time_ms: 1.0e12 });
+        let early = client.receive(frame(&probe), 5.0).unwrap_err().to_string();
+        assert!(early.contains("unexpected clock probe"), "{early}");
+        client.receive(frame(&server_hello(false, None, "t1")), 0.0).unwrap();
+        let Received::ClockProbe { reply } = client.receive(frame(&probe), 1234.5).unwrap() else {
+            panic!("a probe asks for a reply")
+        };
+        assert_eq!(sent(&reply), ClientMessage::ClockEcho(ClockEcho { probe: 4, client_time_ms: 1234.5 }));
+        let bad = client.receive(frame(&probe), f64::NAN).unwrap_err().to_string();
+        assert!(bad.contains("client_time_ms is NaN"), "{bad}");
+        client.bye_frame("done").unwrap();
+        assert_eq!(client.receive(frame(&probe), 2000.0).unwrap(), Received::AfterBye);
     }
 
     #[test]

@@ -254,8 +254,9 @@ impl Tagged for ClientMessage {
             "input" => Self::Input(body.parse()?),
             "mark" => Self::Mark(body.parse()?),
             "move" => Self::Move(body.parse()?),
+            "clock_echo" => Self::ClockEcho(body.parse()?),
             "bye" => Self::Bye(body.parse()?),
-            _ => return Err(body.unknown(tag, &["hello", "input", "mark", "move", "bye"])),
+            _ => return Err(body.unknown(tag, &["hello", "input", "mark", "move", "clock_echo", "bye"])),
         })
     }
 }
@@ -266,8 +267,9 @@ impl Tagged for ServerMessage {
             "hello" => Self::Hello(Box::new(body.parse()?)),
             "pose" => Self::Pose(body.parse()?),
             "event" => Self::Event(body.parse()?),
+            "clock_probe" => Self::ClockProbe(body.parse()?),
             "bye" => Self::Bye(body.parse()?),
-            _ => return Err(body.unknown(tag, &["hello", "pose", "event", "bye"])),
+            _ => return Err(body.unknown(tag, &["hello", "pose", "event", "clock_probe", "bye"])),
         })
     }
 }
@@ -317,6 +319,7 @@ mod tests {
                 mode: Mode::Realtime,
                 resume_token: None,
                 condition: None,
+                clock_probes: true,
             }),
             input(),
             ClientMessage::Mark(Mark {
@@ -325,6 +328,7 @@ mod tests {
                 client_time_ms: Some(1520.25),
             }),
             ClientMessage::Mark(Mark { label: "task:start".into(), data: None, client_time_ms: None }),
+            ClientMessage::ClockEcho(ClockEcho { probe: 3, client_time_ms: 81_234.567 }),
             ClientMessage::Bye(Bye { reason: "done".into() }),
         ];
         let server = [
@@ -334,6 +338,7 @@ mod tests {
                 message: "input 3 is not after 5".into(),
                 seq: Some(3),
             }),
+            ServerMessage::ClockProbe(ClockProbe { probe: 3, server_time_ms: 1_797_000_000_123.25 }),
             ServerMessage::Bye(Bye { reason: "shutting down".into() }),
         ];
         for encoding in Encoding::ALL {

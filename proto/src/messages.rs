@@ -23,6 +23,9 @@ pub enum ClientMessage {
     /// Moves the avatar where a scene asks (back to a spawn point after a fall, pushed back by
     /// wind or a bounce), keeping its motion state; never answered unless refused.
     Move(Move),
+    /// The answer to a [`ClockProbe`], sent at once with the client's clock; never answered
+    /// unless refused.
+    ClockEcho(ClockEcho),
     /// The client ends its session for good (no resume).
     Bye(Bye),
 }
@@ -37,6 +40,9 @@ pub enum ServerMessage {
     Pose(Pose),
     /// An error or notice; the session goes on unless a close follows.
     Event(Event),
+    /// A probe of the client's clock: answer it at once with a [`ClockEcho`] (optional: a client
+    /// that never does gets no clock offset recorded).
+    ClockProbe(ClockProbe),
     /// The server ends the session (shutdown); a close follows.
     Bye(Bye),
 }
@@ -206,6 +212,10 @@ pub struct ClientHello {
     /// is ignored (the session keeps its own).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub condition: Option<Condition>,
+    /// Asks the server to probe the client's clock ([`ClockProbe`], answered by [`ClockEcho`]), so
+    /// the recording maps `client_time_ms` onto the server's clock. Absent: false, no probes.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub clock_probes: bool,
 }
 
 /// The server's answer to an accepted hello.
@@ -450,6 +460,44 @@ impl Move {
     }
 }
 
+/// The server's probe of the client's clock (`docs/protocol.md`, "Clock probes"): the server
+/// keeps when it sent it; the client's [`ClockEcho`] says what its clock read when it arrived.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ClockProbe {
+    /// The probe's number within the connection (echo it back).
+    pub probe: u64,
+    /// The server's clock as it sent the probe (ms since the Unix epoch, fractional), for a
+    /// client that wants its own estimate; the server uses the time it kept.
+    pub server_time_ms: f64,
+}
+
+/// The client's answer to a [`ClockProbe`], sent as soon as the probe is read.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ClockEcho {
+    /// The probe answered.
+    pub probe: u64,
+    /// The client's clock when the probe arrived: the clock its inputs' `client_time_ms` use (ms,
+    /// any origin); finite, at most [`CLOCK_ECHO_MAX_MS`] from zero.
+    pub client_time_ms: f64,
+}
+
+/// The largest `client_time_ms` magnitude an echo may carry (ms: about 3,000 years).
+pub const CLOCK_ECHO_MAX_MS: f64 = 1e14;
+
+impl ClockEcho {
+    /// Checks the time; the error names the field and what is wrong with it.
+    pub fn validate(&self) -> Result<(), String> {
+        let t = self.client_time_ms;
+        if !t.is_finite() {
+            return Err(format!("clock_echo client_time_ms is {t}, not a finite number"));
+        }
+        if t.abs() > CLOCK_ECHO_MAX_MS {
+            return Err(format!("clock_echo client_time_ms is {t}, beyond the {CLOCK_ECHO_MAX_MS:e} ms a clock may read"));
+        }
+        Ok(())
+    }
+}
+
 /// The avatar's pose after a step.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Pose {
@@ -622,6 +670,7 @@ mod tests {
             mode: Mode::Lockstep,
             resume_token: Some(Secret::new("resume-me")),
             condition: None,
+            clock_probes: false,
         };
         let shown = format!("{hello:?}");
         assert!(!shown.contains("hunter2") && !shown.contains("resume-me"), "{shown}");
@@ -657,6 +706,15 @@ mod tests {
         assert!(far.validate().unwrap_err().contains("to.origin_m"));
         let bad_reason = Move { reason: Some("a fall".into()), ..by([0.0, 0.1]) };
         assert!(bad_reason.validate().unwrap_err().contains("move reason"));
+    }
+
+    #[test]
+    fn clock_echoes_name_a_bad_time() {
+        let echo = |t: f64| ClockEcho { probe: 1, client_time_ms: t };
+        assert!(echo(-12.5).validate().is_ok() && echo(1.7e12).validate().is_ok());
+        assert!(echo(f64::NAN).validate().unwrap_err().contains("client_time_ms is NaN"));
+        assert!(echo(f64::INFINITY).validate().unwrap_err().contains("not a finite number"));
+        assert!(echo(-2e14).validate().unwrap_err().contains("beyond"));
     }
 
     #[test]

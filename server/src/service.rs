@@ -51,11 +51,13 @@ pub async fn serve_on(
     let mut study_handle = None;
     let mut observers: Vec<Arc<dyn TapObserver>> = Vec::new();
     let mut hooks = Hooks { tap: recorder.as_ref().map(crate::record::Recorder::tap) };
+    let mut lsl_publisher = None;
     if config.lsl {
         // Without a recording the outlets still need the tap: one whose queue nobody drains.
         let tap = hooks.tap.get_or_insert_with(|| Tap::channel(1).0).clone();
         let publisher = Arc::new(crate::lsl::start(&config, tap.shared())?);
         let _ = tap.shared().clock.set(Arc::clone(&publisher) as Arc<dyn TapClock>);
+        lsl_publisher = Some(Arc::clone(&publisher));
         observers.push(publisher);
     }
     let mut extensions =
@@ -67,6 +69,9 @@ pub async fn serve_on(
         let scenes = config.scenes_dir.clone();
         let study = Arc::new(tokio::task::spawn_blocking(move || Study::open(&path, &scenes, &target)).await??);
         observers.push(Arc::clone(&study.live) as Arc<dyn TapObserver>);
+        if let Some(publisher) = &lsl_publisher {
+            let _ = study.step_observer.set(Arc::new(StepMarkers(Arc::clone(publisher))));
+        }
         info!(
             study = study.file.id.as_str(),
             participants = study.participants().len(),
@@ -99,6 +104,25 @@ pub async fn serve_on(
         info!(frames = summary.frames_written, lost = summary.frames_lost, "recording complete");
     }
     served
+}
+
+/// The study's step starts and ends as markers on the LSL marker stream (docs/lsl.md).
+struct StepMarkers(Arc<crate::lsl::outlets::Publisher>);
+
+impl crate::study::StepObserver for StepMarkers {
+    fn step_changed(&self, change: &crate::study::StepChange) {
+        let step = &change.step;
+        let at_ms = if change.event == "study_step_start" { step.started_ms } else { step.ended_ms };
+        let fields = serde_json::json!({
+            "step_index": step.step_index,
+            "kind": step.kind,
+            "condition": step.condition,
+            "ref": step.reference,
+            "order": change.order,
+            "server_time_ms": at_ms,
+        });
+        self.0.study_step(change.event, &step.participant, fields);
+    }
 }
 
 /// This machine's name (the container's, under Docker), for the instance's default name.

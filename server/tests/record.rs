@@ -154,6 +154,7 @@ impl Ws {
             mode,
             resume_token: None,
             condition: None,
+            clock_probes: false,
         };
         self.send(&ClientMessage::Hello(hello)).await;
         match self.next().await {
@@ -613,6 +614,7 @@ async fn hello_raw(ws: &mut Ws, resume_token: Option<touchwalker_proto::Secret>)
         mode: Mode::Lockstep,
         resume_token,
         condition: None,
+        clock_probes: false,
     };
     ws.send(&ClientMessage::Hello(hello)).await;
     match ws.next().await {

@@ -1,7 +1,8 @@
 """An independent LSL inlet (pylsl from PyPI, the LSL project's own binding) that records, like
 LabRecorder, every stream whose source id it is given: it resolves each, opens one inlet per
 source id with recovery on (so a stream that ends and comes back under the same source id, after
-a server restart, flows on into the same inlet), and pulls until the stop file appears. It then
+a server restart, flows on into the same inlet; it prints `subscribed <source id>` once one is
+open), and pulls until the stop file appears. It then
 writes what it got as JSON: per source id the stream's header and every sample with its
 timestamp. Run it with LSLAPICFG naming lsl/lsl_api.cfg so its discovery stays on this machine.
 
@@ -33,6 +34,7 @@ def main(out: str, stop_file: str, source_ids: list[str]) -> None:
                     inlets[sid] = inlet
                     got[sid]["resolved_at"] = pylsl.local_clock()
                     got[sid]["headers"].append(inlet.info(timeout=5).as_xml())
+                    print(f"subscribed {sid}", flush=True)
                 continue
             samples, timestamps = inlets[sid].pull_chunk(timeout=0.0, max_samples=4096)
             got[sid]["samples"].extend(samples)

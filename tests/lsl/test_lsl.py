@@ -236,6 +236,143 @@ def test_the_xdf_export_holds_what_the_recording_holds(lab):
     assert marks[0]["event"] == "session_start" and marks[-1]["event"] == "session_end"
 
 
+def test_the_xdf_export_loads_into_mne_with_the_marks_as_annotations(lab):
+    """pyxdf -> mne.io.RawArray of the pose channels (labels from the stream's description) and
+    the markers as mne.Annotations: the values are the recording's, each mark's onset is its
+    recorded server time on the lab clock, from the first pose."""
+    import mne
+    import pyxdf
+
+    db, tmp = lab["db"], lab["tmp"]
+    (task,) = sessions_of(db, lab["player"])
+    out = tmp / "task-mne.xdf"
+    subprocess.run([str(SERVER), "recordings", "export", "--db", str(db), "--session", task, "--format", "xdf",
+                    "--out", str(out)], check=True, capture_output=True, timeout=60)
+    streams, _ = pyxdf.load_xdf(str(out), dejitter_timestamps=False)
+    by_type = {s["info"]["type"][0]: s for s in streams}
+    pose, markers = by_type["MoCap"], by_type["Markers"]
+    labels = [c["label"][0] for c in pose["info"]["desc"][0]["channels"][0]["channel"]]
+    stamps = pose["time_stamps"]
+    # MNE wants a regular rate: a lockstep session's is its mean step rate (a realtime one's 30 Hz).
+    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+    raw = mne.io.RawArray(pose["time_series"].T.astype(np.float64),
+                          mne.create_info(labels, rate, ch_types="misc"), verbose="error")
+    texts = [json.loads(m[0]) for m in markers["time_series"]]
+    onsets = markers["time_stamps"] - stamps[0]
+    inside = (onsets >= 0) & (onsets <= stamps[-1] - stamps[0])
+    descriptions = [m.get("label") or m["event"] for m in texts]
+    raw.set_annotations(mne.Annotations(onsets[inside], 0.0, np.array(descriptions)[inside]))
+
+    frames = frames_of(db, task)
+    assert raw.ch_names[:len(POSE_HEAD)] == POSE_HEAD and len(raw.ch_names) == pose["time_series"].shape[1]
+    assert np.array_equal(raw.get_data(picks=["tick"])[0], [f["tick"] for f in frames])
+    assert np.array_equal(raw.get_data(picks=["root_x"])[0], np.float32([f["root_x"] for f in frames]))
+    # Each mark's onset is its recorded time (server ms) on the LSL clock, from the first pose.
+    # (the export's offset from server to LSL clock: the upper median over the frames)
+    differences = sorted(f["lsl_time_s"] - f["server_time_ms"] / 1e3 for f in frames)
+    lsl_from_server = differences[len(differences) // 2]
+    with sqlite3.connect(db) as c:
+        marks = c.execute("SELECT label, time_ms FROM events WHERE session_id = ? AND kind = 'mark' "
+                          "ORDER BY time_ms, event_id", (task,)).fetchall()
+    expected = [(label, t / 1e3 + lsl_from_server - frames[0]["lsl_time_s"]) for label, t in marks]
+    kept = [e for e in expected if e[0].startswith("task:") and 0 <= e[1] <= stamps[-1] - stamps[0]]
+    got = [(a["description"], a["onset"]) for a in raw.annotations if a["description"].startswith("task:")]
+    assert [g[0] for g in got] == [e[0] for e in kept] and "task:stage_start" in [g[0] for g in got]
+    assert np.allclose([g[1] for g in got], [e[1] for e in kept], atol=1e-6)
+
+
+def test_touches_are_on_the_lab_clock_by_the_recorded_clock_offsets(lab):
+    """The walking bot answered clock probes: its session has clock estimates (a loopback round
+    trip), the live marker stream carried them, and the XDF export's touch stream, mapped by pyxdf
+    through its clock offsets, puts every input on the lab clock just before the pose that
+    applied it."""
+    import pyxdf
+
+    db, tmp = lab["db"], lab["tmp"]
+    walk = sessions_of(db, lab["walker"])[0]
+    with sqlite3.connect(db) as c:
+        clocks = c.execute("SELECT offset_ms, uncertainty_ms, probes FROM clock_offsets WHERE session_id = ? "
+                           "ORDER BY server_time_ms", (walk,)).fetchall()
+    assert clocks, "the walking bot's session has clock estimates"
+    assert all(u < 5 and n >= 1 for _, u, n in clocks), clocks
+    markers = [json.loads(s[0]) for s in lab["got"][lab["sources"]["markers"]]["samples"]]
+    live = [m for m in markers if m["event"] == "clock_offset" and m["session"] == walk]
+    assert [round(m["offset_ms"], 6) for m in live] == [round(o, 6) for o, _, _ in clocks]
+    listed = json.loads(subprocess.run([str(SERVER), "recordings", "list", "--db", str(db), "--json"], check=True,
+                                       capture_output=True, timeout=60).stdout)
+    (row,) = [s for s in listed if s["session_id"] == walk]
+    assert row["clock_uncertainty_ms"] == min(u for _, u, _ in clocks)
+
+    out = tmp / "walk.xdf"
+    subprocess.run([str(SERVER), "recordings", "export", "--db", str(db), "--session", walk, "--format", "xdf",
+                    "--out", str(out)], check=True, capture_output=True, timeout=60)
+    streams, _ = pyxdf.load_xdf(str(out), dejitter_timestamps=False)
+    by_type = {s["info"]["type"][0]: s for s in streams}
+    touches = by_type["TouchWalkerTouch"]
+    frames = frames_of(db, walk)
+    applied = {}
+    for f in frames:
+        if not f["reused"] and f["input_seq"] is not None:
+            applied.setdefault(f["input_seq"], f)
+    seqs = touches["time_series"][:, 0].astype(int)
+    assert len(seqs) == len(applied) and set(seqs) == set(applied)
+    # On the lab clock: each input was sampled before the step that applied it, and not long before
+    # (the realtime playout buffer holds it a few ticks).
+    lead = np.array([applied[s]["lsl_time_s"] - t for s, t in zip(seqs, touches["time_stamps"])])
+    assert lead.min() > -0.005 and lead.max() < 0.5, (lead.min(), lead.max())
+    raw = np.array([applied[s]["client_time_ms"] / 1e3 for s in seqs])
+    assert not np.allclose(raw, touches["time_stamps"]), "the tablet's own clock was mapped"
+
+
+def test_study_steps_are_markers_with_participant_and_condition(tmp_path):
+    """With a study and LSL on, the experimenter's start and advance put each step's start and end
+    on the marker stream, with the participant, the step's kind and condition, at the times the
+    recording's study_steps has."""
+    import urllib.request
+
+    instance = f"lsl-study-{os.getpid()}"
+    db = tmp_path / "study.db"
+    source = f"touchwalker/{instance}/markers"
+    stop, got_path = tmp_path / "stop", tmp_path / "inlet.json"
+    inlet = subprocess.Popen([sys.executable, str(INLET), str(got_path), str(stop), source],
+                             env={**os.environ, "LSLAPICFG": str(CONFIG)}, stdout=subprocess.PIPE, text=True)
+    server = Server(tmp_path, env={"TOUCHWALKER_LSL": "true", "TOUCHWALKER_INSTANCE": instance,
+                                   "TOUCHWALKER_RECORD": str(db), "TOUCHWALKER_STUDY": "studies/example.toml",
+                                   "ORT_DISABLE_TELEMETRY": "1"})
+    try:
+        assert inlet.stdout.readline().strip() == f"subscribed {source}"
+        label = f"P-lsl-{os.getpid()}"
+
+        def post(path, body=None):
+            data = json.dumps(body).encode() if body is not None else b""
+            request = urllib.request.Request(f"http://{server.address}/study/api/{path}", data=data, method="POST",
+                                             headers={"Content-Type": "application/json"})
+            with urllib.request.urlopen(request, timeout=10) as response:
+                return json.loads(response.read())
+
+        post("participants", {"label": label})
+        post(f"participants/{label}/start")
+        post(f"participants/{label}/advance")
+        time.sleep(0.5)
+        stop.touch()
+        inlet.wait(30)
+    finally:
+        if inlet.poll() is None:
+            inlet.kill()
+        assert server.stop() == 0, server.log_text()
+    markers = [json.loads(s[0]) for s in json.loads(got_path.read_text())[source]["samples"]]
+    steps = [m for m in markers if m["event"].startswith("study_step")]
+    assert [(m["event"], m["step_index"]) for m in steps] == [
+        ("study_step_start", 0), ("study_step_end", 0), ("study_step_start", 1)], steps
+    with sqlite3.connect(db) as c:
+        rows = c.execute("SELECT step_index, kind, condition, started_ms, ended_ms FROM study_steps "
+                         "WHERE participant = ? ORDER BY step_index", (label,)).fetchall()
+    assert all(m["participant"] == label and m["session"] is None for m in steps)
+    assert (steps[0]["kind"], steps[0]["condition"], steps[0]["server_time_ms"]) == (rows[0][1], rows[0][2], rows[0][3])
+    assert steps[1]["server_time_ms"] == rows[0][4] and steps[2]["server_time_ms"] == rows[1][3]
+    assert steps[2]["kind"] == rows[1][1] and len(steps[0]["order"]) == 2
+
+
 def test_lsl_on_without_the_library_is_refused_at_start(tmp_path):
     server = Server(tmp_path, env={"TOUCHWALKER_LSL": "true", "TOUCHWALKER_LSL_LIB": str(tmp_path / "nope.so"),
                                    "TOUCHWALKER_RECORD": "off"}, wait=False)

@@ -443,6 +443,7 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
         session_label: None,
         mode: if options.lockstep { Mode::Lockstep } else { Mode::Realtime },
         condition: options.condition,
+        clock_probes: true,
     });
     let mut connection = match Connection::open(&options.url, &mut client, now_ms).await {
         Ok((connection, _)) => connection,
@@ -592,6 +593,11 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
                     Ok(Received::Bye(reason)) => {
                         run.error(format!("the server ended the session: {reason}"));
                         break;
+                    }
+                    Ok(Received::ClockProbe { reply }) => {
+                        if let Err(e) = connection.send(reply).await {
+                            run.error(e.to_string());
+                        }
                     }
                     Ok(Received::Hello { .. } | Received::AfterBye) => {}
                     Err(e) => {

@@ -95,7 +95,7 @@ impl Connection {
                         return Err(ConnectionError::Refused(format!("{}: {}", event.code.as_str(), event.message)));
                     }
                     Received::Bye(reason) => return Err(ConnectionError::Refused(format!("bye: {reason}"))),
-                    Received::Event(_) | Received::Pose { .. } | Received::AfterBye => {}
+                    Received::Event(_) | Received::Pose { .. } | Received::ClockProbe { .. } | Received::AfterBye => {}
                 }
             }
         })

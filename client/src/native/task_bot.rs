@@ -159,6 +159,8 @@ pub async fn run(options: &TaskBotOptions) -> anyhow::Result<TaskReport> {
         session_label: Some(format!("{}:{}", options.task, options.condition)),
         mode: Mode::Lockstep,
         condition: options.condition,
+        // Its inputs carry the task's simulated time, which no probe could relate to a real clock.
+        clock_probes: false,
     });
     // Lockstep: the clock is the step count.
     let mut steps_total: u64 = 0;
@@ -259,7 +261,7 @@ pub async fn run(options: &TaskBotOptions) -> anyhow::Result<TaskReport> {
                     Received::Pose { .. } => break,
                     Received::Event(e) => report.errors.push(format!("{}: {}", e.code.as_str(), e.message)),
                     Received::Bye(reason) => bail!("the server ended the session: {reason}"),
-                    Received::Hello { .. } | Received::AfterBye => {}
+                    Received::Hello { .. } | Received::ClockProbe { .. } | Received::AfterBye => {}
                 }
             }
             if steps.is_multiple_of(15) {

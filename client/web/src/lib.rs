@@ -63,6 +63,8 @@ pub struct WebClient {
     stage: Option<task::WebStage>,
     /// The scripted participant on that stage (browser tests), if one was begun.
     bot: Option<bot::StageBot>,
+    /// The echo of the clock probe just read, to send at once.
+    clock_reply: Option<Vec<u8>>,
 }
 
 /// `None` for an empty setting.
@@ -119,6 +121,7 @@ impl WebClient {
             tracks: FingerTracks::default(),
             stage: None,
             bot: None,
+            clock_reply: None,
         }
     }
 
@@ -184,8 +187,8 @@ impl WebClient {
     /// Reads one server frame (MessagePack bytes) at `now_ms` (`performance.now()`); returns
     /// what it was as JSON: `{kind: "hello", resumed, session_id, names, parents, offsets}`,
     /// `{kind: "pose", latency_ms}`, `{kind: "event", code, message, fatal}`,
-    /// `{kind: "bye", reason}`, `{kind: "after_bye"}` (a pose in flight past this client's bye) or
-    /// `{kind: "error", message}`.
+    /// `{kind: "bye", reason}`, `{kind: "after_bye"}` (a pose in flight past this client's bye),
+    /// `{kind: "clock_probe"}` (send [`Self::take_clock_reply`] at once) or `{kind: "error", message}`.
     pub fn receive(&mut self, frame: &[u8], now_ms: f64) -> String {
         let answer = match self.protocol.receive(WireFrame::Binary(frame.to_vec()), now_ms) {
             Ok(Received::Hello { resumed }) => self.on_hello(resumed, now_ms),
@@ -202,9 +205,18 @@ impl WebClient {
             }),
             Ok(Received::Bye(reason)) => serde_json::json!({ "kind": "bye", "reason": reason }),
             Ok(Received::AfterBye) => serde_json::json!({ "kind": "after_bye" }),
+            Ok(Received::ClockProbe { reply }) => {
+                self.clock_reply = Some(binary(reply));
+                serde_json::json!({ "kind": "clock_probe" })
+            }
             Err(e) => serde_json::json!({ "kind": "error", "message": e.to_string() }),
         };
         answer.to_string()
+    }
+
+    /// The echo of the clock probe [`Self::receive`] just read (once), to send before anything else.
+    pub fn take_clock_reply(&mut self) -> Option<Vec<u8>> {
+        self.clock_reply.take()
     }
 
     fn on_hello(&mut self, resumed: bool, now_ms: f64) -> serde_json::Value {

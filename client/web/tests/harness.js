@@ -80,12 +80,42 @@ export async function startServer({ env = {} } = {}) {
 }
 
 /**
+ * Copies `from` to `to`, each chunk `delayMs` plus up to `jitterMs` (uniform) later, in order (a
+ * chunk never overtakes the one before: a TCP stream's bytes stay in order).
+ */
+function delayedPipe(from, to, delayMs, jitterMs) {
+  const queue = [];
+  let timer = null;
+  let lastAt = 0;
+  let ended = false;
+  const pump = () => {
+    timer = null;
+    while (queue.length && queue[0].at <= performance.now()) {
+      const { chunk } = queue.shift();
+      if (!to.destroyed) to.write(chunk);
+    }
+    if (queue.length) timer = setTimeout(pump, queue[0].at - performance.now());
+    else if (ended) to.end();
+  };
+  from.on('data', (chunk) => {
+    lastAt = Math.max(lastAt, performance.now() + delayMs + Math.random() * jitterMs);
+    queue.push({ chunk, at: lastAt });
+    timer ??= setTimeout(pump, lastAt - performance.now());
+  });
+  from.on('end', () => {
+    ended = true;
+    if (!timer && !queue.length) to.end();
+  });
+}
+
+/**
  * A TCP proxy on a free loopback port to `target`. `cut()` destroys every connection and refuses
  * new ones (the page sees the network drop); `restore()` lets connections through again;
  * `retarget(server)` sends new connections to another server (a restarted one), and while the
- * target is down connections are refused as a stopped server's would be.
+ * target is down connections are refused as a stopped server's would be. With `delayMs` and
+ * `jitterMs`, every chunk each way arrives that much plus a uniform random part of the jitter late.
  */
-export async function startProxy(target) {
+export async function startProxy(target, { delayMs = 0, jitterMs = 0 } = {}) {
   const sockets = new Set();
   let open = true;
   const server = net.createServer((client) => {
@@ -102,8 +132,13 @@ export async function startProxy(target) {
     }
     client.on('close', () => upstream.destroy());
     upstream.on('close', () => client.destroy());
-    client.pipe(upstream);
-    upstream.pipe(client);
+    if (delayMs || jitterMs) {
+      delayedPipe(client, upstream, delayMs, jitterMs);
+      delayedPipe(upstream, client, delayMs, jitterMs);
+    } else {
+      client.pipe(upstream);
+      upstream.pipe(client);
+    }
   });
   await new Promise((resolve) => server.listen(0, '127.0.0.1', resolve));
   return {

@@ -80,7 +80,15 @@ export class Link {
       if (socket !== this.socket) return;
       this.unansweredSinceMs = null;
       const data = typeof event.data === 'string' ? new TextEncoder().encode(event.data) : new Uint8Array(event.data);
-      this.handle(JSON.parse(this.options.client().receive(data, performance.now())));
+      const client = this.options.client();
+      const message = JSON.parse(client.receive(data, performance.now()));
+      if (message.kind === 'clock_probe') {
+        // Echoed at once: the server measures the round trip (docs/protocol.md, clock probes).
+        const reply = client.take_clock_reply();
+        if (reply) socket.send(reply);
+        return;
+      }
+      this.handle(message);
     };
     socket.onclose = (event) => {
       if (socket !== this.socket) return;

@@ -11,6 +11,8 @@ use crate::runtime::StepInput;
 pub const POSE_TYPE: &str = "MoCap";
 /// The input stream's LSL content type.
 pub const INPUT_TYPE: &str = "TouchWalkerInput";
+/// The XDF export's touch stream's content type (the inputs on the tablet's clock).
+pub const TOUCH_TYPE: &str = "TouchWalkerTouch";
 /// The marker stream's LSL content type.
 pub const MARKER_TYPE: &str = "Markers";
 

@@ -94,6 +94,16 @@ impl Publisher {
         failed(&self.failures, what, error);
     }
 
+    /// A study step's start or end (`event`: `study_step_start`, `study_step_end`) on the marker
+    /// stream: no session, the participant's, with `fields` (the step's index, kind, condition).
+    pub fn study_step(&self, event: &str, participant: &str, fields: serde_json::Value) {
+        let mut marker = json!({ "event": event, "session": null, "participant": participant });
+        if let (Some(map), serde_json::Value::Object(more)) = (marker.as_object_mut(), fields) {
+            map.extend(more);
+        }
+        self.marker(&marker.to_string());
+    }
+
     fn marker(&self, text: &str) {
         if let Err(e) = self.markers.push_strings(&[text], self.library.local_clock()) {
             self.failed("marker", &e);
@@ -226,6 +236,16 @@ impl TapObserver for Publisher {
                     let fields = json!({ "detail": message });
                     self.marker(&layout::marker(kind, session_id, participant.as_deref(), fields));
                 }
+            }
+            TapEvent::ClockOffset { session_id, estimate } => {
+                let participant = self.participant(session_id);
+                let fields = json!({
+                    "offset_ms": estimate.offset_ms,
+                    "uncertainty_ms": estimate.uncertainty_ms,
+                    "server_time_ms": estimate.server_time_ms,
+                    "probes": estimate.probes,
+                });
+                self.marker(&layout::marker("clock_offset", session_id, participant.as_deref(), fields));
             }
             TapEvent::SessionEnded { session_id, reason, .. } | TapEvent::SessionMoved { session_id, reason } => {
                 let gone = lock(&self.sessions).remove(session_id);

@@ -138,13 +138,13 @@ fn terminal_safe(text: &str, width: usize) -> String {
 /// The sessions as a table.
 pub fn table(sessions: &[SessionSummary]) -> String {
     let mut out = String::from(
-        "session           participant  label         mode      client                started (UTC)        duration s  frames  lost  marks  end\n",
+        "session           participant  label         mode      client                started (UTC)        duration s  frames  lost  marks  clock ±ms  end\n",
     );
     for s in sessions {
         let r = &s.session;
         let cut = |v: &Option<String>, n: usize| terminal_safe(v.as_deref().unwrap_or("-"), n);
         out.push_str(&format!(
-            "{:<17} {:<12} {:<13} {:<9} {:<21} {:<20} {:>10.1} {:>7} {:>5} {:>6}  {}\n",
+            "{:<17} {:<12} {:<13} {:<9} {:<21} {:<20} {:>10.1} {:>7} {:>5} {:>6}  {:>9}  {}\n",
             terminal_safe(&r.session_id, 17),
             cut(&r.participant, 12),
             cut(&r.session_label, 13),
@@ -155,6 +155,7 @@ pub fn table(sessions: &[SessionSummary]) -> String {
             s.frames,
             s.frames_lost + s.events_lost,
             s.marks,
+            s.clock_uncertainty_ms.map_or_else(|| "unknown".to_owned(), |u| format!("{u:.2}")),
             terminal_safe(s.end_reason.as_deref().unwrap_or("(running)"), 200)
         ));
     }
@@ -243,7 +244,8 @@ fn export_one(store: &mut dyn Store, s: &SessionSummary, format: Format, path: &
         Format::Bvh => export::to_bvh(&model, &frames).map_err(anyhow::Error::msg)?.into_bytes(),
         Format::Csv => export::to_csv(&model.skeleton()?.names, &frames).into_bytes(),
         Format::Jsonl => export::to_touch_trace(&frames, model.fps, model.max_turn_rad).into_bytes(),
-        Format::Xdf => super::xdf::to_xdf(&model, s, &frames, &store.events(id)?).map_err(anyhow::Error::msg)?,
+        Format::Xdf => super::xdf::to_xdf(&model, s, &frames, &store.events(id)?, &store.clock_offsets(id)?)
+            .map_err(anyhow::Error::msg)?,
     };
     std::fs::write(path, bytes).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
     Ok(frames.len())

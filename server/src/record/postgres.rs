@@ -11,7 +11,7 @@ use postgres::types::{ToSql, Type};
 use postgres::{Client, NoTls, Row};
 
 use super::rows::{
-    AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionRow, SessionSummary,
+    AnswerRow, Batch, ClockOffsetRow, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionRow, SessionSummary,
     StepRow, TokenRow,
 };
 use super::schema::{self, Dialect, FRAME_COLUMNS, Migration};
@@ -76,6 +76,8 @@ fn summary(row: &Row) -> SessionSummary {
         frames: row.get(13),
         last_frame_ms: row.get(14),
         marks: row.get(15),
+        clock_offset_ms: row.get(17),
+        clock_uncertainty_ms: row.get(18),
     }
 }
 
@@ -307,6 +309,13 @@ impl Store for PostgresStore {
             )
             .map_err(err)?;
         }
+        for c in &batch.clocks {
+            tx.execute(
+                schema::INSERT_CLOCK_OFFSET,
+                &[&c.session_id, &c.server_time_ms, &c.offset_ms, &c.uncertainty_ms, &c.probes],
+            )
+            .map_err(err)?;
+        }
         for l in &batch.lost {
             tx.execute(schema::ADD_LOST, &[&l.session_id, &l.frames, &l.events]).map_err(err)?;
         }
@@ -348,6 +357,20 @@ impl Store for PostgresStore {
                 label: r.get(4),
                 data: r.get(5),
                 client_time_ms: r.get(6),
+            })
+            .collect())
+    }
+
+    fn clock_offsets(&mut self, session_id: &str) -> Result<Vec<ClockOffsetRow>, StoreError> {
+        let rows = self.client.query(schema::SELECT_CLOCK_OFFSETS, &[&session_id]).map_err(err)?;
+        Ok(rows
+            .iter()
+            .map(|r| ClockOffsetRow {
+                session_id: r.get(0),
+                server_time_ms: r.get(1),
+                offset_ms: r.get(2),
+                uncertainty_ms: r.get(3),
+                probes: r.get(4),
             })
             .collect())
     }

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use tracing::{error, info, warn};
 
-use super::rows::{Batch, EndRow, EventRow, FrameRow, LostRow, ModelRow, RunRow, SessionRow};
+use super::rows::{Batch, ClockOffsetRow, EndRow, EventRow, FrameRow, LostRow, ModelRow, RunRow, SessionRow};
 use super::store::{Store, StoreError};
 use crate::serve::tap::{Lost, RecorderHealth, TapShared};
 use crate::serve::{Tap, TapEvent};
@@ -309,6 +309,16 @@ impl Writer {
                     label: None,
                     data: None,
                     client_time_ms: None,
+                });
+            }
+            TapEvent::ClockOffset { session_id, estimate } => {
+                self.ensure_session(&session_id, now, batch);
+                batch.clocks.push(ClockOffsetRow {
+                    session_id,
+                    server_time_ms: estimate.server_time_ms,
+                    offset_ms: estimate.offset_ms,
+                    uncertainty_ms: estimate.uncertainty_ms,
+                    probes: i64::from(estimate.probes),
                 });
             }
             TapEvent::SessionEnded { session_id, reason, ended_ms } => {

@@ -95,6 +95,11 @@ pub struct SessionSummary {
     pub marks: i64,
     /// The last frame's server time.
     pub last_frame_ms: Option<i64>,
+    /// The client's clock minus the server's (ms) by the session's most certain clock estimate;
+    /// `None`: unknown (the client answered no clock probe).
+    pub clock_offset_ms: Option<f64>,
+    /// That estimate's uncertainty (ms: half its round trip).
+    pub clock_uncertainty_ms: Option<f64>,
 }
 
 impl SessionSummary {
@@ -276,6 +281,22 @@ pub struct EventRow {
     pub client_time_ms: Option<f64>,
 }
 
+/// One window of clock probes' estimate of a session's client clock (`clock_offsets`;
+/// `docs/protocol.md`, clock probes).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ClockOffsetRow {
+    /// The session.
+    pub session_id: String,
+    /// The server's clock halfway through the winning round trip (ms since the Unix epoch).
+    pub server_time_ms: f64,
+    /// The client's clock minus the server's (ms): `client_time_ms - offset_ms` is server time.
+    pub offset_ms: f64,
+    /// Half the winning round trip (ms): the offset is within this of the truth.
+    pub uncertainty_ms: f64,
+    /// Echoes the window had.
+    pub probes: i64,
+}
+
 /// Losses to add to a session's counts.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct LostRow {
@@ -309,6 +330,8 @@ pub struct Batch {
     pub frames: Vec<FrameRow>,
     /// Notices and marks.
     pub events: Vec<EventRow>,
+    /// Clock estimates.
+    pub clocks: Vec<ClockOffsetRow>,
     /// Losses.
     pub lost: Vec<LostRow>,
     /// Sessions ended (after their frames).
@@ -324,6 +347,7 @@ impl Batch {
             && self.sessions.is_empty()
             && self.frames.is_empty()
             && self.events.is_empty()
+            && self.clocks.is_empty()
             && self.lost.is_empty()
             && self.ended.is_empty()
             && self.heartbeat.is_none()

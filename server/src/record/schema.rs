@@ -5,7 +5,7 @@
 //! than this code's.
 
 /// The schema version this code writes.
-pub const SCHEMA_VERSION: i64 = 6;
+pub const SCHEMA_VERSION: i64 = 7;
 
 /// One step of the schema.
 pub struct Migration {
@@ -170,6 +170,19 @@ CREATE TABLE study_progress (
         description: "one clock with the lab: each frame's reading of LSL's clock (docs/lsl.md)",
         sql: "ALTER TABLE frames ADD COLUMN lsl_time_s DOUBLE PRECISION",
     },
+    Migration {
+        version: 7,
+        description: "one clock with the tablets: each session's clock offset estimates (docs/protocol.md)",
+        sql: "
+CREATE TABLE clock_offsets (
+    session_id TEXT NOT NULL,
+    server_time_ms DOUBLE PRECISION NOT NULL,
+    offset_ms DOUBLE PRECISION NOT NULL,
+    uncertainty_ms DOUBLE PRECISION NOT NULL,
+    probes BIGINT NOT NULL
+);
+CREATE INDEX clock_offsets_by_session ON clock_offsets (session_id, server_time_ms)",
+    },
 ];
 
 /// The SQL dialect of a backend.
@@ -288,8 +301,17 @@ pub const LIST_SESSIONS: &str = "SELECT s.session_id, s.run_id, s.participant, s
      s.model_name, s.model_hash, s.mode, s.started_ms, s.ended_ms, s.end_reason, s.frames_lost, s.events_lost, \
      (SELECT COUNT(*) FROM frames f WHERE f.session_id = s.session_id), \
      (SELECT MAX(f.server_time_ms) FROM frames f WHERE f.session_id = s.session_id), \
-     (SELECT COUNT(*) FROM events e WHERE e.session_id = s.session_id AND e.kind = 'mark'), s.condition \
+     (SELECT COUNT(*) FROM events e WHERE e.session_id = s.session_id AND e.kind = 'mark'), s.condition, \
+     (SELECT c.offset_ms FROM clock_offsets c WHERE c.session_id = s.session_id \
+      ORDER BY c.uncertainty_ms, c.server_time_ms LIMIT 1), \
+     (SELECT MIN(c.uncertainty_ms) FROM clock_offsets c WHERE c.session_id = s.session_id) \
      FROM sessions s WHERE (CAST($1 AS TEXT) IS NULL OR s.participant = $1) ORDER BY s.started_ms DESC, s.session_id";
+/// Inserts a clock offset estimate.
+pub const INSERT_CLOCK_OFFSET: &str = "INSERT INTO clock_offsets (session_id, server_time_ms, offset_ms, \
+     uncertainty_ms, probes) VALUES ($1, $2, $3, $4, $5)";
+/// A session's clock offset estimates in time order.
+pub const SELECT_CLOCK_OFFSETS: &str = "SELECT session_id, server_time_ms, offset_ms, uncertainty_ms, probes \
+     FROM clock_offsets WHERE session_id = $1 ORDER BY server_time_ms";
 /// The events of a session in order.
 pub const SELECT_EVENTS: &str = "SELECT time_ms, kind, message, seq, label, data, client_time_ms FROM events \
      WHERE session_id = $1 ORDER BY time_ms, event_id";

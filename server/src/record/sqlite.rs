@@ -7,7 +7,7 @@ use std::path::Path;
 use rusqlite::{Connection, OptionalExtension, params};
 
 use super::rows::{
-    AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionRow, SessionSummary,
+    AnswerRow, Batch, ClockOffsetRow, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionRow, SessionSummary,
     StepRow, TokenRow,
 };
 use super::schema::{self, Dialect, Migration};
@@ -86,6 +86,8 @@ impl SqliteStore {
             frames: row.get(13)?,
             last_frame_ms: row.get(14)?,
             marks: row.get(15)?,
+            clock_offset_ms: row.get(17)?,
+            clock_uncertainty_ms: row.get(18)?,
         })
     }
 }
@@ -267,6 +269,13 @@ impl Store for SqliteStore {
                 })
                 .map_err(err)?;
         }
+        for c in &batch.clocks {
+            tx.prepare_cached(&q(schema::INSERT_CLOCK_OFFSET))
+                .and_then(|mut s| {
+                    s.execute(params![c.session_id, c.server_time_ms, c.offset_ms, c.uncertainty_ms, c.probes])
+                })
+                .map_err(err)?;
+        }
         for l in &batch.lost {
             tx.execute(&q(&q(schema::ADD_LOST)), params![l.session_id, l.frames, l.events]).map_err(err)?;
         }
@@ -312,6 +321,22 @@ impl Store for SqliteStore {
                     label: r.get(4)?,
                     data: r.get(5)?,
                     client_time_ms: r.get(6)?,
+                })
+            })
+            .map_err(err)?;
+        rows.collect::<Result<_, _>>().map_err(err)
+    }
+
+    fn clock_offsets(&mut self, session_id: &str) -> Result<Vec<ClockOffsetRow>, StoreError> {
+        let mut statement = self.connection.prepare(&q(schema::SELECT_CLOCK_OFFSETS)).map_err(err)?;
+        let rows = statement
+            .query_map(params![session_id], |r| {
+                Ok(ClockOffsetRow {
+                    session_id: r.get(0)?,
+                    server_time_ms: r.get(1)?,
+                    offset_ms: r.get(2)?,
+                    uncertainty_ms: r.get(3)?,
+                    probes: r.get(4)?,
                 })
             })
             .map_err(err)?;

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use super::rows::{
-    AnswerRow, Batch, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionSummary, StepRow,
+    AnswerRow, Batch, ClockOffsetRow, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionSummary, StepRow,
     TokenRow,
 };
 use super::schema::{MIGRATIONS, Migration, SCHEMA_VERSION};
@@ -150,6 +150,9 @@ pub trait Store: Send {
 
     /// A session's events in time order.
     fn events(&mut self, session_id: &str) -> Result<Vec<EventRow>, StoreError>;
+
+    /// A session's clock offset estimates in time order (`docs/protocol.md`, clock probes).
+    fn clock_offsets(&mut self, session_id: &str) -> Result<Vec<ClockOffsetRow>, StoreError>;
 
     /// A model's description.
     fn model(&mut self, name: &str, hash: &str) -> Result<Option<ModelRow>, StoreError>;

@@ -2,13 +2,16 @@
 //! the pose, input and marker streams of `docs/lsl.md` with their headers, samples, clock offsets
 //! and footers, sample for sample what a LabRecorder beside the live server would have saved.
 //! Timestamps are the frames' LSL clock readings; a session recorded without LSL gets the
-//! server's wall clock (seconds since the Unix epoch) instead, and its headers say so.
+//! server's wall clock (seconds since the Unix epoch) instead, and its headers say so. A session
+//! whose client answered clock probes gets a fourth stream, the touches: each input at the time
+//! the tablet sampled it, on the tablet's clock, with the recorded clock offsets that map it onto
+//! the others' (as LabRecorder stores a remote device's stream; pyxdf applies them).
 
 use std::fmt::Write as _;
 
 use touchwalker_lsl::Element;
 
-use super::rows::{EventRow, FrameRow, ModelRow, SessionSummary};
+use super::rows::{ClockOffsetRow, EventRow, FrameRow, ModelRow, SessionSummary};
 use crate::lsl::layout;
 
 /// XDF's chunk tags.
@@ -79,6 +82,9 @@ struct Stream {
     header: Vec<Element>,
     timestamps: Vec<f64>,
     values: Values,
+    /// Clock offsets `(collection time, offset)` (s) that map the stream's clock onto the
+    /// recording's; empty: the same clock (offset 0 at the first and the last sample).
+    offsets: Vec<(f64, f64)>,
 }
 
 impl Stream {
@@ -104,19 +110,20 @@ impl Stream {
             }
             write_chunk(out, TAG_SAMPLES, &content);
         }
-        // The recording and the stream share one clock: every offset is zero, stated at the
-        // first and the last sample as LabRecorder states its measurements.
+        // A stream on the recording's clock: every offset is zero, stated at the first and the
+        // last sample as LabRecorder states its measurements.
         let first = self.timestamps.first().copied().unwrap_or(0.0);
         let last = self.timestamps.last().copied().unwrap_or(0.0);
-        for at in [first, last] {
+        let measured = if self.offsets.is_empty() { vec![(first, 0.0), (last, 0.0)] } else { self.offsets.clone() };
+        for (at, value) in &measured {
             let mut content = self.id.to_le_bytes().to_vec();
             content.extend(at.to_le_bytes());
-            content.extend(0.0f64.to_le_bytes());
+            content.extend(value.to_le_bytes());
             write_chunk(out, TAG_CLOCK_OFFSET, &content);
         }
-        let offsets = [first, last]
+        let offsets = measured
             .iter()
-            .map(|t| Element::node("offset", vec![Element::leaf("time", t), Element::leaf("value", 0)]))
+            .map(|(t, v)| Element::node("offset", vec![Element::leaf("time", t), Element::leaf("value", v)]))
             .collect();
         let footer = [
             Element::leaf("first_timestamp", first),
@@ -198,12 +205,13 @@ fn markers(session: &SessionSummary, events: &[EventRow]) -> Vec<(i64, String)> 
     out
 }
 
-/// The session as XDF bytes.
+/// The session as XDF bytes; `clocks` are its client clock estimates (none: no touch stream).
 pub fn to_xdf(
     model: &ModelRow,
     session: &SessionSummary,
     frames: &[FrameRow],
     events: &[EventRow],
+    clocks: &[ClockOffsetRow],
 ) -> Result<Vec<u8>, String> {
     let skeleton = model.skeleton().map_err(|e| format!("the model's skeleton: {e}"))?;
     let s = &session.session;
@@ -236,6 +244,7 @@ pub fn to_xdf(
         ),
         timestamps: timestamps.clone(),
         values: Values::Float(frames.iter().map(|f| layout::pose_sample(&f.pose())).collect()),
+        offsets: Vec::new(),
     };
     let input_channels = layout::input_channels();
     let mut input_desc = vec![layout::channels_element(&input_channels)];
@@ -256,6 +265,7 @@ pub fn to_xdf(
         ),
         timestamps,
         values: Values::Float(frames.iter().map(|f| layout::input_sample(seq(f), &f.step())).collect()),
+        offsets: Vec::new(),
     };
     let marks = markers(session, events);
     let marker_channel = [layout::Channel { label: "event".into(), unit: "json", kind: "Marker" }];
@@ -274,14 +284,67 @@ pub fn to_xdf(
         ),
         timestamps: marks.iter().map(|(ms, _)| on_clock(*ms)).collect(),
         values: Values::Text(marks.into_iter().map(|(_, text)| text).collect()),
+        offsets: Vec::new(),
     };
+    let touches = touch_stream(session, frames, clocks, offset, clock);
 
     let mut out = b"XDF:".to_vec();
     write_chunk(&mut out, TAG_FILE_HEADER, &xml(&[Element::leaf("version", "1.0")]));
-    for stream in [&pose, &input, &marker_stream] {
+    for stream in [Some(&pose), Some(&input), Some(&marker_stream), touches.as_ref()].into_iter().flatten() {
         stream.write(&mut out);
     }
     Ok(out)
+}
+
+/// The touches: every fresh input at its `client_time_ms` (s, the tablet's clock), with one
+/// clock offset per recorded estimate onto the recording's clock (`lsl_from_server_s` from the
+/// server's wall clock to it); `None` without estimates (the tablet's clock is unknown).
+fn touch_stream(
+    session: &SessionSummary,
+    frames: &[FrameRow],
+    clocks: &[ClockOffsetRow],
+    lsl_from_server_s: f64,
+    clock: &str,
+) -> Option<Stream> {
+    let best = clocks.iter().min_by(|a, b| a.uncertainty_ms.total_cmp(&b.uncertainty_ms))?;
+    let s = &session.session;
+    let participant = s.participant.as_deref();
+    let fresh: Vec<&FrameRow> = frames.iter().filter(|f| !f.reused && f.client_time_ms.is_some()).collect();
+    let seq = |f: &FrameRow| f.input_seq.and_then(|s| u64::try_from(s).ok());
+    let timestamps: Vec<f64> = fresh.iter().filter_map(|f| f.client_time_ms).map(|ms| ms / 1e3).collect();
+    let offsets = clocks
+        .iter()
+        .map(|c| ((c.server_time_ms + c.offset_ms) / 1e3, lsl_from_server_s - c.offset_ms / 1e3))
+        .collect();
+    let channels = layout::input_channels();
+    let mut desc = vec![layout::channels_element(&channels)];
+    desc.extend(layout::session_elements(&s.session_id, participant, &s.condition));
+    desc.push(Element::node(
+        "clock_offset",
+        vec![
+            Element::leaf("method", "min-round-trip clock probes (docs/protocol.md)"),
+            Element::leaf("offset_ms", best.offset_ms),
+            Element::leaf("uncertainty_ms", best.uncertainty_ms),
+            Element::leaf("estimates", clocks.len()),
+        ],
+    ));
+    Some(Stream {
+        id: 4,
+        header: header(
+            layout::stream_name(participant, &s.session_id, "touches"),
+            layout::TOUCH_TYPE,
+            channels.len(),
+            0.0,
+            "float32",
+            layout::source_id(participant, &s.session_id, "touches"),
+            timestamps.first().copied().unwrap_or(0.0),
+            &format!("tablet (client_time_ms / 1000); its clock offsets map it onto {clock}"),
+            desc,
+        ),
+        timestamps,
+        values: Values::Float(fresh.iter().map(|f| layout::input_sample(seq(f), &f.step())).collect()),
+        offsets,
+    })
 }
 
 #[cfg(test)]

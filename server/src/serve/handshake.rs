@@ -43,7 +43,12 @@ pub(crate) async fn refuse(app: &App, reader: &mut Reader, writer: &mut Writer, 
 }
 
 /// The hello from `peer`: checks it and claims a new or resumed session; `None` when refused.
-pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writer, peer: IpAddr) -> Option<Claimed> {
+pub(crate) async fn admit(
+    app: &Arc<App>,
+    reader: &mut Reader,
+    writer: &mut Writer,
+    peer: IpAddr,
+) -> Option<(Claimed, bool)> {
     let hello_timeout = Config::secs(app.config.hello_timeout_secs);
     let deadline = Instant::now() + hello_timeout;
     let mut shutdown = app.shutdown.clone();
@@ -86,6 +91,8 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
             let kind = match other {
                 ClientMessage::Input(_) => "input",
                 ClientMessage::Mark(_) => "mark",
+                ClientMessage::Move(_) => "move",
+                ClientMessage::ClockEcho(_) => "clock_echo",
                 _ => "bye",
             };
             let message = format!("the first message must be a hello, not {kind}");
@@ -246,7 +253,7 @@ pub(crate) async fn admit(app: &Arc<App>, reader: &mut Reader, writer: &mut Writ
         "session {}",
         if claimed.resumed { "resumed" } else { "opened" }
     );
-    Some(claimed)
+    Some((claimed, hello.clock_probes))
 }
 
 /// A session another server saved, claimed from the shared store with a fresh resume token and

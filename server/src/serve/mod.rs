@@ -12,6 +12,7 @@
 //! - [`session`]: a session's message loop and send task; [`gate`]: the future wrapper that keeps
 //!   their quiet branches from being polled on every wake-up; [`budget`]: what a session may
 //!   make the server store (marks a second, refusals as one row per kind a second).
+//! - [`clock`]: a connection's clock probes and the client's clock offset their echoes give.
 //! - [`lifetime`]: what happens to a session whose connection goes (resume grace).
 //! - [`listener`]: TCP accept: per-address limits, every request head's deadline, socket options,
 //!   the queue of connections waiting for their hello;
@@ -43,6 +44,7 @@ pub(crate) mod adapter;
 mod awake;
 pub mod baseline;
 mod budget;
+pub mod clock;
 pub mod conditions;
 pub mod config;
 mod connection;

@@ -22,6 +22,7 @@ use tracing::{Instrument, debug, info};
 use super::App;
 use super::adapter::{InputCheck, event, input_from_wire, loggable, relocation_from_wire, step_error_event};
 use super::budget::{MarkBudget, RefusalLog};
+use super::clock::ClockProbes;
 use super::config::Config;
 use super::connection::{Connection, Reader, Received, Writer};
 use super::gate::Gated;
@@ -185,20 +186,27 @@ pub(crate) async fn run(connection: Connection, app: Arc<App>, pending: HelloGua
             }
         };
         drop(pending);
-        let Some(claimed) = admitted else {
+        let Some((claimed, clock_probes)) = admitted else {
             return;
         };
-        serve_session(&app, claimed, reader, writer).await;
+        let probes = clock_probes.then(|| Arc::new(ClockProbes::default()));
+        serve_session(&app, claimed, probes, reader, writer).await;
     }
     .instrument(span)
     .await;
 }
 
-async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, writer: Writer) {
+async fn serve_session(
+    app: &Arc<App>,
+    claimed: Claimed,
+    probes: Option<Arc<ClockProbes>>,
+    mut reader: Reader,
+    writer: Writer,
+) {
     let (out, queue) = mpsc::channel(app.config.outgoing_queue);
     let heartbeat = Config::secs(app.config.heartbeat_secs);
-    let mut sender =
-        Gated::new(tokio::spawn(send_loop(writer, queue, Arc::clone(&claimed.link), heartbeat).in_current_span()));
+    let sending = send_loop(writer, queue, Arc::clone(&claimed.link), heartbeat, probes.clone());
+    let mut sender = Gated::new(tokio::spawn(sending.in_current_span()));
     let idle = Config::secs(app.config.idle_timeout_secs);
     let mut watch = Watch::new(app.shutdown.clone(), app.draining.subscribe(), Arc::clone(&claimed.taken_over), idle);
     let mut sender_finished = false;
@@ -215,10 +223,13 @@ async fn serve_session(app: &Arc<App>, claimed: Claimed, mut reader: Reader, wri
         };
         watch.heard();
         budget.refusals.flush_due(std::time::Instant::now(), |row| app.record(row));
-        if let Err(end) = handle(app, &claimed, received, &out, &mut watch, &mut budget).await {
+        if let Err(end) = handle(app, &claimed, probes.as_deref(), received, &out, &mut watch, &mut budget).await {
             break end;
         }
     };
+    if let Some(estimate) = probes.as_ref().and_then(|p| p.finish()) {
+        app.record(TapEvent::clock_offset(&claimed.id, estimate));
+    }
     budget.refusals.flush(|row| app.record(row));
     let gone = match &end {
         End::TakenOver => Some("another connection resumed the session".to_owned()),
@@ -360,6 +371,7 @@ pub(crate) async fn move_session(app: &Arc<App>, id: &str, epoch: u64) -> bool {
 async fn handle(
     app: &App,
     claimed: &Claimed,
+    probes: Option<&ClockProbes>,
     received: Received,
     out: &mpsc::Sender<Outgoing>,
     watch: &mut Watch,
@@ -384,6 +396,26 @@ async fn handle(
             queue(app, &claimed.id, out, watch, &mut budget.refusals, ServerMessage::Event(e)).await
         }
         ClientMessage::Input(input) => apply_input(app, claimed, input, out, watch, &mut budget.refusals).await,
+        ClientMessage::ClockEcho(echo) => {
+            let answer = match probes {
+                Some(probes) => probes.echo(&echo),
+                None => Err(format!(
+                    "clock_echo for probe {}, but this connection's hello did not ask for clock probes; it was ignored",
+                    echo.probe
+                )),
+            };
+            match answer {
+                Ok(Some(estimate)) => {
+                    app.record(TapEvent::clock_offset(&claimed.id, estimate));
+                    Ok(())
+                }
+                Ok(None) => Ok(()),
+                Err(message) => {
+                    let e = event(EventCode::BadMessage, message, None);
+                    queue(app, &claimed.id, out, watch, &mut budget.refusals, ServerMessage::Event(e)).await
+                }
+            }
+        }
         ClientMessage::Mark(mark) => match TapEvent::mark(&claimed.id, mark) {
             Ok(mark) => match budget.record_mark(app, &claimed.id, mark) {
                 None => Ok(()),
@@ -482,14 +514,17 @@ async fn apply_input(
     }
 }
 
-/// Sends queued messages, the realtime outbox and heartbeat pings until the queue closes or a
-/// write fails.
+/// Sends queued messages, clock probes (when the hello asked for them), the realtime outbox and
+/// heartbeat pings until the queue closes or a write fails.
 async fn send_loop(
     mut writer: Writer,
     mut queue: mpsc::Receiver<Outgoing>,
     link: Arc<SessionLink>,
     heartbeat: Duration,
+    probes: Option<Arc<ClockProbes>>,
 ) {
+    // The first probe at once; the next as `next_delay` says (gated like the heartbeat).
+    let mut next_probe = Gated::new(Box::pin(tokio::time::sleep(Duration::ZERO)));
     let mut ping = tokio::time::interval_at(Instant::now() + heartbeat, heartbeat);
     // The queue and the heartbeat are polled only when they woke the task (most wake-ups are the
     // outbox's, once a tick).
@@ -512,6 +547,15 @@ async fn send_loop(
                     let _ = writer.close(code, &reason).await;
                     return;
                 }
+            },
+            () = &mut next_probe, if probes.is_some() => match &probes {
+                Some(probes) => {
+                    // Stamped as it goes out, on the network path: never behind a tick.
+                    let probe = probes.next_probe();
+                    next_probe.get_mut().as_mut().reset(Instant::now() + probes.next_delay());
+                    writer.send(&ServerMessage::ClockProbe(probe)).await
+                }
+                None => Ok(()),
             },
             () = &mut ready => {
                 ready.set(link.ready.notified());

@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 
 use touchwalker_proto::{Condition, Event, EventCode, Input, Mark, Mode, Pose};
 
+use super::clock::ClockEstimate;
 use super::metrics::Metrics;
 use super::source::SourceInfo;
 use crate::runtime::StepInput;
@@ -94,6 +95,13 @@ pub enum TapEvent {
         /// Its data as JSON text, if any.
         data: Option<String>,
     },
+    /// One window of clock probes' estimate of the session's client clock (`serve::clock`).
+    ClockOffset {
+        /// The session.
+        session_id: String,
+        /// The estimate.
+        estimate: ClockEstimate,
+    },
     /// A session ended (its state is gone).
     SessionEnded {
         /// The session.
@@ -161,6 +169,11 @@ impl TapEvent {
         })
     }
 
+    /// A clock offset estimate of session `session_id`.
+    pub fn clock_offset(session_id: &str, estimate: ClockEstimate) -> Self {
+        Self::ClockOffset { session_id: session_id.to_owned(), estimate }
+    }
+
     /// Whether a client's messages cause it (a notice or a mark: the kinds a client could send
     /// without end); these take places in the queue's client-caused share.
     pub fn is_client_caused(&self) -> bool {
@@ -174,6 +187,7 @@ impl TapEvent {
             | Self::Frame { session_id, .. }
             | Self::Notice { session_id, .. }
             | Self::Mark { session_id, .. }
+            | Self::ClockOffset { session_id, .. }
             | Self::SessionEnded { session_id, .. }
             | Self::SessionMoved { session_id, .. } => session_id,
         }

@@ -29,6 +29,7 @@ pub fn read_client_frame(frame: &WireFrame, encoding: Encoding, max_message_byte
         }
         ClientMessage::Mark(mark) => mark.validate(),
         ClientMessage::Move(wire) => relocation_from_wire(&wire).map(|_| ()).map_err(|e| e.message),
+        ClientMessage::ClockEcho(echo) => echo.validate(),
         ClientMessage::Hello(_) | ClientMessage::Bye(_) => Ok(()),
     }
 }

@@ -236,7 +236,7 @@ impl TapObserver for Live {
                     w.end_reason = Some(reason.clone());
                 }
             }
-            TapEvent::Notice { .. } => {}
+            TapEvent::Notice { .. } | TapEvent::ClockOffset { .. } => {}
         });
     }
 

@@ -170,6 +170,26 @@ pub struct Study {
     closing: AtomicBool,
     /// Bumped at every change (the dashboard's stream sends when it moves).
     pub version: AtomicU64,
+    /// Told of every step start and end as it is recorded (the LSL marker stream), once set.
+    pub step_observer: std::sync::OnceLock<Arc<dyn StepObserver>>,
+}
+
+/// A study step started or ended (`event` is `study_step_start` or `study_step_end`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepChange {
+    /// `study_step_start` or `study_step_end`.
+    pub event: &'static str,
+    /// The step as recorded, with its times.
+    pub step: StepRow,
+    /// The participant's condition order.
+    pub order: Vec<String>,
+}
+
+/// Something that watches the study's steps start and end (called with the study's lock held:
+/// it must only note and return).
+pub trait StepObserver: Send + Sync {
+    /// A step started or ended.
+    fn step_changed(&self, change: &StepChange);
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -324,6 +344,7 @@ impl Study {
             ended: AtomicBool::new(false),
             closing: AtomicBool::new(false),
             version: AtomicU64::new(1),
+            step_observer: std::sync::OnceLock::new(),
         })
     }
 
@@ -508,7 +529,18 @@ impl Study {
             .find(|p| p.label == label)
             .ok_or_else(|| Refusal::new(404, format!("there is no participant `{label}` in this study")))?;
         let mut store = lock(&self.store);
+        let before = p.times.clone();
         let out = f(p, store.as_mut())?;
+        if let Some(observer) = self.step_observer.get() {
+            for (index, (was, now)) in before.iter().zip(&p.times).enumerate() {
+                let starts = (was.0.is_none() && now.0.is_some()).then_some("study_step_start");
+                let ends = (was.1.is_none() && now.1.is_some()).then_some("study_step_end");
+                for event in starts.into_iter().chain(ends) {
+                    let step = Self::step_row(p, index);
+                    observer.step_changed(&StepChange { event, step, order: p.order.clone() });
+                }
+            }
+        }
         self.changed();
         Ok(out)
     }

@@ -256,6 +256,7 @@ pub fn hello(mode: Mode) -> ClientHello {
         mode,
         resume_token: None,
         condition: None,
+        clock_probes: false,
     }
 }
 
