@@ -258,27 +258,30 @@ def test_the_xdf_export_loads_into_mne_with_the_marks_as_annotations(lab):
     raw = mne.io.RawArray(pose["time_series"].T.astype(np.float64),
                           mne.create_info(labels, rate, ch_types="misc"), verbose="error")
     texts = [json.loads(m[0]) for m in markers["time_series"]]
-    onsets = markers["time_stamps"] - stamps[0]
-    inside = (onsets >= 0) & (onsets <= stamps[-1] - stamps[0])
-    descriptions = [m.get("label") or m["event"] for m in texts]
-    raw.set_annotations(mne.Annotations(onsets[inside], 0.0, np.array(descriptions)[inside]))
+    annotations = mne.Annotations(markers["time_stamps"] - stamps[0], 0.0, [m.get("label") or m["event"] for m in texts])
 
     frames = frames_of(db, task)
     assert raw.ch_names[:len(POSE_HEAD)] == POSE_HEAD and len(raw.ch_names) == pose["time_series"].shape[1]
     assert np.array_equal(raw.get_data(picks=["tick"])[0], [f["tick"] for f in frames])
     assert np.array_equal(raw.get_data(picks=["root_x"])[0], np.float32([f["root_x"] for f in frames]))
-    # Each mark's onset is its recorded time (server ms) on the LSL clock, from the first pose.
-    # (the export's offset from server to LSL clock: the upper median over the frames)
+    # Each mark's onset is its recorded time (server ms) on the LSL clock, from the first pose
+    # (the export's offset from server to LSL clock: the upper median over the frames).
     differences = sorted(f["lsl_time_s"] - f["server_time_ms"] / 1e3 for f in frames)
     lsl_from_server = differences[len(differences) // 2]
     with sqlite3.connect(db) as c:
         marks = c.execute("SELECT label, time_ms FROM events WHERE session_id = ? AND kind = 'mark' "
                           "ORDER BY time_ms, event_id", (task,)).fetchall()
     expected = [(label, t / 1e3 + lsl_from_server - frames[0]["lsl_time_s"]) for label, t in marks]
-    kept = [e for e in expected if e[0].startswith("task:") and 0 <= e[1] <= stamps[-1] - stamps[0]]
-    got = [(a["description"], a["onset"]) for a in raw.annotations if a["description"].startswith("task:")]
-    assert [g[0] for g in got] == [e[0] for e in kept] and "task:stage_start" in [g[0] for g in got]
-    assert np.allclose([g[1] for g in got], [e[1] for e in kept], atol=1e-6)
+    got = [(a["description"], a["onset"]) for a in annotations if a["description"].startswith("task:")]
+    assert [g[0] for g in got] == [e[0] for e in expected] and "task:stage_start" in [g[0] for g in got]
+    assert np.allclose([g[1] for g in got], [e[1] for e in expected], atol=1e-6)
+    # On the Raw, MNE keeps the annotations within the data, at their onsets (a lockstep stage's
+    # start mark comes a few ms before its first step, its end mark a few after its last).
+    raw.set_annotations(annotations, verbose="error")
+    onset_of = dict(zip(annotations.description, annotations.onset))
+    inside = [d for o, d in zip(annotations.onset, annotations.description) if 0 <= o <= stamps[-1] - stamps[0]]
+    assert set(inside) <= set(raw.annotations.description)
+    assert all(0 <= o == onset_of[d] for o, d in zip(raw.annotations.onset, raw.annotations.description))
 
 
 def test_touches_are_on_the_lab_clock_by_the_recorded_clock_offsets(lab):

@@ -1,7 +1,8 @@
 // The tablet's clock on the server's (docs/protocol.md, clock probes; docs/lsl.md): the page's
 // clock is shifted by a known amount (performance.now, the clock of its inputs' client_time_ms),
-// and the offset the server records from its probes must match it within 5 ms, on loopback and
-// behind a proxy that delays every chunk each way by 25 ms plus up to 10 ms of jitter.
+// and the session's best offset the server records from its probes in the first 6 s (the start
+// burst and one window after it) must match it within 5 ms, on loopback and behind a proxy that
+// delays every chunk each way by 25 ms plus up to 10 ms of jitter.
 import assert from 'node:assert/strict';
 import { execFileSync } from 'node:child_process';
 import fs from 'node:fs';
@@ -17,6 +18,9 @@ const TOLERANCE_MS = 5;
 function serverBinary() {
   return process.env.TOUCHWALKER_SERVER || path.join(REPO, 'target/release/touchwalker-server');
 }
+
+/** How long a session runs before its estimate is read: the burst (1 s) and a window (5 s). */
+const MEASURE_MS = 6500;
 
 /** The recording's summary of `sessionId` once it has a clock estimate (polled). */
 async function clockOf(db, sessionId) {
@@ -63,6 +67,9 @@ describe('the tablet clock measured against a known injected offset', () => {
       const s = window.touchwalker?.state();
       return s?.connected ? s : null;
     }, 'a session', 20_000);
+    // Headless Chromium renders in software: drawing at full rate starves the page's handlers.
+    await page.evaluate(() => window.touchwalker.limitDrawing(5));
+    await sleep(MEASURE_MS);
     // The page's clock is performance.now() + SHIFT_MS, and performance.now() is the wall clock
     // minus performance.timeOrigin: so the client's clock minus the server's is SHIFT_MS - timeOrigin.
     const timeOrigin = await page.evaluate(() => performance.timeOrigin);

@@ -20,6 +20,9 @@ const TAG_STREAM_HEADER: u16 = 2;
 const TAG_SAMPLES: u16 = 3;
 const TAG_CLOCK_OFFSET: u16 = 4;
 const TAG_STREAM_FOOTER: u16 = 6;
+/// A clock estimate goes into the touch stream's offsets when its uncertainty is at most twice the
+/// best's, or this much more (ms).
+const USABLE_MARGIN_MS: f64 = 5.0;
 /// Samples per `Samples` chunk at most.
 const SAMPLES_PER_CHUNK: usize = 1024;
 
@@ -298,7 +301,9 @@ pub fn to_xdf(
 
 /// The touches: every fresh input at its `client_time_ms` (s, the tablet's clock), with one
 /// clock offset per recorded estimate onto the recording's clock (`lsl_from_server_s` from the
-/// server's wall clock to it); `None` without estimates (the tablet's clock is unknown).
+/// server's wall clock to it), leaving out estimates much less certain than the best (a window
+/// whose every echo came late would pull pyxdf's fit off); `None` without estimates (the tablet's
+/// clock is unknown).
 fn touch_stream(
     session: &SessionSummary,
     frames: &[FrameRow],
@@ -312,8 +317,10 @@ fn touch_stream(
     let fresh: Vec<&FrameRow> = frames.iter().filter(|f| !f.reused && f.client_time_ms.is_some()).collect();
     let seq = |f: &FrameRow| f.input_seq.and_then(|s| u64::try_from(s).ok());
     let timestamps: Vec<f64> = fresh.iter().filter_map(|f| f.client_time_ms).map(|ms| ms / 1e3).collect();
+    let usable = (2.0 * best.uncertainty_ms).max(best.uncertainty_ms + USABLE_MARGIN_MS);
     let offsets = clocks
         .iter()
+        .filter(|c| c.uncertainty_ms <= usable)
         .map(|c| ((c.server_time_ms + c.offset_ms) / 1e3, lsl_from_server_s - c.offset_ms / 1e3))
         .collect();
     let channels = layout::input_channels();

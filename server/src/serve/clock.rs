@@ -13,11 +13,12 @@ use touchwalker_proto::{ClockEcho, ClockProbe};
 
 /// Probes sent at a connection's start, [`BURST_SPACING`] apart: the first window.
 pub const BURST_PROBES: u32 = 10;
-/// Between the probes of the start burst.
-pub const BURST_SPACING: Duration = Duration::from_millis(50);
+/// Between the probes of the start burst (a page is often busy for a while after its hello: the
+/// burst is spread over a second).
+pub const BURST_SPACING: Duration = Duration::from_millis(100);
 /// Between the probes after the burst.
-pub const PROBE_EVERY: Duration = Duration::from_secs(2);
-/// Probes per window after the burst (one estimate recorded per window: 10 s).
+pub const PROBE_EVERY: Duration = Duration::from_secs(1);
+/// Probes per window after the burst (one estimate recorded per window: 5 s).
 pub const WINDOW_PROBES: u32 = 5;
 /// Probes remembered while unanswered; an echo of an older one is refused.
 const OUTSTANDING: usize = 16;
