@@ -8,8 +8,8 @@
 use std::collections::VecDeque;
 
 use touchwalker_proto::{
-    ClientHello, ClientMessage, ClockEcho, CodecError, Condition, Encoding, Event, EventCode, Input, Mode, PROTOCOL_VERSION, Pose,
-    Secret, ServerHello, ServerMessage, WireFrame, codec,
+    ClientHello, ClientMessage, ClockEcho, CodecError, Condition, Encoding, Event, EventCode, Input, Mode,
+    PROTOCOL_VERSION, Pose, Secret, ServerHello, ServerMessage, WireFrame, codec,
 };
 
 use crate::input::FeetInput;
@@ -353,7 +353,9 @@ impl ProtocolClient {
                 self.phase = Phase::Ready;
                 Ok(Received::Hello { resumed })
             }
-            ServerMessage::Pose(_) | ServerMessage::ClockProbe(_) if self.phase == Phase::Ended => Ok(Received::AfterBye),
+            ServerMessage::Pose(_) | ServerMessage::ClockProbe(_) if self.phase == Phase::Ended => {
+                Ok(Received::AfterBye)
+            }
             ServerMessage::ClockProbe(probe) => {
                 if self.phase != Phase::Ready || !self.config.clock_probes {
                     return Err(ProtocolError::Unexpected { message: "clock probe", phase: self.phase });

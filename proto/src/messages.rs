@@ -492,7 +492,9 @@ impl ClockEcho {
             return Err(format!("clock_echo client_time_ms is {t}, not a finite number"));
         }
         if t.abs() > CLOCK_ECHO_MAX_MS {
-            return Err(format!("clock_echo client_time_ms is {t}, beyond the {CLOCK_ECHO_MAX_MS:e} ms a clock may read"));
+            return Err(format!(
+                "clock_echo client_time_ms is {t}, beyond the {CLOCK_ECHO_MAX_MS:e} ms a clock may read"
+            ));
         }
         Ok(())
     }

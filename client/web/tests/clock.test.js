@@ -1,7 +1,7 @@
 // The tablet's clock on the server's (docs/protocol.md, clock probes; docs/lsl.md): the page's
 // clock is shifted by a known amount (performance.now, the clock of its inputs' client_time_ms),
-// and the session's best offset the server records from its probes in the first 6 s (the start
-// burst and one window after it) must match it within 5 ms, on loopback and behind a proxy that
+// and the session's best offset the server records from its probes in its first 11.5 s (the start
+// burst and two windows after it, 30 probes) must match it within 5 ms, on loopback and behind a proxy that
 // delays every chunk each way by 25 ms plus up to 10 ms of jitter.
 import assert from 'node:assert/strict';
 import { execFileSync } from 'node:child_process';
@@ -19,8 +19,8 @@ function serverBinary() {
   return process.env.TOUCHWALKER_SERVER || path.join(REPO, 'target/release/touchwalker-server');
 }
 
-/** How long a session runs before its estimate is read: the burst (1 s) and a window (5 s). */
-const MEASURE_MS = 6500;
+/** How long a session runs before its estimate is read: the burst (1 s) and two windows (5 s each). */
+const MEASURE_MS = 11_500;
 
 /** The recording's summary of `sessionId` once it has a clock estimate (polled). */
 async function clockOf(db, sessionId) {
@@ -39,6 +39,8 @@ describe('the tablet clock measured against a known injected offset', () => {
   let browser;
   let work;
   let db;
+  /** What each path measured: the recorded estimate and the offset the shift makes. */
+  const measured = {};
 
   before(async () => {
     work = fs.mkdtempSync(path.join(os.tmpdir(), 'touchwalker-clock-'));
@@ -46,10 +48,19 @@ describe('the tablet clock measured against a known injected offset', () => {
     server = await startServer({ env: { TOUCHWALKER_RECORD: db, TOUCHWALKER_RECORD_BATCH_MS: '50' } });
     proxy = await startProxy(server, { delayMs: 25, jitterMs: 10 });
     browser = await startBrowser();
-    await browser.page.addInitScript((shift) => {
+    await browser.page.context().addInitScript((shift) => {
+      // The page's one clock: performance.now() and the events' time stamps (touches, messages).
       const now = performance.now.bind(performance);
       performance.now = () => now() + shift;
+      const stamp = Object.getOwnPropertyDescriptor(Event.prototype, 'timeStamp').get;
+      Object.defineProperty(Event.prototype, 'timeStamp', { get() { return stamp.call(this) + shift; } });
     }, SHIFT_MS);
+    // Both paths at once (a page each), so the file takes one measuring time.
+    const pages = [browser.page, await browser.page.context().newPage()];
+    const urls = { loopback: `http://${server.host}:${server.port}/`, proxy: proxy.url };
+    await Promise.all(Object.entries(urls).map(async ([name, url], i) => {
+      measured[name] = await measure(pages[i], url);
+    }));
   });
 
   after(async () => {
@@ -59,9 +70,8 @@ describe('the tablet clock measured against a known injected offset', () => {
     if (work) fs.rmSync(work, { recursive: true, force: true });
   });
 
-  /** Opens the page at `url`; the recorded estimate and the offset the shift makes. */
-  async function measure(url) {
-    const { page } = browser;
+  /** Opens `page` at `url`; the recorded estimate and the offset the shift makes. */
+  async function measure(page, url) {
     await page.goto(url);
     const state = await waitFor(page, () => {
       const s = window.touchwalker?.state();
@@ -77,16 +87,16 @@ describe('the tablet clock measured against a known injected offset', () => {
     return { row, expected: SHIFT_MS - timeOrigin };
   }
 
-  it('within 5 ms on loopback', async () => {
-    const { row, expected } = await measure(`http://${server.host}:${server.port}/`);
+  it('within 5 ms on loopback', () => {
+    const { row, expected } = measured.loopback;
     const error = row.clock_offset_ms - expected;
     console.log(`loopback: error ${error.toFixed(3)} ms, uncertainty ${row.clock_uncertainty_ms.toFixed(3)} ms`);
     assert.ok(Math.abs(error) < TOLERANCE_MS, `offset ${row.clock_offset_ms} ms, expected ${expected} ms`);
     assert.ok(Math.abs(error) <= row.clock_uncertainty_ms + 1, 'the stated uncertainty covers the error');
   });
 
-  it('within 5 ms behind a delay proxy with jitter (25 ms + up to 10 ms each way)', async () => {
-    const { row, expected } = await measure(proxy.url);
+  it('within 5 ms behind a delay proxy with jitter (25 ms + up to 10 ms each way)', () => {
+    const { row, expected } = measured.proxy;
     const error = row.clock_offset_ms - expected;
     console.log(`delay proxy: error ${error.toFixed(3)} ms, uncertainty ${row.clock_uncertainty_ms.toFixed(3)} ms`);
     assert.ok(row.clock_uncertainty_ms >= 25, `the round trip passed the proxy: ${row.clock_uncertainty_ms} ms`);

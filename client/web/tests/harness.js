@@ -133,6 +133,9 @@ export async function startProxy(target, { delayMs = 0, jitterMs = 0 } = {}) {
     client.on('close', () => upstream.destroy());
     upstream.on('close', () => client.destroy());
     if (delayMs || jitterMs) {
+      // No Nagle: a small write (an echo) would wait for the last one's ACK, a delayed ACK's 40 ms.
+      client.setNoDelay(true);
+      upstream.setNoDelay(true);
       delayedPipe(client, upstream, delayMs, jitterMs);
       delayedPipe(upstream, client, delayMs, jitterMs);
     } else {

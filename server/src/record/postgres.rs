@@ -11,8 +11,8 @@ use postgres::types::{ToSql, Type};
 use postgres::{Client, NoTls, Row};
 
 use super::rows::{
-    AnswerRow, Batch, ClockOffsetRow, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionRow, SessionSummary,
-    StepRow, TokenRow,
+    AnswerRow, Batch, ClockOffsetRow, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionRow,
+    SessionSummary, StepRow, TokenRow,
 };
 use super::schema::{self, Dialect, FRAME_COLUMNS, Migration};
 use super::store::{OpenRun, SessionFilter, Store, StoreError};

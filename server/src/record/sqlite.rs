@@ -7,8 +7,8 @@ use std::path::Path;
 use rusqlite::{Connection, OptionalExtension, params};
 
 use super::rows::{
-    AnswerRow, Batch, ClockOffsetRow, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionRow, SessionSummary,
-    StepRow, TokenRow,
+    AnswerRow, Batch, ClockOffsetRow, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionRow,
+    SessionSummary, StepRow, TokenRow,
 };
 use super::schema::{self, Dialect, Migration};
 use super::store::{OpenRun, SessionFilter, Store, StoreError};

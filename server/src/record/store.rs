@@ -4,8 +4,8 @@
 use std::path::PathBuf;
 
 use super::rows::{
-    AnswerRow, Batch, ClockOffsetRow, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow, SessionSummary, StepRow,
-    TokenRow,
+    AnswerRow, Batch, ClockOffsetRow, EventRow, FrameRow, ModelRow, ParticipantRow, ProgressRow, RunRow,
+    SessionSummary, StepRow, TokenRow,
 };
 use super::schema::{MIGRATIONS, Migration, SCHEMA_VERSION};
 

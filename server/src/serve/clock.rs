@@ -17,9 +17,9 @@ pub const BURST_PROBES: u32 = 10;
 /// burst is spread over a second).
 pub const BURST_SPACING: Duration = Duration::from_millis(100);
 /// Between the probes after the burst.
-pub const PROBE_EVERY: Duration = Duration::from_secs(1);
+pub const PROBE_EVERY: Duration = Duration::from_millis(500);
 /// Probes per window after the burst (one estimate recorded per window: 5 s).
-pub const WINDOW_PROBES: u32 = 5;
+pub const WINDOW_PROBES: u32 = 10;
 /// Probes remembered while unanswered; an echo of an older one is refused.
 const OUTSTANDING: usize = 16;
 
