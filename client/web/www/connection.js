@@ -81,10 +81,7 @@ export class Link {
       this.unansweredSinceMs = null;
       const data = typeof event.data === 'string' ? new TextEncoder().encode(event.data) : new Uint8Array(event.data);
       const client = this.options.client();
-      // The message's arrival (its event's time stamp, on performance.now()'s clock), not when a
-      // busy page got to it: what a clock probe's echo must carry.
-      const at = event.timeStamp > 0 ? Math.min(event.timeStamp, performance.now()) : performance.now();
-      const message = JSON.parse(client.receive(data, at));
+      const message = JSON.parse(client.receive(data, performance.now()));
       if (message.kind === 'clock_probe') {
         // Echoed at once: the server measures the round trip (docs/protocol.md, clock probes).
         const reply = client.take_clock_reply();
