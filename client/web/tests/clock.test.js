@@ -55,12 +55,9 @@ describe('the tablet clock measured against a known injected offset', () => {
       const stamp = Object.getOwnPropertyDescriptor(Event.prototype, 'timeStamp').get;
       Object.defineProperty(Event.prototype, 'timeStamp', { get() { return stamp.call(this) + shift; } });
     }, SHIFT_MS);
-    // Both paths at once (a page each), so the file takes one measuring time.
-    const pages = [browser.page, await browser.page.context().newPage()];
-    const urls = { loopback: `http://${server.host}:${server.port}/`, proxy: proxy.url };
-    await Promise.all(Object.entries(urls).map(async ([name, url], i) => {
-      measured[name] = await measure(pages[i], url);
-    }));
+    // One path after the other: two pages at once share one busy main thread's worth of CPU.
+    measured.loopback = await measure(browser.page, `http://${server.host}:${server.port}/`);
+    measured.proxy = await measure(await browser.page.context().newPage(), proxy.url);
   });
 
   after(async () => {
@@ -77,8 +74,9 @@ describe('the tablet clock measured against a known injected offset', () => {
       const s = window.touchwalker?.state();
       return s?.connected ? s : null;
     }, 'a session', 20_000);
-    // Headless Chromium renders in software: drawing at full rate starves the page's handlers.
-    await page.evaluate(() => window.touchwalker.limitDrawing(5));
+    // Headless Chromium renders in software (a frame holds the main thread for tens of ms, where a
+    // tablet's GPU takes a few): drawing once a second leaves the page's handlers prompt, as there.
+    await page.evaluate(() => window.touchwalker.limitDrawing(1));
     await sleep(MEASURE_MS);
     // The page's clock is performance.now() + SHIFT_MS, and performance.now() is the wall clock
     // minus performance.timeOrigin: so the client's clock minus the server's is SHIFT_MS - timeOrigin.
