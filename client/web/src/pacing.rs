@@ -1,17 +1,28 @@
 //! Where each finger is between its touch events. A page gets touch events when it gets to them:
-//! at 60 Hz on a quick tablet, at 5–15 Hz on a slow or busy one, so a stance finger's position
+//! at 60 Hz on a quick tablet, at 4–15 Hz on a slow or busy one, so a stance finger's position
 //! read at input time would stand still between events and jump at each one, and the server
 //! would see a foot that stops and slides by turns (stop-and-go). [`FingerTracks`] keeps each
 //! finger's last two samples with their event times, and answers for any time: between them the
-//! straight line, after the last one the same slide carried on for up to one event interval
-//! ([`MAX_CARRY_MS`] at most); with no event by then the finger has stopped where it was last
-//! seen. Two events further apart than [`MAX_CARRY_MS`] are no slide to carry on (a finger that
-//! rested, then jumped), so the finger stays at the later one.
+//! straight line, after the last one the same slide carried on for up to one event interval;
+//! with no event by then the finger has stopped where it was last seen.
+//!
+//! Two events further apart than the page's events usually are ([`FingerTracks::slide_limit_ms`]:
+//! [`MAX_CARRY_MS`] on a quick page, up to [`MAX_SLIDE_SPAN_MS`] on one whose recent events came
+//! that slowly) are no slide to carry on (a finger that rested, then jumped), so the finger stays
+//! at the later one.
 
 use glam::Vec2;
 
-/// The longest a finger's slide is carried on past its last event (ms).
+/// Two events of a finger this far apart (ms) are a slide to carry on whatever the page's rate.
 pub const MAX_CARRY_MS: f64 = 150.0;
+/// The longest span (ms) that is a slide, on a page whose events come that slowly.
+pub const MAX_SLIDE_SPAN_MS: f64 = 300.0;
+/// A span is a slide up to this many times the page's usual event interval.
+const SLIDE_SPAN_FACTOR: f64 = 2.0;
+/// The page's usual event interval is the median of this many recent slides (of any finger).
+const RECENT_SPANS: usize = 9;
+/// Fewer recent slides than this say nothing about the page's rate.
+const MIN_RECENT_SPANS: usize = 3;
 /// A finger's slide is carried on for this many of its event intervals at most: to where the next
 /// event is due, not beyond (a lift between two events is not seen until the second).
 const CARRY_INTERVALS: f64 = 1.0;
@@ -31,6 +42,8 @@ struct Track {
     id: u32,
     before: Option<Sample>,
     last: Sample,
+    /// Whether `before` to `last` is a slide (else the finger rested, then jumped).
+    slides: bool,
 }
 
 impl Track {
@@ -42,10 +55,7 @@ impl Track {
         if span_ms <= 0.0 || time_ms <= before.time_ms {
             return if time_ms <= before.time_ms { before.region_pos } else { self.last.region_pos };
         }
-        let rested_then_jumped = span_ms > MAX_CARRY_MS;
-        if time_ms > self.last.time_ms
-            && (rested_then_jumped || time_ms > self.last.time_ms + CARRY_INTERVALS * span_ms)
-        {
+        if time_ms > self.last.time_ms && (!self.slides || time_ms > self.last.time_ms + CARRY_INTERVALS * span_ms) {
             // No slide, or no event where the next was due: the finger is where it was last seen.
             return self.last.region_pos;
         }
@@ -58,6 +68,8 @@ impl Track {
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct FingerTracks {
     tracks: Vec<Track>,
+    /// The spans (ms) of the latest slides of any finger, newest last.
+    recent_spans_ms: Vec<f64>,
 }
 
 impl FingerTracks {
@@ -67,11 +79,12 @@ impl FingerTracks {
             self.moved(id, region_pos, time_ms);
             return;
         }
-        self.tracks.push(Track { id, before: None, last: Sample { region_pos, time_ms } });
+        self.tracks.push(Track { id, before: None, last: Sample { region_pos, time_ms }, slides: false });
     }
 
     /// A finger moves; an event older than the finger's last one is dropped.
     pub fn moved(&mut self, id: u32, region_pos: Vec2, time_ms: f64) {
+        let limit_ms = self.slide_limit_ms();
         let Some(track) = self.tracks.iter_mut().find(|t| t.id == id) else {
             return;
         };
@@ -81,10 +94,31 @@ impl FingerTracks {
         }
         if time_ms - track.last.time_ms < MIN_SPAN_MS && track.before.is_some() {
             track.last = sample;
-        } else {
-            track.before = Some(track.last);
-            track.last = sample;
+            return;
         }
+        let span_ms = time_ms - track.last.time_ms;
+        let moved = region_pos != track.last.region_pos;
+        track.before = Some(track.last);
+        track.last = sample;
+        track.slides = span_ms <= limit_ms;
+        if moved && span_ms >= MIN_SPAN_MS && span_ms <= MAX_SLIDE_SPAN_MS {
+            if self.recent_spans_ms.len() == RECENT_SPANS {
+                self.recent_spans_ms.remove(0);
+            }
+            self.recent_spans_ms.push(span_ms);
+        }
+    }
+
+    /// The longest span between two events of a finger that is a slide (ms): [`MAX_CARRY_MS`], or
+    /// on a page whose recent slides came further apart [`SLIDE_SPAN_FACTOR`] times their median
+    /// interval, [`MAX_SLIDE_SPAN_MS`] at most.
+    pub fn slide_limit_ms(&self) -> f64 {
+        if self.recent_spans_ms.len() < MIN_RECENT_SPANS {
+            return MAX_CARRY_MS;
+        }
+        let mut spans = self.recent_spans_ms.clone();
+        spans.sort_by(f64::total_cmp);
+        (SLIDE_SPAN_FACTOR * spans[spans.len() / 2]).clamp(MAX_CARRY_MS, MAX_SLIDE_SPAN_MS)
     }
 
     /// A finger lifts.
@@ -146,6 +180,65 @@ mod tests {
         assert!(tracks.at(2, 40.0).unwrap().y < 0.485);
         tracks.moved(2, Vec2::new(0.9, 0.9), 20.0);
         assert!(tracks.at(2, 33.0).unwrap().y < 0.5, "an older event is dropped");
+    }
+
+    /// A finger sliding down the region at 0.5 per second, sampled every `interval_ms` from
+    /// `from_ms` for `events` events.
+    fn slide(tracks: &mut FingerTracks, id: u32, from_ms: f64, interval_ms: f64, events: u32) -> impl Fn(f64) -> Vec2 {
+        let pos = |t: f64| Vec2::new(0.4, 0.9 - 0.5 * (t / 1000.0) as f32);
+        tracks.down(id, pos(from_ms), from_ms);
+        for i in 1..events {
+            let t = from_ms + f64::from(i) * interval_ms;
+            tracks.moved(id, pos(t), t);
+        }
+        pos
+    }
+
+    #[test]
+    fn on_a_page_whose_events_come_250_ms_apart_a_slide_is_carried_on_to_the_next_event() {
+        let mut tracks = FingerTracks::default();
+        // Three slides 250 ms apart tell the page's rate; each later one is carried on.
+        let pos = slide(&mut tracks, 1, 0.0, 250.0, 4);
+        assert!((tracks.slide_limit_ms() - MAX_SLIDE_SPAN_MS).abs() < 1e-9, "{}", tracks.slide_limit_ms());
+        tracks.moved(1, pos(1000.0), 1000.0);
+        for t in [1100.0, 1200.0, 1250.0] {
+            assert!(close(tracks.at(1, t).unwrap(), pos(t)), "{t} ms: {} (not {})", tracks.at(1, t).unwrap(), pos(t));
+        }
+        assert!(close(tracks.at(1, 1400.0).unwrap(), pos(1000.0)), "no event where the next was due: it stopped");
+        // A finger that lands on the same page is carried on from its first slide.
+        tracks.down(2, pos(1100.0), 1100.0);
+        tracks.moved(2, pos(1350.0), 1350.0);
+        assert!(close(tracks.at(2, 1500.0).unwrap(), pos(1500.0)), "{}", tracks.at(2, 1500.0).unwrap());
+    }
+
+    #[test]
+    fn a_rest_is_no_slide_on_a_quick_page_nor_on_a_slow_one() {
+        // A quick page: slides 16 ms apart, then the finger rests 570 ms and jumps.
+        let mut tracks = FingerTracks::default();
+        let pos = slide(&mut tracks, 1, 0.0, 16.0, 10);
+        assert_eq!(tracks.slide_limit_ms(), MAX_CARRY_MS);
+        tracks.moved(1, pos(144.0) - Vec2::new(0.0, 0.1), 714.0);
+        assert!(
+            close(tracks.at(1, 800.0).unwrap(), pos(144.0) - Vec2::new(0.0, 0.1)),
+            "{}",
+            tracks.at(1, 800.0).unwrap()
+        );
+        // A slow page (slides 200 ms apart): a span of 400 ms is past what is carried on, too.
+        let mut tracks = FingerTracks::default();
+        let pos = slide(&mut tracks, 1, 0.0, 200.0, 5);
+        assert!((tracks.slide_limit_ms() - MAX_SLIDE_SPAN_MS).abs() < 1e-9);
+        tracks.moved(1, pos(800.0) - Vec2::new(0.0, 0.1), 1200.0);
+        assert!(
+            close(tracks.at(1, 1300.0).unwrap(), pos(800.0) - Vec2::new(0.0, 0.1)),
+            "{}",
+            tracks.at(1, 1300.0).unwrap()
+        );
+        // Slides 100 ms apart: a 250 ms span is a rest (more than twice the page's interval).
+        let mut tracks = FingerTracks::default();
+        let pos = slide(&mut tracks, 1, 0.0, 100.0, 5);
+        assert!((tracks.slide_limit_ms() - 200.0).abs() < 1e-9, "{}", tracks.slide_limit_ms());
+        tracks.moved(1, pos(400.0) - Vec2::new(0.0, 0.1), 650.0);
+        assert!(close(tracks.at(1, 700.0).unwrap(), pos(400.0) - Vec2::new(0.0, 0.1)));
     }
 
     #[test]

@@ -188,9 +188,11 @@ function regionPos(rect, clientX, clientY) {
 
 function onRegionTouch(event) {
   event.preventDefault();
-  // The inputs up to the moment the fingers changed go out first, as the fingers were then.
   const at = inputTime(event.timeStamp);
-  fillInputs(at);
+  inputs.lastTouchMs = at;
+  // The inputs for the times the page missed go out first: up to a landing or a lift as the
+  // fingers were before it; up to a move on the fingers' slide to where it went (sendInput).
+  if (event.type !== 'touchmove') fillInputs(at);
   const rect = dom.region.getBoundingClientRect();
   for (const touch of event.changedTouches) {
     const [x, y] = regionPos(rect, touch.clientX, touch.clientY);
@@ -372,9 +374,11 @@ function drawMarkers() {
  * first, with each finger where its slide put it then (pacing.rs), so the server's playout
  * applies a steady walk rather than a foot that stands and jumps. Independent of the display rate.
  */
-const inputs = { lastMs: -Infinity };
+const inputs = { lastMs: -Infinity, lastTouchMs: -Infinity, timerMs: -Infinity };
 /** The most of a late timer's gap that is filled in (ms); an older gap is left as it was. */
 const MAX_FILL_MS = 250;
+/** A timer this late (ms) woke a page that was busy: touch events may be queued behind it. */
+const LATE_TIMER_MS = 2 * INPUT_INTERVAL_MS;
 /** An input time for an event stamped `stamp`: never before the last input sent. */
 function inputTime(stamp) {
   return Math.max(Number.isFinite(stamp) && stamp > 0 ? stamp : performance.now(), inputs.lastMs);
@@ -394,7 +398,19 @@ function sendInput(at = performance.now()) {
   link.send(client.input_frame(at), at);
   inputs.lastMs = Math.max(inputs.lastMs, at);
 }
-setInterval(() => sendInput(), INPUT_INTERVAL_MS);
+/**
+ * The timer's inputs. A page that woke late (it was busy) may have touch events queued behind the
+ * timer: it sends only what it knows, up to its last touch event or its previous wake-up, and the
+ * events that follow fill in the rest on the fingers' slides (at one gap's delay when none come).
+ */
+function onInputTimer() {
+  const now = performance.now();
+  const gapMs = now - inputs.timerMs;
+  inputs.timerMs = now;
+  if (gapMs <= LATE_TIMER_MS) sendInput(now);
+  else if (Math.max(inputs.lastTouchMs, now - gapMs) > inputs.lastMs) sendInput(Math.max(inputs.lastTouchMs, now - gapMs));
+}
+setInterval(onInputTimer, INPUT_INTERVAL_MS);
 
 // --- the display loop ---------------------------------------------------------------------------
 const fps = { frames: 0, since: performance.now(), value: 0 };

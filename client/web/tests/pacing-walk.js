@@ -1,0 +1,116 @@
+// The pacing walk (bench/pacing.js, pacing.test.js): a forward finger walk in the page, each
+// finger stroking the region from ahead to behind as a function of the wall clock (a 600 ms
+// stance, landing again 1 s later, the other finger half a period later), as touch events
+// dispatched in the page by a timer, and its distance, touch rate and half-second speeds.
+import { waitFor } from './harness.js';
+
+/** How long the walk's pose keeps coming after the fingers lift (ms): its end is read then. */
+const TAIL_MS = 1500;
+
+/**
+ * In the page: the walk, touches every `intervalMs` for `durationMs`; resolves with the avatar's
+ * forward position sampled on every timer tick `[[ms, z], ...]`.
+ */
+function walkInPage([durationMs, intervalMs, tailMs]) {
+  return new Promise((resolve) => {
+    const region = document.getElementById('region');
+    let down = new Map();
+    const samples = [];
+    const fire = (type, changed, all) => region.dispatchEvent(new TouchEvent(type, {
+      bubbles: true, cancelable: true, touches: all, targetTouches: all, changedTouches: changed,
+    }));
+    const started = performance.now();
+    const tick = () => {
+      const now = performance.now() - started;
+      samples.push([now, window.touchwalker.state().root?.[2] ?? 0]);
+      const r = region.getBoundingClientRect();
+      const next = new Map();
+      if (now < durationMs) {
+        [1, 2].forEach((id, foot) => {
+          const phase = ((now / 1000) + foot * 0.5) % 1;
+          if (phase >= 0.6) return;
+          const s = phase / 0.6;
+          const p = { x: foot === 0 ? 0.45 : 0.55, y: 0.67 - 0.34 * s };
+          // A finger that lands again is a new touch, as on a screen.
+          const touchId = id + 10 * Math.floor((now / 1000) + foot * 0.5);
+          next.set(touchId, new Touch({ identifier: touchId, target: region, clientX: r.left + p.x * r.width, clientY: r.top + (1 - p.y) * r.height }));
+        });
+      }
+      const lifted = [...down.keys()].filter((id) => !next.has(id)).map((id) => down.get(id));
+      const landed = [...next.keys()].filter((id) => !down.has(id)).map((id) => next.get(id));
+      const moved = [...next.keys()].filter((id) => down.has(id)).map((id) => next.get(id));
+      const remaining = [...down.values()].filter((t) => next.has(t.identifier));
+      if (lifted.length) fire('touchend', lifted, remaining);
+      if (moved.length) fire('touchmove', moved, moved);
+      if (landed.length) fire('touchstart', landed, [...next.values()]);
+      down = next;
+      if (now >= durationMs + tailMs) resolve(samples);
+      else setTimeout(tick, intervalMs);
+    };
+    tick();
+  });
+}
+
+/**
+ * Distance walked (m), the touch rate (Hz) and the slowest and fastest half second between
+ * `steadyFromMs` and `steadyToMs` of the walk (m/s).
+ */
+export function walkSummary(samples, { durationMs, steadyFromMs, steadyToMs }) {
+  const z = (ms) => {
+    const i = samples.findIndex(([t]) => t >= ms);
+    return i < 0 ? samples.at(-1)[1] : samples[i][1];
+  };
+  const during = samples.filter(([t]) => t <= durationMs);
+  const rateHz = (during.length - 1) / (durationMs / 1000);
+  const halves = [];
+  for (let t = steadyFromMs; t + 500 <= steadyToMs; t += 500) halves.push((z(t + 500) - z(t)) / 0.5);
+  return {
+    distanceM: z(durationMs + TAIL_MS) - z(0), rateHz,
+    slowestHalfSecond: Math.min(...halves), fastestHalfSecond: Math.max(...halves),
+  };
+}
+
+/**
+ * Opens the page at `url` in `browser` (harness.js), then walks for `durationMs` with touches every
+ * `intervalMs`, drawing at most `drawFps` (0: full rate) and the CPU throttled `throttle` times
+ * (through the DevTools session `cdp`); prints and returns the summary.
+ */
+export async function walkOnce({ browser, cdp, url }, label, { durationMs, steadyFromMs, steadyToMs, intervalMs, drawFps, throttle }) {
+  const { page } = browser;
+  await page.goto(url);
+  await waitFor(page, () => window.touchwalker?.state().connected, 'the session to open');
+  await page.evaluate((fps) => window.touchwalker.limitDrawing(fps), drawFps);
+  if (throttle) await cdp.send('Emulation.setCPUThrottlingRate', { rate: throttle });
+  let samples;
+  try {
+    samples = await page.evaluate(walkInPage, [durationMs, intervalMs, TAIL_MS]);
+  } finally {
+    if (throttle) await cdp.send('Emulation.setCPUThrottlingRate', { rate: 1 });
+  }
+  const s = walkSummary(samples, { durationMs, steadyFromMs, steadyToMs });
+  console.log(`# ${label}: ${s.distanceM.toFixed(2)} m in ${durationMs / 1000} s, touches at ${s.rateHz.toFixed(1)} Hz, half-second speeds ${s.slowestHalfSecond.toFixed(2)}–${s.fastestHalfSecond.toFixed(2)} m/s`);
+  return s;
+}
+
+/**
+ * Judges `walks` (`[label, summary, leastHz]`) against `reference`: each within `tolerance` of its
+ * distance and no half second slower than `stallShare` of its mean speed. A walk whose page ran its
+ * touch timer under `leastHz` (a machine too busy for the comparison) is reported through
+ * `t.diagnostic` and not judged; returns how many were judged.
+ */
+export function judgeWalks(t, assert, reference, walks, { durationMs, tolerance = 0.1, stallShare = 0.35 }) {
+  let judged = 0;
+  for (const [label, s, leastHz] of walks) {
+    const ratio = s.distanceM / reference.distanceM;
+    console.log(`# ${label}: ${(100 * ratio).toFixed(0)} % of the 60 Hz walk`);
+    if (s.rateHz < leastHz) {
+      t.diagnostic(`${label}: the page ran its touch timer at ${s.rateHz.toFixed(1)} Hz (under ${leastHz} Hz): the machine is too busy to judge this walk`);
+      continue;
+    }
+    judged += 1;
+    assert.ok(Math.abs(ratio - 1) <= tolerance, `${label}: ${(100 * ratio).toFixed(0)} % of the 60 Hz walk's distance`);
+    assert.ok(s.slowestHalfSecond > stallShare * (reference.distanceM / (durationMs / 1000)),
+      `${label}: a half second at ${s.slowestHalfSecond.toFixed(2)} m/s in the middle of the walk (stop-and-go)`);
+  }
+  return judged;
+}
