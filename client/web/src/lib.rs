@@ -284,6 +284,12 @@ impl WebClient {
         frame
     }
 
+    /// The latest input time (ms, at most `now_ms`) the page may send now: a finger that has just
+    /// landed holds the inputs at its landing until its next event tells its slide ([`pacing`]).
+    pub fn input_known_until_ms(&self, now_ms: f64) -> f64 {
+        self.tracks.known_until_ms(now_ms)
+    }
+
     // --- touches ----------------------------------------------------------------------------
 
     /// A finger lands at region position (`x`, `y`): (0, 0) bottom-left, (1, 1) top-right, at

@@ -6,6 +6,10 @@
 //! straight line, after the last one the same slide carried on for up to one event interval;
 //! with no event by then the finger has stopped where it was last seen.
 //!
+//! A finger seen only once has no slide yet: [`FingerTracks::known_until_ms`] tells the page to
+//! wait for its next event before sending the inputs after its landing, so a landing on a slow
+//! page is not a foot that stands, then jumps a whole event interval.
+//!
 //! Two events further apart than the page's events usually are ([`FingerTracks::slide_limit_ms`]:
 //! [`MAX_CARRY_MS`] on a quick page, up to [`MAX_SLIDE_SPAN_MS`] on one whose recent events came
 //! that slowly) are no slide to carry on (a finger that rested, then jumped), so the finger stays
@@ -121,6 +125,19 @@ impl FingerTracks {
         (SLIDE_SPAN_FACTOR * spans[spans.len() / 2]).clamp(MAX_CARRY_MS, MAX_SLIDE_SPAN_MS)
     }
 
+    /// The latest time (ms, at most `now_ms`) for which every finger's position is known: a
+    /// finger seen only once may be sliding at a speed its next event tells, so the inputs after
+    /// its landing wait for that event, or (a finger that landed and rests) until the longest a
+    /// slide's events may lie apart has passed.
+    pub fn known_until_ms(&self, now_ms: f64) -> f64 {
+        let limit_ms = self.slide_limit_ms();
+        self.tracks
+            .iter()
+            .filter(|t| t.before.is_none() && now_ms - t.last.time_ms < limit_ms)
+            .map(|t| t.last.time_ms)
+            .fold(now_ms, f64::min)
+    }
+
     /// A finger lifts.
     pub fn up(&mut self, id: u32) {
         self.tracks.retain(|t| t.id != id);
@@ -183,9 +200,11 @@ mod tests {
     }
 
     /// A finger sliding down the region at 0.5 per second, sampled every `interval_ms` from
-    /// `from_ms` for `events` events.
-    fn slide(tracks: &mut FingerTracks, id: u32, from_ms: f64, interval_ms: f64, events: u32) -> impl Fn(f64) -> Vec2 {
-        let pos = |t: f64| Vec2::new(0.4, 0.9 - 0.5 * (t / 1000.0) as f32);
+    /// `from_ms` for `events` events; returns where it is at a time.
+    fn slide(tracks: &mut FingerTracks, id: u32, from_ms: f64, interval_ms: f64, events: u32) -> fn(f64) -> Vec2 {
+        fn pos(t: f64) -> Vec2 {
+            Vec2::new(0.4, 0.9 - 0.5 * (t / 1000.0) as f32)
+        }
         tracks.down(id, pos(from_ms), from_ms);
         for i in 1..events {
             let t = from_ms + f64::from(i) * interval_ms;
@@ -239,6 +258,26 @@ mod tests {
         assert!((tracks.slide_limit_ms() - 200.0).abs() < 1e-9, "{}", tracks.slide_limit_ms());
         tracks.moved(1, pos(400.0) - Vec2::new(0.0, 0.1), 650.0);
         assert!(close(tracks.at(1, 700.0).unwrap(), pos(400.0) - Vec2::new(0.0, 0.1)));
+    }
+
+    #[test]
+    fn the_inputs_after_a_landing_wait_for_the_fingers_next_event_or_for_its_rest() {
+        let mut tracks = FingerTracks::default();
+        assert_eq!(tracks.known_until_ms(100.0), 100.0, "no finger: everything is known");
+        let pos = slide(&mut tracks, 1, 0.0, 125.0, 4);
+        assert_eq!(tracks.known_until_ms(400.0), 400.0, "a sliding finger is carried on");
+        // A second finger lands at 450 ms: until its next event the inputs stop at its landing.
+        tracks.down(2, pos(450.0), 450.0);
+        assert_eq!(tracks.known_until_ms(500.0), 450.0);
+        tracks.moved(2, pos(575.0), 575.0);
+        assert_eq!(tracks.known_until_ms(580.0), 580.0);
+        assert!(close(tracks.at(2, 500.0).unwrap(), pos(500.0)), "and the wait lies on its slide");
+        // A finger that lands and rests holds them back no longer than a slide's events lie apart.
+        tracks.down(3, Vec2::new(0.6, 0.5), 600.0);
+        let limit_ms = tracks.slide_limit_ms();
+        assert!((limit_ms - 250.0).abs() < 1e-9, "twice the page's 125 ms: {limit_ms}");
+        assert_eq!(tracks.known_until_ms(600.0 + limit_ms - 1.0), 600.0);
+        assert_eq!(tracks.known_until_ms(600.0 + limit_ms), 600.0 + limit_ms);
     }
 
     #[test]

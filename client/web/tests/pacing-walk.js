@@ -9,9 +9,11 @@ const TAIL_MS = 1500;
 
 /**
  * In the page: the walk, touches every `intervalMs` for `durationMs`; resolves with the avatar's
- * forward position sampled on every timer tick `[[ms, z], ...]`.
+ * forward position sampled on every timer tick `[[ms, z], ...]`. With `busyMs`, each tick then
+ * holds the main thread for 0.6–1.4 times that long (a fixed irregular sequence), as a slow
+ * page's frames do: its timers, the input timer too, wait.
  */
-function walkInPage([durationMs, intervalMs, tailMs]) {
+function walkInPage([durationMs, intervalMs, tailMs, busyMs]) {
   return new Promise((resolve) => {
     const region = document.getElementById('region');
     let down = new Map();
@@ -44,6 +46,10 @@ function walkInPage([durationMs, intervalMs, tailMs]) {
       if (moved.length) fire('touchmove', moved, moved);
       if (landed.length) fire('touchstart', landed, [...next.values()]);
       down = next;
+      if (busyMs > 0 && now < durationMs) {
+        const until = performance.now() + busyMs * (0.6 + 0.8 * ((samples.length * 0.618034) % 1));
+        while (performance.now() < until);
+      }
       if (now >= durationMs + tailMs) resolve(samples);
       else setTimeout(tick, intervalMs);
     };
@@ -72,10 +78,11 @@ export function walkSummary(samples, { durationMs, steadyFromMs, steadyToMs }) {
 
 /**
  * Opens the page at `url` in `browser` (harness.js), then walks for `durationMs` with touches every
- * `intervalMs`, drawing at most `drawFps` (0: full rate) and the CPU throttled `throttle` times
- * (through the DevTools session `cdp`); prints and returns the summary.
+ * `intervalMs`, drawing at most `drawFps` (0: full rate), the CPU throttled `throttle` times
+ * (through the DevTools session `cdp`) and the page held `busyMs` after each touch (see
+ * walkInPage); prints and returns the summary.
  */
-export async function walkOnce({ browser, cdp, url }, label, { durationMs, steadyFromMs, steadyToMs, intervalMs, drawFps, throttle }) {
+export async function walkOnce({ browser, cdp, url }, label, { durationMs, steadyFromMs, steadyToMs, intervalMs, drawFps, throttle, busyMs = 0 }) {
   const { page } = browser;
   await page.goto(url);
   await waitFor(page, () => window.touchwalker?.state().connected, 'the session to open');
@@ -83,7 +90,7 @@ export async function walkOnce({ browser, cdp, url }, label, { durationMs, stead
   if (throttle) await cdp.send('Emulation.setCPUThrottlingRate', { rate: throttle });
   let samples;
   try {
-    samples = await page.evaluate(walkInPage, [durationMs, intervalMs, TAIL_MS]);
+    samples = await page.evaluate(walkInPage, [durationMs, intervalMs, TAIL_MS, busyMs]);
   } finally {
     if (throttle) await cdp.send('Emulation.setCPUThrottlingRate', { rate: 1 });
   }

@@ -192,7 +192,7 @@ function onRegionTouch(event) {
   inputs.lastTouchMs = at;
   // The inputs for the times the page missed go out first: up to a landing or a lift as the
   // fingers were before it; up to a move on the fingers' slide to where it went (sendInput).
-  if (event.type !== 'touchmove') fillInputs(at);
+  if (event.type !== 'touchmove') fillInputs(Math.min(at, client.input_known_until_ms(at)));
   const rect = dom.region.getBoundingClientRect();
   for (const touch of event.changedTouches) {
     const [x, y] = regionPos(rect, touch.clientX, touch.clientY);
@@ -392,11 +392,17 @@ function fillInputs(at) {
     inputs.lastMs = t;
   }
 }
-function sendInput(at = performance.now()) {
+/**
+ * Sends the inputs up to `at`, or up to the time every finger is known (a landing waits for its
+ * slide); a touch change (`changed`) goes out even at the time of the last input sent.
+ */
+function sendInput(at = performance.now(), changed = true) {
   if (!link.socket || link.socket.readyState !== WebSocket.OPEN) return;
-  fillInputs(at);
-  link.send(client.input_frame(at), at);
-  inputs.lastMs = Math.max(inputs.lastMs, at);
+  const upTo = Math.min(at, client.input_known_until_ms(at));
+  if (upTo < inputs.lastMs || (upTo === inputs.lastMs && !changed)) return;
+  fillInputs(upTo);
+  link.send(client.input_frame(upTo), upTo);
+  inputs.lastMs = upTo;
 }
 /**
  * The timer's inputs. A page that woke late (it was busy) may have touch events queued behind the
@@ -407,8 +413,7 @@ function onInputTimer() {
   const now = performance.now();
   const gapMs = now - inputs.timerMs;
   inputs.timerMs = now;
-  if (gapMs <= LATE_TIMER_MS) sendInput(now);
-  else if (Math.max(inputs.lastTouchMs, now - gapMs) > inputs.lastMs) sendInput(Math.max(inputs.lastTouchMs, now - gapMs));
+  sendInput(gapMs <= LATE_TIMER_MS ? now : Math.max(inputs.lastTouchMs, now - gapMs), false);
 }
 setInterval(onInputTimer, INPUT_INTERVAL_MS);
 
