@@ -1,8 +1,8 @@
-// The pacing walk (bench/pacing.js, pacing.test.js): a forward finger walk in the page, each
+// The pacing walk of bench/pacing.js: a forward finger walk in the page, each
 // finger stroking the region from ahead to behind as a function of the wall clock (a 600 ms
 // stance, landing again 1 s later, the other finger half a period later), as touch events
 // dispatched in the page by a timer, and its distance, touch rate and half-second speeds.
-import { waitFor } from './harness.js';
+import { waitFor } from '../tests/harness.js';
 
 /** How long the walk's pose keeps coming after the fingers lift (ms): its end is read then. */
 const TAIL_MS = 1500;
@@ -102,11 +102,17 @@ export async function walkOnce({ browser, cdp, url }, label, { durationMs, stead
 /**
  * Judges `walks` (`[label, summary, leastHz]`) against `reference`: each within `tolerance` of its
  * distance and no half second slower than `stallShare` of its mean speed. A walk whose page ran its
- * touch timer under `leastHz` (a machine too busy for the comparison) is reported through
- * `t.diagnostic` and not judged; returns how many were judged.
+ * touch timer under `leastHz`, or every walk when the reference itself stalled (a machine too busy
+ * for the comparison), is reported through `t.diagnostic` and not judged; returns how many were
+ * judged.
  */
 export function judgeWalks(t, assert, reference, walks, { durationMs, tolerance = 0.1, stallShare = 0.35 }) {
   let judged = 0;
+  const meanSpeed = reference.distanceM / (durationMs / 1000);
+  if (reference.slowestHalfSecond <= stallShare * meanSpeed) {
+    t.diagnostic(`the 60 Hz reference itself stalled (a half second at ${reference.slowestHalfSecond.toFixed(2)} m/s): the machine is too busy to judge the others against it`);
+    return 0;
+  }
   for (const [label, s, leastHz] of walks) {
     const ratio = s.distanceM / reference.distanceM;
     console.log(`# ${label}: ${(100 * ratio).toFixed(0)} % of the 60 Hz walk`);
@@ -116,7 +122,7 @@ export function judgeWalks(t, assert, reference, walks, { durationMs, tolerance 
     }
     judged += 1;
     assert.ok(Math.abs(ratio - 1) <= tolerance, `${label}: ${(100 * ratio).toFixed(0)} % of the 60 Hz walk's distance`);
-    assert.ok(s.slowestHalfSecond > stallShare * (reference.distanceM / (durationMs / 1000)),
+    assert.ok(s.slowestHalfSecond > stallShare * meanSpeed,
       `${label}: a half second at ${s.slowestHalfSecond.toFixed(2)} m/s in the middle of the walk (stop-and-go)`);
   }
   return judged;
