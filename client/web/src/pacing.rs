@@ -105,7 +105,7 @@ impl FingerTracks {
         track.before = Some(track.last);
         track.last = sample;
         track.slides = span_ms <= limit_ms;
-        if moved && span_ms >= MIN_SPAN_MS && span_ms <= MAX_SLIDE_SPAN_MS {
+        if moved && (MIN_SPAN_MS..=MAX_SLIDE_SPAN_MS).contains(&span_ms) {
             if self.recent_spans_ms.len() == RECENT_SPANS {
                 self.recent_spans_ms.remove(0);
             }
