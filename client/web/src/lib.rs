@@ -263,9 +263,9 @@ impl WebClient {
         input
     }
 
-    /// The input frame for the input time `now_ms` (the page sends one at least every 25 ms on
-    /// its clock, and fills a late timer's gap with the times it missed), or nothing (not in a
-    /// session, or not touched yet).
+    /// The input frame for the input time `now_ms` (the page sends one every 25 ms on its clock up
+    /// to [`Self::input_known_until_ms`], and fills a late timer's gap with the times it missed),
+    /// or nothing (not in a session, or not touched yet).
     pub fn input_frame(&mut self, now_ms: f64) -> Option<Vec<u8>> {
         if !self.touched || self.protocol.phase() != Phase::Ready {
             return None;
