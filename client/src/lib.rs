@@ -12,6 +12,7 @@
 //! - [`trace`]: recorded touch traces (JSON Lines, `docs/touch-trace.md`): parse, sample, write.
 //! - [`protocol`]: the protocol client without I/O (hello, inputs, resume, latency).
 //! - [`stick`]: the joystick condition's movement stick: deflection <-> asked velocity.
+//! - [`timing`]: when a realtime client sends its inputs (an interval, random moments, just in time).
 //! - [`task`]: the study tasks: scene files, stage rules and metrics, the bots' planner.
 //! - [`native`] (not on wasm): the WebSocket transport, the bot and its report.
 
@@ -25,6 +26,7 @@ pub mod protocol;
 pub mod stick;
 pub mod task;
 pub mod terrain;
+pub mod timing;
 pub mod trace;
 pub mod ui;
 

@@ -23,6 +23,7 @@ mod cli {
     use touchwalker_client::native::bot::{self, BotOptions, BotReport, TouchSource};
     use touchwalker_client::native::task_bot::{self, TaskBotOptions};
     use touchwalker_client::proto::{Condition, Encoding};
+    use touchwalker_client::timing::SendAt;
     use touchwalker_client::trace::{TouchTrace, TraceHeader};
     use touchwalker_client::ui::TouchRegion;
 
@@ -39,6 +40,16 @@ mod cli {
         Bot(BotArgs),
         /// Writes a synthesized gait as a touch-trace file.
         Trace(TraceArgs),
+        /// Measures this machine's floor for one WebSocket frame in and one out per session
+        /// (loopback, blocking sockets, no model) and prints it as JSON.
+        Floor {
+            /// Connections.
+            #[arg(long, default_value_t = 200)]
+            sessions: usize,
+            /// Rounds (each: every session's input in, its pose out).
+            #[arg(long, default_value_t = 2000)]
+            rounds: usize,
+        },
     }
 
     #[derive(Clone, Copy, ValueEnum)]
@@ -73,6 +84,11 @@ mod cli {
         /// Inputs per second per session.
         #[arg(long, default_value_t = 30.0)]
         input_hz: f64,
+        /// When each realtime session sends: `interval` (every 1/input-hz on its own clock),
+        /// `random` (once per interval at a random moment) or `just-in-time` (a lead before each
+        /// deadline the poses name in `next_input_by_ms`).
+        #[arg(long, default_value = "interval")]
+        send_at: SendAt,
         /// The wire encoding.
         #[arg(long, value_enum, default_value = "msgpack")]
         encoding: Wire,
@@ -131,6 +147,12 @@ mod cli {
         let result = match cli.command {
             Command::Bot(args) => run_bot(args),
             Command::Trace(args) => write_trace(&args),
+            Command::Floor { sessions, rounds } => touchwalker_client::native::floor::run(sessions, rounds)
+                .and_then(|report| Ok(serde_json::to_string_pretty(&report)?))
+                .map(|json| {
+                    println!("{json}");
+                    ExitCode::SUCCESS
+                }),
         };
         match result {
             Ok(code) => code,
@@ -165,6 +187,7 @@ mod cli {
             seconds: args.seconds,
             lockstep: args.lockstep,
             input_hz: args.input_hz,
+            send_at: args.send_at,
             encoding: match args.encoding {
                 Wire::Msgpack => Encoding::MessagePack,
                 Wire::Json => Encoding::Json,
@@ -243,8 +266,8 @@ mod cli {
 
     fn print_report(report: &BotReport) {
         println!(
-            "{} {} session(s), {} for {} s against {} (bot on {})",
-            report.sessions, report.mode, report.touches, report.seconds, report.url, report.machine
+            "{} {} session(s), {} for {} s against {} (bot on {}; inputs sent: {})",
+            report.sessions, report.mode, report.touches, report.seconds, report.url, report.machine, report.send_at
         );
         println!(
             "{:>4} {:>10} {:>6} {:>7} {:>8} {:>8} {:>8} {:>7} {:>6} {:>5} {:>7} {:>6}",
@@ -299,6 +322,13 @@ mod cli {
             report.reconnects,
             report.errors
         );
+        if report.send_at == "just-in-time" {
+            let (hit, miss) = (report.inputs_on_time, report.inputs_missed_tick);
+            println!(
+                "just in time: {hit} inputs made the tick they aimed at, {miss} missed it ({:.1} %)",
+                100.0 * miss as f64 / (hit + miss).max(1) as f64
+            );
+        }
         match &report.server {
             Some(s) => println!(
                 "server: {} ticks, p50 <= {} ms, p99 <= {} ms, {} skipped, {} poses dropped",

@@ -257,6 +257,7 @@ pub(crate) mod tests {
             contacts: [true, true],
             foot_heights_m: [0.0, 0.0],
             dropped_poses: 0,
+            next_input_by_ms: None,
         }
     }
 

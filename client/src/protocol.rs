@@ -428,6 +428,7 @@ mod tests {
             contacts: [true, true],
             foot_heights_m: [0.0, 0.0],
             dropped_poses: 0,
+            next_input_by_ms: None,
         }
     }
 

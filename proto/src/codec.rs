@@ -141,9 +141,10 @@ fn write_pose(pose: &Pose, out: &mut Vec<u8>) -> Result<(), ValueWriteError> {
         contacts,
         foot_heights_m,
         dropped_poses,
+        next_input_by_ms,
     } = pose;
     let nil = |out: &mut Vec<u8>| write_nil(out).map_err(ValueWriteError::InvalidMarkerWrite);
-    write_map_len(out, 12)?;
+    write_map_len(out, if next_input_by_ms.is_some() { 13 } else { 12 })?;
     write_str(out, "type")?;
     write_str(out, "pose")?;
     write_str(out, "tick")?;
@@ -184,6 +185,10 @@ fn write_pose(pose: &Pose, out: &mut Vec<u8>) -> Result<(), ValueWriteError> {
     floats(out, foot_heights_m)?;
     write_str(out, "dropped_poses")?;
     write_uint(out, *dropped_poses)?;
+    if let Some(ms) = next_input_by_ms {
+        write_str(out, "next_input_by_ms")?;
+        write_f64(out, *ms)?;
+    }
     Ok(())
 }
 
@@ -290,6 +295,7 @@ mod tests {
             contacts: [true, false],
             foot_heights_m: [0.02, 0.11],
             dropped_poses: 0,
+            next_input_by_ms: Some(1251.25),
         }
     }
 
@@ -356,6 +362,7 @@ mod tests {
         other.client_time_ms = None;
         other.local_rotations = vec![[0.5, -0.5, 0.5, -0.5]; 21];
         other.contacts = [false, true];
+        other.next_input_by_ms = None;
         poses.push(other);
         for (i, number) in
             [0, 1, 127, 128, 255, 256, 65_535, 65_536, u64::from(u32::MAX), u64::MAX].into_iter().enumerate()
@@ -382,6 +389,27 @@ mod tests {
                 encode(&message, Encoding::Json).unwrap()
             );
         }
+    }
+
+    #[test]
+    fn the_next_input_deadline_is_optional_both_ways() {
+        // A pose from a server that does not send it decodes with none.
+        let older = r#"{"type":"pose","tick":2,"input_seq":1,"client_time_ms":33.3,"server_time_ms":5,"root_position_m":[0,0.9,0],"root_rotation":[0,0,0,1],"local_rotations":[],"avatar":{"origin_m":[0,0],"heading_rad":0},"contacts":[true,true],"foot_heights_m":[0,0],"dropped_poses":0}"#;
+        let ServerMessage::Pose(p) = decode::<ServerMessage>(&WireFrame::Text(older.into()), Encoding::Json).unwrap()
+        else {
+            panic!("a pose")
+        };
+        assert_eq!((p.tick, p.next_input_by_ms), (2, None));
+        // Without a deadline the field is left out; with one it is a number under its name.
+        let WireFrame::Text(text) = encode(&ServerMessage::Pose(p), Encoding::Json).unwrap() else { panic!("text") };
+        assert!(!text.contains("next_input_by_ms"), "{text}");
+        let WireFrame::Binary(bytes) =
+            encode_server_message(&ServerMessage::Pose(pose()), Encoding::MessagePack).unwrap()
+        else {
+            panic!("binary")
+        };
+        let generic: serde_json::Value = rmp_serde::from_slice(&bytes).unwrap();
+        assert_eq!(generic["next_input_by_ms"], 1251.25);
     }
 
     #[test]

@@ -476,6 +476,12 @@ pub struct Pose {
     pub foot_heights_m: [f32; 2],
     /// Poses of this session not sent because the client read too slowly (cumulative).
     pub dropped_poses: u64,
+    /// Realtime, once an input has arrived: the latest `client_time_ms` an input may carry and
+    /// still be applied at the next tick, on the client's own clock (the tick's due time less
+    /// the session's fastest path from the client's clock and its jitter allowance). A client
+    /// that sends just before it waits least; absent in lockstep and before any input.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub next_input_by_ms: Option<f64>,
 }
 
 /// The avatar frame: origin on the ground and heading (0 faces world +Z, positive turns left).

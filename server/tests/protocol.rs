@@ -2,7 +2,8 @@
 //! model-free scripted source (no ONNX Runtime, no model file): sequence numbers at the end of
 //! their range, transport violations and their close codes, version values that are not numbers,
 //! fields that must be present, DNS rebinding, connections that never speak, requests a reverse
-//! proxy forwarded, and back-pressure for slow readers in both modes.
+//! proxy forwarded, back-pressure for slow readers in both modes, and the deadline a realtime
+//! pose names for the next input.
 
 #![allow(clippy::unwrap_used)]
 
@@ -253,5 +254,58 @@ async fn a_lockstep_client_that_reads_nothing_stops_being_read() {
     assert!(steps < 400.0, "{steps} lockstep steps for a client that read nothing (queue {})", config.outgoing_queue);
     assert!(steps >= config.outgoing_queue as f64, "{steps}");
     sent.abort();
+    server.shutdown().await.unwrap();
+}
+
+/// Every realtime pose after the first input names the latest client time an input may carry to
+/// make the next tick (on the client's own clock, here 5 s off the server's); an input sent a
+/// few milliseconds before it is applied at that very tick, a few milliseconds after the send.
+/// Lockstep poses carry no deadline.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn realtime_poses_name_the_next_inputs_deadline_and_an_input_sent_just_before_makes_that_tick() {
+    let server = TestServer::start_scripted(scripted(), Hooks::default()).await;
+    let mut client = server.connect(Encoding::MessagePack).await;
+    let hello = client.hello(Mode::Realtime).await;
+    let period_ms = 1e3 / f64::from(hello.tick_hz);
+    let origin = Instant::now();
+    let clock = move || 5000.0 + origin.elapsed().as_secs_f64() * 1e3;
+    let stamped = |seq: u64, ms: f64| match input(seq) {
+        ClientMessage::Input(i) => ClientMessage::Input(Input { client_time_ms: ms, ..i }),
+        _ => unreachable!(),
+    };
+    client.send(&stamped(1, clock())).await;
+    let mut pose = client.recv_pose().await;
+    while pose.input_seq != Some(1) {
+        pose = client.recv_pose().await;
+    }
+    const LEAD_MS: f64 = 4.0;
+    let (mut on_time, mut latencies) = (0, Vec::new());
+    for seq in 2..=13 {
+        let deadline = pose.next_input_by_ms.expect("a realtime pose after an input names the deadline");
+        assert!(deadline.is_finite() && (deadline - clock()).abs() < 3.0 * period_ms, "{deadline} at {}", clock());
+        // The next deadline still ahead of the lead, and the tick it belongs to.
+        let (mut target, mut tick) = (deadline, pose.tick + 1);
+        while target - LEAD_MS < clock() {
+            target += period_ms;
+            tick += 1;
+        }
+        tokio::time::sleep(Duration::from_secs_f64((target - LEAD_MS - clock()).max(0.0) / 1e3)).await;
+        let sent = clock();
+        client.send(&stamped(seq, sent)).await;
+        pose = client.recv_pose().await;
+        while pose.input_seq != Some(seq) {
+            pose = client.recv_pose().await;
+        }
+        latencies.push(clock() - sent);
+        on_time += usize::from(pose.tick == tick);
+    }
+    latencies.sort_by(f64::total_cmp);
+    let median = latencies[latencies.len() / 2];
+    assert!(on_time >= 9, "{on_time} of 12 inputs sent {LEAD_MS} ms before the deadline made their tick");
+    assert!(median < 12.0, "sent just in time, an input waits a few ms, not half a tick: {latencies:?}");
+    let mut lockstep = server.connect(Encoding::Json).await;
+    lockstep.hello(Mode::Lockstep).await;
+    lockstep.send(&input(1)).await;
+    assert_eq!(lockstep.recv_pose().await.next_input_by_ms, None, "no schedule in lockstep");
     server.shutdown().await.unwrap();
 }

@@ -291,6 +291,8 @@ fn sigterm_with_live_sessions_loses_no_frame(record: &str) {
         } else {
             // A realtime session is stepped until the stepper stops; the client got the newest.
             for pose in &w.poses {
+                // The deadline for the next input is the connection's schedule, not recorded.
+                let pose = &Pose { next_input_by_ms: None, ..pose.clone() };
                 assert_eq!(recorded.get(pose.tick as usize - 1), Some(pose), "tick {} recorded as received", pose.tick);
             }
             assert!(recorded.windows(2).all(|p| p[1].tick == p[0].tick + 1), "no gaps");
@@ -350,7 +352,7 @@ fn sigkill_loses_at_most_a_second_and_the_next_start_marks_interrupted(record: &
         for pose in &older {
             assert_eq!(
                 recorded.get(pose.tick as usize - 1),
-                Some(*pose),
+                Some(&Pose { next_input_by_ms: None, ..(*pose).clone() }),
                 "tick {} (older than 1 s) survived",
                 pose.tick
             );

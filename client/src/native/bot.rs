@@ -27,6 +27,7 @@ use crate::gait::{Gait, GaitSynth};
 use crate::pose::{AvatarSkeleton, LocalPose};
 use crate::protocol::{ClientConfig, Phase, ProtocolClient, Received};
 use crate::stick::stick_for_velocity;
+use crate::timing::{InputClock, SendAt};
 use crate::trace::TouchTrace;
 use crate::ui::{TouchFrame, TouchRegion, TouchWalkerUi};
 
@@ -47,6 +48,8 @@ pub struct BotOptions {
     pub lockstep: bool,
     /// Inputs per second.
     pub input_hz: f64,
+    /// When a realtime session sends its inputs (lockstep ones on their interval).
+    pub send_at: SendAt,
     /// The wire encoding.
     pub encoding: Encoding,
     /// Spread the sessions' connections over this long, as tablets joining a room.
@@ -167,6 +170,12 @@ pub struct SessionReport {
     pub dropped_poses: u64,
     /// Reconnections (with resume) after a dropped connection.
     pub reconnects: u64,
+    /// Just in time: inputs that made the tick they aimed at, and inputs that missed it.
+    pub inputs_on_time: u64,
+    /// See `inputs_on_time`.
+    pub inputs_missed_tick: u64,
+    /// Just in time: the lead before the deadline at the end (ms).
+    pub lead_ms: f64,
     /// Each reconnection: when the connection went and how the session came back.
     pub resumes: Vec<ResumeReport>,
     /// Where the avatar ended up in its starting frame `[left, front]` (m).
@@ -218,6 +227,8 @@ pub struct BotReport {
     pub mode: &'static str,
     /// `touchwalker` or `joystick`.
     pub condition: &'static str,
+    /// When inputs were sent: `interval`, `random` or `just-in-time`.
+    pub send_at: &'static str,
     /// Sessions asked for.
     pub sessions: usize,
     /// Seconds each walked.
@@ -238,6 +249,10 @@ pub struct BotReport {
     pub dropped_poses: u64,
     /// Totals over sessions.
     pub reconnects: u64,
+    /// Totals over sessions (just in time).
+    pub inputs_on_time: u64,
+    /// Totals over sessions (just in time).
+    pub inputs_missed_tick: u64,
     /// Totals over sessions.
     pub errors: u64,
     /// The server's own figures over the run, when `/metrics` answered.
@@ -315,6 +330,7 @@ fn summarize(options: &BotOptions, runs: Vec<SessionRun>, server: Option<ServerF
         },
         mode: if options.lockstep { "lockstep" } else { "realtime" },
         condition: options.condition.as_str(),
+        send_at: if options.lockstep { "lockstep" } else { options.send_at.as_str() },
         sessions: options.sessions,
         seconds: options.seconds,
         machine: machine(),
@@ -326,6 +342,8 @@ fn summarize(options: &BotOptions, runs: Vec<SessionRun>, server: Option<ServerF
         late_poses: sum(|s| s.late_poses),
         dropped_poses: sum(|s| s.dropped_poses),
         reconnects: sum(|s| s.reconnects),
+        inputs_on_time: sum(|s| s.inputs_on_time),
+        inputs_missed_tick: sum(|s| s.inputs_missed_tick),
         errors: sum(|s| s.errors),
         server,
         per_session,
@@ -488,15 +506,17 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
     let started = Instant::now();
     run.started = Some(started);
     let deadline = tokio::time::Instant::from_std(started + Duration::from_secs_f64(options.seconds));
-    let mut inputs = tokio::time::interval(Duration::from_secs_f64(1.0 / options.input_hz));
-    inputs.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let send_at = if options.lockstep { SendAt::Interval } else { options.send_at };
+    let mut clock = InputClock::new(send_at, 1e3 / options.input_hz, now_ms(), index as u64);
+    let at_ms = |ms: f64| tokio::time::Instant::from_std(origin + Duration::from_secs_f64(ms.max(0.0) / 1e3));
+    let mut next_input = std::pin::pin!(tokio::time::sleep_until(at_ms(clock.next_send_ms())));
     let mut awaiting_pose = false;
     // One timer for the whole run (not one registered anew per message).
     let mut ends = std::pin::pin!(tokio::time::sleep_until(deadline));
     loop {
         tokio::select! {
             () = &mut ends => break,
-            _ = inputs.tick(), if !(options.lockstep && awaiting_pose) => {
+            () = &mut next_input, if !(options.lockstep && awaiting_pose) => {
                 // Lockstep steps the model once per input, so its gait clock is the step count.
                 let gait_secs = if options.lockstep {
                     run.report.inputs as f64 * period_ms / 1e3
@@ -515,9 +535,10 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
                     (Condition::Joystick, None) => Some(Vec2::ZERO),
                     (Condition::Touchwalker, _) => None,
                 };
+                let stamp = now_ms();
                 let sent = match stick {
-                    Some(stick) => client.stick_frame(stick, ui.joystick.turn_rad(frame.joystick), now_ms()),
-                    None => client.input_frame(&feet, now_ms()),
+                    Some(stick) => client.stick_frame(stick, ui.joystick.turn_rad(frame.joystick), stamp),
+                    None => client.input_frame(&feet, stamp),
                 };
                 if let (Some(track), Some(pose), true) = (track.as_mut(), client.pose(), sent.is_ok()) {
                     let avatar = AvatarFrame { origin_m: Vec2::from(pose.avatar.origin_m), heading_rad: pose.avatar.heading_rad };
@@ -534,6 +555,8 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
                         turn_rad: if stick.is_some() { ui.joystick.turn_rad(frame.joystick) } else { feet.turn_rad },
                     });
                 }
+                clock.sent(client.next_seq() - 1, stamp);
+                next_input.as_mut().reset(at_ms(clock.next_send_ms()));
                 match sent {
                     Ok(frame) => match connection.send(frame).await {
                         Ok(()) => {
@@ -577,6 +600,11 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
                             }
                         }
                         if let Some(pose) = client.pose() {
+                            let planned = clock.next_send_ms();
+                            clock.pose(pose.input_seq, pose.next_input_by_ms, now_ms());
+                            if clock.next_send_ms() != planned {
+                                next_input.as_mut().reset(at_ms(clock.next_send_ms()));
+                            }
                             let (tick, dropped, avatar) = (pose.tick, pose.dropped_poses, pose.avatar);
                             run.received(tick, pose.root_position_m[0]);
                             run.pose(tick, dropped, latency_ms, period_ms);
@@ -632,6 +660,8 @@ async fn run_session(index: usize, options: &BotOptions, progress: &Progress, or
             }
         }
     }
+    (run.report.inputs_on_time, run.report.inputs_missed_tick) = clock.hits_and_misses();
+    run.report.lead_ms = clock.lead_ms();
     run.report.expected_poses =
         if options.lockstep { run.report.inputs } else { (options.seconds * tick_hz).round() as u64 };
     if client.phase() == Phase::Ready {

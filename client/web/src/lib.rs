@@ -25,6 +25,7 @@ use touchwalker_client::pose::{AvatarSkeleton, LocalPose};
 use touchwalker_client::proto::{Condition, Encoding, Pose, WireFrame};
 use touchwalker_client::protocol::{ClientConfig, Phase, ProtocolClient, Received};
 use touchwalker_client::terrain::Terrain;
+use touchwalker_client::timing::{InputClock, SendAt};
 use touchwalker_client::ui::{FacingJoystick, TouchRegion, TouchWalkerUi};
 use wasm_bindgen::prelude::wasm_bindgen;
 
@@ -63,6 +64,8 @@ pub struct WebClient {
     stage: Option<task::WebStage>,
     /// The scripted participant on that stage (browser tests), if one was begun.
     bot: Option<bot::StageBot>,
+    /// When the page's just-in-time input goes: a lead before the deadline the newest pose names.
+    input_clock: InputClock,
 }
 
 /// `None` for an empty setting.
@@ -119,6 +122,7 @@ impl WebClient {
             tracks: FingerTracks::default(),
             stage: None,
             bot: None,
+            input_clock: InputClock::new(SendAt::JustInTime, 1e3 / 30.0, 0.0, 0),
         }
     }
 
@@ -220,6 +224,7 @@ impl WebClient {
             Err(e) => return serde_json::json!({ "kind": "error", "message": e.to_string() }),
         }
         self.track = DisplayTrack::new(tick_hz);
+        self.input_clock = InputClock::new(SendAt::JustInTime, 1e3 / f64::from(tick_hz.max(1.0)), now_ms, 0);
         self.legs.reset();
         if let Some(shown) = self.latest_shown() {
             self.track.reset(shown, now_ms);
@@ -235,6 +240,9 @@ impl WebClient {
     }
 
     fn on_pose(&mut self, now_ms: f64) -> Result<(), String> {
+        if let Some(pose) = self.protocol.pose() {
+            self.input_clock.pose(pose.input_seq, pose.next_input_by_ms, now_ms);
+        }
         let shown = self.latest_shown().ok_or("a pose before the skeleton")?;
         self.track.push(shown, now_ms);
         self.observe_stage(now_ms);
@@ -282,6 +290,29 @@ impl WebClient {
         let frame = self.protocol.input_frame(&input, now_ms).ok().map(binary);
         self.sent = Some(input);
         frame
+    }
+
+    /// When (`performance.now()`) the page's next just-in-time input should go: a lead before the
+    /// deadline the newest pose named (`next_input_by_ms`), so the fingers as they are then make
+    /// the next tick and wait least; `NaN` until a pose has named one.
+    pub fn just_in_time_ms(&self) -> f64 {
+        if self.protocol.pose().and_then(|p| p.next_input_by_ms).is_some() {
+            self.input_clock.next_send_ms()
+        } else {
+            f64::NAN
+        }
+    }
+
+    /// The just-in-time input went out at `now_ms` (after [`Self::input_frame`]).
+    pub fn just_in_time_sent(&mut self, now_ms: f64) {
+        self.input_clock.sent(self.protocol.next_seq().saturating_sub(1), now_ms);
+    }
+
+    /// The just-in-time inputs that made the tick they aimed at, those that missed it, and the
+    /// lead kept before the deadline (ms), as `[made, missed, lead_ms]` (for the benchmarks).
+    pub fn just_in_time_figures(&self) -> Vec<f64> {
+        let (made, missed) = self.input_clock.hits_and_misses();
+        vec![made as f64, missed as f64, self.input_clock.lead_ms()]
     }
 
     // --- touches ----------------------------------------------------------------------------
@@ -410,6 +441,8 @@ impl WebClient {
         serde_json::json!({
             "phase": self.phase(),
             "tick": pose.map_or(0, |p| p.tick),
+            "input_seq": pose.and_then(|p| p.input_seq),
+            "sent_seq": self.protocol.next_seq().checked_sub(1),
             "root": pose.map(|p| p.root_position_m),
             "heading": pose.map(|p| p.avatar.heading_rad),
             "feet": feet,

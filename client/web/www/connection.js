@@ -16,7 +16,7 @@ const RETRYABLE_REFUSALS = new Set(['server_full', 'idle_timeout']);
 
 /**
  * `options`: `url()` (throws on a bad address), `client()` (the current WebClient),
- * `renewClient()` (replaces it with a fresh one: a new session), `onHello(message)`,
+ * `renewClient()` (replaces it with a fresh one: a new session), `onHello(message)`, `onPose(message)`,
  * `onChange(link)` (state or notice changed), `tokenHint` (what a refused token's banner advises).
  */
 export class Link {
@@ -149,6 +149,7 @@ export class Link {
         if (message.latency_ms !== null) {
           this.latencyMs = this.latencyMs === null ? message.latency_ms : 0.9 * this.latencyMs + 0.1 * message.latency_ms;
         }
+        this.options.onPose?.(message);
         break;
       case 'event':
         if (message.code === 'unknown_resume_token') {

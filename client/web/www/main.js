@@ -67,6 +67,11 @@ const link = new Link({
     }
   },
   onChange: showConnection,
+  onPose(message) {
+    planJustInTime();
+    if (message.latency_ms !== null) latencies.push(message.latency_ms);
+    if (latencies.length > 4096) latencies.splice(0, 2048);
+  },
   // A study page's token is its join link's: only the experimenter can give a working one.
   tokenHint: study ? 'Ask the experimenter for a new link.' : 'Check the study token in the settings.',
 });
@@ -395,6 +400,30 @@ function sendInput(at = performance.now()) {
   inputs.lastMs = Math.max(inputs.lastMs, at);
 }
 setInterval(() => sendInput(), INPUT_INTERVAL_MS);
+/**
+ * Just in time: beside the timer, one input a lead before the deadline the newest pose names
+ * (`next_input_by_ms`, docs/protocol.md), so the fingers as they are then make the next tick and
+ * wait least for it; replanned at every pose.
+ */
+const jit = { timer: 0, atMs: NaN, enabled: true };
+/** Input-to-pose latencies of the newest poses (ms), for the benchmarks. */
+const latencies = [];
+function planJustInTime() {
+  const at = client.just_in_time_ms();
+  if (!jit.enabled || !Number.isFinite(at) || at === jit.atMs) return;
+  clearTimeout(jit.timer);
+  jit.atMs = at;
+  jit.timer = setTimeout(() => {
+    const now = performance.now();
+    if (!link.socket || link.socket.readyState !== WebSocket.OPEN) return;
+    fillInputs(now);
+    const frame = client.input_frame(now);
+    if (!frame) return;
+    link.send(frame, now);
+    inputs.lastMs = Math.max(inputs.lastMs, now);
+    client.just_in_time_sent(now);
+  }, Math.max(0, at - performance.now()));
+}
 
 // --- the display loop ---------------------------------------------------------------------------
 const fps = { frames: 0, since: performance.now(), value: 0 };
@@ -487,6 +516,18 @@ window.touchwalker = {
       frames: work.count, sampled: k, mean_ms: k ? recent.reduce((a, b) => a + b, 0) / k : null,
       p50_ms: at(0.5), p95_ms: at(0.95), max_ms: k ? recent[k - 1] : null, wasm_bytes: wasm.memory.buffer.byteLength,
     };
+  },
+  /**
+   * Input-to-pose latencies (ms) of the inputs applied since the last call, and the just-in-time
+   * sends' `[made, missed, lead_ms]`; `justInTime(false)` leaves the timer alone (benchmarks).
+   */
+  latencies() {
+    return { latencies_ms: latencies.splice(0), just_in_time: client.just_in_time_figures() };
+  },
+  justInTime(enabled) {
+    jit.enabled = enabled;
+    if (!enabled) clearTimeout(jit.timer);
+    jit.atMs = NaN;
   },
   /** The study task's state, and its controls for tests. */
   tasks,

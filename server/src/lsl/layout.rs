@@ -233,6 +233,7 @@ mod tests {
             contacts: [true, false],
             foot_heights_m: [0.0, 0.2],
             dropped_poses: 0,
+            next_input_by_ms: None,
         };
         let channels = pose_channels(&skeleton());
         let sample = pose_sample(&pose);

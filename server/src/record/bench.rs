@@ -81,6 +81,7 @@ fn pose(s: usize, tick: u64, joints: usize) -> Pose {
         contacts: [tick % 30 < 15, tick % 30 >= 15],
         foot_heights_m: [0.05, 0.12],
         dropped_poses: 0,
+        next_input_by_ms: None,
     }
 }
 

@@ -423,6 +423,7 @@ mod tests {
             contacts: [true, false],
             foot_heights_m: [0.0, 0.1],
             dropped_poses: 0,
+            next_input_by_ms: None,
         }
     }
 

@@ -214,6 +214,7 @@ impl FrameRow {
             contacts: self.contacts,
             foot_heights_m: self.foot_heights_m,
             dropped_poses: u(self.dropped_poses),
+            next_input_by_ms: None,
         }
     }
 

@@ -131,6 +131,7 @@ pub(crate) fn wire_pose(frame: &PoseFrame, last_applied: Option<(u64, f64)>, dro
         contacts: frame.contacts,
         foot_heights_m: frame.foot_heights_m,
         dropped_poses,
+        next_input_by_ms: None,
     }
 }
 

@@ -31,6 +31,9 @@ pub(crate) struct TakenInput {
     pub step: StepInput,
     /// The wire form and when it arrived, when this is its first application (`None`: a reuse).
     pub fresh: Option<(Input, Instant)>,
+    /// The latest client time an input may carry to be applied at the next tick (the pose's
+    /// `next_input_by_ms`).
+    pub next_input_by_ms: Option<f64>,
 }
 
 /// What the stepper has for a session's connection: the newest pose (a slow reader only ever gets
@@ -82,10 +85,13 @@ impl SessionLink {
         *lock(&self.latest) = Playout::default();
     }
 
-    /// The input for this tick, if any: the newest due, marked fresh the first time it is taken.
-    pub fn take_latest(&self) -> Option<TakenInput> {
-        let ((step, wire, received), fresh) = lock(&self.latest).take(monotonic_ms())?;
-        Some(TakenInput { step, fresh: fresh.then_some((wire, received)) })
+    /// The input for this tick, if any: the newest due, marked fresh the first time it is taken;
+    /// with the deadline for the tick due at `next_tick_ms` ([`monotonic_ms`]).
+    pub fn take_latest(&self, next_tick_ms: f64) -> Option<TakenInput> {
+        let mut playout = lock(&self.latest);
+        let ((step, wire, received), fresh) = playout.take(monotonic_ms())?;
+        let next_input_by_ms = playout.due_by(next_tick_ms);
+        Some(TakenInput { step, fresh: fresh.then_some((wire, received)), next_input_by_ms })
     }
 
     /// Takes what is waiting to be sent.
@@ -165,6 +171,7 @@ mod tests {
             contacts: [false; 2],
             foot_heights_m: [0.0; 2],
             dropped_poses: 0,
+            next_input_by_ms: None,
         }
     }
 

@@ -21,7 +21,10 @@ pub const MAX_ALLOWANCE_MS: f64 = 250.0;
 pub const MAX_QUEUED: usize = 64;
 /// Arrivals the allowance covers: the latest of the last this many (about 2 s at 30 Hz).
 const LATENESS_WINDOW: usize = 64;
-/// Added to the latest lateness seen, so an input exactly that late still makes its tick (ms).
+/// The most added to the latest lateness seen, so an input a little later still makes its tick
+/// (ms). Below it the margin is the lateness itself: on a quiet link (loopback, a LAN: lateness
+/// well under a millisecond) an input is due within a millisecond or two of its arrival, not 8 ms
+/// later, which a client that sends just before the tick (a pose's `next_input_by_ms`) needs.
 const MARGIN_MS: f64 = 8.0;
 /// How fast the fastest-path offset may rise, so a client clock that runs slow is followed
 /// (ms per input; 0.01 ms at 30 inputs/s is 300 ppm).
@@ -80,7 +83,7 @@ impl<T: Clone> Playout<T> {
             self.latest_ms
         };
         let latest = self.latest_ms;
-        self.allowance_ms = if latest > 0.0 { (latest + MARGIN_MS).min(MAX_ALLOWANCE_MS) } else { 0.0 };
+        self.allowance_ms = (latest + latest.min(MARGIN_MS)).min(MAX_ALLOWANCE_MS);
         if self.queue.len() == MAX_QUEUED {
             self.queue.pop_front();
         }
@@ -105,6 +108,12 @@ impl<T: Clone> Playout<T> {
             }
             None => self.current.clone().map(|input| (input, false)),
         }
+    }
+
+    /// The latest `client_time_ms` an input may carry to be due at a tick at `tick_ms` (on the
+    /// client's clock: the fastest path and the allowance taken off); `None` before any input.
+    pub fn due_by(&self, tick_ms: f64) -> Option<f64> {
+        self.fastest_offset_ms.map(|fastest| tick_ms - fastest - self.allowance_ms)
     }
 
     /// The jitter allowance now (ms).
@@ -173,13 +182,30 @@ mod tests {
             let sampled = f64::from(i) * 33.3;
             playout.arrive(sampled + 40.0 + f64::from(i % 3), sampled, i);
             // Input 1 (50 ms late) is in the window until input 65 pushes it out.
-            let expected = if i <= LATENESS_WINDOW as u32 { 50.0 } else { 2.0 };
-            assert!(
-                (playout.allowance_ms() - (expected + MARGIN_MS)).abs() < 0.1,
-                "input {i}: {}",
-                playout.allowance_ms()
-            );
+            let expected = if i <= LATENESS_WINDOW as u32 { 50.0 + MARGIN_MS } else { 2.0 + 2.0 };
+            assert!((playout.allowance_ms() - expected).abs() < 0.1, "input {i}: {}", playout.allowance_ms());
         }
+    }
+
+    #[test]
+    fn on_a_quiet_link_the_allowance_is_twice_the_lateness_and_an_input_stamped_by_the_deadline_makes_the_tick() {
+        let mut playout = Playout::default();
+        assert_eq!(playout.due_by(100.0), None, "no deadline before any input");
+        // Arrivals 5 ms after the stamp (the client's clock runs 5 ms behind), up to 0.4 ms late.
+        for i in 0..40u32 {
+            let sampled = f64::from(i) * 33.3;
+            playout.arrive(sampled + 5.0 + f64::from(i % 5) * 0.1, sampled, i);
+        }
+        assert!((playout.allowance_ms() - 0.8).abs() < 1e-6, "{}", playout.allowance_ms());
+        let tick_ms = 40.0 * 33.3 + 20.0;
+        let deadline = playout.due_by(tick_ms).unwrap();
+        assert!((deadline - (tick_ms - 5.0 - 0.8)).abs() < 1e-6, "{deadline}");
+        // Stamped at the deadline, arriving as late as any before: applied at that tick.
+        playout.arrive(deadline + 5.4, deadline, 40);
+        assert_eq!(playout.take(tick_ms), Some((40, true)));
+        // Stamped just after it: not yet.
+        playout.arrive(deadline + 33.3 + 0.5 + 5.0, deadline + 33.3 + 0.5, 41);
+        assert_eq!(playout.take(tick_ms + 33.3), Some((40, false)));
     }
 
     #[test]

@@ -206,6 +206,8 @@ struct Due<'a> {
     last_applied: &'a mut Option<(u64, f64)>,
     /// The input's wire form and arrival, on its first application.
     fresh: Option<(Input, Instant)>,
+    /// The pose's `next_input_by_ms`.
+    next_input_by_ms: Option<f64>,
 }
 
 /// Microseconds since `then`.
@@ -219,7 +221,7 @@ impl<S: MotionSource> Stepper<S> {
         loop {
             let now = Instant::now();
             if now >= next_tick {
-                self.tick();
+                self.tick(next_tick + period);
                 self.save_due();
                 next_tick += period;
                 let after = Instant::now();
@@ -448,10 +450,14 @@ impl<S: MotionSource> Stepper<S> {
         Ok(pose)
     }
 
-    /// One realtime tick: every attached realtime session with an input, in one batch.
-    fn tick(&mut self) {
+    /// One realtime tick: every attached realtime session with an input, in one batch; the next
+    /// is due at `next_tick`.
+    fn tick(&mut self, next_tick: Instant) {
         let started = Instant::now();
         let now_ms = monotonic_ms();
+        // The next tick on the playout's clock, which each session's deadline is worked out on.
+        let next_tick_ms =
+            super::playout::monotonic_ms() + next_tick.saturating_duration_since(started).as_secs_f64() * 1e3;
         let mut due = Vec::new();
         let mut states = Vec::new();
         let mut inputs = Vec::new();
@@ -461,7 +467,7 @@ impl<S: MotionSource> Stepper<S> {
             if *mode != Mode::Realtime || !link.attached.load(Ordering::Relaxed) || !link.lease.allows(now_ms) {
                 continue;
             }
-            let Some(taken) = link.take_latest() else {
+            let Some(taken) = link.take_latest(next_tick_ms) else {
                 continue;
             };
             let mut step = taken.step;
@@ -473,7 +479,7 @@ impl<S: MotionSource> Stepper<S> {
             if taken.fresh.is_none() && step.frame_tick.is_none() {
                 step.frame_tick = *latest_applied_at;
             }
-            due.push(Due { id, link, last_applied, fresh: taken.fresh });
+            due.push(Due { id, link, last_applied, fresh: taken.fresh, next_input_by_ms: taken.next_input_by_ms });
             inputs.push(step);
             states.push(state);
         }
@@ -492,7 +498,7 @@ impl<S: MotionSource> Stepper<S> {
                     if let Some((wire, _)) = &session.fresh {
                         *session.last_applied = Some((wire.seq, wire.client_time_ms));
                     }
-                    let pose = wire_pose(&frame, *session.last_applied, link.dropped_poses.load(Ordering::Relaxed));
+                    let mut pose = wire_pose(&frame, *session.last_applied, link.dropped_poses.load(Ordering::Relaxed));
                     link.lease.stepped(pose.tick);
                     if let Some(tap) = &self.tap {
                         let (input, received) = session.fresh.unzip();
@@ -506,6 +512,8 @@ impl<S: MotionSource> Stepper<S> {
                         };
                         tap.offer(event, &self.metrics);
                     }
+                    // The schedule is the connection's, not the motion's: not recorded.
+                    pose.next_input_by_ms = session.next_input_by_ms;
                     if link.put_pose(pose) {
                         link.dropped_poses.fetch_add(1, Ordering::Relaxed);
                         self.metrics.dropped_poses.fetch_add(1, Ordering::Relaxed);
