@@ -63,6 +63,10 @@ ROOT = Path(__file__).resolve().parent.parent
 TARGET = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release"
 SERVER_BINARY = TARGET / "touchwalker-server"
 PERIOD_MS = 1000.0 / 30.0
+# The fewest rows a batch is split across the inference threads at (`runtime::model`).
+SPLIT_ROWS = 96
+# The server's inference threads (its `--threads`, default 2): a split batch's share each.
+INFERENCE_THREADS = 2
 
 
 # What the bot runs under (set from --bot-nice / --bot-cpus).
@@ -147,16 +151,21 @@ def usage(server, address: str, bot_secs: float) -> dict:
             "bot": bot_secs, "switches": context_switches(server.pid)}
 
 
-def per_session_tick(report: dict, key: str, start: dict, end: dict) -> None:
+def per_session_tick(report: dict, key: str, start: dict, end: dict, sessions: int) -> None:
     steps = max(1, end["steps"] - start["steps"])
     report[f"server_cpu_us_per_session_tick{key}"] = 1e6 * (end["server"] - start["server"]) / steps
     report[f"stepper_cpu_us_per_session_tick{key}"] = 1e6 * (end["stepper"] - start["stepper"]) / steps
     report[f"inference_us_per_row{key}"] = 1e6 * (end["inference"] - start["inference"]) / steps
-    # The model's CPU a row: its wall time on the stepper thread, plus what the split's inference
-    # threads (ended by now) spent beside it; the rest of the server's CPU is everything else.
+    # The model a row. Unsplit batches: its wall time on the stepper thread (its CPU time there as
+    # long as the host does not take the processor away meanwhile; on a loaded host an upper
+    # bound). Split batches (every batch of this many rows, on a host where a row takes long):
+    # what the split's inference threads (ended by now) spent, times the threads, each thread
+    # running an equal share of the rows. The rest of the server's CPU is everything else.
     ended = max(0.0, (end["server"] - start["server"]) - (end["live_threads"] - start["live_threads"]))
+    if sessions < SPLIT_ROWS:  # no batch was split: whatever else ended is not the model's
+        ended = 0.0
     report[f"split_threads_cpu_us_per_session_tick{key}"] = 1e6 * ended / steps
-    model = report[f"inference_us_per_row{key}"] + 1e6 * ended / steps
+    model = INFERENCE_THREADS * 1e6 * ended / steps if ended > 0 else report[f"inference_us_per_row{key}"]
     report[f"model_cpu_us_per_row{key}"] = model
     report[f"rest_cpu_us_per_session_tick{key}"] = report[f"server_cpu_us_per_session_tick{key}"] - model
     report[f"bot_cpu_us_per_session_tick{key}"] = 1e6 * (end["bot"] - start["bot"]) / steps
@@ -210,9 +219,9 @@ def run_bot(url: str, sessions: int, seconds: float, out: Path, samples: bool, s
     report = json.loads(json_path.read_text())
     report["load_average"] = os.getloadavg()
     if before:
-        per_session_tick(report, "_whole_run", before, usage(server, address, children_cpu_secs()))
+        per_session_tick(report, "_whole_run", before, usage(server, address, children_cpu_secs()), sessions)
         if steady:
-            per_session_tick(report, "", *steady)
+            per_session_tick(report, "", *steady, sessions)
         else:  # too short a run for a steady window: the whole run stands in
             for key in ("server_cpu_us_per_session_tick", "stepper_cpu_us_per_session_tick", "inference_us_per_row",
                         "bot_cpu_us_per_session_tick", "server_switches_per_session_tick", "kept_awake",
@@ -475,6 +484,8 @@ def main() -> None:
         os.environ["TOUCHWALKER_NETWORK_COALESCE_US"] = str(args.network_coalesce_us)
     if args.keep_awake_sessions is not None:
         os.environ["TOUCHWALKER_KEEP_AWAKE_SESSIONS"] = str(args.keep_awake_sessions)
+    global INFERENCE_THREADS
+    INFERENCE_THREADS = args.threads or INFERENCE_THREADS
     if args.bot_nice:
         BOT_PREFIX.extend(["nice", "-n", str(args.bot_nice)])
     if args.bot_cpus:
