@@ -6,7 +6,7 @@
 // over one tick (display.rs), so the answer is fully on screen a tick period later. (2) Input to
 // pose while a finger slides (touch moves at the page's frame rate): the latency of every input a
 // pose applied, with the just-in-time send (a lead before each pose's `next_input_by_ms`) on and
-// off. Headless Chromium draws in software and shows nothing: the time from a frame's start to
+// off, drawing one frame a second (so the page's main thread is free). Headless Chromium draws in software and shows nothing: the time from a frame's start to
 // its pixels on a real display (the frame's own work, frame-budget.js, plus up to one refresh) is
 // not in these figures. Prints the figures; docs/web-client.md has the last run's.
 //
@@ -79,6 +79,9 @@ describe('touch-to-photon in the browser client', { timeout: 300_000 }, () => {
     console.log(`# touch to the first frame showing the answering pose: ${shown(toFrame)}; fully blended in one tick (33.3 ms) later`);
     assert.ok(answered.length >= 0.9 * trials.length, `${answered.length} of ${trials.length} touches answered`);
 
+    // The slides draw one frame a second: a software-rendered frame holds the main thread for tens
+    // of ms (hundreds on a busy machine), and the page's timers and socket wait behind it.
+    await page.evaluate(() => window.touchwalker.limitDrawing(1));
     const slide = async (justInTime) => {
       await page.evaluate((on) => window.touchwalker.justInTime(on), justInTime);
       await page.evaluate(() => window.touchwalker.latencies());

@@ -410,10 +410,12 @@ const jit = { timer: 0, atMs: NaN, enabled: true };
 const latencies = [];
 function planJustInTime() {
   const at = client.just_in_time_ms();
-  if (!jit.enabled || !Number.isFinite(at) || at === jit.atMs) return;
+  // A send already planned no later goes first (replanning it at every pose could put it off for good).
+  if (!jit.enabled || !Number.isFinite(at) || (jit.timer && jit.atMs <= at)) return;
   clearTimeout(jit.timer);
   jit.atMs = at;
   jit.timer = setTimeout(() => {
+    jit.timer = 0;
     const now = performance.now();
     if (!link.socket || link.socket.readyState !== WebSocket.OPEN) return;
     fillInputs(now);
@@ -526,7 +528,8 @@ window.touchwalker = {
   },
   justInTime(enabled) {
     jit.enabled = enabled;
-    if (!enabled) clearTimeout(jit.timer);
+    clearTimeout(jit.timer);
+    jit.timer = 0;
     jit.atMs = NaN;
   },
   /** The study task's state, and its controls for tests. */
