@@ -55,6 +55,19 @@ fn a_realtime_bot_receives_at_least_99_percent_of_the_ticks_over_10_seconds() {
     assert!(forward > 5.0, "10 s of walking moves the avatar forward: {forward} m");
 }
 
+/// A just-in-time bot sends each input a lead before the deadline its poses name, so most inputs
+/// make the tick they aim at and wait a few milliseconds, not half a tick.
+#[test]
+fn a_just_in_time_bot_makes_the_next_tick_with_most_of_its_inputs() {
+    let _turn = common::one_at_a_time();
+    let server = Server::start(&[]);
+    let report = bot(&server, "just-in-time", &["--gait", "walk", "--seconds", "4", "--send-at", "just-in-time"]);
+    assert_eq!(report["send_at"], "just-in-time", "{report}");
+    let (made, missed) = (number(&report, &["inputs_on_time"]), number(&report, &["inputs_missed_tick"]));
+    assert!(made >= 60.0 && made >= 4.0 * missed, "{made} inputs made their tick, {missed} missed: {report}");
+    assert!(number(&report, &["latency_ms", "p50"]) < 20.0, "{report}");
+}
+
 /// Lockstep runs of each gait, with what each must do to the avatar (in its starting frame:
 /// x = left, z = front).
 #[test]
