@@ -14,6 +14,9 @@
 //! - [`features`]: the MotionNet input/output layout x_t, y_t and the code that fills it.
 //! - [`contract`]: the typed, versioned dataset manifest and model sidecar (the Rust/Python contract).
 //! - [`quality`]: the paper's clip-quality figures (FCPE, FCTE, MPJPE, FS) of generated motion.
+//! - [`touch`]: the touch region (region <-> avatar frame, its size in cm), the facing joystick's
+//!   curve and a snapshot of the screen's touches: what the client, exporter and tools map by.
+//! - [`touch_trace`]: the touch-trace file format (`docs/touch-trace.md`).
 
 pub mod avatar;
 pub mod bvh;
@@ -27,6 +30,8 @@ pub mod profile;
 pub mod quality;
 pub mod rotation;
 pub mod skeleton;
+pub mod touch;
+pub mod touch_trace;
 
 pub use avatar::AvatarFrame;
 pub use bvh::{BvhError, read_bvh_file, read_bvh_str, write_bvh};

@@ -1,6 +1,7 @@
 //! The TouchWalker motion server and its tools.
 //!
 //! # Layout
+//! - [`basics`]: the wall clock, random ids and tokens, and poisoned-lock recovery, for every layer.
 //! - [`runtime`]: MotionNet over ort and the batched autoregressive step.
 //! - [`lsl`]: Lab Streaming Layer — every live session as LSL streams (pose, input, markers)
 //!   on LSL's clock, through liblsl loaded at run time; the streams' layouts.
@@ -14,7 +15,7 @@
 //! - [`study`]: a study run on the server (`serve --study`): the study file, participants and
 //!   their tokens, steps and answers (written through the recording's store), the
 //!   experimenter's dashboard API and the live view of every session.
-//! - [`service`]: the whole service the `serve` command runs: the server with its recorder,
+//! - [`serve_command`]: the whole service the `serve` command runs: the server with its recorder,
 //!   cluster store and study.
 //! - [`tools`]: the offline tools on top of the runtime, bottom-up: `clips` (BVH files, clip
 //!   names, loading, a clip frame's UI input), `drive` (the runtime stepped over clips), `eval`
@@ -23,23 +24,25 @@
 //!   manifest typed by [`touchwalker_motion::contract`]), `bench`, and `plot` / `safetensors`
 //!   (writers).
 
+pub mod basics;
 pub mod cluster;
 pub mod lsl;
 pub mod record;
 pub mod runtime;
 pub mod serve;
-pub mod service;
+pub mod serve_command;
 pub mod study;
 pub mod tools;
 
 #[cfg(test)]
 mod layers {
-    //! The top-level modules form layers, bottom-up: `runtime`, `tools`, `serve`, `lsl`, `record`,
-    //! `cluster`, `study`, `service`; a module uses only those below it.
+    //! The top-level modules form layers, bottom-up: `basics`, `runtime`, `tools`, `serve`, `lsl`, `record`,
+    //! `cluster`, `study`, `serve_command`; a module uses only those below it.
 
     use std::path::Path;
 
-    const LAYERS: &[&str] = &["runtime", "tools", "serve", "lsl", "record", "cluster", "study", "service"];
+    const LAYERS: &[&str] =
+        &["basics", "runtime", "tools", "serve", "lsl", "record", "cluster", "study", "serve_command"];
 
     fn sources(dir: &Path, out: &mut Vec<(String, String)>) {
         for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {

@@ -281,7 +281,7 @@ fn serve(file: Option<PathBuf>, flags: Vec<(&str, toml::Value)>) -> anyhow::Resu
         })
         .enable_all()
         .build()?
-        .block_on(touchwalker_server::service::serve_recorded(config))
+        .block_on(touchwalker_server::serve_command::serve_recorded(config))
 }
 
 /// `dataset build`: the tensors and manifest, then a summary for people.

@@ -480,9 +480,9 @@ fn exports_parse_back_and_lockstep_replay_is_bit_for_bit(record: &str) {
     assert_eq!(width, export::CSV_COLUMNS.len() + 4 * model.skeleton().unwrap().names.len());
     assert!(lines.iter().all(|l| l.split(',').count() == width));
 
-    // Touch trace: the client's parser takes it, one snapshot per fresh input.
+    // Touch trace: the trace reader takes it, one snapshot per fresh input.
     let trace = export::to_touch_trace(&frames, model.fps, model.max_turn_rad);
-    let parsed = touchwalker_client::trace::TouchTrace::parse(&trace).unwrap();
+    let parsed = touchwalker_motion::touch_trace::TouchTrace::parse(&trace).unwrap();
     assert_eq!(parsed.frames.len(), frames.iter().filter(|f| !f.reused).count());
 
     // Replay: the lockstep session bit for bit; the realtime one replays every frame.

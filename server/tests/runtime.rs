@@ -63,17 +63,13 @@ fn a_nan_input_never_reaches_the_history() {
     let mut engine = engine();
     let mut state = engine.new_state(AvatarFrame::IDENTITY);
     let before: Vec<_> = state.history().iter().cloned().collect();
-    let bad = StepInput { feet: [Some(Vec2::new(f32::NAN, 0.0)), None], turn_rad: None, frame_tick: None, stick: None };
+    let bad = StepInput { feet: [Some(Vec2::new(f32::NAN, 0.0)), None], ..StepInput::default() };
     let (results, _) = engine.step(&mut [&mut state], &[bad]);
     assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("left foot")), "{:?}", results[0]);
     assert_eq!(state.history().iter().cloned().collect::<Vec<_>>(), before);
     // Range limits are the server's (serve::adapter); the runtime refuses what would poison it.
-    let endless = StepInput {
-        feet: [None, Some(Vec2::new(0.0, 0.3))],
-        turn_rad: Some(f32::INFINITY),
-        frame_tick: None,
-        stick: None,
-    };
+    let endless =
+        StepInput { feet: [None, Some(Vec2::new(0.0, 0.3))], turn_rad: Some(f32::INFINITY), ..StepInput::default() };
     let (results, _) = engine.step(&mut [&mut state], &[endless]);
     assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("turn")), "{:?}", results[0]);
     // The session still works afterwards.
@@ -99,8 +95,8 @@ fn feet_given_in_an_earlier_frame_are_moved_into_the_current_one_through_the_gro
     // The same ground positions, once in frame t-2 and once converted by hand into frame t.
     let in_current = feet.map(|f| f.map(|p| current.local_from_world_ground(earlier.world_from_local_ground(p))));
     let mut by_hand = state.clone();
-    let given = StepInput { feet, turn_rad: None, frame_tick: Some(state.frame - 2), stick: None };
-    let converted = StepInput { feet: in_current, turn_rad: None, frame_tick: None, stick: None };
+    let given = StepInput { feet, frame_tick: Some(state.frame - 2), ..StepInput::default() };
+    let converted = StepInput { feet: in_current, ..StepInput::default() };
     let (a, _) = engine.step(&mut [&mut state], &[given]);
     let (b, _) = engine.step(&mut [&mut by_hand], &[converted]);
     let (a, b) = (a[0].as_ref().expect("steps"), b[0].as_ref().expect("steps"));
@@ -110,6 +106,30 @@ fn feet_given_in_an_earlier_frame_are_moved_into_the_current_one_through_the_gro
     let ahead = StepInput { frame_tick: Some(state.frame + 1), ..StepInput::default() };
     let (results, _) = engine.step(&mut [&mut state], &[ahead]);
     assert!(matches!(&results[0], Err(StepError::BadInput(m)) if m.contains("frame_tick")), "{:?}", results[0]);
+}
+
+#[test]
+fn only_an_input_marked_reused_carries_the_last_step_on() {
+    // A client's own input in an earlier frame is the model's to step, whether or not its feet
+    // equal the last input's; the stepper's repeat of a late input (`reused`) carries the step on.
+    let mut engine = engine();
+    let walk = SyntheticWalk { fps: engine.model.fps, ..SyntheticWalk::default() };
+    let mut state = engine.new_state(AvatarFrame::IDENTITY);
+    for frame in 0..20 {
+        let (results, _) = engine.step(&mut [&mut state], &[walk.input(frame)]);
+        results[0].as_ref().expect("walks");
+    }
+    let same = StepInput { frame_tick: Some(state.frame), ..walk.input(19) };
+    let nudged = StepInput { feet: same.feet.map(|f| f.map(|p| p + Vec2::splat(1e-5))), ..same };
+    let repeat = StepInput { reused: true, ..same };
+    let root = |engine: &mut Engine, input: StepInput| {
+        let mut state = state.clone();
+        let (results, _) = engine.step(&mut [&mut state], &[input]);
+        results[0].as_ref().expect("steps").root_position_m
+    };
+    let (same, nudged, repeat) = (root(&mut engine, same), root(&mut engine, nudged), root(&mut engine, repeat));
+    assert!((same - nudged).length() < 1e-4, "equal feet are no repeat: {same} vs {nudged}");
+    assert!((repeat - same).length() > 1e-4, "a repeat carries the step on: {repeat} vs {same}");
 }
 
 #[test]

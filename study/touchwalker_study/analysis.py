@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from .load import RawStudy
+from .load import STAGE_END, RawStudy
 
 TW, VJ = "touchwalker", "joystick"
 CONDITIONS = (TW, VJ)
@@ -36,9 +36,9 @@ STAGE_METRICS = {
     "s5": ["collisions"],
     "t2": ["water_contacts"],
 }
-ALL_METRICS = ["completion_time_s", "falls", "wind_violation_s", "limit_violation_s", "collisions",
-               "water_contacts", "button_presses"]
-METRIC_UNITS = {"completion_time_s": "s", "wind_violation_s": "s", "limit_violation_s": "s"}
+# The metrics a stage end carries, in the report's order, with their units (stage_end.json).
+ALL_METRICS = [f["name"] for f in STAGE_END["fields"] if f["kind"] == "metric"]
+METRIC_UNITS = {f["name"]: f["unit"] for f in STAGE_END["fields"] if f["kind"] == "metric" and "unit" in f}
 STAGE_ORDER = ["s1", "s2", "s3", "s4", "s5", "t2"]
 ALPHA = 0.05
 
@@ -209,7 +209,7 @@ def prepare(raw: RawStudy) -> Study:
             data = json.loads(mark.data)
             stage = str(data["stage"])
         except (TypeError, ValueError, KeyError) as e:
-            notes.append(f"session {mark.session_id}: a task:stage_end mark with unreadable data left out ({e})")
+            notes.append(f"session {mark.session_id}: a {STAGE_END['label']} mark with unreadable data left out ({e})")
             continue
         if stage.startswith("tutorial"):
             tutorial += 1

@@ -7,22 +7,43 @@ back out as CSV (`export_tables`), one file per table, which `load` reads again.
 
 from __future__ import annotations
 
+import json
 import sqlite3
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
 
+
+@dataclass(frozen=True)
+class Table:
+    """A table the analysis reads: the columns an export's CSV must have, then those it may lack."""
+
+    required: tuple[str, ...]
+    optional: tuple[str, ...] = ()
+
+    @property
+    def columns(self) -> list[str]:
+        return [*self.required, *self.optional]
+
+
+# `sessions` and the marks of `events` (exported as events.csv), then the study tables of schema v4.
+SESSIONS = Table(("session_id", "participant", "condition"),
+                 ("session_label", "mode", "started_ms", "ended_ms", "end_reason"))
+MARKS = Table(("session_id", "label", "data"), ("time_ms", "client_time_ms"))
 STUDY_TABLES = {
-    "study_participants": ["participant", "study", "order_json", "created_ms", "region_scale", "notes"],
-    "study_answers": ["participant", "form", "condition", "item", "section", "value", "answered_ms"],
-    "study_steps": ["participant", "step_index", "kind", "condition", "ref", "started_ms", "ended_ms"],
+    "study_participants": Table(("participant", "order_json"), ("study", "created_ms", "region_scale", "notes")),
+    # Also the columns of the dashboard's answers.csv (ANSWER_COLUMNS in server/src/study/mod.rs).
+    "study_answers": Table(("participant", "form", "condition", "item", "section", "value"), ("answered_ms",)),
+    "study_steps": Table(("participant", "step_index", "kind"), ("condition", "ref", "started_ms", "ended_ms")),
 }
-SESSION_COLUMNS = ["session_id", "participant", "session_label", "condition", "mode", "started_ms", "ended_ms",
-                   "end_reason"]
-MARK_COLUMNS = ["session_id", "time_ms", "label", "data", "client_time_ms"]
+SESSION_COLUMNS = SESSIONS.columns
+MARK_COLUMNS = MARKS.columns
+# The `task:stage_end` mark's fields, as typed by `StageEnd` in proto/src/stage_end.rs (its test
+# keeps the file the same).
+STAGE_END = json.loads((Path(__file__).parent / "stage_end.json").read_text())
 # The marks the analysis reads (task metrics); other events stay in the recording.
-MARK_LABELS = ("task:stage_end",)
+MARK_LABELS = (STAGE_END["label"],)
 
 SESSIONS_SQL = f"SELECT {', '.join(SESSION_COLUMNS)} FROM sessions ORDER BY started_ms, session_id"
 MARKS_SQL = (f"SELECT {', '.join(MARK_COLUMNS)} FROM events WHERE kind = 'mark' AND label IN "
@@ -108,36 +129,26 @@ def _read_tables(source: str, kind: str, names: set[str], query) -> RawStudy:
         if needed not in names:
             raise StudyInputError(f"{source}: no `{needed}` table: not a TouchWalker recording (schema v2 or later)")
     raw = RawStudy(source, kind, _frame(query(SESSIONS_SQL), SESSION_COLUMNS), _frame(query(MARKS_SQL), MARK_COLUMNS))
-    for table, columns in STUDY_TABLES.items():
-        if table in names:
-            raw.tables[table] = _frame(query(f"SELECT {', '.join(columns)} FROM {table}"), columns)
+    for name, table in STUDY_TABLES.items():
+        if name in names:
+            raw.tables[name] = _frame(query(f"SELECT {', '.join(table.columns)} FROM {name}"), table.columns)
         else:
-            raw.missing.append(table)
+            raw.missing.append(name)
     return raw
 
 
-# The columns an export's CSV must have (the others may be absent: blank).
-REQUIRED = {
-    "sessions": ["session_id", "participant", "condition"],
-    "events": ["session_id", "label", "data"],
-    "study_participants": ["participant", "order_json"],
-    "study_answers": ["participant", "form", "condition", "item", "section", "value"],
-    "study_steps": ["participant", "step_index", "kind"],
-}
-
-
-def _read_csv(path: Path, columns: list[str]) -> pd.DataFrame:
+def _read_csv(path: Path, table: Table) -> pd.DataFrame:
     try:
         frame = pd.read_csv(path, dtype=str, keep_default_na=False, na_values=[""])
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
         raise StudyInputError(f"{path}: not a readable CSV table: {e}") from e
-    absent = [c for c in REQUIRED[path.stem] if c not in frame.columns]
+    absent = [c for c in table.required if c not in frame.columns]
     if absent:
         raise StudyInputError(f"{path}: missing column(s) {', '.join(absent)} (it has {', '.join(frame.columns)})")
-    for column in columns:
+    for column in table.optional:
         if column not in frame.columns:
             frame[column] = None
-    frame = frame[columns].astype(object)
+    frame = frame[table.columns].astype(object)
     return frame.where(frame.notna(), None)
 
 
@@ -149,14 +160,14 @@ def _load_export(folder: Path) -> RawStudy:
                 "their marks)" if frames_only else "")
         raise StudyInputError(f"{folder}: an export folder needs sessions.csv and events.csv{hint}; write them "
                               "with `touchwalker-study export RECORDING --out FOLDER`")
-    raw = RawStudy(str(folder), "export", _read_csv(sessions, SESSION_COLUMNS), _read_csv(marks, MARK_COLUMNS))
+    raw = RawStudy(str(folder), "export", _read_csv(sessions, SESSIONS), _read_csv(marks, MARKS))
     raw.marks = raw.marks[raw.marks["label"].isin(MARK_LABELS)].reset_index(drop=True)
-    for table, columns in STUDY_TABLES.items():
-        path = folder / f"{table}.csv"
+    for name, table in STUDY_TABLES.items():
+        path = folder / f"{name}.csv"
         if path.exists():
-            raw.tables[table] = _read_csv(path, columns)
+            raw.tables[name] = _read_csv(path, table)
         else:
-            raw.missing.append(table)
+            raw.missing.append(name)
     return raw
 
 

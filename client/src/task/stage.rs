@@ -8,7 +8,8 @@
 use glam::Vec2;
 use serde::Serialize;
 use touchwalker_motion::AvatarFrame;
-use touchwalker_proto::{AvatarInfo, Mark, Move};
+pub use touchwalker_proto::StageMetrics;
+use touchwalker_proto::{AvatarInfo, Mark, Move, STAGE_END_LABEL, StageEnd};
 
 use super::scene::{Scene, Surface};
 
@@ -51,38 +52,6 @@ pub enum TaskAction {
     Mark(Mark),
     /// A move of the avatar.
     Move(Move),
-}
-
-/// A stage's metrics.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
-pub struct StageMetrics {
-    /// The scene's name.
-    pub stage: String,
-    /// Seconds from the start to the end (`None` while running).
-    pub completion_time_s: Option<f64>,
-    /// Whether the stage took longer than its time limit.
-    pub over_time: bool,
-    /// Goals reached.
-    pub goals_reached: usize,
-    /// Falls into holes (each one a reset to the spawn point).
-    pub falls: u32,
-    /// Foot touches of the water (a sunk plank counts as water).
-    pub water_contacts: u32,
-    /// Buttons pressed.
-    pub button_presses: u32,
-    /// Hits by rolling obstacles.
-    pub collisions: u32,
-    /// Seconds inside wind zones slower than their minimum speed.
-    pub wind_violation_s: f64,
-    /// Seconds inside speed-limit zones faster than their limit.
-    pub limit_violation_s: f64,
-}
-
-impl StageMetrics {
-    /// All speed violations (s).
-    pub fn speed_violation_s(&self) -> f64 {
-        self.wind_violation_s + self.limit_violation_s
-    }
 }
 
 /// Where the stage is.
@@ -289,12 +258,8 @@ impl StageRunner {
             actions.push(mark("task:speed_violation", data, time_s));
         }
         self.phase = StagePhase::Complete;
-        let mut metrics = serde_json::to_value(&self.metrics).unwrap_or_default();
-        if let Some(map) = metrics.as_object_mut() {
-            map.insert("ended".into(), reason.into());
-            map.insert("t".into(), elapsed.into());
-        }
-        actions.push(mark("task:stage_end", metrics, time_s));
+        let end = StageEnd { metrics: self.metrics.clone(), ended: Some(reason.to_owned()), t: Some(elapsed) };
+        actions.push(mark(STAGE_END_LABEL, end.to_data(), time_s));
         actions
     }
 
@@ -462,8 +427,8 @@ impl StageRunner {
             }
             self.phase = StagePhase::Complete;
             self.metrics.completion_time_s = Some(elapsed);
-            let metrics = serde_json::to_value(&self.metrics).unwrap_or_default();
-            actions.push(mark("task:stage_end", metrics, obs.time_s));
+            let end = StageEnd { metrics: self.metrics.clone(), ..StageEnd::default() };
+            actions.push(mark(STAGE_END_LABEL, end.to_data(), obs.time_s));
         }
         self.last = Some(*obs);
         actions

@@ -13,6 +13,7 @@ import onnxruntime
 import pytest
 import torch
 
+from conftest import DATA_DIR, server_binary
 from touchwalker_train import data, train
 from touchwalker_train.export import export_onnx, parity
 from touchwalker_train.model import ModelConfig, MotionNet, NormalisedMotionNet, config_for
@@ -104,8 +105,6 @@ def test_onnx_graph_has_named_io_and_a_dynamic_batch(trained, dataset):
 
 def test_the_runtime_loads_the_exported_model_and_eval_records_in_its_sidecar(trained, tmp_path):
     """The sidecar written here is the one the Rust runtime reads (`touchwalker-model` v1)."""
-    from conftest import DATA_DIR, server_binary
-
     model = tmp_path / "motionnet.onnx"
     shutil.copy(trained["onnx"], model)
     shutil.copy(trained["onnx"].with_suffix(".json"), model.with_suffix(".json"))

@@ -206,7 +206,7 @@ pub fn recordings(command: RecordingsCommand) -> anyhow::Result<()> {
             let mut rows = Vec::new();
             for &n in &sessions {
                 for paced in std::iter::once(true).chain(flat_out.then_some(false)) {
-                    let row = super::bench::run(&target, n, seconds, paced, queue)?;
+                    let row = super::recorder_bench::run(&target, n, seconds, paced, queue)?;
                     eprintln!(
                         "{} {} sessions {}: {:.0} frames/s, {} lost, {} skipped as already recorded",
                         row.backend, n, row.load, row.frames_per_sec, row.lost, row.duplicates
@@ -214,8 +214,8 @@ pub fn recordings(command: RecordingsCommand) -> anyhow::Result<()> {
                     rows.push(row);
                 }
             }
-            let machine = super::bench::machine();
-            print!("{}", super::bench::table(&rows, &machine));
+            let machine = super::recorder_bench::machine();
+            print!("{}", super::recorder_bench::table(&rows, &machine));
             if let Some(path) = json {
                 let doc = serde_json::json!({ "machine": machine, "rows": rows });
                 std::fs::write(&path, serde_json::to_string_pretty(&doc)? + "\n")?;

@@ -5,10 +5,13 @@
 
 use std::fmt::Write as _;
 
-use glam::{Quat, Vec3};
+use glam::{Quat, Vec2, Vec3};
+use touchwalker_motion::touch::{FacingJoystick, TouchFrame, TouchRegion};
+use touchwalker_motion::touch_trace::{TouchTrace, TraceHeader};
 use touchwalker_motion::{Motion, Skeleton};
 use touchwalker_proto::SkeletonInfo;
 
+use super::csv::{self, Column};
 use super::rows::{FrameRow, ModelRow};
 
 /// Centimetres: BVH's usual unit (the reader is told the same when reading back).
@@ -89,82 +92,58 @@ pub fn to_bvh(model: &ModelRow, frames: &[FrameRow]) -> Result<String, String> {
     Ok(touchwalker_motion::write_bvh(&motion_of(model, frames)?, BVH_UNIT_M))
 }
 
-/// The CSV columns before the per-joint rotations.
-pub const CSV_COLUMNS: &[&str] = &[
-    "tick",
-    "time_s",
-    "server_time_ms",
-    "input_seq",
-    "reused",
-    "client_time_ms",
-    "latency_ms",
-    "left_x",
-    "left_z",
-    "right_x",
-    "right_z",
-    "turn_rad",
-    "frame_tick",
-    "root_x",
-    "root_y",
-    "root_z",
-    "avatar_x",
-    "avatar_z",
-    "heading_rad",
-    "contact_left",
-    "contact_right",
-    "foot_height_left",
-    "foot_height_right",
-    "dropped_poses",
-    "stick_x",
-    "stick_y",
-];
-
 fn opt<T: std::fmt::Display>(v: Option<T>) -> String {
     v.map(|v| v.to_string()).unwrap_or_default()
 }
 
+fn part(v: Option<[f32; 2]>, i: usize) -> String {
+    opt(v.map(|p| p[i]))
+}
+
+/// The CSV columns before the per-joint rotations, given the first frame's server time (ms, where
+/// `time_s` counts from). `docs/recording.md` lists them; a test keeps the two the same.
+pub const CSV_COLUMNS: &[Column<FrameRow, i64>] = &[
+    Column { name: "tick", field: |f, _| f.tick.to_string() },
+    Column { name: "time_s", field: |f, start_ms| format!("{:.3}", (f.server_time_ms - start_ms) as f64 / 1000.0) },
+    Column { name: "server_time_ms", field: |f, _| f.server_time_ms.to_string() },
+    Column { name: "input_seq", field: |f, _| opt(f.input_seq) },
+    Column { name: "reused", field: |f, _| u8::from(f.reused).to_string() },
+    Column { name: "client_time_ms", field: |f, _| opt(f.client_time_ms) },
+    Column { name: "latency_ms", field: |f, _| opt(f.latency_us.map(|us| us as f64 / 1000.0)) },
+    Column { name: "left_x", field: |f, _| part(f.left, 0) },
+    Column { name: "left_z", field: |f, _| part(f.left, 1) },
+    Column { name: "right_x", field: |f, _| part(f.right, 0) },
+    Column { name: "right_z", field: |f, _| part(f.right, 1) },
+    Column { name: "turn_rad", field: |f, _| opt(f.turn_rad) },
+    Column { name: "frame_tick", field: |f, _| opt(f.frame_tick) },
+    Column { name: "root_x", field: |f, _| f.root_m[0].to_string() },
+    Column { name: "root_y", field: |f, _| f.root_m[1].to_string() },
+    Column { name: "root_z", field: |f, _| f.root_m[2].to_string() },
+    Column { name: "avatar_x", field: |f, _| f.avatar_m[0].to_string() },
+    Column { name: "avatar_z", field: |f, _| f.avatar_m[1].to_string() },
+    Column { name: "heading_rad", field: |f, _| f.heading_rad.to_string() },
+    Column { name: "contact_left", field: |f, _| u8::from(f.contacts[0]).to_string() },
+    Column { name: "contact_right", field: |f, _| u8::from(f.contacts[1]).to_string() },
+    Column { name: "foot_height_left", field: |f, _| f.foot_heights_m[0].to_string() },
+    Column { name: "foot_height_right", field: |f, _| f.foot_heights_m[1].to_string() },
+    Column { name: "dropped_poses", field: |f, _| f.dropped_poses.to_string() },
+    Column { name: "stick_x", field: |f, _| part(f.stick, 0) },
+    Column { name: "stick_y", field: |f, _| part(f.stick, 1) },
+];
+
 /// CSV text: a header, then one row per frame; empty fields are missing values; then per joint
 /// `<joint>_qx, _qy, _qz, _qw` (local rotation).
 pub fn to_csv(joint_names: &[String], frames: &[FrameRow]) -> String {
-    let mut out = CSV_COLUMNS.join(",");
+    let mut out = csv::header(CSV_COLUMNS);
     for name in joint_names {
         let name: String = name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '_' { c } else { '_' }).collect();
         let _ = write!(out, ",{name}_qx,{name}_qy,{name}_qz,{name}_qw");
     }
     out.push('\n');
-    let start = frames.first().map_or(0, |f| f.server_time_ms);
-    for f in frames {
-        let part = |v: Option<[f32; 2]>, i: usize| opt(v.map(|p| p[i]));
-        let fields = [
-            f.tick.to_string(),
-            format!("{:.3}", (f.server_time_ms - start) as f64 / 1000.0),
-            f.server_time_ms.to_string(),
-            opt(f.input_seq),
-            u8::from(f.reused).to_string(),
-            opt(f.client_time_ms),
-            opt(f.latency_us.map(|us| us as f64 / 1000.0)),
-            part(f.left, 0),
-            part(f.left, 1),
-            part(f.right, 0),
-            part(f.right, 1),
-            opt(f.turn_rad),
-            opt(f.frame_tick),
-            f.root_m[0].to_string(),
-            f.root_m[1].to_string(),
-            f.root_m[2].to_string(),
-            f.avatar_m[0].to_string(),
-            f.avatar_m[1].to_string(),
-            f.heading_rad.to_string(),
-            u8::from(f.contacts[0]).to_string(),
-            u8::from(f.contacts[1]).to_string(),
-            f.foot_heights_m[0].to_string(),
-            f.foot_heights_m[1].to_string(),
-            f.dropped_poses.to_string(),
-            part(f.stick, 0),
-            part(f.stick, 1),
-        ];
-        out.push_str(&fields.join(","));
-        for q in &f.rotations {
+    let start_ms = frames.first().map_or(0, |f| f.server_time_ms);
+    for frame in frames {
+        out += &csv::row(CSV_COLUMNS, frame, &start_ms);
+        for q in &frame.rotations {
             let _ = write!(out, ",{},{},{},{}", q[0], q[1], q[2], q[3]);
         }
         out.push('\n');
@@ -172,28 +151,11 @@ pub fn to_csv(joint_names: &[String], frames: &[FrameRow]) -> String {
     out
 }
 
-/// The facing-joystick deflection that asks for `turn_rad` when full deflection asks for
-/// `max_turn_rad`: the web client's response curve (`FacingJoystick` in `client/src/ui.rs`: dead
-/// zone 0.15 of the radius, then `u × (0.5 + 0.5 u)` of the full turn) inverted, straight
-/// sideways; `[0, 0]` for none. The unit test checks it against the client's curve.
-fn joystick_for(turn_rad: Option<f32>, max_turn_rad: f32) -> [f32; 2] {
-    const DEAD_ZONE: f32 = 0.15;
-    const LINEAR_SHARE: f32 = 0.5;
-    match turn_rad {
-        Some(t) if t.is_finite() && t != 0.0 && max_turn_rad > 0.0 => {
-            let share = (t.abs() / max_turn_rad).min(1.0);
-            let l = LINEAR_SHARE;
-            let u = (-l + (l * l + 4.0 * (1.0 - l) * share).sqrt()) / (2.0 * (1.0 - l));
-            [-t.signum() * (DEAD_ZONE + u * (1.0 - DEAD_ZONE)).min(1.0), 0.0]
-        }
-        _ => [0.0, 0.0],
-    }
-}
-
 /// A touch trace of the session's fresh inputs: one snapshot per input at `t = (tick - 1) /
 /// fps` (the step that first applied it), each stance foot a touch in region coordinates (a
-/// foot that stays down keeps its touch id; a new landing gets a new one), the turn as a
-/// joystick deflection. The region's ground side covers the farthest foot.
+/// foot that stays down keeps its touch id; a new landing gets a new one), the turn as the
+/// facing joystick's deflection for it. The region is the default one on screen, its ground side
+/// widened to cover the farthest foot.
 pub fn to_touch_trace(frames: &[FrameRow], fps: f32, max_turn_rad: f32) -> String {
     let fresh: Vec<&FrameRow> = frames.iter().filter(|f| !f.reused).collect();
     let reach = fresh
@@ -202,36 +164,38 @@ pub fn to_touch_trace(frames: &[FrameRow], fps: f32, max_turn_rad: f32) -> Strin
         .flatten()
         .flat_map(|p| [p[0].abs(), p[1].abs()])
         .fold(0.0f32, f32::max);
-    let side_m = (2.0f32).max((reach * 2.0 * 10.0 * 1.05).ceil() / 10.0);
-    let mut out = format!("{{\"touch_trace\": 1, \"physical_side_cm\": 4.25, \"ground_side_m\": {side_m}}}\n");
+    let region = TouchRegion {
+        ground_side_m: TouchRegion::DEFAULT_GROUND_SIDE_M.max((reach * 2.0 * 10.0 * 1.05).ceil() / 10.0),
+        ..TouchRegion::default()
+    };
+    let joystick = FacingJoystick { max_turn_rad, ..FacingJoystick::default() };
     let mut ids: [Option<u32>; 2] = [None; 2];
     let mut next_id = 1u32;
     let mut last_t = f64::NEG_INFINITY;
+    let mut trace = TouchTrace { header: Some(TraceHeader::for_region(&region)), frames: Vec::new() };
     for f in fresh {
-        let mut t = (f.tick - 1).max(0) as f64 / f64::from(fps.max(1.0));
-        if t <= last_t {
-            t = last_t + 1e-6;
+        let mut time_secs = (f.tick - 1).max(0) as f64 / f64::from(fps.max(1.0));
+        if time_secs <= last_t {
+            time_secs = last_t + 1e-6;
         }
-        last_t = t;
+        last_t = time_secs;
         let mut touches = Vec::new();
         for (side, foot) in [f.left, f.right].into_iter().enumerate() {
             match foot {
-                Some([x, z]) => {
+                Some(avatar_m) => {
                     let id = *ids[side].get_or_insert_with(|| {
                         next_id += 1;
                         next_id - 1
                     });
-                    let u = (0.5 - x / side_m).clamp(0.0, 1.0);
-                    let v = (0.5 + z / side_m).clamp(0.0, 1.0);
-                    touches.push(format!("[{id}, {u}, {v}]"));
+                    let region_pos = region.region_from_avatar(Vec2::from_array(avatar_m));
+                    touches.push((id, region_pos.clamp(Vec2::ZERO, Vec2::ONE)));
                 }
                 None => ids[side] = None,
             }
         }
-        let [jx, jy] = joystick_for(f.turn_rad, max_turn_rad);
-        let _ = writeln!(out, "{{\"t\": {t:.6}, \"touches\": [{}], \"joystick\": [{jx}, {jy}]}}", touches.join(", "));
+        trace.frames.push(TouchFrame { time_secs, touches, joystick: joystick.deflection_for_turn(f.turn_rad) });
     }
-    out
+    trace.to_jsonl()
 }
 
 #[cfg(test)]
@@ -276,6 +240,21 @@ mod tests {
     }
 
     #[test]
+    fn the_documented_csv_columns_are_the_exported_ones() {
+        let doc = include_str!("../../../docs/recording.md");
+        let table = doc.split("**CSV** (`--format csv`)").nth(1).expect("recording.md's CSV section");
+        let mut documented = Vec::new();
+        for line in table.lines().skip_while(|l| !l.starts_with("| `")).take_while(|l| l.starts_with('|')) {
+            let names = line.split('|').nth(1).unwrap_or_default();
+            documented.extend(names.split(',').map(|n| n.trim().trim_matches('`').to_owned()));
+        }
+        assert_eq!(documented.pop().as_deref(), Some("_qw"), "the joints' columns come last");
+        documented.truncate(documented.len() - 3);
+        let exported: Vec<&str> = CSV_COLUMNS.iter().map(|c| c.name).collect();
+        assert_eq!(documented, exported, "docs/recording.md's CSV table must list CSV_COLUMNS in order");
+    }
+
+    #[test]
     fn touch_traces_keep_a_foot_s_id_while_it_stays_down_and_parse_back() {
         let frames = [
             frame(1, Some([0.1, 0.3]), false),
@@ -284,22 +263,19 @@ mod tests {
             frame(4, Some([0.1, 0.3]), false),
         ];
         let text = to_touch_trace(&frames, 30.0, 0.09);
-        let trace = touchwalker_client_trace_parse(&text);
-        assert_eq!(trace, 5, "{text}");
-        assert!(text.contains("[1, 0.45, 0.65]"), "{text}");
-        assert!(text.lines().nth(4).is_some_and(|l| l.contains("[3, ")), "a new landing gets a new id: {text}");
-        let [x, y] = joystick_for(Some(0.045), 0.09);
-        assert!(x < -0.5 && x > -1.0 && y == 0.0, "half a turn left is pushed left: {x}, {y}");
-        let stick = touchwalker_client::ui::FacingJoystick { max_turn_rad: 0.09, ..Default::default() };
-        let back = stick.turn_rad(glam::Vec2::new(x, y)).unwrap();
-        assert!((back - 0.045).abs() < 1e-5, "the client reads it back: {back}");
-    }
-
-    /// Lines that parse as JSON with the trace's fields.
-    fn touchwalker_client_trace_parse(text: &str) -> usize {
-        text.lines()
-            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap_or_else(|e| panic!("{l}: {e}")))
-            .filter(|v| v.get("touch_trace").is_some() || v.get("touches").is_some())
-            .count()
+        let trace = TouchTrace::parse(&text).unwrap_or_else(|e| panic!("{e}: {text}"));
+        assert_eq!(trace.frames.len(), 4, "{text}");
+        let ids = |i: usize| trace.frames[i].touches.iter().map(|t| t.0).collect::<Vec<_>>();
+        assert_eq!((ids(0), ids(1), ids(2), ids(3)), (vec![1, 2], vec![1, 2], vec![2], vec![3, 2]), "{text}");
+        let left = trace.frames[0].touches[0].1;
+        assert!((left - Vec2::new(0.45, 0.65)).length() < 1e-6, "{text}");
+        // The trace's own region reads the touch back as the recorded foot.
+        let back = trace.region().avatar_from_region(left);
+        assert!((back - Vec2::new(0.1, 0.3)).length() < 1e-6, "{back}");
+        let stick = FacingJoystick { max_turn_rad: 0.09, ..Default::default() };
+        let deflection = trace.frames[0].joystick;
+        assert!(deflection.x < -0.5 && deflection.x > -1.0 && deflection.y == 0.0, "half a turn left: {deflection}");
+        let turn = stick.turn_rad(deflection).unwrap();
+        assert!((turn - 0.045).abs() < 1e-5, "the client reads the turn back: {turn}");
     }
 }

@@ -9,16 +9,18 @@
 //! - [`store`]: the [`Store`] trait, [`Target`] (file or URL), migrating.
 //! - [`sqlite`], [`postgres`]: the two backends.
 //! - [`recorder`]: the thread that drains the tap in batched transactions and counts losses.
+//! - [`csv`]: CSV tables, each column defined once (name and field), quoted where needed.
 //! - [`export`]: BVH, CSV and JSON Lines touch traces of a session; [`xdf`]: XDF (`docs/lsl.md`).
 //! - [`replay`]: re-running recorded step inputs through a model and comparing poses.
-//! - [`bench`]: the recorder benchmark (`recordings bench`).
+//! - [`recorder_bench`]: the recorder benchmark (`recordings bench`).
 //! - [`cli`]: the `recordings` and `replay` command lines.
 
-pub mod bench;
 pub mod cli;
+pub mod csv;
 pub mod export;
 pub mod postgres;
 pub mod recorder;
+pub mod recorder_bench;
 pub mod replay;
 pub mod rows;
 pub mod schema;
@@ -34,16 +36,9 @@ pub use store::{SessionFilter, Store, StoreError, Target};
 use crate::serve::Config;
 use rows::RunRow;
 
-/// The clock recordings use: ms since the Unix epoch.
+/// The clock recordings use: ms since the Unix epoch, as the stores' BIGINT columns hold it.
 pub fn now_ms() -> i64 {
-    i64::try_from(crate::serve::tap::now_ms()).unwrap_or(i64::MAX)
-}
-
-/// `count` random bytes as hex (run ids).
-fn random_hex(count: usize) -> String {
-    let mut bytes = vec![0u8; count];
-    let _ = getrandom::fill(&mut bytes);
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
+    i64::try_from(crate::basics::now_ms()).unwrap_or(i64::MAX)
 }
 
 /// This machine's name.
@@ -74,7 +69,7 @@ pub fn run_row(config: &Config) -> RunRow {
         "record_queue": config.record_queue,
     });
     RunRow {
-        run_id: random_hex(8),
+        run_id: crate::basics::random_hex(8),
         started_ms: now_ms(),
         host: host_name(),
         pid: i64::from(std::process::id()),

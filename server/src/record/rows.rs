@@ -195,6 +195,7 @@ impl FrameRow {
             turn_rad: self.turn_rad,
             frame_tick: self.frame_tick.and_then(|t| u64::try_from(t).ok()),
             stick: self.stick.map(Vec2::from_array),
+            reused: self.reused,
         }
     }
 

@@ -69,6 +69,10 @@ pub struct StepInput {
     /// The movement stick of a joystick session (avatar frame: x = left, z = front; length =
     /// deflection, at most 1); `None` for TouchWalker sessions, which MotionNet steps by `feet`.
     pub stick: Option<Vec2>,
+    /// The stepper repeats the last input because the next one is late (a realtime tick with no
+    /// new input); it then names in `frame_tick` the frame the input was first applied in.
+    #[serde(default)]
+    pub reused: bool,
 }
 
 impl StepInput {
@@ -553,18 +557,14 @@ impl Engine {
             (_, now) => now,
         });
         // Foot locking reads the fingers against the body as it is now: inputs that name no frame
-        // (lockstep, and a realtime tick's fresh input). A tick that reuses such an input (the
-        // next one is late; the stepper then names the frame it was applied in) carries the last
-        // step on, the planted feet held, for a few ticks. An input a client gave in a frame of
-        // its own (answering the newest pose it has) is left to the model alone: reading it
-        // against the body now, or correcting a delayed error, both failed the network tests (a
-        // client whose feet stay put in the world fell 17-60 % short, a sliding finger walked
-        // 23 % fast); see docs/evaluation.md.
+        // (lockstep, and a realtime tick's fresh input). A tick that repeats such an input (the
+        // next one is late: the stepper marks it `reused` and names the frame it was applied in)
+        // carries the last step on, the planted feet held, for a few ticks. An input a client gave
+        // in a frame of its own (answering the newest pose it has) is left to the model alone,
+        // repeated or not: its feet are where the client saw them, not where the body is now
+        // (docs/evaluation.md, "Foot locking").
         let in_current_frame = input.frame_tick.is_none();
-        let reused = input.frame_tick.is_some()
-            && input.feet == state.last_input.feet
-            && (state.last_input.frame_tick.is_none()
-                || (state.reused_steps > 0 && input.frame_tick == state.last_input.frame_tick));
+        let reused = input.reused && (state.last_input.frame_tick.is_none() || state.reused_steps > 0);
         state.reused_steps = if reused { state.reused_steps.saturating_add(1) } else { 0 };
         if lock == 0.0 || !(in_current_frame || reused) {
             return (feet, Plan { root: RootPlan::Model, hold: [None; 2] });

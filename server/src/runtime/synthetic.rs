@@ -42,7 +42,7 @@ impl SyntheticWalk {
                 Vec2::new(x, land_z - step * phase as f32)
             })
         });
-        StepInput { feet, turn_rad: Some(self.turn_rad), frame_tick: None, stick: None }
+        StepInput { feet, turn_rad: Some(self.turn_rad), ..StepInput::default() }
     }
 }
 

@@ -4,14 +4,13 @@
 //! [`SkeletonInfo`]; text a client sent becomes safe to log. The stepper and the session only
 //! schedule and route.
 
-use std::time::{SystemTime, UNIX_EPOCH};
-
 use glam::Vec2;
 use touchwalker_motion::AvatarFrame;
 use touchwalker_motion::Skeleton;
 use touchwalker_motion::profile::JointRoles;
 use touchwalker_proto::{AvatarInfo, Condition, Event, EventCode, Input, Move, Pose, SkeletonInfo};
 
+use crate::basics::now_ms;
 use crate::runtime::{PoseFrame, Relocation, StepError, StepInput};
 
 /// An event with `code`, `message` and the input it concerns.
@@ -99,7 +98,7 @@ pub(crate) fn input_from_wire(input: &Input, check: InputCheck) -> Result<StepIn
     {
         return bad(format!("frame_tick {tick} is ahead of the session's newest pose (tick {latest_tick})"));
     }
-    Ok(StepInput { feet, turn_rad: input.turn_rad, frame_tick: input.frame_tick, stick })
+    Ok(StepInput { feet, turn_rad: input.turn_rad, frame_tick: input.frame_tick, stick, reused: false })
 }
 
 /// Checks a `move` and turns it into the runtime's relocation; the error (`bad_message`) names the
@@ -110,10 +109,6 @@ pub(crate) fn relocation_from_wire(wire: &Move) -> Result<Relocation, Event> {
         (Some(to), _) => Relocation::To(AvatarFrame { origin_m: Vec2::from(to.origin_m), heading_rad: to.heading_rad }),
         (None, by) => Relocation::By(Vec2::from(by.unwrap_or([0.0, 0.0]))),
     })
-}
-
-fn now_ms() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX)).unwrap_or(0)
 }
 
 /// The wire form of a pose: `last_applied` is the sequence number and client time of the input

@@ -3,7 +3,7 @@
 //! once a realtime tick steps `keep_awake_sessions` sessions or more, and given back when no tick
 //! has for [`HOLD`]. Idle processors then poll instead of sleeping: on machines whose processors
 //! come back from sleep slow (a virtual machine's halted vCPU, a deep C-state) every session-tick
-//! costs a fifth less CPU (`docs/performance.md`, sixth round), at the price of the idle
+//! costs about a fifth less CPU (`docs/performance.md`), at the price of the idle
 //! processors' power. Where the file cannot be opened (no permission, not Linux), or no cpuidle
 //! driver runs the idle processors (the request would change nothing), the server says so once
 //! and goes on without.

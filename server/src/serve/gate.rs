@@ -1,7 +1,7 @@
 //! [`Gated`]: a future polled only after its own waker fired. A session task's `select!` is woken
 //! about once a tick by its busy branch (the next input, the next pose); without the gate every
 //! wake-up polls the quiet branches too (shutdown, takeover, idle and heartbeat timers, the
-//! outgoing queue), each touching its own state (docs/performance.md, fifth round).
+//! outgoing queue), each touching its own state, for nothing.
 
 use std::future::Future;
 use std::pin::Pin;

@@ -5,8 +5,8 @@
 //! [`MAX_QUEUED`](super::playout::MAX_QUEUED) inputs, one pending pose, [`OUTBOX_EVENTS`] events.
 
 use std::collections::VecDeque;
+use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Mutex, MutexGuard};
 use std::time::Instant;
 
 use tokio::sync::Notify;
@@ -18,11 +18,7 @@ use crate::runtime::StepInput;
 /// Step errors an outbox keeps before dropping the oldest.
 pub(crate) const OUTBOX_EVENTS: usize = 16;
 
-/// Locks a mutex, taking the data even if a holder panicked (the data stays consistent: every
-/// critical section here is a plain assignment).
-pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
-}
+pub(crate) use crate::basics::lock;
 
 /// A realtime input as a tick takes it.
 #[derive(Clone, Debug)]

@@ -50,6 +50,7 @@ mod forwarded;
 mod gate;
 pub mod handoff;
 mod handshake;
+mod http_error;
 mod lifetime;
 mod link;
 mod listener;
@@ -70,7 +71,7 @@ use std::sync::{Arc, Mutex};
 
 use axum::Router;
 use axum::extract::ws::WebSocketUpgrade;
-use axum::extract::{ConnectInfo, FromRequestParts, State};
+use axum::extract::{ConnectInfo, FromRef, FromRequestParts, State};
 use axum::http::request::Parts;
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -84,6 +85,7 @@ pub use access::{ParticipantBook, TokenCheck};
 pub use conditions::Conditions;
 pub use config::Config;
 pub use handoff::SessionStore;
+pub use http_error::HttpError;
 pub use listener::PeerAddr;
 pub use scripted::ScriptedSource;
 pub use source::{MotionSource, SourceInfo};
@@ -118,8 +120,8 @@ pub struct Hooks {
 pub struct Extensions {
     /// Participant tokens issued while the server runs (a study's).
     pub participants: Option<Arc<dyn ParticipantBook>>,
-    /// More HTTP routes (a study's dashboard and API), given the server's [`AdminGate`].
-    pub routes: Option<Arc<dyn Fn(AdminGate) -> Router + Send + Sync>>,
+    /// More HTTP routes (a study's dashboard and API), given the server's [`AccessGuard`].
+    pub routes: Option<Arc<dyn Fn(AccessGuard) -> Router + Send + Sync>>,
     /// The shared store every live session's motion state is saved to, so another server
     /// sharing it can resume it, and sessions others saved are taken over (the cluster's).
     pub sessions: Option<Arc<dyn SessionStore>>,
@@ -129,11 +131,11 @@ pub struct Extensions {
 /// failed-attempt limit `/metrics` uses, for routes added through [`Extensions::routes`]; and the
 /// book of failed session and participant token attempts (the hellos'), for their routes.
 #[derive(Clone)]
-pub struct AdminGate(Arc<App>);
+pub struct AccessGuard(Arc<App>);
 
-impl AdminGate {
+impl AccessGuard {
     /// `Ok` if the request may see the admin surface; else the refusal to send (401, 403, 429).
-    pub fn check(&self, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Response> {
+    pub fn check(&self, headers: &HeaderMap, peer: PeerAddr) -> Result<(), HttpError> {
         admin_check(&self.0, headers, peer)
     }
 
@@ -273,19 +275,29 @@ async fn metrics_text(State(app): State<Arc<App>>, _: Admin) -> Response {
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], text).into_response()
 }
 
-/// A request that passed [`admin_check`]: as a handler's argument, the admin surface's gate.
-struct Admin;
+/// A request that passed [`AccessGuard::check`]: as a handler's argument, the admin surface's gate,
+/// for the server's routes and for those of any state that holds the gate (the study's).
+pub struct Admin;
 
-impl FromRequestParts<Arc<App>> for Admin {
-    type Rejection = Response;
+impl FromRef<Arc<App>> for AccessGuard {
+    fn from_ref(app: &Arc<App>) -> Self {
+        AccessGuard(Arc::clone(app))
+    }
+}
 
-    async fn from_request_parts(parts: &mut Parts, app: &Arc<App>) -> Result<Self, Response> {
+impl<S: Send + Sync> FromRequestParts<S> for Admin
+where
+    AccessGuard: FromRef<S>,
+{
+    type Rejection = HttpError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, HttpError> {
         let peer = parts
             .extensions
             .get::<ConnectInfo<PeerAddr>>()
             .map(|info| info.0)
-            .ok_or_else(|| (StatusCode::INTERNAL_SERVER_ERROR, "no peer address\n").into_response())?;
-        admin_check(app, &parts.headers, peer).map(|()| Admin)
+            .ok_or_else(|| HttpError::new(StatusCode::INTERNAL_SERVER_ERROR, "no peer address"))?;
+        AccessGuard::from_ref(state).check(&parts.headers, peer).map(|()| Admin)
     }
 }
 
@@ -294,18 +306,18 @@ impl FromRequestParts<Arc<App>> for Admin {
 /// the admin token) or a remote client without it, 401, or 429 for an address that spent its
 /// failed admin token attempts: a participant page's refused link on the same address never
 /// locks the dashboard out).
-fn admin_check(app: &App, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Response> {
+fn admin_check(app: &App, headers: &HeaderMap, peer: PeerAddr) -> Result<(), HttpError> {
     let client = app.proxies.client(peer.0.ip(), headers);
     if let Err(message) = check_browser(headers, &app.config, app.config.admin_token.is_some()) {
         info!(peer = %client.ip, "admin request refused: {message}");
-        return Err((StatusCode::FORBIDDEN, message + "\n").into_response());
+        return Err(HttpError::new(StatusCode::FORBIDDEN, message));
     }
     let ip = client.ip;
     let now = tokio::time::Instant::now();
     if let Some(wait) = app.admin_failures.blocked(ip, now) {
         let message =
-            format!("too many failed admin token attempts from this address; try again in {} s\n", wait.as_secs());
-        return Err((StatusCode::TOO_MANY_REQUESTS, message).into_response());
+            format!("too many failed admin token attempts from this address; try again in {} s", wait.as_secs());
+        return Err(HttpError::new(StatusCode::TOO_MANY_REQUESTS, message));
     }
     let authorization = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
     app.tokens.admin(authorization, client.is_local()).map_err(|denied| {
@@ -318,7 +330,7 @@ fn admin_check(app: &App, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Res
             }
         };
         info!(peer = %ip, "admin request refused: {}", denied.message());
-        (status, format!("{}\n", denied.message())).into_response()
+        HttpError::new(status, denied.message())
     })
 }
 
@@ -654,7 +666,7 @@ pub async fn run_with_source_extended<S: MotionSource>(
     }
     let mut http = router(Arc::clone(&app));
     if let Some(routes) = routes {
-        http = http.merge(routes(AdminGate(Arc::clone(&app))));
+        http = http.merge(routes(AccessGuard(Arc::clone(&app))));
     }
     let http = http.layer(axum::middleware::from_fn_with_state(Arc::clone(&app), refuse_cross_site_writes));
     let service = http.into_make_service_with_connect_info::<PeerAddr>();

@@ -14,16 +14,7 @@ use touchwalker_proto::{Condition, Mode, Secret};
 use super::link::SessionLink;
 use super::metrics::SessionCounts;
 
-/// `bytes` random bytes from the operating system, as lowercase hex.
-pub(crate) fn random_hex(bytes: usize) -> String {
-    let mut buf = vec![0u8; bytes];
-    // The OS random source failing is not recoverable in any meaningful way for a server that
-    // hands out bearer tokens; refuse to continue rather than issue guessable ones.
-    if let Err(e) = getrandom::fill(&mut buf) {
-        panic!("the operating system's random source failed: {e}");
-    }
-    buf.iter().map(|b| format!("{b:02x}")).collect()
-}
+pub(crate) use crate::basics::random_hex;
 
 struct Record {
     mode: Mode,

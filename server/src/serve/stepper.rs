@@ -473,6 +473,7 @@ impl<S: MotionSource> Stepper<S> {
             if taken.fresh.is_none() && step.frame_tick.is_none() {
                 step.frame_tick = *latest_applied_at;
             }
+            step.reused = taken.fresh.is_none();
             due.push(Due { id, link, last_applied, fresh: taken.fresh });
             inputs.push(step);
             states.push(state);

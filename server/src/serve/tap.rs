@@ -114,13 +114,7 @@ pub enum TapEvent {
     },
 }
 
-/// The server's clock, ms since the Unix epoch.
-pub fn now_ms() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX))
-        .unwrap_or(0)
-}
+pub use crate::basics::now_ms;
 
 impl TapEvent {
     /// A notice of an event sent to the session's client.

@@ -19,7 +19,7 @@ use std::time::Duration;
 
 use axum::Router;
 use axum::body::{Body, Bytes};
-use axum::extract::{ConnectInfo, Path, State};
+use axum::extract::{ConnectInfo, FromRef, Path, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -27,10 +27,10 @@ use serde::Deserialize;
 use touchwalker_proto::Secret;
 use tracing::info;
 
-use super::{Refusal, Study};
+use super::Study;
 use crate::record::SessionFilter;
 use crate::record::export;
-use crate::serve::{AdminGate, ParticipantBook, PeerAddr, TokenCheck};
+use crate::serve::{AccessGuard, Admin, HttpError, ParticipantBook, PeerAddr, TokenCheck};
 
 /// Largest request body the study API reads.
 const MAX_BODY_BYTES: usize = 64 * 1024;
@@ -39,13 +39,23 @@ const STREAM_EVERY: Duration = Duration::from_millis(500);
 
 struct Ctx {
     study: Arc<Study>,
-    gate: AdminGate,
+    gate: AccessGuard,
 }
 
 type Shared = State<Arc<Ctx>>;
 
+/// The experimenter's routes take [`Admin`], which checks the request through the server's gate.
+impl FromRef<Arc<Ctx>> for AccessGuard {
+    fn from_ref(ctx: &Arc<Ctx>) -> Self {
+        ctx.gate.clone()
+    }
+}
+
+/// A handler's answer: its response, or the refusal.
+type Answer = Result<Response, HttpError>;
+
 /// The study's routes (merged into the server's).
-pub fn routes(study: Arc<Study>, gate: AdminGate) -> Router {
+pub fn routes(study: Arc<Study>, gate: AccessGuard) -> Router {
     let ctx = Arc::new(Ctx { study, gate });
     Router::new()
         .route("/study", get(to_dashboard))
@@ -72,20 +82,12 @@ fn json(status: StatusCode, value: &impl serde::Serialize) -> Response {
     (status, [(header::CONTENT_TYPE, "application/json"), (header::CACHE_CONTROL, "no-store")], body).into_response()
 }
 
-fn text(status: StatusCode, message: String) -> Response {
-    (status, [(header::CONTENT_TYPE, "text/plain; charset=utf-8")], message + "\n").into_response()
-}
-
-fn refused(r: Refusal) -> Response {
-    text(StatusCode::from_u16(r.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR), r.message)
-}
-
-fn body_json<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, Response> {
+fn body_json<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, HttpError> {
     if body.len() > MAX_BODY_BYTES {
-        return Err(text(StatusCode::PAYLOAD_TOO_LARGE, format!("the body is over {MAX_BODY_BYTES} bytes")));
+        return Err(HttpError::new(StatusCode::PAYLOAD_TOO_LARGE, format!("the body is over {MAX_BODY_BYTES} bytes")));
     }
     serde_json::from_slice(body)
-        .map_err(|e| text(StatusCode::BAD_REQUEST, format!("the body is not the JSON asked for: {e}")))
+        .map_err(|e| HttpError::new(StatusCode::BAD_REQUEST, format!("the body is not the JSON asked for: {e}")))
 }
 
 /// A participant's request: the participant its token names and its JSON body.
@@ -94,7 +96,7 @@ fn participant_request<T: serde::de::DeserializeOwned>(
     headers: &HeaderMap,
     peer: PeerAddr,
     body: &Bytes,
-) -> Result<(String, T), Response> {
+) -> Result<(String, T), HttpError> {
     let label = participant_of(ctx, headers, peer)?;
     Ok((label, body_json(body)?))
 }
@@ -102,12 +104,12 @@ fn participant_request<T: serde::de::DeserializeOwned>(
 /// Runs blocking study work (it writes the recording) off the async threads.
 async fn blocking<R: Send + 'static>(
     ctx: &Arc<Ctx>,
-    f: impl FnOnce(&Study) -> Result<R, Refusal> + Send + 'static,
-) -> Result<R, Response> {
+    f: impl FnOnce(&Study) -> Result<R, HttpError> + Send + 'static,
+) -> Result<R, HttpError> {
     let study = Arc::clone(&ctx.study);
     match tokio::task::spawn_blocking(move || f(&study)).await {
-        Ok(result) => result.map_err(refused),
-        Err(e) => Err(text(StatusCode::INTERNAL_SERVER_ERROR, format!("the study request failed: {e}"))),
+        Ok(result) => result,
+        Err(e) => Err(HttpError::new(StatusCode::INTERNAL_SERVER_ERROR, format!("the study request failed: {e}"))),
     }
 }
 
@@ -115,18 +117,12 @@ async fn to_dashboard() -> Response {
     (StatusCode::SEE_OTHER, [(header::LOCATION, "/dashboard.html")]).into_response()
 }
 
-fn admin(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<(), Response> {
-    ctx.gate.check(headers, peer)
-}
-
 /// The participant a request's bearer token belongs to, or the refusal.
-fn participant_of(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<String, Response> {
+fn participant_of(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<String, HttpError> {
     if let Some(wait) = ctx.gate.blocked(headers, peer) {
         let seconds = wait.as_secs().max(1);
         let message = format!("too many failed token attempts from this address; try again in {seconds} s");
-        let mut refusal = text(StatusCode::TOO_MANY_REQUESTS, message);
-        refusal.headers_mut().insert(header::RETRY_AFTER, seconds.into());
-        return Err(refusal);
+        return Err(HttpError::new(StatusCode::TOO_MANY_REQUESTS, message).retry_after(seconds));
     }
     let offered = headers
         .get(header::AUTHORIZATION)
@@ -134,16 +130,16 @@ fn participant_of(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<Stri
         .and_then(|v| v.strip_prefix("Bearer "))
         .map(str::trim);
     let Some(offered) = offered else {
-        return Err(text(
+        return Err(HttpError::new(
             StatusCode::UNAUTHORIZED,
-            "this needs your participant token as `Authorization: Bearer <token>`".into(),
+            "this needs your participant token as `Authorization: Bearer <token>`",
         ));
     };
     match ParticipantBook::check(ctx.study.as_ref(), &Secret::new(offered)) {
         TokenCheck::Valid(label) => Ok(label),
         TokenCheck::Void(why) => {
             info!(client = %ctx.gate.client_ip(headers, peer), "study request refused: a void participant link");
-            Err(text(
+            Err(HttpError::new(
                 StatusCode::GONE,
                 format!("this link no longer works ({why}); ask the experimenter for a new link"),
             ))
@@ -151,11 +147,10 @@ fn participant_of(ctx: &Ctx, headers: &HeaderMap, peer: PeerAddr) -> Result<Stri
         TokenCheck::Unknown => {
             ctx.gate.failed(headers, peer);
             info!(client = %ctx.gate.client_ip(headers, peer), "study request refused: not a participant token");
-            Err(text(
+            Err(HttpError::new(
                 StatusCode::UNAUTHORIZED,
                 "this link's token is not known to this server; open the whole link again, or ask the experimenter \
-                 for a new link"
-                    .into(),
+                 for a new link",
             ))
         }
     }
@@ -184,17 +179,11 @@ fn state_value(study: &Study) -> serde_json::Value {
     })
 }
 
-async fn state(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, headers: HeaderMap) -> Response {
-    if let Err(r) = admin(&ctx, &headers, peer) {
-        return r;
-    }
+async fn state(State(ctx): Shared, _: Admin) -> Response {
     json(StatusCode::OK, &state_value(&ctx.study))
 }
 
-async fn stream(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, headers: HeaderMap) -> Response {
-    if let Err(r) = admin(&ctx, &headers, peer) {
-        return r;
-    }
+async fn stream(State(ctx): Shared, _: Admin) -> Response {
     let study = Arc::clone(&ctx.study);
     let events = futures_util::stream::unfold((study, 0u64, true), |(study, last, first)| async move {
         if !first {
@@ -218,10 +207,7 @@ async fn stream(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, he
         .into_response()
 }
 
-async fn participants(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, headers: HeaderMap) -> Response {
-    if let Err(r) = admin(&ctx, &headers, peer) {
-        return r;
-    }
+async fn participants(State(ctx): Shared, _: Admin) -> Response {
     json(StatusCode::OK, &ctx.study.participants())
 }
 
@@ -232,45 +218,16 @@ struct CreateBody {
     label: Option<String>,
 }
 
-async fn create(
-    State(ctx): Shared,
-    ConnectInfo(peer): ConnectInfo<PeerAddr>,
-    headers: HeaderMap,
-    body: Bytes,
-) -> Response {
-    if let Err(r) = admin(&ctx, &headers, peer) {
-        return r;
-    }
-    let request: CreateBody = if body.is_empty() {
-        CreateBody::default()
-    } else {
-        match body_json(&body) {
-            Ok(b) => b,
-            Err(r) => return r,
-        }
-    };
-    match blocking(&ctx, move |s| s.create(request.label)).await {
-        Ok(view) => {
-            info!(participant = view.participant.as_str(), order = ?view.order, "study participant created");
-            json(StatusCode::CREATED, &view)
-        }
-        Err(r) => r,
-    }
+async fn create(State(ctx): Shared, _: Admin, body: Bytes) -> Answer {
+    let request: CreateBody = if body.is_empty() { CreateBody::default() } else { body_json(&body)? };
+    let view = blocking(&ctx, move |s| s.create(request.label)).await?;
+    info!(participant = view.participant.as_str(), order = ?view.order, "study participant created");
+    Ok(json(StatusCode::CREATED, &view))
 }
 
-async fn control(
-    State(ctx): Shared,
-    ConnectInfo(peer): ConnectInfo<PeerAddr>,
-    Path((label, action)): Path<(String, String)>,
-    headers: HeaderMap,
-) -> Response {
-    if let Err(r) = admin(&ctx, &headers, peer) {
-        return r;
-    }
-    match blocking(&ctx, move |s| s.control(&label, &action)).await {
-        Ok(view) => json(StatusCode::OK, &view),
-        Err(r) => r,
-    }
+async fn control(State(ctx): Shared, _: Admin, Path((label, action)): Path<(String, String)>) -> Answer {
+    let view = blocking(&ctx, move |s| s.control(&label, &action)).await?;
+    Ok(json(StatusCode::OK, &view))
 }
 
 #[derive(Deserialize)]
@@ -279,127 +236,67 @@ struct NotesBody {
     notes: String,
 }
 
-async fn notes(
-    State(ctx): Shared,
-    ConnectInfo(peer): ConnectInfo<PeerAddr>,
-    Path(label): Path<String>,
-    headers: HeaderMap,
-    body: Bytes,
-) -> Response {
-    if let Err(r) = admin(&ctx, &headers, peer) {
-        return r;
-    }
-    let request: NotesBody = match body_json(&body) {
-        Ok(b) => b,
-        Err(r) => return r,
-    };
-    match blocking(&ctx, move |s| s.set_notes(&label, request.notes)).await {
-        Ok(view) => json(StatusCode::OK, &view),
-        Err(r) => r,
-    }
+async fn notes(State(ctx): Shared, _: Admin, Path(label): Path<String>, body: Bytes) -> Answer {
+    let request: NotesBody = body_json(&body)?;
+    let view = blocking(&ctx, move |s| s.set_notes(&label, request.notes)).await?;
+    Ok(json(StatusCode::OK, &view))
 }
 
-async fn answers_csv(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, headers: HeaderMap) -> Response {
-    if let Err(r) = admin(&ctx, &headers, peer) {
-        return r;
-    }
-    match blocking(&ctx, Study::answers_csv).await {
-        Ok(csv) => (
-            [
-                (header::CONTENT_TYPE, "text/csv; charset=utf-8".to_owned()),
-                (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{}-answers.csv\"", ctx.study.file.id)),
-            ],
-            csv,
-        )
-            .into_response(),
-        Err(r) => r,
-    }
+async fn answers_csv(State(ctx): Shared, _: Admin) -> Answer {
+    let csv = blocking(&ctx, Study::answers_csv).await?;
+    let disposition = format!("attachment; filename=\"{}-answers.csv\"", ctx.study.file.id);
+    let headers =
+        [(header::CONTENT_TYPE, "text/csv; charset=utf-8".to_owned()), (header::CONTENT_DISPOSITION, disposition)];
+    Ok((headers, csv).into_response())
 }
 
-async fn recordings(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, headers: HeaderMap) -> Response {
-    if let Err(r) = admin(&ctx, &headers, peer) {
-        return r;
-    }
-    match blocking(&ctx, |s| s.with_store(|store| store.sessions(&SessionFilter::default()))).await {
-        Ok(sessions) => json(StatusCode::OK, &sessions),
-        Err(r) => r,
-    }
+async fn recordings(State(ctx): Shared, _: Admin) -> Answer {
+    let sessions = blocking(&ctx, |s| s.with_store(|store| store.sessions(&SessionFilter::default()))).await?;
+    Ok(json(StatusCode::OK, &sessions))
 }
 
-async fn export_session(
-    State(ctx): Shared,
-    ConnectInfo(peer): ConnectInfo<PeerAddr>,
-    Path((session, format)): Path<(String, String)>,
-    headers: HeaderMap,
-) -> Response {
-    if let Err(r) = admin(&ctx, &headers, peer) {
-        return r;
-    }
-    let format = match export::Format::parse(&format) {
-        Ok(f) => f,
-        Err(_) => {
-            return text(StatusCode::NOT_FOUND, format!("`{format}` is not an export format; use bvh, csv or jsonl"));
-        }
-    };
+async fn export_session(State(ctx): Shared, _: Admin, Path((session, format)): Path<(String, String)>) -> Answer {
+    let format = export::Format::parse(&format).map_err(|_| {
+        HttpError::new(StatusCode::NOT_FOUND, format!("`{format}` is not an export format; use bvh, csv or jsonl"))
+    })?;
     let id = session.clone();
-    let exported = blocking(&ctx, move |s| {
-        s.with_store(|store| {
+    let body = blocking(&ctx, move |s| {
+        let (frames, model) = s.with_store(|store| {
             let summary = crate::record::store::find_session(store, &id)?;
             let frames = store.frames(&id)?;
             let model = store.model(&summary.session.model_name, &summary.session.model_hash)?;
             Ok((frames, model))
-        })
-        .and_then(|(frames, model)| {
-            let model =
-                model.ok_or_else(|| Refusal::new(500, "the recording lacks this session's model description"))?;
-            let bad = |m: String| Refusal::new(500, m);
-            Ok(match format {
-                export::Format::Bvh => export::to_bvh(&model, &frames).map_err(bad)?,
-                export::Format::Csv => {
-                    export::to_csv(&model.skeleton().map_err(|e| bad(e.to_string()))?.names, &frames)
-                }
-                export::Format::Jsonl => export::to_touch_trace(&frames, model.fps, model.max_turn_rad),
-                export::Format::Xdf => {
-                    return Err(Refusal::new(404, "XDF comes from `recordings export --format xdf` (docs/lsl.md)"));
-                }
-            })
+        })?;
+        let bad = |m: String| HttpError::new(StatusCode::INTERNAL_SERVER_ERROR, m);
+        let model = model.ok_or_else(|| bad("the recording lacks this session's model description".into()))?;
+        Ok(match format {
+            export::Format::Bvh => export::to_bvh(&model, &frames).map_err(bad)?,
+            export::Format::Csv => export::to_csv(&model.skeleton().map_err(|e| bad(e.to_string()))?.names, &frames),
+            export::Format::Jsonl => export::to_touch_trace(&frames, model.fps, model.max_turn_rad),
+            export::Format::Xdf => {
+                let message = "XDF comes from `recordings export --format xdf` (docs/lsl.md)";
+                return Err(HttpError::new(StatusCode::NOT_FOUND, message));
+            }
         })
     })
-    .await;
-    match exported {
-        Ok(body) => (
-            [
-                (header::CONTENT_TYPE, "application/octet-stream".to_owned()),
-                (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{session}.{}\"", format.extension())),
-            ],
-            body,
-        )
-            .into_response(),
-        Err(r) => r,
-    }
+    .await?;
+    let disposition = format!("attachment; filename=\"{session}.{}\"", format.extension());
+    let headers =
+        [(header::CONTENT_TYPE, "application/octet-stream".to_owned()), (header::CONTENT_DISPOSITION, disposition)];
+    Ok((headers, body).into_response())
 }
 
-async fn end(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, headers: HeaderMap) -> Response {
-    if let Err(r) = admin(&ctx, &headers, peer) {
-        return r;
-    }
-    match blocking(&ctx, Study::end).await {
-        Ok(()) => {
-            info!(study = ctx.study.file.id.as_str(), "study ended: participant links are void");
-            json(StatusCode::OK, &serde_json::json!({ "ended": true }))
-        }
-        Err(r) => r,
-    }
+async fn end(State(ctx): Shared, _: Admin) -> Answer {
+    blocking(&ctx, Study::end).await?;
+    info!(study = ctx.study.file.id.as_str(), "study ended: participant links are void");
+    Ok(json(StatusCode::OK, &serde_json::json!({ "ended": true })))
 }
 
 /// What a participant's page needs: their progress, the study's forms and texts.
-async fn me(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, headers: HeaderMap) -> Response {
-    let label = match participant_of(&ctx, &headers, peer) {
-        Ok(l) => l,
-        Err(r) => return r,
-    };
+async fn me(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, headers: HeaderMap) -> Answer {
+    let label = participant_of(&ctx, &headers, peer)?;
     let study = &ctx.study;
-    json(
+    Ok(json(
         StatusCode::OK,
         &serde_json::json!({
             "study": {
@@ -413,7 +310,7 @@ async fn me(State(ctx): Shared, ConnectInfo(peer): ConnectInfo<PeerAddr>, header
             },
             "me": study.participant_view(&label),
         }),
-    )
+    ))
 }
 
 #[derive(Deserialize)]
@@ -428,15 +325,10 @@ async fn me_answers(
     ConnectInfo(peer): ConnectInfo<PeerAddr>,
     headers: HeaderMap,
     body: Bytes,
-) -> Response {
-    let (label, request): (String, AnswersBody) = match participant_request(&ctx, &headers, peer, &body) {
-        Ok(r) => r,
-        Err(r) => return r,
-    };
-    match blocking(&ctx, move |s| s.answer(&label, &request.form, &request.answers)).await {
-        Ok(count) => json(StatusCode::OK, &serde_json::json!({ "recorded": count })),
-        Err(r) => r,
-    }
+) -> Answer {
+    let (label, request): (String, AnswersBody) = participant_request(&ctx, &headers, peer, &body)?;
+    let count = blocking(&ctx, move |s| s.answer(&label, &request.form, &request.answers)).await?;
+    Ok(json(StatusCode::OK, &serde_json::json!({ "recorded": count })))
 }
 
 #[derive(Deserialize)]
@@ -451,15 +343,10 @@ async fn me_step(
     ConnectInfo(peer): ConnectInfo<PeerAddr>,
     headers: HeaderMap,
     body: Bytes,
-) -> Response {
-    let (label, request): (String, StepBody) = match participant_request(&ctx, &headers, peer, &body) {
-        Ok(r) => r,
-        Err(r) => return r,
-    };
-    match blocking(&ctx, move |s| s.finish_step(&label, request.done)).await {
-        Ok(view) => json(StatusCode::OK, &view),
-        Err(r) => r,
-    }
+) -> Answer {
+    let (label, request): (String, StepBody) = participant_request(&ctx, &headers, peer, &body)?;
+    let view = blocking(&ctx, move |s| s.finish_step(&label, request.done)).await?;
+    Ok(json(StatusCode::OK, &view))
 }
 
 #[derive(Deserialize)]
@@ -476,15 +363,10 @@ async fn me_stage(
     ConnectInfo(peer): ConnectInfo<PeerAddr>,
     headers: HeaderMap,
     body: Bytes,
-) -> Response {
-    let (label, request): (String, StageBody) = match participant_request(&ctx, &headers, peer, &body) {
-        Ok(r) => r,
-        Err(r) => return r,
-    };
-    match blocking(&ctx, move |s| s.reach_stage(&label, request.step, request.stage)).await {
-        Ok(view) => json(StatusCode::OK, &view),
-        Err(r) => r,
-    }
+) -> Answer {
+    let (label, request): (String, StageBody) = participant_request(&ctx, &headers, peer, &body)?;
+    let view = blocking(&ctx, move |s| s.reach_stage(&label, request.step, request.stage)).await?;
+    Ok(json(StatusCode::OK, &view))
 }
 
 #[derive(Deserialize)]
@@ -498,13 +380,8 @@ async fn me_region(
     ConnectInfo(peer): ConnectInfo<PeerAddr>,
     headers: HeaderMap,
     body: Bytes,
-) -> Response {
-    let (label, request): (String, RegionBody) = match participant_request(&ctx, &headers, peer, &body) {
-        Ok(r) => r,
-        Err(r) => return r,
-    };
-    match blocking(&ctx, move |s| s.choose_region(&label, request.scale)).await {
-        Ok(()) => json(StatusCode::OK, &serde_json::json!({ "region_scale": request.scale })),
-        Err(r) => r,
-    }
+) -> Answer {
+    let (label, request): (String, RegionBody) = participant_request(&ctx, &headers, peer, &body)?;
+    blocking(&ctx, move |s| s.choose_region(&label, request.scale)).await?;
+    Ok(json(StatusCode::OK, &serde_json::json!({ "region_scale": request.scale })))
 }

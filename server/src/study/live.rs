@@ -7,7 +7,7 @@ use std::collections::{HashMap, VecDeque};
 use std::sync::Mutex;
 
 use serde::Serialize;
-use touchwalker_proto::Condition;
+use touchwalker_proto::{Condition, STAGE_END_LABEL, StageEnd};
 
 use crate::serve::{TapEvent, TapObserver};
 
@@ -224,8 +224,10 @@ impl TapObserver for Live {
                     if let Some(task) = field("task") {
                         w.task = Some(task);
                     }
-                    if label == "task:stage_end" {
-                        w.last_mark = Some(format!("{label} ({})", w.stage.clone().unwrap_or_default()));
+                    if label == STAGE_END_LABEL {
+                        let ended = data.clone().and_then(|d| serde_json::from_value::<StageEnd>(d).ok());
+                        let stage = ended.map(|end| end.metrics.stage).or_else(|| w.stage.clone());
+                        w.last_mark = Some(format!("{label} ({})", stage.unwrap_or_default()));
                     }
                 }
             }

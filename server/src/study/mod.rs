@@ -13,7 +13,7 @@
 //! - [`live`]: every session's live figures for the dashboard (a tap observer).
 //! - [`api`]: the HTTP routes: the admin API and dashboard, the participant's API.
 //!
-//! This layer sits above `record` (it writes through a store) and below `service`.
+//! This layer sits above `record` (it writes through a store) and below `serve_command`.
 
 pub mod api;
 pub mod file;
@@ -24,12 +24,15 @@ use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
+use axum::http::StatusCode;
 use serde::Serialize;
 use touchwalker_proto::Secret;
 
+use crate::basics::{lock, random_hex};
+use crate::record::csv::{self, Column};
 use crate::record::rows::{AnswerRow, ParticipantRow, ProgressRow, StepRow, TokenRow};
 use crate::record::{Store, StoreError, Target};
-use crate::serve::{ParticipantBook, TokenCheck};
+use crate::serve::{HttpError, ParticipantBook, TokenCheck};
 use file::{Step, StepKind, StudyFile};
 pub use live::Live;
 
@@ -124,24 +127,9 @@ pub struct StepView {
     pub ended_ms: Option<i64>,
 }
 
-/// A refusal of a study request: the HTTP status and what the requester is told.
-#[derive(Debug)]
-pub struct Refusal {
-    /// 400, 404, 409, 500...
-    pub status: u16,
-    /// Why.
-    pub message: String,
-}
-
-impl Refusal {
-    fn new(status: u16, message: impl Into<String>) -> Self {
-        Self { status, message: message.into() }
-    }
-}
-
-impl From<StoreError> for Refusal {
+impl From<StoreError> for HttpError {
     fn from(e: StoreError) -> Self {
-        Self::new(500, format!("the recording refused the write: {e}"))
+        Self::new(StatusCode::INTERNAL_SERVER_ERROR, format!("the recording refused the write: {e}"))
     }
 }
 
@@ -170,19 +158,6 @@ pub struct Study {
     closing: AtomicBool,
     /// Bumped at every change (the dashboard's stream sends when it moves).
     pub version: AtomicU64,
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-/// `n` random bytes as hex.
-fn random_hex(n: usize) -> String {
-    let mut bytes = vec![0u8; n];
-    if let Err(e) = getrandom::fill(&mut bytes) {
-        panic!("the operating system's random source failed: {e}");
-    }
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// A new participant token: 24 random bytes as hex.
@@ -228,14 +203,17 @@ pub fn read_tasks(scenes_dir: &Path) -> Option<(Vec<String>, HashMap<String, Str
 }
 
 /// A participant label: 1 to 32 letters, digits, `-` or `_`.
-fn check_label(label: &str) -> Result<(), Refusal> {
+fn check_label(label: &str) -> Result<(), HttpError> {
     let ok = !label.is_empty()
         && label.len() <= 32
         && label.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
     if ok {
         Ok(())
     } else {
-        Err(Refusal::new(400, format!("the label `{label}` must be 1 to 32 letters, digits, - or _")))
+        Err(HttpError::new(
+            StatusCode::BAD_REQUEST,
+            format!("the label `{label}` must be 1 to 32 letters, digits, - or _"),
+        ))
     }
 }
 
@@ -383,7 +361,7 @@ impl Study {
 
     /// Ends the study: from now on no participant link opens anything (each is void in the
     /// recording too: a restarted server gives every participant a new one). Blocking.
-    pub fn end(&self) -> Result<(), Refusal> {
+    pub fn end(&self) -> Result<(), HttpError> {
         self.ended.store(true, Ordering::Relaxed);
         let hashes: Vec<String> = lock(&self.participants).iter().map(|p| p.token_sha256.clone()).collect();
         let now = crate::record::now_ms();
@@ -437,16 +415,19 @@ impl Study {
 
     /// Creates a participant (`label`, or the next free `P01`, `P02`, ...) with the order the
     /// study's rule gives the next one. Blocking (writes the recording).
-    pub fn create(&self, label: Option<String>) -> Result<ParticipantView, Refusal> {
+    pub fn create(&self, label: Option<String>) -> Result<ParticipantView, HttpError> {
         if self.ended() {
-            return Err(Refusal::new(409, "the study has ended; start the server again to run it again"));
+            return Err(HttpError::new(
+                StatusCode::CONFLICT,
+                "the study has ended; start the server again to run it again",
+            ));
         }
         let mut participants = lock(&self.participants);
         let label = match label.filter(|l| !l.trim().is_empty()) {
             Some(label) => {
                 check_label(&label)?;
                 if participants.iter().any(|p| p.label == label) {
-                    return Err(Refusal::new(409, format!("participant `{label}` exists already")));
+                    return Err(HttpError::new(StatusCode::CONFLICT, format!("participant `{label}` exists already")));
                 }
                 label
             }
@@ -500,13 +481,12 @@ impl Study {
     fn with_participant<R>(
         &self,
         label: &str,
-        f: impl FnOnce(&mut Participant, &mut dyn Store) -> Result<R, Refusal>,
-    ) -> Result<R, Refusal> {
+        f: impl FnOnce(&mut Participant, &mut dyn Store) -> Result<R, HttpError>,
+    ) -> Result<R, HttpError> {
         let mut participants = lock(&self.participants);
-        let p = participants
-            .iter_mut()
-            .find(|p| p.label == label)
-            .ok_or_else(|| Refusal::new(404, format!("there is no participant `{label}` in this study")))?;
+        let p = participants.iter_mut().find(|p| p.label == label).ok_or_else(|| {
+            HttpError::new(StatusCode::NOT_FOUND, format!("there is no participant `{label}` in this study"))
+        })?;
         let mut store = lock(&self.store);
         let out = f(p, store.as_mut())?;
         self.changed();
@@ -527,7 +507,7 @@ impl Study {
     }
 
     /// Ends the participant's current step and starts the next (or finishes them).
-    fn advance_participant(p: &mut Participant, store: &mut dyn Store) -> Result<(), Refusal> {
+    fn advance_participant(p: &mut Participant, store: &mut dyn Store) -> Result<(), HttpError> {
         let now = crate::record::now_ms();
         if p.current < p.steps.len() {
             if p.times[p.current].0.is_none() {
@@ -551,12 +531,12 @@ impl Study {
 
     /// The experimenter's `start`, `pause`, `resume`, `advance` or `link` (a new join link; the
     /// old one becomes void) of a participant. Blocking.
-    pub fn control(&self, label: &str, action: &str) -> Result<ParticipantView, Refusal> {
+    pub fn control(&self, label: &str, action: &str) -> Result<ParticipantView, HttpError> {
         self.with_participant(label, |p, store| {
             match action {
                 "start" => {
                     if p.status != Status::Waiting {
-                        return Err(Refusal::new(409, format!("{} has started already", p.label)));
+                        return Err(HttpError::new(StatusCode::CONFLICT, format!("{} has started already", p.label)));
                     }
                     p.status = Status::Running;
                     if p.current < p.steps.len() && p.times[p.current].0.is_none() {
@@ -566,19 +546,22 @@ impl Study {
                 }
                 "pause" => {
                     if p.status != Status::Running {
-                        return Err(Refusal::new(409, format!("{} is not running (they are {:?})", p.label, p.status)));
+                        return Err(HttpError::new(
+                            StatusCode::CONFLICT,
+                            format!("{} is not running (they are {:?})", p.label, p.status),
+                        ));
                     }
                     p.status = Status::Paused;
                 }
                 "resume" => {
                     if p.status != Status::Paused {
-                        return Err(Refusal::new(409, format!("{} is not paused", p.label)));
+                        return Err(HttpError::new(StatusCode::CONFLICT, format!("{} is not paused", p.label)));
                     }
                     p.status = Status::Running;
                 }
                 "advance" => {
                     if p.status == Status::Done {
-                        return Err(Refusal::new(409, format!("{} has done every step", p.label)));
+                        return Err(HttpError::new(StatusCode::CONFLICT, format!("{} has done every step", p.label)));
                     }
                     if p.status == Status::Waiting {
                         p.status = Status::Running;
@@ -587,7 +570,10 @@ impl Study {
                 }
                 "link" => {
                     if self.ended() {
-                        return Err(Refusal::new(409, "the study has ended; start the server again to run it again"));
+                        return Err(HttpError::new(
+                            StatusCode::CONFLICT,
+                            "the study has ended; start the server again to run it again",
+                        ));
                     }
                     let now = crate::record::now_ms();
                     self.void(store, &p.token_sha256, VOID_REPLACED, now)?;
@@ -597,8 +583,8 @@ impl Study {
                     (p.token, p.token_sha256, p.link_issued_ms) = (Some(token), hash, now);
                 }
                 other => {
-                    return Err(Refusal::new(
-                        404,
+                    return Err(HttpError::new(
+                        StatusCode::NOT_FOUND,
                         format!("`{other}` is not an action; the actions are start, pause, resume, advance, link"),
                     ));
                 }
@@ -608,18 +594,18 @@ impl Study {
         self.participant_admin(label)
     }
 
-    fn participant_admin(&self, label: &str) -> Result<ParticipantView, Refusal> {
+    fn participant_admin(&self, label: &str) -> Result<ParticipantView, HttpError> {
         lock(&self.participants)
             .iter()
             .find(|p| p.label == label)
             .map(|p| self.view(p, true))
-            .ok_or_else(|| Refusal::new(404, format!("there is no participant `{label}`")))
+            .ok_or_else(|| HttpError::new(StatusCode::NOT_FOUND, format!("there is no participant `{label}`")))
     }
 
     /// The experimenter's notes on a participant. Blocking.
-    pub fn set_notes(&self, label: &str, notes: String) -> Result<ParticipantView, Refusal> {
+    pub fn set_notes(&self, label: &str, notes: String) -> Result<ParticipantView, HttpError> {
         if notes.chars().count() > 20_000 {
-            return Err(Refusal::new(400, "notes are limited to 20000 characters"));
+            return Err(HttpError::new(StatusCode::BAD_REQUEST, "notes are limited to 20000 characters"));
         }
         let study = self.file.id.clone();
         self.with_participant(label, |p, store| {
@@ -643,15 +629,18 @@ impl Study {
 
     /// The participant says they finished step `index` (a step the experimenter ends, the
     /// interview, is refused; a form step needs every item answered). Blocking.
-    pub fn finish_step(&self, label: &str, index: usize) -> Result<ParticipantView, Refusal> {
+    pub fn finish_step(&self, label: &str, index: usize) -> Result<ParticipantView, HttpError> {
         self.with_participant(label, |p, store| {
             Self::check_running(p)?;
             if index != p.current {
-                return Err(Refusal::new(409, format!("step {index} is not the current step ({})", p.current)));
+                return Err(HttpError::new(
+                    StatusCode::CONFLICT,
+                    format!("step {index} is not the current step ({})", p.current),
+                ));
             }
             let step = &p.steps[index];
             if step.kind == StepKind::Interview {
-                return Err(Refusal::new(409, "the experimenter ends the interview"));
+                return Err(HttpError::new(StatusCode::CONFLICT, "the experimenter ends the interview"));
             }
             if step.kind == StepKind::Form {
                 let form = step.reference.clone().unwrap_or_default();
@@ -667,23 +656,25 @@ impl Study {
                     })
                     .collect();
                 if !missing.is_empty() {
-                    return Err(Refusal::new(
-                        409,
+                    return Err(HttpError::new(
+                        StatusCode::CONFLICT,
                         format!("form `{form}` still lacks answers to {}", missing.join(", ")),
                     ));
                 }
             }
             Self::advance_participant(p, store)
         })?;
-        self.participant_view(label).ok_or_else(|| Refusal::new(404, "gone"))
+        self.participant_view(label).ok_or_else(|| HttpError::new(StatusCode::NOT_FOUND, "gone"))
     }
 
-    fn check_running(p: &Participant) -> Result<(), Refusal> {
+    fn check_running(p: &Participant) -> Result<(), HttpError> {
         match p.status {
             Status::Running => Ok(()),
-            Status::Waiting => Err(Refusal::new(409, "the experimenter has not started your session yet")),
-            Status::Paused => Err(Refusal::new(409, "the experimenter has paused your session")),
-            Status::Done => Err(Refusal::new(409, "you have done every step")),
+            Status::Waiting => {
+                Err(HttpError::new(StatusCode::CONFLICT, "the experimenter has not started your session yet"))
+            }
+            Status::Paused => Err(HttpError::new(StatusCode::CONFLICT, "the experimenter has paused your session")),
+            Status::Done => Err(HttpError::new(StatusCode::CONFLICT, "you have done every step")),
         }
     }
 
@@ -694,30 +685,32 @@ impl Study {
         label: &str,
         form: &str,
         answers: &serde_json::Map<String, serde_json::Value>,
-    ) -> Result<usize, Refusal> {
-        let definition =
-            self.file.form(form).ok_or_else(|| Refusal::new(404, format!("the study has no form `{form}`")))?;
+    ) -> Result<usize, HttpError> {
+        let definition = self
+            .file
+            .form(form)
+            .ok_or_else(|| HttpError::new(StatusCode::NOT_FOUND, format!("the study has no form `{form}`")))?;
         self.with_participant(label, |p, store| {
             Self::check_running(p)?;
             let step = &p.steps[p.current];
             if step.kind != StepKind::Form || step.reference.as_deref() != Some(form) {
-                return Err(Refusal::new(
-                    409,
+                return Err(HttpError::new(
+                    StatusCode::CONFLICT,
                     format!("form `{form}` is not the current step (step {} is {})", p.current, step.kind.as_str()),
                 ));
             }
             if answers.is_empty() {
-                return Err(Refusal::new(400, "`answers` is empty"));
+                return Err(HttpError::new(StatusCode::BAD_REQUEST, "`answers` is empty"));
             }
             let now = crate::record::now_ms();
             let mut rows = Vec::new();
             for (item_id, value) in answers {
-                let item = definition
-                    .items
-                    .iter()
-                    .find(|i| &i.id == item_id)
-                    .ok_or_else(|| Refusal::new(400, format!("form `{form}` has no item `{item_id}`")))?;
-                let value = item.accept(value).map_err(|m| Refusal::new(400, format!("`{item_id}`: {m}")))?;
+                let item = definition.items.iter().find(|i| &i.id == item_id).ok_or_else(|| {
+                    HttpError::new(StatusCode::BAD_REQUEST, format!("form `{form}` has no item `{item_id}`"))
+                })?;
+                let value = item
+                    .accept(value)
+                    .map_err(|m| HttpError::new(StatusCode::BAD_REQUEST, format!("`{item_id}`: {m}")))?;
                 rows.push(AnswerRow {
                     participant: p.label.clone(),
                     form: form.to_owned(),
@@ -734,10 +727,10 @@ impl Study {
     }
 
     /// The touch-region size the participant chose (one of the study's sizes). Blocking.
-    pub fn choose_region(&self, label: &str, scale: f32) -> Result<(), Refusal> {
+    pub fn choose_region(&self, label: &str, scale: f32) -> Result<(), HttpError> {
         if !self.file.region_sizes.iter().any(|s| (s - scale).abs() < 1e-4) {
-            return Err(Refusal::new(
-                400,
+            return Err(HttpError::new(
+                StatusCode::BAD_REQUEST,
                 format!("{scale} is not one of the study's region_sizes {:?}", self.file.region_sizes),
             ));
         }
@@ -751,26 +744,29 @@ impl Study {
 
     /// The participant's page reached stage `stage` (0 = the first) of step `step`, a tutorial or
     /// task they are in: a reload or a restarted server continues there. Blocking.
-    pub fn reach_stage(&self, label: &str, step: usize, stage: usize) -> Result<ParticipantView, Refusal> {
+    pub fn reach_stage(&self, label: &str, step: usize, stage: usize) -> Result<ParticipantView, HttpError> {
         self.with_participant(label, |p, store| {
             if !matches!(p.status, Status::Running | Status::Paused) {
                 return Self::check_running(p);
             }
             if step != p.current {
-                return Err(Refusal::new(409, format!("step {step} is not the current step ({})", p.current)));
+                return Err(HttpError::new(
+                    StatusCode::CONFLICT,
+                    format!("step {step} is not the current step ({})", p.current),
+                ));
             }
             let current = &p.steps[step];
             if !matches!(current.kind, StepKind::Tutorial | StepKind::Task) {
-                return Err(Refusal::new(
-                    409,
+                return Err(HttpError::new(
+                    StatusCode::CONFLICT,
                     format!("step {step} is a {} step: it has no stages", current.kind.as_str()),
                 ));
             }
             let task = current.reference.clone().unwrap_or_default();
             let count = self.stage_counts.get(&task).copied().unwrap_or(1);
             if stage >= count {
-                return Err(Refusal::new(
-                    400,
+                return Err(HttpError::new(
+                    StatusCode::BAD_REQUEST,
                     format!("`{task}` has {count} stage(s): stage {stage} is not one of them (the first is 0)"),
                 ));
             }
@@ -783,34 +779,22 @@ impl Study {
             p.stage = Some((step, stage));
             Ok(())
         })?;
-        self.participant_view(label).ok_or_else(|| Refusal::new(404, "gone"))
+        self.participant_view(label).ok_or_else(|| HttpError::new(StatusCode::NOT_FOUND, "gone"))
     }
 
     /// Reads the recording (blocking): the answers of every participant as CSV.
-    pub fn answers_csv(&self) -> Result<String, Refusal> {
+    pub fn answers_csv(&self) -> Result<String, HttpError> {
         let labels: Vec<String> = lock(&self.participants).iter().map(|p| p.label.clone()).collect();
         let mut store = lock(&self.store);
-        let mut out = String::from("participant,form,condition,item,section,value,answered_ms\n");
+        let mut answers = Vec::new();
         for label in labels {
-            for a in store.answers(&label)? {
-                let fields = [
-                    a.participant,
-                    a.form,
-                    a.condition.unwrap_or_default(),
-                    a.item,
-                    a.section.unwrap_or_default(),
-                    a.value,
-                    a.answered_ms.to_string(),
-                ];
-                out += &fields.iter().map(|f| csv_field(f)).collect::<Vec<_>>().join(",");
-                out.push('\n');
-            }
+            answers.extend(store.answers(&label)?);
         }
-        Ok(out)
+        Ok(csv::table(ANSWER_COLUMNS, &answers))
     }
 
     /// Runs `f` on the recording (blocking).
-    pub fn with_store<R>(&self, f: impl FnOnce(&mut dyn Store) -> Result<R, StoreError>) -> Result<R, Refusal> {
+    pub fn with_store<R>(&self, f: impl FnOnce(&mut dyn Store) -> Result<R, StoreError>) -> Result<R, HttpError> {
         Ok(f(lock(&self.store).as_mut())?)
     }
 }
@@ -829,10 +813,16 @@ impl ParticipantBook for Study {
     }
 }
 
-/// A CSV field, quoted when it must be.
-fn csv_field(text: &str) -> String {
-    if text.contains([',', '"', '\n', '\r']) { format!("\"{}\"", text.replace('"', "\"\"")) } else { text.to_owned() }
-}
+/// The columns of `answers.csv`: the `study_answers` table's (`docs/study.md`).
+const ANSWER_COLUMNS: &[Column<AnswerRow>] = &[
+    Column { name: "participant", field: |a, _| a.participant.clone() },
+    Column { name: "form", field: |a, _| a.form.clone() },
+    Column { name: "condition", field: |a, _| a.condition.clone().unwrap_or_default() },
+    Column { name: "item", field: |a, _| a.item.clone() },
+    Column { name: "section", field: |a, _| a.section.clone().unwrap_or_default() },
+    Column { name: "value", field: |a, _| a.value.clone() },
+    Column { name: "answered_ms", field: |a, _| a.answered_ms.to_string() },
+];
 
 /// Percent-encodes what is not unreserved in a URL query value.
 fn url_escape(text: &str) -> String {

@@ -87,7 +87,6 @@ pub fn clip_input(clip: &Clip, t: usize) -> StepInput {
     StepInput {
         feet: next.feet.map(|f| f.map(|p| now.avatar.local_from_world_ground(p))),
         turn_rad: Some(wrap_angle(next.avatar.heading_rad - now.avatar.heading_rad)),
-        frame_tick: None,
-        stick: None,
+        ..StepInput::default()
     }
 }

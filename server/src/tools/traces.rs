@@ -14,10 +14,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use glam::{Vec2, Vec3};
 use serde::Serialize;
-use touchwalker_client::trace::TouchTrace;
 use touchwalker_client::ui::TouchWalkerUi;
 use touchwalker_motion::AvatarFrame;
 use touchwalker_motion::contact::foot_point;
+use touchwalker_motion::touch_trace::TouchTrace;
 
 use super::plot::{Series, line_plot, xy_plot};
 use crate::runtime::{Engine, MotionState, StepInput};

@@ -91,7 +91,7 @@ pub fn run(target: &Target, sessions: usize, seconds: f64, paced: bool, queue: u
     let bytes_before = store.size_bytes()?;
     drop(store);
     // Session ids unique to this run, so a store reused from earlier runs holds none of them.
-    let run_tag = super::random_hex(8);
+    let run_tag = crate::basics::random_hex(8);
     let run = RunRow {
         run_id: format!("bench-{run_tag}"),
         started_ms: super::now_ms(),
@@ -135,12 +135,7 @@ pub fn run(target: &Target, sessions: usize, seconds: f64, paced: bool, queue: u
                 frame_tick: None,
                 stick: None,
             };
-            let step = StepInput {
-                feet: [Some(glam::Vec2::new(0.1, 0.3)), None],
-                turn_rad: None,
-                frame_tick: None,
-                stick: None,
-            };
+            let step = StepInput { feet: [Some(glam::Vec2::new(0.1, 0.3)), None], ..StepInput::default() };
             tap.offer(
                 TapEvent::Frame {
                     session_id: id.clone(),
