@@ -66,7 +66,7 @@ def main():
         if instance:
             instance.stop()
         if postgres:
-            postgres.stop()
+            postgres.remove()
     print(f"machine: {machine}")
     print(f"server: one instance, {'PostgreSQL recording + session state' if args.cluster else 'no recording'}; "
           f"nginx {topology.nginx_version()} on loopback; {args.seconds:g} s per run, walk gait, msgpack")

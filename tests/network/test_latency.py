@@ -9,47 +9,28 @@ Each walk behind the proxy must cover that distance within 10 % and keep its hea
 
 import json
 import math
-import os
-import re
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from conftest import BOT, Server  # noqa: E402
 from delay_proxy import DelayProxy  # noqa: E402
 import world_walker  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
-TARGET = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release"
-SERVER = Path(os.environ.get("TOUCHWALKER_SERVER", TARGET / "touchwalker-server"))
-BOT = SERVER.parent / "touchwalker-client"
 NETWORKS = [(40, 30), (100, 30)]
 
 
 @pytest.fixture(scope="module")
-def server():
-    if not SERVER.exists() or not BOT.exists():
-        pytest.fail(f"{SERVER} or {BOT} missing: cargo build --release")
-    process = subprocess.Popen(
-        [str(SERVER), "serve", "--listen", "127.0.0.1:0", "--threads", "1", "--no-record"],
-        cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env={**os.environ, "NO_COLOR": "1"})
-    address = None
-    for line in process.stderr:
-        match = re.search(r"address=(\S+)", line)
-        if match:
-            address = match.group(1)
-            break
-    if address is None:
-        process.kill()
-        pytest.fail("the server exited before listening")
-    threading.Thread(target=lambda: [None for _ in process.stderr], daemon=True).start()
-    host, port = address.rsplit(":", 1)
+def server(tmp_path_factory):
+    if not BOT.exists():
+        pytest.fail(f"{BOT} missing: cargo build --release")
+    server = Server(tmp_path_factory.mktemp("latency"), "--no-record")
+    host, port = server.address.rsplit(":", 1)
     yield host, int(port)
-    process.terminate()
-    process.wait(10)
+    server.stop(10)
 
 
 def behind(server, one_way_ms, jitter_ms, seed):

@@ -1,140 +1,46 @@
-"""What the reliability tests share: the real server started as a process (its log kept in a
-file, for the checks that read it), a small WebSocket client over plain TCP or TLS (the framing
-of docs/examples/walk_client.py), the bot, and a throwaway PostgreSQL that can be stopped and
-started again. Standard library only, but for `stop_leftover_servers`, a pytest fixture the
-test modules import.
+"""What the reliability tests (and tests/lsl, tests/study) add to tests/conftest.py: a small
+WebSocket client over plain TCP or TLS (the framing of docs/examples/walk_client.py), the bot,
+and `stop_leftover_servers`, a fixture autouse in each test module that imports it. The server,
+PostgreSQL, free ports and waits are conftest's, re-exported here.
 """
 
 import base64
 import hashlib
 import json
 import os
-import re
 import socket
-import ssl
 import subprocess
 import sys
-import tempfile
-import threading
 import time
-import urllib.request
 from pathlib import Path
 from urllib.parse import urlparse
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-TARGET = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release"
-SERVER = Path(os.environ.get("TOUCHWALKER_SERVER", TARGET / "touchwalker-server"))
-BOT = SERVER.parent / "touchwalker-client"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import conftest  # noqa: E402
+from conftest import BOT, ROOT, SERVER, TARGET, Postgres, free_port, wait_for  # noqa: E402,F401
 
 sys.path.insert(0, str(ROOT / "docs" / "examples"))
 from walk_client import GUID, WebSocket, finger_walk  # noqa: E402,F401
 
 
-class Server:
-    """`touchwalker-server serve` on a free loopback port; `env` adds TOUCHWALKER_* settings."""
+class Server(conftest.Server):
+    """conftest's server, started from this module's `SERVER` (a test may point it at a wrapper)."""
 
-    # Every server started, for `still_running` (`stop_leftover_servers` stops what a test left).
-    started: list["Server"] = []
-
-    @classmethod
-    def still_running(cls) -> list["Server"]:
-        cls.started = [s for s in cls.started if s.process.poll() is None]
-        return list(cls.started)
-
-    def __init__(self, tmp: Path, *args: str, env: dict | None = None, wait: bool = True):
-        if not SERVER.exists():
-            raise RuntimeError(f"{SERVER} missing: cargo build --release -p touchwalker-server")
-        self.log_path = Path(tmp) / f"server-{time.monotonic_ns()}.log"
-        self.log = open(self.log_path, "w")
-        self.address = None
-        self.process = subprocess.Popen(
-            [str(SERVER), "serve", "--listen", "127.0.0.1:0", "--threads", "1", *args],
-            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-            env={**os.environ, "NO_COLOR": "1", **(env or {})})
-        Server.started.append(self)
-        self.listening = threading.Event()
-        self.reader = threading.Thread(target=self._read, daemon=True)
-        self.reader.start()
-        if wait and not self.listening.wait(60):
-            self.stop()
-            raise RuntimeError(f"the server did not start listening:\n{self.log_text()}")
-
-    def _read(self):
-        for line in self.process.stderr:
-            self.log.write(line)
-            self.log.flush()
-            match = re.search(r"address=(\S+)", line)
-            if match and self.address is None:
-                self.address = match.group(1)
-                self.listening.set()
-        self.log.flush()
-
-    def log_text(self) -> str:
-        self.log.flush()
-        return self.log_path.read_text()
-
-    @property
-    def port(self) -> int:
-        return int(self.address.rsplit(":", 1)[1])
-
-    def url(self, scheme="ws") -> str:
-        return f"{scheme}://{self.address}/ws"
-
-    def get(self, path: str, headers: dict | None = None, context=None, scheme="http"):
-        """(status, body) of a GET."""
-        request = urllib.request.Request(f"{scheme}://{self.address}{path}", headers=headers or {})
-        try:
-            with urllib.request.urlopen(request, timeout=10, context=context) as response:
-                return response.status, response.read().decode()
-        except urllib.error.HTTPError as e:
-            return e.code, e.read().decode()
-
-    def health(self) -> dict:
-        return json.loads(self.get("/healthz")[1])
-
-    def metric(self, name: str) -> float:
-        text = self.get("/metrics")[1]
-        match = re.search(rf"^{re.escape(name)} (\S+)$", text, re.M)
-        return float(match.group(1)) if match else 0.0
-
-    def rss_kb(self) -> int:
-        for line in Path(f"/proc/{self.process.pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-        return 0
-
-    def stop(self, timeout=20) -> int:
-        if self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
-        self.reader.join(5)
-        return self.process.returncode
+    def program(self) -> Path:
+        return SERVER
 
 
 @pytest.fixture(autouse=True)
 def stop_leftover_servers():
     """After each test, a server it started and left running (a failed assertion skips its `stop`)
     is stopped, so it does not load the machine for the tests after it. Autouse in every test
-    module that imports it (a conftest.py here would shadow the trainer tests' `conftest`)."""
+    module that imports it (not in conftest: a module-scoped server would be stopped after its
+    module's first test)."""
     yield
     for server in Server.still_running():
         server.stop()
-
-
-def wait_for(condition, timeout: float, what: str, every=0.2):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(every)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 class Client(WebSocket):
@@ -213,49 +119,3 @@ def start_bot(url: str, sessions: int, seconds: float, out: Path, *extra: str):
     command = [str(BOT), "bot", "--url", url, "--gait", "walk", "--sessions", str(sessions),
                "--seconds", str(seconds), "--json", str(report), *extra]
     return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL), report
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Postgres:
-    """A throwaway PostgreSQL (initdb in a temporary directory) that can be stopped and started."""
-
-    def __init__(self):
-        bins = sorted(Path("/usr/lib/postgresql").glob("*/bin"))
-        if not bins or not (bins[-1] / "initdb").exists():
-            raise FileNotFoundError("no PostgreSQL under /usr/lib/postgresql (apt-get install postgresql)")
-        self.bin = bins[-1]
-        self.dir = Path(tempfile.mkdtemp(prefix="touchwalker-pg-"))
-        self.port = free_port()
-        self.as_pg = []
-        if os.getuid() == 0:
-            if subprocess.run(["id", "postgres"], capture_output=True).returncode != 0:
-                subprocess.run(["useradd", "--system", "--home-dir", "/var/lib/postgresql", "postgres"], check=True)
-            subprocess.run(["chown", "postgres", str(self.dir)], check=True)
-            self.as_pg = ["runuser", "-u", "postgres", "--"]
-        subprocess.run([*self.as_pg, str(self.bin / "initdb"), "-D", str(self.dir / "data"), "-U", "touchwalker",
-                        "--auth=trust", "-E", "UTF8", "--no-sync"], check=True, capture_output=True)
-        self.url = f"postgres://touchwalker@127.0.0.1:{self.port}/postgres"
-        self.start()
-
-    def start(self):
-        subprocess.run([*self.as_pg, str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-l",
-                        str(self.dir / "server.log"), "-w", "-t", "30", "-o",
-                        f"-c listen_addresses=127.0.0.1 -p {self.port} -k {self.dir}", "start"],
-                       check=True, capture_output=True)
-
-    def stop(self):
-        subprocess.run([*self.as_pg, str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-m", "immediate",
-                        "-w", "stop"], capture_output=True)
-
-    def query(self, sql: str) -> str:
-        return subprocess.run(["psql", self.url, "-At", "-c", sql], check=True, capture_output=True,
-                              text=True).stdout.strip()
-
-    def remove(self):
-        self.stop()
-        subprocess.run(["rm", "-rf", str(self.dir)])

@@ -276,16 +276,6 @@ def test_a_read_only_recording_degrades_and_recovers(tmp):
     print(f"read-only: {frames} frames recorded, {lost} counted lost; health said: {degraded['recording']}")
 
 
-@pytest.fixture
-def postgres():
-    try:
-        pg = harness.Postgres()
-    except (FileNotFoundError, subprocess.CalledProcessError) as e:
-        pytest.skip(f"no PostgreSQL to start: {e}")
-    yield pg
-    pg.remove()
-
-
 def test_postgres_unreachable_at_start_is_a_clear_error(tmp):
     url = f"postgres://touchwalker@127.0.0.1:{harness.free_port()}/postgres"
     result = subprocess.run([str(harness.SERVER), "serve", "--listen", "127.0.0.1:0", "--record", url],
@@ -298,7 +288,8 @@ def test_postgres_unreachable_at_start_is_a_clear_error(tmp):
 def test_postgres_going_away_and_coming_back(tmp, postgres):
     server = Server(tmp, "--record", postgres.url)
     bot, report_path = start_bot(server.url(), 4, 16.0, tmp)
-    report, degraded = recording_recovers(server, bot, report_path, postgres.stop, postgres.start)
+    report, degraded = recording_recovers(server, bot, report_path, lambda: postgres.stop("immediate"),
+                                           postgres.start)
     assert server.stop() == 0
     frames = int(postgres.query("SELECT COUNT(*) FROM frames"))
     lost = int(postgres.query("SELECT COALESCE(SUM(frames_lost), 0) FROM sessions"))

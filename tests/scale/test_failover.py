@@ -45,7 +45,7 @@ def cluster(tmp_path_factory):
             nginx.stop()
         for instance in instances:
             instance.stop()
-        postgres.stop()
+        postgres.remove()
 
 
 def holders(postgres):

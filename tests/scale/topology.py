@@ -1,87 +1,24 @@
-"""The scaled-out topology on loopback, without containers: a throwaway PostgreSQL (Debian's
-package, a temporary cluster on a free port), several `touchwalker-server serve` instances sharing
-it for recordings and session state, and nginx (Debian's package) in front of them with the
-locations Compose uses (docker/nginx/touchwalker-locations.conf). Used by tests/scale and by
-scripts/bench-proxy.py.
+"""The scaled-out topology on loopback, without containers: several `touchwalker-server serve`
+instances sharing a throwaway PostgreSQL (tests/conftest.py's) for recordings and session state,
+and nginx (Debian's package) in front of them with the locations Compose uses
+(docker/nginx/touchwalker-locations.conf). Used by tests/scale and by scripts/bench-proxy.py.
 """
 
 import json
 import os
-import re
 import shutil
 import signal
 import socket
 import subprocess
-import tempfile
+import sys
 import threading
-import time
 import urllib.request
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-TARGET = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release"
-SERVER = Path(os.environ.get("TOUCHWALKER_SERVER", TARGET / "touchwalker-server"))
-BOT = SERVER.parent / "touchwalker-client"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from conftest import BOT, ROOT, SERVER, TARGET, Postgres, free_port, wait_for  # noqa: E402,F401
+
 LOCATIONS = ROOT / "docker" / "nginx" / "touchwalker-locations.conf"
-
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(condition, timeout_s, what, interval_s=0.05):
-    """Polls `condition` until it returns something truthy; fails naming `what` after `timeout_s`."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = condition()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"{what}: not within {timeout_s} s")
-        time.sleep(interval_s)
-
-
-class Postgres:
-    """initdb in a temporary directory, started on a free loopback port (as scripts/with-postgres.sh)."""
-
-    def __init__(self):
-        bins = sorted(Path("/usr/lib/postgresql").glob("*/bin"), key=lambda p: [int(x) for x in re.findall(r"\d+", p.parent.name)])
-        if not bins or not (bins[-1] / "initdb").exists():
-            raise RuntimeError("no PostgreSQL server under /usr/lib/postgresql (scripts/setup.sh installs it)")
-        self.bin = bins[-1]
-        self.dir = Path(tempfile.mkdtemp(prefix="touchwalker-scale-pg."))
-        self.port = free_port()
-        self.as_pg = []
-        if os.getuid() == 0:
-            # initdb refuses root: the server runs as `postgres` (created if the package did not).
-            if subprocess.run(["id", "postgres"], capture_output=True).returncode != 0:
-                subprocess.run(["useradd", "--system", "--home-dir", "/var/lib/postgresql", "--shell", "/bin/bash",
-                                "postgres"], check=True)
-            shutil.chown(self.dir, "postgres")
-            self.as_pg = ["runuser", "-u", "postgres", "--"]
-        self.url = f"postgres://touchwalker@127.0.0.1:{self.port}/postgres"
-
-    def start(self):
-        data = self.dir / "data"
-        subprocess.run(self.as_pg + [str(self.bin / "initdb"), "-D", str(data), "-U", "touchwalker", "--auth=trust",
-                                     "-E", "UTF8", "--no-sync"], check=True, capture_output=True)
-        options = f"-c listen_addresses=127.0.0.1 -p {self.port} -k {self.dir} -c max_connections=100 -c fsync=off"
-        subprocess.run(self.as_pg + [str(self.bin / "pg_ctl"), "-D", str(data), "-l", str(self.dir / "server.log"),
-                                     "-w", "-t", "30", "-o", options, "start"], check=True, capture_output=True)
-        return self
-
-    def sql(self, query):
-        """Rows of `query` as lists of strings (psql, unaligned)."""
-        out = subprocess.run([str(self.bin / "psql"), self.url, "-X", "-A", "-t", "-F", "\t", "-v", "ON_ERROR_STOP=1",
-                              "-c", query], check=True, capture_output=True, text=True).stdout
-        return [line.split("\t") for line in out.splitlines() if line]
-
-    def stop(self):
-        subprocess.run(self.as_pg + [str(self.bin / "pg_ctl"), "-D", str(self.dir / "data"), "-m", "fast", "-w",
-                                     "stop"], capture_output=True)
-        shutil.rmtree(self.dir, ignore_errors=True)
 
 
 class Instance:

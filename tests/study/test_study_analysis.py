@@ -211,27 +211,23 @@ def test_bad_inputs_are_refused_naming_what_is_wrong(recording, tmp_path):
     assert "no `sessions` table: not a TouchWalker recording" in not_ours.stderr
 
 
-def test_a_postgresql_recording_agrees_with_scipy(tmp_path):
+def test_a_postgresql_recording_agrees_with_scipy(tmp_path, postgres):
     psycopg = pytest.importorskip("psycopg", reason="psycopg not installed: bash scripts/setup.sh")
-    pg = harness.Postgres()
+    server = harness.Server(tmp_path, "--record", postgres.url)
     try:
-        server = harness.Server(tmp_path, "--record", pg.url)
-        try:
-            seeds = SEEDS[:4]
-            times = fx.record_study(server, seeds, ["s1"], tmp_path)
-        finally:
-            assert server.stop() == 0, server.log_text()
-        with psycopg.connect(pg.url, autocommit=True) as conn:
-            fx.insert(conn.execute, "study_participants", fx.participant_rows(seeds), "%s")
-            fx.insert(conn.execute, "study_answers", fx.scripted_answers(seeds, FAMILIARITY[:4]), "%s")
-            fx.insert(conn.execute, "study_steps", fx.step_rows(seeds, ["s1"], times), "%s")
-        out = tmp_path / "report"
-        done = analyze(pg.url, out)
-        assert "4 participants, 2 task metrics" in done.stdout, done.stdout
-        results = json.loads((out / "results.json").read_text())
-        keys = [("s1", "completion_time_s"), ("s1", "falls")]
-        with psycopg.connect(pg.url) as conn:
-            expected = expected_stats(lambda sql: conn.execute(sql).fetchall(), keys)
-        check_agrees(results, (out / "report.md").read_text(), expected, keys)
+        seeds = SEEDS[:4]
+        times = fx.record_study(server, seeds, ["s1"], tmp_path)
     finally:
-        pg.remove()
+        assert server.stop() == 0, server.log_text()
+    with psycopg.connect(postgres.url, autocommit=True) as conn:
+        fx.insert(conn.execute, "study_participants", fx.participant_rows(seeds), "%s")
+        fx.insert(conn.execute, "study_answers", fx.scripted_answers(seeds, FAMILIARITY[:4]), "%s")
+        fx.insert(conn.execute, "study_steps", fx.step_rows(seeds, ["s1"], times), "%s")
+    out = tmp_path / "report"
+    done = analyze(postgres.url, out)
+    assert "4 participants, 2 task metrics" in done.stdout, done.stdout
+    results = json.loads((out / "results.json").read_text())
+    keys = [("s1", "completion_time_s"), ("s1", "falls")]
+    with psycopg.connect(postgres.url) as conn:
+        expected = expected_stats(lambda sql: conn.execute(sql).fetchall(), keys)
+    check_agrees(results, (out / "report.md").read_text(), expected, keys)

@@ -6,7 +6,6 @@ need them with a message saying what to do.
 """
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,9 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-TRAINING_DIR = Path(__file__).resolve().parents[1]
-REPO = TRAINING_DIR.parents[1]
-DATA_DIR = REPO.parent / "shared" / "data" / "bandai-namco-locomotion"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from trainer_paths import DATA_DIR, REPO, TRAINING_DIR, server_binary  # noqa: E402,F401
 
 # Two files of one content (so the split holds one out and trains on the other), one run, one
 # turning clip; every clip is also mirrored.
@@ -35,17 +33,6 @@ import torch  # noqa: E402
 # One thread: the tensors are small, and two threads spin against each other (and against any
 # training running beside the tests) on a 2-core machine.
 torch.set_num_threads(1)
-
-
-def server_binary() -> Path:
-    path = Path(os.environ.get("TOUCHWALKER_SERVER") or REPO / "target" / "release" / "touchwalker-server")
-    if not path.is_file() or not os.access(path, os.X_OK):
-        pytest.fail(
-            f"touchwalker-server binary not found at {path}: build it with `cargo build --release -p "
-            "touchwalker-server` or point $TOUCHWALKER_SERVER at it",
-            pytrace=False,
-        )
-    return path
 
 
 @pytest.fixture(scope="session")

@@ -9,7 +9,7 @@ import numpy as np
 import onnxruntime
 import pytest
 
-from conftest import REPO
+from trainer_paths import REPO
 from touchwalker_train import quantize
 
 SHIPPED = REPO / "models" / "motionnet.onnx"

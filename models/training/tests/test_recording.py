@@ -16,7 +16,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from conftest import REPO, server_binary
+from trainer_paths import REPO, server_binary
 
 STEPS = 45
 

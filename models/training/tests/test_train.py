@@ -13,7 +13,7 @@ import onnxruntime
 import pytest
 import torch
 
-from conftest import DATA_DIR, server_binary
+from trainer_paths import DATA_DIR, server_binary
 from touchwalker_train import data, train
 from touchwalker_train.export import export_onnx, parity
 from touchwalker_train.model import ModelConfig, MotionNet, NormalisedMotionNet, config_for
