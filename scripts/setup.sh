@@ -23,7 +23,7 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 ROOT=$(pwd)
 PYTHON=${PYTHON:-python3}
 REQUIREMENTS=models/training/requirements.txt
-STUDY_REQUIREMENTS=study/requirements.txt
+STUDY_REQUIREMENTS=study-analysis/requirements.txt
 TEST_REQUIREMENTS=tests/requirements.txt
 
 step() { printf '\n==> %s\n' "$*"; }
@@ -78,15 +78,15 @@ else
 
   # The study analysis as a package: `touchwalker-study` and `python3 -m touchwalker_study` anywhere
   # (editable: the checkout's code; docs/study-analysis.md).
-  step "touchwalker-study (pip install -e study, no dependencies: they are pinned above)"
+  step "touchwalker-study (pip install -e study-analysis, no dependencies: they are pinned above)"
   if "$PYTHON" -c 'import sys, touchwalker_study; sys.exit(not touchwalker_study.__file__.startswith(sys.argv[1]))' \
-      "$ROOT/study/" 2>/dev/null; then
+      "$ROOT/study-analysis/" 2>/dev/null; then
     info "installed from this checkout"
   else
     # The installed setuptools builds it; where there is none, pip fetches one.
-    "$PYTHON" -m pip install -q --no-deps --no-build-isolation -e study 2>/dev/null \
-      || "$PYTHON" -m pip install -q --no-deps -e study || fail "pip install -e study failed"
-    info "installed (editable) from $ROOT/study"
+    "$PYTHON" -m pip install -q --no-deps --no-build-isolation -e study-analysis 2>/dev/null \
+      || "$PYTHON" -m pip install -q --no-deps -e study-analysis || fail "pip install -e study-analysis failed"
+    info "installed (editable) from $ROOT/study-analysis"
   fi
 fi
 

@@ -1,7 +1,7 @@
 //! The `task:stage_end` mark's data: a study task's stage ended, with its metrics. Typed once
 //! here for its producer (the client's stage rules, `client/src/task/stage.rs`), its readers (the
 //! server's live view of a study) and the Python analysis, which reads the field list from
-//! `study/touchwalker_study/stage_end.json` (a test here keeps the two the same).
+//! `study-analysis/touchwalker_study/stage_end.json` (a test here keeps the two the same).
 
 use serde::{Deserialize, Serialize};
 
@@ -73,7 +73,7 @@ mod tests {
     use super::*;
 
     /// The field list the Python analysis reads.
-    const FIELDS_FILE: &str = include_str!("../../study/touchwalker_study/stage_end.json");
+    const FIELDS_FILE: &str = include_str!("../../study-analysis/touchwalker_study/stage_end.json");
 
     #[test]
     fn the_analysis_field_list_is_the_type_s() {
@@ -85,7 +85,7 @@ mod tests {
         let mut typed: Vec<String> = full.to_data().as_object().unwrap().keys().cloned().collect();
         listed.sort_unstable();
         typed.sort_unstable();
-        assert_eq!(listed, typed, "study/touchwalker_study/stage_end.json must list StageEnd's fields");
+        assert_eq!(listed, typed, "study-analysis/touchwalker_study/stage_end.json must list StageEnd's fields");
         for field in file["fields"].as_array().unwrap() {
             let name = field["name"].as_str().unwrap();
             let unit = field.get("unit").and_then(|u| u.as_str());

@@ -28,7 +28,7 @@ TASKS = ["t1", "t2"]
 
 
 def analyze(source: str, out: Path, expect_ok=True) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "study"), os.environ.get("PYTHONPATH", "")])}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "study-analysis"), os.environ.get("PYTHONPATH", "")])}
     done = subprocess.run([sys.executable, "-m", "touchwalker_study", "analyze", source, "--out", str(out)],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     if expect_ok:
@@ -37,7 +37,7 @@ def analyze(source: str, out: Path, expect_ok=True) -> subprocess.CompletedProce
 
 
 def export(source: str, out: Path):
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "study")}
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "study-analysis")}
     done = subprocess.run([sys.executable, "-m", "touchwalker_study", "export", source, "--out", str(out)],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
