@@ -246,20 +246,20 @@ async fn drain_request(State(app): State<Arc<App>>, _: Admin) -> Response {
 }
 
 /// `GET /admin/cluster`: every instance and every saved session in the shared store (admin only).
-async fn cluster_view(State(app): State<Arc<App>>, _: Admin) -> Response {
+async fn cluster_view(State(app): State<Arc<App>>, _: Admin) -> Result<Response, HttpError> {
     let Some(store) = app.sessions.clone() else {
-        return (StatusCode::NOT_FOUND, "this server has no session-state store (the `cluster` setting is off)\n")
-            .into_response();
+        let message = "this server has no session-state store (the `cluster` setting is off)";
+        return Err(HttpError::new(StatusCode::NOT_FOUND, message));
     };
     match tokio::task::spawn_blocking(move || store.overview()).await {
         Ok(Ok(view)) => {
-            ([(header::CONTENT_TYPE, "application/json")], serde_json::to_string_pretty(&view).unwrap_or_default())
-                .into_response()
+            Ok(([(header::CONTENT_TYPE, "application/json")], serde_json::to_string_pretty(&view).unwrap_or_default())
+                .into_response())
         }
         Ok(Err(e)) => {
-            (StatusCode::SERVICE_UNAVAILABLE, format!("the session-state store failed: {e}\n")).into_response()
+            Err(HttpError::new(StatusCode::SERVICE_UNAVAILABLE, format!("the session-state store failed: {e}")))
         }
-        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, format!("{e}\n")).into_response(),
+        Err(e) => Err(HttpError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string())),
     }
 }
 

@@ -11,7 +11,7 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use tracing::warn;
 
-use super::App;
+use super::{App, HttpError};
 
 /// `GET /`: the client's `index.html`.
 pub(super) async fn index(State(app): State<Arc<App>>) -> Response {
@@ -84,9 +84,11 @@ async fn file(web_dir: &Path, path: &str) -> Response {
         Ok(Err(e)) if e.kind() == std::io::ErrorKind::NotFound => not_found(path),
         Ok(Err(e)) => {
             warn!("cannot read {}: {e}", full.display());
-            (StatusCode::INTERNAL_SERVER_ERROR, format!("cannot read /{path}\n")).into_response()
+            HttpError::new(StatusCode::INTERNAL_SERVER_ERROR, format!("cannot read /{path}")).into_response()
         }
-        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, format!("cannot read /{path}: {e}\n")).into_response(),
+        Err(e) => {
+            HttpError::new(StatusCode::INTERNAL_SERVER_ERROR, format!("cannot read /{path}: {e}")).into_response()
+        }
     }
 }
 
@@ -108,8 +110,7 @@ fn safe_relative(path: &str) -> Option<PathBuf> {
 }
 
 fn not_found(path: &str) -> Response {
-    (StatusCode::NOT_FOUND, [(header::CONTENT_TYPE, "text/plain; charset=utf-8")], format!("/{path} not found\n"))
-        .into_response()
+    HttpError::new(StatusCode::NOT_FOUND, format!("/{path} not found")).into_response()
 }
 
 fn missing_client(web_dir: &Path) -> Response {
