@@ -158,7 +158,13 @@ async fn resume(server: &Server) {
     let mut ticks = Vec::new();
     for i in 0..10 {
         connection.send(client.input_frame(&step(i), now_ms()).expect("input")).await.expect("sends");
-        let received = client.receive(connection.next_frame().await.expect("a frame"), now_ms()).expect("decodes");
+        let received = loop {
+            // The server's clock probes come whenever they are due: each is echoed at once.
+            match client.receive(connection.next_frame().await.expect("a frame"), now_ms()).expect("decodes") {
+                Received::ClockProbe { reply } => connection.send(reply).await.expect("echoes"),
+                received => break received,
+            }
+        };
         assert!(matches!(received, Received::Pose { .. }), "expected a pose, got {received:?}");
         ticks.push(client.pose().map(|p| p.tick));
     }
