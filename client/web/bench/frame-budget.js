@@ -32,39 +32,17 @@ function walkInCircles() {
   const region = document.getElementById('region');
   const stick = document.getElementById('joystick');
   let down = new Map();
-  const fire = (type, changed, all) => {
-    for (const target of new Set(changed.map((t) => t.target))) {
-      target.dispatchEvent(new TouchEvent(type, {
-        bubbles: true, cancelable: true, touches: all,
-        targetTouches: all.filter((t) => t.target === target),
-        changedTouches: changed.filter((t) => t.target === target),
-      }));
-    }
-  };
   const started = performance.now();
   window.benchTimer = setInterval(() => {
     const now = performance.now() - started;
     const next = new Map();
     // 25 s of walking, 5 s standing, round and round.
     if (now % 30_000 < 25_000 && !window.benchStop) {
-      const r = region.getBoundingClientRect();
-      [1, 2].forEach((id, foot) => {
-        const phase = (now / 1000 + foot * 0.5) % 1;
-        if (phase >= 0.6) return;
-        const s = phase / 0.6;
-        next.set(id, new Touch({ identifier: id, target: region, clientX: r.left + (foot ? 0.55 : 0.45) * r.width, clientY: r.top + (1 - (0.67 - 0.34 * s)) * r.height }));
-      });
+      for (const [id, touch] of window.testTouches.forwardWalk(now, region)) next.set(id, touch);
       const j = stick.getBoundingClientRect();
       next.set(3, new Touch({ identifier: 3, target: stick, clientX: j.left + j.width / 2 - 0.4 * j.width / 2, clientY: j.top + j.height / 2 }));
     }
-    const lifted = [...down.keys()].filter((id) => !next.has(id)).map((id) => down.get(id));
-    const landed = [...next.keys()].filter((id) => !down.has(id)).map((id) => next.get(id));
-    const moved = [...next.keys()].filter((id) => down.has(id)).map((id) => next.get(id));
-    const remaining = [...down.values()].filter((t) => next.has(t.identifier));
-    if (lifted.length) fire('touchend', lifted, remaining);
-    if (moved.length) fire('touchmove', moved, [...next.values()].filter((t) => down.has(t.identifier)));
-    if (landed.length) fire('touchstart', landed, [...next.values()]);
-    down = next;
+    down = window.testTouches.change(down, next);
     if (window.benchStop && !down.size) clearInterval(window.benchTimer);
   }, 16);
 }

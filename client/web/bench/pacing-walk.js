@@ -18,34 +18,12 @@ function walkInPage([durationMs, intervalMs, tailMs, busyMs]) {
     const region = document.getElementById('region');
     let down = new Map();
     const samples = [];
-    const fire = (type, changed, all) => region.dispatchEvent(new TouchEvent(type, {
-      bubbles: true, cancelable: true, touches: all, targetTouches: all, changedTouches: changed,
-    }));
     const started = performance.now();
     const tick = () => {
       const now = performance.now() - started;
       samples.push([now, window.touchwalker.state().root?.[2] ?? 0]);
-      const r = region.getBoundingClientRect();
-      const next = new Map();
-      if (now < durationMs) {
-        [1, 2].forEach((id, foot) => {
-          const phase = ((now / 1000) + foot * 0.5) % 1;
-          if (phase >= 0.6) return;
-          const s = phase / 0.6;
-          const p = { x: foot === 0 ? 0.45 : 0.55, y: 0.67 - 0.34 * s };
-          // A finger that lands again is a new touch, as on a screen.
-          const touchId = id + 10 * Math.floor((now / 1000) + foot * 0.5);
-          next.set(touchId, new Touch({ identifier: touchId, target: region, clientX: r.left + p.x * r.width, clientY: r.top + (1 - p.y) * r.height }));
-        });
-      }
-      const lifted = [...down.keys()].filter((id) => !next.has(id)).map((id) => down.get(id));
-      const landed = [...next.keys()].filter((id) => !down.has(id)).map((id) => next.get(id));
-      const moved = [...next.keys()].filter((id) => down.has(id)).map((id) => next.get(id));
-      const remaining = [...down.values()].filter((t) => next.has(t.identifier));
-      if (lifted.length) fire('touchend', lifted, remaining);
-      if (moved.length) fire('touchmove', moved, moved);
-      if (landed.length) fire('touchstart', landed, [...next.values()]);
-      down = next;
+      const next = now < durationMs ? window.testTouches.forwardWalk(now, region, { newIdPerStroke: true }) : new Map();
+      down = window.testTouches.change(down, next);
       if (busyMs > 0 && now < durationMs) {
         const until = performance.now() + busyMs * (0.6 + 0.8 * ((samples.length * 0.618034) % 1));
         while (performance.now() < until);

@@ -164,8 +164,54 @@ export async function startProxy(target, { delayMs = 0, jitterMs = 0 } = {}) {
 }
 
 /**
+ * Installed in every page of `startBrowser`: `window.testTouches`, the touch events the tests and
+ * benchmarks dispatch in the page (where they come at a steady rate, unlike DevTools' touches).
+ * - `change(was, next)`: the screen's touches go from `was` to `next` (Maps id -> Touch, each
+ *   with its target): touchend for those lifted, touchmove for those still down, touchstart for
+ *   those landed, each to its own target; returns `next`.
+ * - `forwardWalk(nowMs, region, { newIdPerStroke })`: fingers 1 and 2 walking forward at `nowMs`
+ *   (each strokes the region from ahead of the avatar to behind it for 0.6 of a 1 s period, the
+ *   other half a period later; 1.1 m/s), as a Map for `change`; with `newIdPerStroke` a finger
+ *   that lands again is a new touch, as on a screen.
+ */
+function installTestTouches() {
+  const fire = (type, changed, all) => {
+    for (const target of new Set(changed.map((t) => t.target))) {
+      target.dispatchEvent(new TouchEvent(type, {
+        bubbles: true, cancelable: true, touches: all,
+        targetTouches: all.filter((t) => t.target === target),
+        changedTouches: changed.filter((t) => t.target === target),
+      }));
+    }
+  };
+  window.testTouches = {
+    change(was, next) {
+      const lifted = [...was.values()].filter((t) => !next.has(t.identifier));
+      const moved = [...next.values()].filter((t) => was.has(t.identifier));
+      const landed = [...next.values()].filter((t) => !was.has(t.identifier));
+      if (lifted.length) fire('touchend', lifted, [...was.values()].filter((t) => next.has(t.identifier)));
+      if (moved.length) fire('touchmove', moved, moved);
+      if (landed.length) fire('touchstart', landed, [...next.values()]);
+      return next;
+    },
+    forwardWalk(nowMs, region, { newIdPerStroke = false } = {}) {
+      const r = region.getBoundingClientRect();
+      const fingers = new Map();
+      [1, 2].forEach((id, foot) => {
+        const phase = ((nowMs / 1000) + foot * 0.5) % 1;
+        if (phase >= 0.6) return;
+        const p = { x: foot === 0 ? 0.45 : 0.55, y: 0.67 - 0.34 * (phase / 0.6) };
+        const touchId = newIdPerStroke ? id + 10 * Math.floor((nowMs / 1000) + foot * 0.5) : id;
+        fingers.set(touchId, new Touch({ identifier: touchId, target: region, clientX: r.left + p.x * r.width, clientY: r.top + (1 - p.y) * r.height }));
+      });
+      return fingers;
+    },
+  };
+}
+
+/**
  * Headless Chromium with touch, a landscape tablet-sized viewport (or `viewport`), the browser's
- * own user agent (or `userAgent`), and a CDP session.
+ * own user agent (or `userAgent`), a CDP session, and `window.testTouches` in every page.
  */
 export async function startBrowser({ viewport = { width: 1180, height: 820 }, userAgent } = {}) {
   const profile = fs.mkdtempSync(path.join(os.tmpdir(), 'touchwalker-chromium-'));
@@ -179,6 +225,7 @@ export async function startBrowser({ viewport = { width: 1180, height: 820 }, us
       '--disable-background-networking', '--disable-component-update', '--disable-sync',
     ],
   });
+  await context.addInitScript(installTestTouches);
   const page = context.pages()[0] ?? (await context.newPage());
   const errors = [];
   page.on('pageerror', (error) => errors.push(error.message));

@@ -48,19 +48,7 @@ function startDriver(intervalMs) {
   const STICK_ID = 1001;
   // Per element: id -> Touch down now.
   const down = new Map([[region, new Map()], [facing, new Map()], [moveStick, new Map()]]);
-  const fire = (target, type, changed, all) => target.dispatchEvent(new TouchEvent(type, {
-    bubbles: true, cancelable: true, touches: all, targetTouches: all, changedTouches: changed,
-  }));
-  const put = (target, next) => {
-    const was = down.get(target);
-    const lifted = [...was.keys()].filter((id) => !next.has(id)).map((id) => was.get(id));
-    const landed = [...next.keys()].filter((id) => !was.has(id)).map((id) => next.get(id));
-    const moved = [...next.keys()].filter((id) => was.has(id)).map((id) => next.get(id));
-    if (lifted.length) fire(target, 'touchend', lifted, [...was.values()].filter((t) => next.has(t.identifier)));
-    if (moved.length) fire(target, 'touchmove', moved, moved);
-    if (landed.length) fire(target, 'touchstart', landed, [...next.values()]);
-    down.set(target, next);
-  };
+  const put = (target, next) => down.set(target, window.testTouches.change(down.get(target), next));
   const stickTouch = (el, id, [x, y]) => {
     const r = el.getBoundingClientRect();
     const radius = r.width / 2;

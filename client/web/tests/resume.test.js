@@ -128,30 +128,10 @@ async function fingerWalk(page, durationMs) {
   await page.evaluate((durationMs) => new Promise((resolve) => {
     const region = document.getElementById('region');
     let down = new Map();
-    const fire = (type, changed, all) => region.dispatchEvent(new TouchEvent(type, {
-      bubbles: true, cancelable: true, touches: all, targetTouches: all, changedTouches: changed,
-    }));
     const started = performance.now();
     const timer = setInterval(() => {
       const now = performance.now() - started;
-      const r = region.getBoundingClientRect();
-      const next = new Map();
-      if (now < durationMs) {
-        [1, 2].forEach((id, foot) => {
-          const phase = ((now / 1000) + foot * 0.5) % 1;
-          if (phase >= 0.6) return;
-          const p = { x: foot === 0 ? 0.45 : 0.55, y: 0.67 - 0.34 * (phase / 0.6) };
-          next.set(id, new Touch({ identifier: id, target: region, clientX: r.left + p.x * r.width, clientY: r.top + (1 - p.y) * r.height }));
-        });
-      }
-      const lifted = [...down.keys()].filter((id) => !next.has(id)).map((id) => down.get(id));
-      const landed = [...next.keys()].filter((id) => !down.has(id)).map((id) => next.get(id));
-      const moved = [...next.keys()].filter((id) => down.has(id)).map((id) => next.get(id));
-      const remaining = [...down.values()].filter((t) => next.has(t.identifier));
-      if (lifted.length) fire('touchend', lifted, remaining);
-      if (moved.length) fire('touchmove', moved, [...next.values()].filter((t) => down.has(t.identifier)));
-      if (landed.length) fire('touchstart', landed, [...next.values()]);
-      down = next;
+      down = window.testTouches.change(down, now < durationMs ? window.testTouches.forwardWalk(now, region) : new Map());
       if (now >= durationMs) {
         clearInterval(timer);
         resolve();

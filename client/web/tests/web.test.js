@@ -73,15 +73,6 @@ async function walk(browser, { durationMs, stroke, joystick = null }) {
     const stick = document.getElementById('joystick');
     const [leftId, rightId, thumbId] = spec.ids;
     let down = new Map(); // id -> Touch
-    const fire = (type, changed, all) => {
-      for (const target of new Set(changed.map((t) => t.target))) {
-        target.dispatchEvent(new TouchEvent(type, {
-          bubbles: true, cancelable: true, touches: all,
-          targetTouches: all.filter((t) => t.target === target),
-          changedTouches: changed.filter((t) => t.target === target),
-        }));
-      }
-    };
     const started = performance.now();
     const timer = setInterval(() => {
       const now = performance.now() - started;
@@ -104,14 +95,7 @@ async function walk(browser, { durationMs, stroke, joystick = null }) {
           }));
         }
       }
-      const lifted = [...down.keys()].filter((id) => !next.has(id)).map((id) => down.get(id));
-      const landed = [...next.keys()].filter((id) => !down.has(id)).map((id) => next.get(id));
-      const moved = [...next.keys()].filter((id) => down.has(id)).map((id) => next.get(id));
-      const remaining = [...down.values()].filter((t) => next.has(t.identifier));
-      if (lifted.length) fire('touchend', lifted, remaining);
-      if (moved.length) fire('touchmove', moved, [...next.values()].filter((t) => down.has(t.identifier)));
-      if (landed.length) fire('touchstart', landed, [...next.values()]);
-      down = next;
+      down = window.testTouches.change(down, next);
       if (now >= spec.durationMs) {
         clearInterval(timer);
         resolve();
