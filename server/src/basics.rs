@@ -1,5 +1,5 @@
 //! What every layer of the server takes from the operating system and the standard library the
-//! same way: the wall clock ([`now_ms`]), random bytes ([`random_hex`], which stops the process
+//! same way: the wall clock ([`now_ms`], [`wall_ms`] with its fraction), random bytes ([`random_hex`], which stops the process
 //! rather than hand out guessable ids or tokens), and a mutex whose holder panicked ([`lock`]).
 
 use std::sync::{Mutex, MutexGuard};
@@ -8,6 +8,11 @@ use std::time::{SystemTime, UNIX_EPOCH};
 /// The server's clock, ms since the Unix epoch (0 for a clock before it).
 pub fn now_ms() -> u64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX)).unwrap_or(0)
+}
+
+/// The server's clock, ms since the Unix epoch with its fraction (0 for a clock before it).
+pub fn wall_ms() -> f64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64() * 1e3)
 }
 
 /// `bytes` random bytes from the operating system, as lowercase hex.

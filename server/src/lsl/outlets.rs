@@ -16,6 +16,7 @@ use touchwalker_proto::Mode;
 use tracing::warn;
 
 use super::layout;
+use crate::basics::lock;
 use crate::serve::tap::{TapClock, TapShared};
 use crate::serve::{TapEvent, TapObserver};
 
@@ -35,10 +36,6 @@ struct Entry {
 
 /// The sessions by id.
 type Sessions = Arc<Mutex<HashMap<String, Entry>>>;
-
-fn lock(sessions: &Sessions) -> std::sync::MutexGuard<'_, HashMap<String, Entry>> {
-    sessions.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 /// Publishes the tap's events as LSL streams.
 pub struct Publisher {

@@ -11,6 +11,8 @@ use std::time::{Duration, Instant};
 
 use touchwalker_proto::{ClockEcho, ClockProbe};
 
+use crate::basics::{lock, wall_ms};
+
 /// Probes sent at a connection's start, [`BURST_SPACING`] apart: the first window.
 pub const BURST_PROBES: u32 = 10;
 /// Between the probes of the start burst (a page is often busy for a while after its hello: the
@@ -36,11 +38,6 @@ pub struct ClockEstimate {
     pub probes: u32,
 }
 
-/// The server's clock, ms since the Unix epoch with its fraction.
-pub fn wall_ms() -> f64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64() * 1e3)
-}
-
 #[derive(Debug, Default)]
 struct State {
     /// Probes sent so far.
@@ -60,7 +57,7 @@ pub struct ClockProbes {
 
 impl ClockProbes {
     fn lock(&self) -> std::sync::MutexGuard<'_, State> {
-        self.state.lock().unwrap_or_else(|e| e.into_inner())
+        lock(&self.state)
     }
 
     /// How long after the previous probe the next one is due (the first: at once).
