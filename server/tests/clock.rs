@@ -12,7 +12,8 @@ mod ws;
 use std::time::{Duration, Instant};
 
 use touchwalker_proto::{ClientHello, ClientMessage, ClockEcho, Encoding, EventCode, Mode, ServerMessage};
-use touchwalker_server::serve::clock::{BURST_PROBES, wall_ms};
+use touchwalker_server::basics::wall_ms;
+use touchwalker_server::serve::clock::BURST_PROBES;
 use touchwalker_server::serve::{Hooks, Tap, TapEvent};
 use ws::{Client, TestServer, config, hello};
 
