@@ -48,9 +48,9 @@ CURRENT="cargo test --workspace --release (beside a throwaway PostgreSQL: script
 step "$CURRENT"
 bash scripts/with-postgres.sh cargo test --workspace --release
 
-CURRENT="scripts/fuzz.sh 20 (every fuzz target for 20 s; the long run: docs/reliability.md)"
+CURRENT="scripts/fuzz.sh 10 (every fuzz target for 10 s: a smoke run that keeps CI under 45 min; the long run: docs/reliability.md)"
 step "$CURRENT"
-bash scripts/fuzz.sh 20
+bash scripts/fuzz.sh 10
 
 export TOUCHWALKER_SERVER="${TOUCHWALKER_SERVER:-${CARGO_TARGET_DIR:-$ROOT/target}/release/touchwalker-server}"
 CURRENT="node --test client/web/tests/ (the web client in headless Chromium; screenshots in build/test-artifacts/web)"
