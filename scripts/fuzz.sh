@@ -12,7 +12,8 @@
 # sanitizer flag; no nightly can be fetched here). Prints one line per target with its executions,
 # and writes them to build/fuzz/<target>.json (and this run's to build/fuzz/summary.json).
 #
-#   bash scripts/fuzz.sh            # 20 s per target (scripts/test.sh runs this)
+#   bash scripts/fuzz.sh            # 20 s per target
+#   bash scripts/fuzz.sh 10         # 10 s per target (scripts/test.sh runs this)
 #   bash scripts/fuzz.sh 600        # the long run (docs/reliability.md)
 #   bash scripts/fuzz.sh 60 bvh     # some targets only
 #
