@@ -281,7 +281,9 @@ def test_the_xdf_export_loads_into_mne_with_the_marks_as_annotations(lab):
     onset_of = dict(zip(annotations.description, annotations.onset))
     inside = [d for o, d in zip(annotations.onset, annotations.description) if 0 <= o <= stamps[-1] - stamps[0]]
     assert set(inside) <= set(raw.annotations.description)
-    assert all(0 <= o == onset_of[d] for o, d in zip(raw.annotations.onset, raw.annotations.description))
+    # MNE keeps an onset past the last sample (within the Raw's last sample period) rounded to
+    # the microsecond: equal to that.
+    assert all(0 <= o and abs(o - onset_of[d]) <= 1e-6 for o, d in zip(raw.annotations.onset, raw.annotations.description))
 
 
 def test_touches_are_on_the_lab_clock_by_the_recorded_clock_offsets(lab):
