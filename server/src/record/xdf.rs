@@ -11,7 +11,7 @@ use std::fmt::Write as _;
 
 use touchwalker_lsl::Element;
 
-use super::rows::{ClockOffsetRow, EventRow, FrameRow, ModelRow, SessionSummary};
+use super::rows::{ClockOffsetRow, EventRow, FrameRow, ModelRow, SessionRow, SessionSummary};
 use crate::lsl::layout;
 
 /// XDF's chunk tags.
@@ -152,25 +152,28 @@ pub fn lsl_from_server_s(frames: &[FrameRow]) -> Option<f64> {
     Some(offsets[offsets.len() / 2])
 }
 
+/// A stream header of session `s`'s stream `stream` (`pose`, `input`, ...): its name and source
+/// id as the live outlets have them.
 #[allow(clippy::too_many_arguments)]
 fn header(
-    name: String,
+    s: &SessionRow,
+    stream: &str,
     kind: &str,
     channels: usize,
     rate_hz: f64,
     format: &str,
-    source_id: String,
     created_at: f64,
     clock: &str,
     desc: Vec<Element>,
 ) -> Vec<Element> {
+    let participant = s.participant.as_deref();
     vec![
-        Element::leaf("name", name),
+        Element::leaf("name", layout::stream_name(participant, &s.session_id, stream)),
         Element::leaf("type", kind),
         Element::leaf("channel_count", channels),
         Element::leaf("nominal_srate", rate_hz),
         Element::leaf("channel_format", format),
-        Element::leaf("source_id", source_id),
+        Element::leaf("source_id", layout::source_id(participant, &s.session_id, stream)),
         Element::leaf("version", "1.1"),
         Element::leaf("created_at", created_at),
         Element::leaf("clock", clock),
@@ -235,12 +238,12 @@ pub fn to_xdf(
     let pose = Stream {
         id: 1,
         header: header(
-            layout::stream_name(participant, &s.session_id, "pose"),
+            s,
+            "pose",
             layout::POSE_TYPE,
             pose_channels.len(),
             rate,
             "float32",
-            layout::source_id(participant, &s.session_id, "pose"),
             created_at,
             clock,
             pose_desc,
@@ -256,12 +259,12 @@ pub fn to_xdf(
     let input = Stream {
         id: 2,
         header: header(
-            layout::stream_name(participant, &s.session_id, "input"),
+            s,
+            "input",
             layout::INPUT_TYPE,
             input_channels.len(),
             rate,
             "float32",
-            layout::source_id(participant, &s.session_id, "input"),
             created_at,
             clock,
             input_desc,
@@ -275,12 +278,12 @@ pub fn to_xdf(
     let marker_stream = Stream {
         id: 3,
         header: header(
-            layout::stream_name(participant, &s.session_id, "markers"),
+            s,
+            "markers",
             layout::MARKER_TYPE,
             1,
             0.0,
             "string",
-            layout::source_id(participant, &s.session_id, "markers"),
             created_at,
             clock,
             vec![layout::channels_element(&marker_channel)],
@@ -338,12 +341,12 @@ fn touch_stream(
     Some(Stream {
         id: 4,
         header: header(
-            layout::stream_name(participant, &s.session_id, "touches"),
+            s,
+            "touches",
             layout::TOUCH_TYPE,
             channels.len(),
             0.0,
             "float32",
-            layout::source_id(participant, &s.session_id, "touches"),
             timestamps.first().copied().unwrap_or(0.0),
             &format!("tablet (client_time_ms / 1000); its clock offsets map it onto {clock}"),
             desc,
