@@ -170,6 +170,12 @@ fi
 # Where `cargo install` puts binaries, so a wasm-bindgen installed here is found.
 export PATH="${CARGO_HOME:-$HOME/.cargo}/bin:$PATH"
 as_root() { if [ "$(id -u)" = 0 ]; then "$@"; else sudo "$@"; fi; }
+# Installs Debian packages $@ (noninteractive), or fails naming them.
+apt_install() {
+  info "apt-get install -y $*"
+  as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$@" \
+    || fail "cannot install Debian's $*"
+}
 
 WASM_BINDGEN_VERSION=$(sed -n 's/^wasm-bindgen = "=\([0-9.]*\)".*/\1/p' client/web/Cargo.toml)
 [ -n "$WASM_BINDGEN_VERSION" ] || fail "no wasm-bindgen = \"=<version>\" pin in client/web/Cargo.toml"
@@ -184,9 +190,7 @@ fi
 
 step "Node.js packages (client/web/package-lock.json)"
 if ! command -v npm >/dev/null; then
-  info "apt-get install -y nodejs npm"
-  as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nodejs npm \
-    || fail "cannot install nodejs and npm"
+  apt_install nodejs npm
 fi
 # npm ci when the installed packages are not those of the lock file (a copy of it marks them;
 # another marks an install without the test dependencies, which serving does not need).
@@ -211,27 +215,21 @@ if [ "$SERVE_ONLY" = 0 ]; then
   if [ -x /usr/bin/chromium ]; then
     info "present: $(/usr/bin/chromium --version 2>/dev/null | head -1)"
   else
-    info "apt-get install -y chromium"
-    as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium \
-      || fail "cannot install Debian's chromium"
+    apt_install chromium
   fi
 
   step "PostgreSQL for the recording tests (scripts/with-postgres.sh)"
   if ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then
     info "present: $(ls -d /usr/lib/postgresql/*/bin | sort -V | tail -1)"
   else
-    info "apt-get install -y postgresql"
-    as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql \
-      || fail "cannot install Debian's postgresql"
+    apt_install postgresql
   fi
 
   step "nginx for the scale-out tests (tests/scale: the proxy in front of several instances)"
   if [ -x /usr/sbin/nginx ]; then
     info "present: $(/usr/sbin/nginx -v 2>&1)"
   else
-    info "apt-get install -y nginx-light"
-    as_root apt-get update -qq && as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx-light \
-      || fail "cannot install Debian's nginx-light"
+    apt_install nginx-light
   fi
 
 fi
