@@ -314,6 +314,17 @@ export async function waitFor(page, probe, what, timeoutMs = 10_000) {
   }
 }
 
+/** [`waitFor`] that also waits through a page load (a study's page reloads between steps). */
+export async function waitThrough(page, probe, what, timeoutMs = 10_000) {
+  const started = Date.now();
+  for (;;) {
+    const value = await page.evaluate(probe).catch(() => null);
+    if (value) return value;
+    if (Date.now() - started > timeoutMs) throw new Error(`timed out waiting for ${what}`);
+    await sleep(50);
+  }
+}
+
 export async function screenshot(page, name) {
   fs.mkdirSync(ARTIFACTS, { recursive: true });
   const file = path.join(ARTIFACTS, `${name}.png`);

@@ -14,7 +14,7 @@ import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
 import { after, before, describe, it } from 'node:test';
-import { ARTIFACTS, REPO, sleep, startBrowser, startServer, touchSteps } from './harness.js';
+import { ARTIFACTS, REPO, sleep, startBrowser, startServer, touchSteps, waitThrough } from './harness.js';
 
 const ADMIN_TOKEN = 'admin-token-for-the-journey-test-42';
 const work = fs.mkdtempSync(path.join(os.tmpdir(), 'touchwalker-journey-'));
@@ -95,17 +95,6 @@ function docCopy(file) {
     + 'im.quantize(128).save(sys.argv[2], optimize=True)';
   const shrink = spawnSync('python3', ['-c', script, file, path.join(REPO, 'docs/images', path.basename(file))], { encoding: 'utf8' });
   assert.equal(shrink.status, 0, shrink.stderr);
-}
-
-/** `page.evaluate` that waits through the page's reloads between steps. */
-async function waitThrough(page, probe, what, timeoutMs = 10_000) {
-  const started = Date.now();
-  for (;;) {
-    const value = await page.evaluate(probe).catch(() => null);
-    if (value) return value;
-    if (Date.now() - started > timeoutMs) throw new Error(`timed out waiting for ${what}`);
-    await sleep(100);
-  }
 }
 
 /** A scene whose goal is where the avatar starts (done at once), or far away with a time limit. */

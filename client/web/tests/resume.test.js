@@ -24,7 +24,7 @@ import http from 'node:http';
 import os from 'node:os';
 import path from 'node:path';
 import { after, before, describe, it } from 'node:test';
-import { docScreenshot, sleep, startBrowser, startProxy, startServer, touchSteps, waitFor } from './harness.js';
+import { docScreenshot, sleep, startBrowser, startProxy, startServer, touchSteps, waitFor, waitThrough } from './harness.js';
 
 const ADMIN_TOKEN = 'admin-token-for-the-resume-test-4567';
 const MAX_FAILED = 3;
@@ -73,17 +73,6 @@ function fromOtherAddress(route, token) {
     });
     request.on('error', reject);
   });
-}
-
-/** `waitFor` that also waits through a page load. */
-async function waitThrough(page, probe, what, timeoutMs = 15_000) {
-  const started = Date.now();
-  for (;;) {
-    const value = await page.evaluate(probe).catch(() => null);
-    if (value) return value;
-    if (Date.now() - started > timeoutMs) throw new Error(`timed out waiting for ${what}`);
-    await sleep(50);
-  }
 }
 
 function sql(query) {
@@ -272,7 +261,7 @@ describe('links and stages survive a reload and a server restart', { timeout: 42
       for (const [token, status, said] of [[voidToken, 410, /no longer works: the experimenter gave a new link/], ['0123456789abcdef'.repeat(3), 401, /does not know this link.*new one/s]]) {
         asked.length = 0;
         await second.goto(`${base}/?study=touchwalker-vs-joystick-example&token=${token}`);
-        await waitThrough(second, `window.touchwalker?.study?.state().refused === ${status}`, `the ${status} refusal`);
+        await waitThrough(second, `window.touchwalker?.study?.state().refused === ${status}`, `the ${status} refusal`, 15_000);
         const shown = await second.evaluate(() => window.touchwalker.study.state());
         assert.match(shown.text, /^Please ask the experimenter for a new link/);
         assert.match(shown.text, said);

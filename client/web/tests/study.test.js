@@ -18,7 +18,7 @@ import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
 import { after, before, describe, it } from 'node:test';
-import { ARTIFACTS, REPO, docScreenshot, startBrowser, startServer, waitFor } from './harness.js';
+import { ARTIFACTS, REPO, docScreenshot, startBrowser, startServer, waitFor, waitThrough } from './harness.js';
 
 const ADMIN_TOKEN = 'admin-token-for-the-study-test-0123';
 const BOT_PARTICIPANTS = 6;
@@ -44,17 +44,6 @@ async function ok(route, options) {
   const r = await call(route, options);
   assert.ok(r.status < 300, `${options?.method ?? 'GET'} ${route}: ${r.status} ${r.text}`);
   return r.json();
-}
-
-/** `waitFor` that also waits through a page load (the participant's page reloads between steps). */
-async function waitThrough(page, probe, what, timeoutMs = 10_000) {
-  const started = Date.now();
-  for (;;) {
-    const value = await page.evaluate(probe).catch(() => null);
-    if (value) return value;
-    if (Date.now() - started > timeoutMs) throw new Error(`timed out waiting for ${what}`);
-    await new Promise((resolve) => setTimeout(resolve, 50));
-  }
 }
 
 /** Rows of a query on the recording (python3's sqlite3: the file as any lab tool reads it). */
